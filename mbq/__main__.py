@@ -1,0 +1,3 @@
+from mbq.cli import main
+
+main()

@@ -1,0 +1,97 @@
+"""The `mbq` command line: a thin layer that parses arguments, calls the core, persists, renders.
+
+Each command family lives in its own module under `mbq.commands`; this file only assembles them
+and owns the single place where mbq errors become one line on stderr and exit code 1.
+"""
+
+from __future__ import annotations
+
+import sys
+
+import typer
+from typer.core import TyperGroup
+
+try:  # typer >= 0.20 vendors click; older releases use the real one
+    from typer._click import exceptions as _cexc
+except ImportError:  # pragma: no cover
+    from click import exceptions as _cexc
+
+from mbq import __version__
+from mbq.errors import MbqError
+
+
+class MbqGroup(TyperGroup):
+    """Root command group: translates errors once, for every sub-command."""
+
+    def main(self, args=None, prog_name=None, complete_var=None, standalone_mode=True, **extra):
+        try:
+            rv = super().main(
+                args=args, prog_name=prog_name, complete_var=complete_var, standalone_mode=False, **extra
+            )
+        except MbqError as e:
+            _fail(str(e))
+        except typer.Exit as e:
+            sys.exit(e.exit_code)
+        except (typer.Abort, KeyboardInterrupt):
+            _fail("interrupted; finished work is committed, rerun the same command to resume")
+        except _cexc.NoArgsIsHelpError:
+            sys.exit(0)
+        except _cexc.ClickException as e:
+            hint = ""
+            ctx = getattr(e, "ctx", None)
+            if ctx is not None:
+                hint = f" (see '{ctx.command_path} --help')"
+            _fail(e.format_message().replace("\n", " ") + hint)
+        if not standalone_mode:
+            return rv
+        sys.exit(rv if isinstance(rv, int) else 0)
+
+
+def _fail(message: str) -> None:
+    typer.echo(f"error: {message}", err=True)
+    sys.exit(1)
+
+
+app = typer.Typer(
+    cls=MbqGroup,
+    name="mbq",
+    help="Find out where bits matter when a planning world model is quantized.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+    context_settings={"help_option_names": ["-h", "--help"]},
+)
+
+
+def _version(value: bool) -> None:
+    if value:
+        typer.echo(f"mbq {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(
+    version: bool = typer.Option(False, "--version", callback=_version, is_eager=True, help="Print the version."),
+) -> None:
+    """mbq: paired mixed-bit quantization studies of planning world models."""
+
+
+def _register_commands() -> None:
+    from mbq.commands import COMMAND_MODULES
+
+    import importlib
+
+    for name in COMMAND_MODULES:
+        importlib.import_module(f"mbq.commands.{name}").register(app)
+
+
+_register_commands()
+
+
+def main() -> None:
+    """Console entry point."""
+    app()
+
+
+if __name__ == "__main__":  # pragma: no cover
+    main()

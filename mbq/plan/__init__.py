@@ -1,0 +1,1 @@
+"""Planning: CEM and MPC as pure functions over a world-model Protocol."""

@@ -1,0 +1,20 @@
+"""Shared test fixtures: every test gets its own registry and home folder under tmp_path."""
+
+from __future__ import annotations
+
+import os
+
+import pytest
+import torch
+
+torch.set_num_threads(1)
+
+
+@pytest.fixture(autouse=True)
+def _isolated(tmp_path, monkeypatch):
+    monkeypatch.setenv("MBQ_DB", str(tmp_path / "mbq.db"))
+    monkeypatch.setenv("MBQ_HOME", str(tmp_path / "home"))
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    monkeypatch.chdir(tmp_path)
+    os.makedirs(tmp_path / "home", exist_ok=True)
+    yield
