@@ -4,4 +4,16 @@ Only these modules import typer/rich/mbq.db; the core packages never do.
 """
 
 # Order is the order of `mbq --help`.
-COMMAND_MODULES: list[str] = []
+COMMAND_MODULES: list[str] = [
+    "env",
+    "train",
+    "quantize",
+    "goals",
+    "plan",
+    "stats",
+    "imports",
+    "frontier",
+    "report",
+    "study",
+    "bench",
+]

@@ -1,0 +1,7 @@
+"""`mbq imports` commands (being built)."""
+
+import typer
+
+
+def register(app: typer.Typer) -> None:
+    """Add this module's commands to the root app."""

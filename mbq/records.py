@@ -1,0 +1,68 @@
+"""Plain data records exchanged between the registry, the statistics and the report.
+
+The registry (`mbq.db`) turns its table rows into these; `mbq.stats` and `mbq.report` consume them
+and never touch the database. Imported outcomes from other pipelines become the same records.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+# Families used for colours/markers and for grouping; one vocabulary everywhere.
+FAMILIES = ("full", "uniform", "mixed", "asymmetric", "retention", "custom")
+
+# Names of the per-episode divergence signals.
+SIGNALS = (
+    "div_visual_emb",  # per-episode L2 norm: encoder(real final obs) - predicted final latent (visual)
+    "div_proprio_emb",  # same for the proprio embedding
+    "visual_dist",  # mean absolute pixel difference to the goal image (0..255)
+    "div_visual_emb_fpenc",  # visual divergence with the full-precision encoder on the target side
+)
+
+
+@dataclass(frozen=True)
+class VariantInfo:
+    """What the statistics and report need to know about a variant."""
+
+    name: str  # the display name (first name it was registered under)
+    content_hash: str  # identity: two names of one configuration share it
+    family: str  # one of FAMILIES
+    encoder_bits: int | None = None  # None = full precision / mixed within the group
+    predictor_bits: int | None = None
+    retention_pct: int | None = None  # encoder retention ladder, percent of blocks kept at fp
+    retention_order: str | None = None  # "tail" or "head"
+    size_mib: float | None = None  # paper's idealised packed size convention
+    disk_bytes: int | None = None  # real bytes of the packed artifact
+    aliases: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
+class EpisodeRecord:
+    """One planned (or imported) paired episode. The paired unit is (seed, episode) within a budget."""
+
+    variant: str  # display name of the variant
+    variant_hash: str
+    budget: str
+    seed: int
+    episode: int
+    success: bool
+    init_dist: float  # start-goal distance in canvas pixels
+    final_dist: float | None = None
+    signals: dict[str, float] = field(default_factory=dict)
+    source: str = "mbq"  # "mbq" or "import:<file name>"
+
+
+@dataclass(frozen=True)
+class RunRecord:
+    """Run-level summary: one (variant, budget, seed) cell."""
+
+    variant: str
+    variant_hash: str
+    budget: str
+    seed: int
+    n_episodes: int
+    success_rate: float
+    mean_final_dist: float | None = None
+    signals: dict[str, float] = field(default_factory=dict)  # run-level means (or imported values)
+    size_mib: float | None = None
+    source: str = "mbq"
