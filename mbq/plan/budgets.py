@@ -1,0 +1,248 @@
+"""Planner budgets as data: named, frozen, validated, content-hashed.
+
+A budget holds every planner setting that is kept fixed within a comparison. The built-in budgets
+are the study's bA and bB, the strict replication's lighter bB (`bB_light`) and DINO-WM's own Wall
+defaults (`dinowm`). Users add budgets in TOML, in the same form a study file uses::
+
+    [budgets.tiny]        # one table per budget; the table name is the budget name
+    goal_H = 2            # planning horizon in model steps (required)
+    opt_steps = 1         # CEM optimisation steps per MPC iteration (required)
+    max_iter = 1          # MPC iterations (required)
+    samples = 16          # optional, default 300
+    topk = 4              # optional, default 30
+    var_scale = 1.0       # optional, default 1.0 (initial CEM std in the normalised action space)
+    alpha = 1.0           # optional, default 1.0 (weight of the proprio term in the objective)
+    oracle_stop = true    # optional, default true (the original's ground-truth early stop)
+    frameskip = 5         # optional, default 5 (must equal the model's frameskip)
+
+A file without a `[budgets]` table may also list the budgets as top-level tables (`[tiny]`).
+
+A budget's identity is its `content_hash`, computed from the settings only, never from the name, so
+two names of the same settings are recognisably the same budget.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import re
+import tomllib
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+from typing import Any, Mapping
+
+from mbq.errors import ConfigError, UnknownNameError
+
+_NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.\-]{0,63}$")
+_INT_FIELDS = ("goal_H", "opt_steps", "max_iter", "samples", "topk", "frameskip")
+_FLOAT_FIELDS = ("var_scale", "alpha")
+# Upper bounds catch typos (a horizon of 9000) before they turn into hours of planning.
+_LIMITS = {"goal_H": 1000, "opt_steps": 10_000, "max_iter": 10_000, "samples": 1_000_000, "topk": 1_000_000, "frameskip": 100}
+_HASH_VERSION = 1
+
+
+@dataclass(frozen=True)
+class Budget:
+    """Planner settings held fixed per comparison.
+
+    Attributes:
+        name: display name (not part of the identity; see `content_hash`).
+        goal_H: planning horizon in model actions (each model action = `frameskip` env steps).
+        opt_steps: CEM optimisation steps per MPC iteration.
+        max_iter: maximum number of MPC iterations (plan, execute the whole plan, replan).
+        samples: CEM candidates per episode and step (candidate 0 is the current mean).
+        topk: number of elites; must be >= 2 so that their std is defined, and <= samples.
+        var_scale: initial CEM std in the normalised action space (the mean starts at 0).
+        alpha: weight of the proprio-embedding MSE in the last-frame objective.
+        oracle_stop: the original's ground-truth early stop (run the current mean plan in the real
+            environment after each CEM step and stop optimising an episode once it succeeds).
+        frameskip: env steps per model action; must match the world model.
+    """
+
+    name: str
+    goal_H: int
+    opt_steps: int
+    max_iter: int
+    samples: int = 300
+    topk: int = 30
+    var_scale: float = 1.0
+    alpha: float = 1.0
+    oracle_stop: bool = True
+    frameskip: int = 5
+
+    def __post_init__(self) -> None:
+        where = f"budget {self.name!r}"
+        if not isinstance(self.name, str) or not _NAME_RE.match(self.name):
+            raise ConfigError(f"budget name must be letters, digits, '_', '-', '.' (got {self.name!r})")
+        for f in _INT_FIELDS:
+            v = getattr(self, f)
+            if isinstance(v, bool) or not isinstance(v, int):
+                raise ConfigError(f"{where}: {f} must be an integer (got {v!r})")
+            if not 1 <= v <= _LIMITS[f]:
+                raise ConfigError(f"{where}: {f} must be in [1, {_LIMITS[f]}] (got {v})")
+        for f in _FLOAT_FIELDS:
+            v = getattr(self, f)
+            if isinstance(v, bool) or not isinstance(v, (int, float)):
+                raise ConfigError(f"{where}: {f} must be a number (got {v!r})")
+            if v != v or v in (float("inf"), float("-inf")):
+                raise ConfigError(f"{where}: {f} must be finite (got {v})")
+            # Store floats as floats so 1 and 1.0 give one content hash.
+            object.__setattr__(self, f, float(v))
+        if self.var_scale <= 0:
+            raise ConfigError(f"{where}: var_scale must be > 0 (got {self.var_scale})")
+        if self.alpha < 0:
+            raise ConfigError(f"{where}: alpha must be >= 0 (got {self.alpha})")
+        if not isinstance(self.oracle_stop, bool):
+            raise ConfigError(f"{where}: oracle_stop must be true or false (got {self.oracle_stop!r})")
+        if self.topk < 2:
+            raise ConfigError(f"{where}: topk must be >= 2 so the elites' std is defined (got {self.topk})")
+        if self.topk > self.samples:
+            raise ConfigError(f"{where}: topk ({self.topk}) must not exceed samples ({self.samples})")
+
+    def settings(self) -> dict[str, Any]:
+        """The settings without the name (what the content hash covers)."""
+        d = asdict(self)
+        d.pop("name")
+        return d
+
+    @property
+    def content_hash(self) -> str:
+        """sha256 hex of the settings (name excluded), stable across processes and versions of Python."""
+        payload = json.dumps({"v": _HASH_VERSION, **self.settings()}, sort_keys=True, separators=(",", ":"))
+        return hashlib.sha256(payload.encode()).hexdigest()
+
+    @property
+    def env_steps_per_iter(self) -> int:
+        """Env steps executed per MPC iteration (goal_H model actions x frameskip)."""
+        return self.goal_H * self.frameskip
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready dict including the name."""
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, name: str, table: Mapping[str, Any], where: str | None = None) -> "Budget":
+        """Build from a TOML/JSON table; unknown or missing keys raise ConfigError naming `where`."""
+        where = where or f"budget {name!r}"
+        if not isinstance(table, Mapping):
+            raise ConfigError(f"{where}: expected a table of settings, got {type(table).__name__}")
+        allowed = [f.name for f in fields(cls) if f.name != "name"]
+        extra = sorted(set(table) - set(allowed) - {"name"})
+        if extra:
+            raise ConfigError(f"{where}: unknown key(s) {', '.join(extra)}; valid: {', '.join(allowed)}")
+        if "name" in table and table["name"] != name:
+            raise ConfigError(f"{where}: 'name' = {table['name']!r} disagrees with the table name {name!r}")
+        missing = [k for k in ("goal_H", "opt_steps", "max_iter") if k not in table]
+        if missing:
+            raise ConfigError(f"{where}: missing required key(s) {', '.join(missing)}")
+        kw = {k: v for k, v in table.items() if k != "name"}
+        try:
+            return cls(name=name, **kw)
+        except ConfigError as e:
+            raise ConfigError(f"{where}: {_strip_prefix(str(e))}") from None
+
+
+def _strip_prefix(msg: str) -> str:
+    return msg.split(": ", 1)[1] if msg.startswith("budget ") and ": " in msg else msg
+
+
+BUILTIN_BUDGETS: dict[str, Budget] = {
+    b.name: b
+    for b in (
+        Budget("bA", goal_H=9, opt_steps=2, max_iter=2),
+        Budget("bB", goal_H=12, opt_steps=3, max_iter=3),
+        # The strict replication's lighter bB.
+        Budget("bB_light", goal_H=12, opt_steps=2, max_iter=2),
+        # DINO-WM's own Wall defaults (horizon 5, 10 CEM steps), with max_iter capped at 10.
+        Budget("dinowm", goal_H=5, opt_steps=10, max_iter=10),
+    )
+}
+
+
+def budgets_from_tables(tables: Mapping[str, Any], source: str = "<budgets>") -> dict[str, Budget]:
+    """Budgets from a mapping name -> settings table (as parsed from TOML). Raises ConfigError."""
+    if not isinstance(tables, Mapping):
+        raise ConfigError(f"{source}: expected a table of budgets, got {type(tables).__name__}")
+    out: dict[str, Budget] = {}
+    for name, table in tables.items():
+        if not isinstance(name, str) or not _NAME_RE.match(name):
+            raise ConfigError(f"{source}: budget name must be letters, digits, '_', '-', '.' (got {name!r})")
+        out[name] = Budget.from_dict(name, table, where=f"{source}: [budgets.{name}]")
+    return out
+
+
+def load_budgets(path: str | Path) -> dict[str, Budget]:
+    """Read user budgets from a TOML file (format in the module docstring).
+
+    Returns name -> Budget in file order. Raises ConfigError for unreadable files, TOML syntax
+    errors (with tomllib's line and column), unknown keys, missing keys or invalid values; where a
+    budget's table can be found in the text, the message names its line.
+    """
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as e:
+        raise ConfigError(f"cannot read budget file {path}: {e}") from None
+    return parse_budgets(text, source=str(path))
+
+
+def parse_budgets(text: str, source: str = "<string>") -> dict[str, Budget]:
+    """Parse budget TOML text; see `load_budgets`."""
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{source}: malformed budget file: {e}") from None
+    if "budgets" in data:
+        tables, prefix = data["budgets"], "budgets."
+    else:
+        tables, prefix = data, ""
+        stray = [k for k, v in data.items() if not isinstance(v, dict)]
+        if stray:
+            raise ConfigError(
+                f"{source}: top-level key(s) {', '.join(stray)} outside a budget table; "
+                "write each budget as a table such as [budgets.NAME]"
+            )
+    if not isinstance(tables, dict):
+        raise ConfigError(f"{source}: [budgets] must be a table of budget tables")
+    if not tables:
+        raise ConfigError(f"{source}: no budgets defined; add a table such as [budgets.NAME]")
+    out: dict[str, Budget] = {}
+    for name, table in tables.items():
+        line = _table_line(text, prefix, name)
+        where = f"{source}{f':{line}' if line else ''}: [{prefix}{name}]"
+        if not isinstance(name, str) or not _NAME_RE.match(name):
+            raise ConfigError(f"{where}: budget name must be letters, digits, '_', '-', '.'")
+        out[name] = Budget.from_dict(name, table, where=where)
+    return out
+
+
+def _table_line(text: str, prefix: str, name: str) -> int | None:
+    """1-based line of the `[prefix+name]` header, for error messages (None when not found)."""
+    pat = re.compile(r"^\s*\[\s*" + re.escape(prefix.rstrip(".")) + (r"\s*\.\s*" if prefix else "") + r"[\"']?" + re.escape(name) + r"[\"']?\s*\]")
+    for i, ln in enumerate(text.splitlines(), 1):
+        if pat.match(ln):
+            return i
+    return None
+
+
+def budget_names(extra: Mapping[str, Budget] | None = None) -> list[str]:
+    """Built-in names first, then user names."""
+    return list(BUILTIN_BUDGETS) + [n for n in (extra or {}) if n not in BUILTIN_BUDGETS]
+
+
+def get_budget(name: str, extra: Mapping[str, Budget] | None = None) -> Budget:
+    """The budget called `name`, among the built-ins and `extra` (user budgets, e.g. from `load_budgets`).
+
+    A user budget may reuse a built-in name only with identical settings (otherwise two different
+    plans would be stored under one name): that raises ConfigError. An unknown name raises
+    UnknownNameError listing the valid names.
+    """
+    extra = dict(extra or {})
+    for n, b in extra.items():
+        if n in BUILTIN_BUDGETS and b.content_hash != BUILTIN_BUDGETS[n].content_hash:
+            raise ConfigError(f"user budget {n!r} redefines the built-in budget of that name; pick another name")
+    if name in BUILTIN_BUDGETS:
+        return BUILTIN_BUDGETS[name]
+    if name in extra:
+        return extra[name]
+    raise UnknownNameError("budget", name, budget_names(extra), "or define it in a budget TOML file")
