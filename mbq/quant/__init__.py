@@ -1,0 +1,37 @@
+"""Weight-only mixed-bit quantization: variants as data, methods, packed artifacts, sizes.
+
+Pure core: imports torch, numpy and safetensors only (never typer, rich, sqlmodel or mbq.db).
+"""
+
+from mbq.quant.apply import apply_variant, quantize_layers
+from mbq.quant.groups import GROUPS, group_of, quantizable_linears
+from mbq.quant.methods import METHODS, QuantizedWeight, dequantize, get_method, register_method
+from mbq.quant.size import GroupSize, SizeReport, size_report
+from mbq.quant.variants import (
+    ResolvedVariant,
+    describe_name,
+    list_variant_names,
+    parse_bitmap_text,
+    resolve_variant,
+)
+
+__all__ = [
+    "GROUPS",
+    "METHODS",
+    "GroupSize",
+    "QuantizedWeight",
+    "ResolvedVariant",
+    "SizeReport",
+    "apply_variant",
+    "dequantize",
+    "describe_name",
+    "get_method",
+    "group_of",
+    "list_variant_names",
+    "parse_bitmap_text",
+    "quantizable_linears",
+    "quantize_layers",
+    "register_method",
+    "resolve_variant",
+    "size_report",
+]

@@ -1,0 +1,84 @@
+"""Apply a resolved variant to a model: a quantized copy with the same interface.
+
+Weights are quantized and dequantized in place in a deep copy (fake quantization), so the copy plugs
+into the planner unchanged. Width 16 rounds a tensor through half precision; `rest_bits = 16` (the
+`fp16` variant) does so for every float parameter and persistent buffer. The artifact loader
+(`artifact.py`) produces bit-identical weights through the same `dequantize`.
+"""
+
+from __future__ import annotations
+
+import copy
+
+import torch
+from torch import nn
+
+from mbq.errors import ConfigError
+from mbq.quant.groups import all_linears
+from mbq.quant.methods import INT_BITS, QuantizedWeight, dequantize, get_method
+from mbq.quant.variants import ResolvedVariant
+
+
+def _check_layers(model: nn.Module, resolved: ResolvedVariant) -> dict[str, nn.Linear]:
+    linears = all_linears(model)
+    missing = [n for n in resolved.bitmap if n not in linears]
+    if missing:
+        raise ConfigError(
+            f"variant {resolved.name!r} was resolved for another model: {len(missing)} layer(s) such as "
+            f"{missing[0]!r} are not Linear layers of this one; resolve it against this model"
+        )
+    return linears
+
+
+def quantize_layers(model: nn.Module, resolved: ResolvedVariant) -> dict[str, QuantizedWeight]:
+    """QuantizedWeight of every integer-width layer of the variant, by module name."""
+    linears = _check_layers(model, resolved)
+    method = get_method(resolved.method)
+    out = {}
+    for name, bits in resolved.bitmap.items():
+        if bits in INT_BITS:
+            w = linears[name].weight
+            if w.is_meta:
+                raise ConfigError("cannot quantize the weights of a meta-device model; load real weights first")
+            out[name] = method.quantize(w.detach(), bits, resolved.options)
+    return out
+
+
+def _through_half(t: torch.Tensor) -> torch.Tensor:
+    return t.to(torch.float16).to(t.dtype)
+
+
+def float_width(name: str, resolved: ResolvedVariant) -> int:
+    """Storage width (16/32) of a non-quantized-weight tensor `name` (a state-dict key) under the variant.
+
+    Biases of Linear layers at 16 or 32 follow their layer; everything else follows rest_bits.
+    """
+    mod, _, leaf = name.rpartition(".")
+    b = resolved.bitmap.get(mod)
+    if b is not None and b in (16, 32) and leaf in ("weight", "bias"):
+        return b
+    return resolved.rest_bits
+
+
+@torch.no_grad()
+def apply_variant(model: nn.Module, resolved: ResolvedVariant) -> nn.Module:
+    """A quantized deep copy of `model` under `resolved` (the original is untouched).
+
+    model: a real-device nn.Module with the names the variant was resolved against.
+    Returns the copy in eval mode; its forward is the original's.
+    """
+    qweights = quantize_layers(model, resolved)
+    out = copy.deepcopy(model)
+    linears = dict(out.named_modules())
+    for name, qw in qweights.items():
+        w = linears[name].weight
+        w.copy_(dequantize(qw).to(w.dtype))
+    quantized = {f"{n}.weight" for n in qweights}
+    seen: set[int] = set()
+    for key, t in out.state_dict(keep_vars=True).items():
+        if key in quantized or id(t) in seen or not t.is_floating_point():
+            continue
+        seen.add(id(t))
+        if float_width(key, resolved) == 16:
+            t.data.copy_(_through_half(t.data))
+    return out.eval()

@@ -1,0 +1,526 @@
+"""Variants as data: named configurations and per-layer bit-map files, resolved against a model.
+
+A variant resolves to a per-layer bit map over the model's quantizable Linear layers (encoder and
+predictor; see `groups.py`) plus a method, its options and the storage width of everything else
+(`rest_bits`: 32, or 16 for `fp16`). Its identity is the sha256 of a canonical JSON of exactly those
+(`identity_json`); the display name is recorded separately. So `ret0_tail` and `uniform_int4` (and
+the original study's `encfp16_0`) are one configuration with one hash, and so are `ret100_tail` and
+`mixed_int4`.
+
+Names (the grammar `resolve_variant` accepts; `list_variant_names` lists the study's ones):
+- `fp32`; `fp16` (real half-precision storage of every float tensor);
+- `uniform_intB`, `mixed_intB` (B in 2..8): encoder and predictor at B bits / encoder fp32, predictor B;
+- `eEpP` (E, P in 2..8, or 16/32 for half/full precision): encoder E bits, predictor P bits;
+- `ret{pct}_{tail|head}` (pct in 0..100): predictor INT4, encoder INT4 except round(pct% of blocks)
+  kept at fp32, the deepest first (tail) or block 0 first (head);
+- `encfp16_{pct}`: the original study's name of `ret{pct}_tail` (its kept blocks were fp32 too);
+- any of the quantized names with the suffixes `_asym` (asymmetric min-max) and/or `_g32|_g64|_g128`
+  (per-group scales), in that order: `uniform_int4_asym_g128`.
+The original study's `fp16` is NOT mbq's `fp16`: the original stored fp32, which is mbq's `fp32`.
+
+Bit-map files (TOML or JSON), first matching pattern wins, patterns are fnmatch globs over module
+names such as `encoder.blocks.11.mlp.fc2`:
+
+    name = "late-encoder-fp"        # optional display name (default: the file stem)
+    default = 4                     # bits of layers no pattern matches (default 32)
+    rest_bits = 32                  # storage of every other float tensor: 32 or 16 (default 32)
+    [bits]
+    "encoder.blocks.1[01].*" = 32
+    "predictor.*" = 6
+    [method]                        # optional; default rtn, per channel, symmetric
+    name = "rtn"
+    group_size = 128
+    symmetric = false
+
+JSON takes the same keys; `bits` may also be a list of [pattern, bits] pairs.
+"""
+
+from __future__ import annotations
+
+import fnmatch
+import hashlib
+import json
+import math
+import re
+import tomllib
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import MappingProxyType
+from typing import Any
+
+from torch import nn
+
+from mbq.errors import ConfigError, InputError, IntegrityError, UnknownNameError
+from mbq.quant.groups import encoder_block_of, group_of, n_encoder_blocks, quantizable_linears
+from mbq.quant.methods import INT_BITS, get_method
+from mbq.records import FAMILIES
+
+FLOAT_BITS: tuple[int, ...] = (16, 32)
+VALID_BITS: tuple[int, ...] = INT_BITS + FLOAT_BITS
+RETENTION_PCTS: tuple[int, ...] = (0, 25, 50, 75, 100)
+STUDY_EP: tuple[str, ...] = ("e8p4", "e6p4", "e4p8", "e4p6")
+VARIANT_JSON_VERSION = 1
+
+FP16_NOTE = (
+    "mbq's fp16 stores every float tensor in real half precision (2 bytes per element). The original "
+    "study's 'fp16' stored fp32 (4 bytes per element); its results correspond to mbq's fp32."
+)
+
+
+def _bits_str(b: int) -> str:
+    return "fp32" if b == 32 else "fp16" if b == 16 else f"int{b}"
+
+
+def check_bits(bits: Any, where: str) -> int:
+    """Validate a bit width (2..8, 16 or 32); ConfigError listing the valid ones."""
+    if isinstance(bits, bool) or not isinstance(bits, (int, float)):
+        raise ConfigError(f"{where}: bits must be an integer, got {bits!r}; valid: 2..8, 16, 32")
+    if isinstance(bits, float):
+        if not math.isfinite(bits) or bits != int(bits):
+            raise ConfigError(f"{where}: bits must be an integer, got {bits!r}; valid: 2..8, 16, 32")
+        bits = int(bits)
+    if bits not in VALID_BITS:
+        raise ConfigError(f"{where}: {bits} bits is not supported; valid: 2..8 (integer), 16 (half), 32 (full)")
+    return bits
+
+
+@dataclass(frozen=True)
+class ResolvedVariant:
+    """A variant resolved against one model's layer names.
+
+    bitmap: quantizable Linear module name -> bits (2..8, 16, 32). method/options: how int layers are
+    quantized (options canonical: every default filled in). rest_bits: storage of every tensor that is
+    not a quantized Linear weight (32, or 16 for fp16). content_hash: sha256 of `identity_json()`.
+    """
+
+    name: str
+    bitmap: Mapping[str, int]
+    method: str = "rtn"
+    options: Mapping[str, Any] = field(default_factory=dict)
+    rest_bits: int = 32
+    family: str = "custom"
+    encoder_bits: int | None = None
+    predictor_bits: int | None = None
+    retention_pct: int | None = None
+    retention_order: str | None = None
+    source: str = "named"  # "named" or the bit-map file it came from
+    content_hash: str = ""
+
+    def __post_init__(self) -> None:
+        bitmap = {str(k): check_bits(v, f"layer {k!r}") for k, v in dict(self.bitmap).items()}
+        m = get_method(self.method)
+        options = m.canonical_options(dict(self.options))
+        if not any(b in INT_BITS for b in bitmap.values()):
+            # nothing is quantized: method options cannot change the result, so they do not change identity
+            options = m.canonical_options({})
+        if self.rest_bits not in FLOAT_BITS:
+            raise ConfigError(f"rest_bits must be 16 or 32, not {self.rest_bits!r}")
+        if self.family not in FAMILIES:
+            raise ConfigError(f"family {self.family!r} is not one of {', '.join(FAMILIES)}")
+        if self.retention_order not in (None, "tail", "head"):
+            raise ConfigError(f"retention_order must be 'tail' or 'head', not {self.retention_order!r}")
+        object.__setattr__(self, "bitmap", MappingProxyType(dict(sorted(bitmap.items()))))
+        object.__setattr__(self, "options", MappingProxyType(options))
+        h = hashlib.sha256(self.identity_json().encode()).hexdigest()
+        if self.content_hash and self.content_hash != h:
+            raise IntegrityError(f"variant {self.name!r}: recorded hash {self.content_hash[:12]} != content {h[:12]}")
+        object.__setattr__(self, "content_hash", h)
+
+    def __hash__(self) -> int:
+        return hash((self.name, self.content_hash))
+
+    @property
+    def short_hash(self) -> str:
+        return self.content_hash[:12]
+
+    def identity_json(self) -> str:
+        """The canonical JSON whose sha256 is the variant's identity (no display name in it)."""
+        ident = {
+            "bitmap": dict(self.bitmap),
+            "method": self.method,
+            "options": dict(self.options),
+            "rest_bits": self.rest_bits,
+        }
+        return json.dumps(ident, sort_keys=True, separators=(",", ":"))
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "format": "mbq.variant",
+            "version": VARIANT_JSON_VERSION,
+            "name": self.name,
+            "content_hash": self.content_hash,
+            "family": self.family,
+            "method": self.method,
+            "options": dict(self.options),
+            "rest_bits": self.rest_bits,
+            "encoder_bits": self.encoder_bits,
+            "predictor_bits": self.predictor_bits,
+            "retention_pct": self.retention_pct,
+            "retention_order": self.retention_order,
+            "source": self.source,
+            "bitmap": dict(self.bitmap),
+        }
+
+    def to_json(self) -> str:
+        """JSON text; `from_json` restores it and re-checks the content hash."""
+        return json.dumps(self.to_dict(), sort_keys=True, indent=1)
+
+    @classmethod
+    def from_json(cls, data: str | Mapping[str, Any]) -> ResolvedVariant:
+        try:
+            d = json.loads(data) if isinstance(data, str) else dict(data)
+        except json.JSONDecodeError as e:
+            raise IntegrityError(f"variant JSON is malformed at line {e.lineno}: {e.msg}") from None
+        if not isinstance(d, dict) or d.get("format") != "mbq.variant":
+            raise IntegrityError("not an mbq variant JSON (missing format 'mbq.variant')")
+        if d.get("version") != VARIANT_JSON_VERSION:
+            raise IntegrityError(f"variant JSON version {d.get('version')!r} is not supported (expected 1)")
+        keys = ("name", "bitmap", "method", "options", "rest_bits", "family", "encoder_bits",
+                "predictor_bits", "retention_pct", "retention_order", "source", "content_hash")
+        try:
+            return cls(**{k: d[k] for k in keys})
+        except KeyError as e:
+            raise IntegrityError(f"variant JSON lacks the key {e.args[0]!r}") from None
+
+    def layers_by_group(self) -> dict[str, dict[str, int]]:
+        out: dict[str, dict[str, int]] = {}
+        for name, b in self.bitmap.items():
+            out.setdefault(group_of(name), {})[name] = b
+        return out
+
+
+# --------------------------------------------------------------------------------------------
+# derived descriptors
+
+
+def _group_bits(bitmap: Mapping[str, int], group: str) -> set[int]:
+    return {b for n, b in bitmap.items() if group_of(n) == group}
+
+
+def _uniform_bits(bitmap: Mapping[str, int], group: str) -> int | None:
+    """The group's common width when uniform and not fp32 (None = fp32 or mixed within the group)."""
+    s = _group_bits(bitmap, group)
+    return next(iter(s)) if len(s) == 1 and s != {32} else None
+
+
+def derive_family(bitmap: Mapping[str, int], rest_bits: int = 32) -> str:
+    """full / uniform / mixed / asymmetric from the bit map; custom when no pattern fits."""
+    enc, pred = _group_bits(bitmap, "encoder"), _group_bits(bitmap, "predictor")
+    if all(b in FLOAT_BITS for b in bitmap.values()):
+        return "full"
+    if len(enc) > 1 or len(pred) > 1:
+        return "custom"
+    e = next(iter(enc), 32)
+    p = next(iter(pred), 32)
+    if e in FLOAT_BITS and p in INT_BITS:
+        return "mixed"
+    if e == p:
+        return "uniform"
+    return "asymmetric"
+
+
+# --------------------------------------------------------------------------------------------
+# named variants
+
+
+@dataclass(frozen=True)
+class NamedSpec:
+    """A named configuration before it meets a model: widths per group and kept encoder blocks."""
+
+    name: str
+    encoder: int
+    predictor: int
+    rest_bits: int = 32
+    retention_pct: int | None = None
+    retention_order: str | None = None
+    options: Mapping[str, Any] = field(default_factory=dict)
+    alias_of: str | None = None  # canonical mbq name when this is a name of the original study
+
+
+_NAME_RE = re.compile(
+    r"^(?P<base>fp32|fp16|uniform_int\d+|mixed_int\d+|e\d+p\d+|ret\d+_(?:tail|head)|encfp16_\d+)"
+    r"(?P<asym>_asym)?(?:_g(?P<g>\d+))?$"
+)
+
+
+def list_variant_names() -> list[str]:
+    """The study's named variants (the grammar in the module docstring accepts more)."""
+    names = ["fp32", "fp16"]
+    names += [f"uniform_int{b}" for b in range(8, 1, -1)]
+    names += [f"mixed_int{b}" for b in range(8, 1, -1)]
+    names += list(STUDY_EP)
+    names += [f"ret{p}_{o}" for o in ("tail", "head") for p in RETENTION_PCTS]
+    names += [f"encfp16_{p}" for p in RETENTION_PCTS]
+    return names
+
+
+_HINT = "also eEpP for E, P in 2..8/16/32, ret<pct>_tail|head, suffixes _asym and _g32|_g64|_g128, or a .toml/.json bit map"
+
+
+def parse_variant_name(name: str) -> NamedSpec:
+    """A variant name -> NamedSpec; UnknownNameError listing the valid names."""
+    m = _NAME_RE.match(name.strip()) if isinstance(name, str) else None
+    if not m:
+        raise UnknownNameError("variant", str(name), list_variant_names(), _HINT)
+    base, asym, g = m.group("base"), bool(m.group("asym")), m.group("g")
+    options: dict[str, Any] = {}
+    if asym:
+        options["symmetric"] = False
+    if g is not None:
+        options["group_size"] = int(g)
+
+    def bad(msg: str) -> UnknownNameError:
+        return UnknownNameError("variant", name, list_variant_names(), msg)
+
+    def int_bits(s: str) -> int:
+        b = int(s)
+        if b not in INT_BITS:
+            raise bad(f"{b} bits: integer widths are 2..8")
+        return b
+
+    def any_bits(s: str) -> int:
+        b = int(s)
+        if b not in VALID_BITS:
+            raise bad(f"{b} bits: widths are 2..8, 16 or 32")
+        return b
+
+    if base in ("fp32", "fp16"):
+        if options:
+            raise bad(f"{base} quantizes nothing, so _asym/_g suffixes do not apply")
+        b = 32 if base == "fp32" else 16
+        return NamedSpec(name, b, b, rest_bits=b)
+    if base.startswith("uniform_int"):
+        b = int_bits(base[len("uniform_int"):])
+        return NamedSpec(name, b, b, options=options)
+    if base.startswith("mixed_int"):
+        return NamedSpec(name, 32, int_bits(base[len("mixed_int"):]), options=options)
+    if base.startswith("e") and not base.startswith("encfp16_"):
+        e, p = base[1:].split("p")
+        spec = NamedSpec(name, any_bits(e), any_bits(p), options=options)
+        if options and spec.encoder not in INT_BITS and spec.predictor not in INT_BITS:
+            raise bad("nothing is quantized, so _asym/_g suffixes do not apply")
+        return spec
+    if base.startswith("ret"):
+        pct_s, order = base[3:].split("_")
+        alias = None
+    else:  # encfp16_<pct>: the original study's name of the tail-first ladder
+        pct_s, order = base[len("encfp16_"):], "tail"
+        alias = f"ret{int(pct_s)}_tail"
+    pct = int(pct_s)
+    if not 0 <= pct <= 100:
+        raise bad(f"retention {pct} % is outside 0..100")
+    return NamedSpec(name, 4, 4, retention_pct=pct, retention_order=order, options=options, alias_of=alias)
+
+
+def kept_blocks(n_blocks: int, pct: int, order: str) -> list[int]:
+    """Encoder blocks kept at full precision: round(n * pct / 100) blocks, deepest first for 'tail'.
+
+    With 12 blocks: 25 % tail keeps 9-11, 50 % keeps 6-11, 75 % keeps 3-11; head keeps 0.. first.
+    """
+    k = int(math.floor(n_blocks * pct / 100 + 0.5))
+    return list(range(n_blocks - k, n_blocks)) if order == "tail" else list(range(k))
+
+
+def _resolve_named(spec: NamedSpec, model: nn.Module) -> ResolvedVariant:
+    layers = quantizable_linears(model)
+    if not layers:
+        raise ConfigError("the model has no Linear layer under 'encoder.' or 'predictor.' to quantize")
+    keep: set[int] = set()
+    if spec.retention_pct is not None:
+        nb = n_encoder_blocks(model)
+        if nb == 0:
+            raise ConfigError(f"{spec.name}: the model has no encoder.blocks.<i> to retain")
+        keep = set(kept_blocks(nb, spec.retention_pct, spec.retention_order or "tail"))
+    bitmap: dict[str, int] = {}
+    for n in layers:
+        if group_of(n) == "encoder":
+            bitmap[n] = 32 if encoder_block_of(n) in keep else spec.encoder
+        else:
+            bitmap[n] = spec.predictor
+    family = "retention" if spec.retention_pct is not None else derive_family(bitmap, spec.rest_bits)
+    return ResolvedVariant(
+        name=spec.name,
+        bitmap=bitmap,
+        method="rtn",
+        options=spec.options,
+        rest_bits=spec.rest_bits,
+        family=family,
+        encoder_bits=_uniform_bits(bitmap, "encoder"),
+        predictor_bits=_uniform_bits(bitmap, "predictor"),
+        retention_pct=spec.retention_pct,
+        retention_order=spec.retention_order,
+        source="named",
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# bit-map files
+
+
+@dataclass(frozen=True)
+class BitmapSpec:
+    """A parsed bit-map file: ordered (glob, bits) rules, a default, method and options."""
+
+    name: str
+    rules: tuple[tuple[str, int], ...]
+    default: int = 32
+    rest_bits: int = 32
+    method: str = "rtn"
+    options: Mapping[str, Any] = field(default_factory=dict)
+
+
+_TOP_KEYS = ("name", "default", "rest_bits", "bits", "method")
+
+
+def _check_finite(obj: Any, where: str) -> None:
+    if isinstance(obj, float) and not math.isfinite(obj):
+        raise ConfigError(f"{where}: non-finite number {obj!r} is not allowed")
+    if isinstance(obj, dict):
+        for k, v in obj.items():
+            _check_finite(v, f"{where}.{k}" if where else str(k))
+    elif isinstance(obj, list):
+        for i, v in enumerate(obj):
+            _check_finite(v, f"{where}[{i}]")
+
+
+def parse_bitmap_text(text: str, fmt: str, name: str = "custom") -> BitmapSpec:
+    """Parse bit-map text ('toml' or 'json') into a BitmapSpec. Raises ConfigError (with the line
+    number for a malformed file); never anything but an MbqError for any input text."""
+    where = f"bit map {name!r}"
+    if fmt == "toml":
+        try:
+            data = tomllib.loads(text)
+        except tomllib.TOMLDecodeError as e:
+            raise ConfigError(f"{where}: malformed TOML: {e}") from None
+    elif fmt == "json":
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as e:
+            raise ConfigError(f"{where}: malformed JSON at line {e.lineno}, column {e.colno}: {e.msg}") from None
+        except RecursionError:
+            raise ConfigError(f"{where}: JSON nested too deeply") from None
+    else:
+        raise ConfigError(f"{where}: unknown format {fmt!r}; valid: toml, json")
+    if not isinstance(data, dict):
+        raise ConfigError(f"{where}: the top level must be a table/object with keys {', '.join(_TOP_KEYS)}")
+    _check_finite(data, "")
+    unknown = [str(k) for k in data if k not in _TOP_KEYS]
+    if unknown:
+        raise ConfigError(f"{where}: unknown key(s) {', '.join(unknown)}; valid: {', '.join(_TOP_KEYS)}")
+    disp = data.get("name", name)
+    if not isinstance(disp, str) or not disp.strip():
+        raise ConfigError(f"{where}: name must be a non-empty string")
+    default = check_bits(data.get("default", 32), f"{where}: default")
+    rest = data.get("rest_bits", 32)
+    if isinstance(rest, bool) or rest not in FLOAT_BITS:
+        raise ConfigError(f"{where}: rest_bits must be 16 or 32, not {rest!r}")
+    raw = data.get("bits", {})
+    if isinstance(raw, dict):
+        pairs = list(raw.items())
+    elif isinstance(raw, list):
+        pairs = []
+        for i, item in enumerate(raw):
+            if not (isinstance(item, list) and len(item) == 2):
+                raise ConfigError(f"{where}: bits[{i}] must be a [pattern, bits] pair")
+            pairs.append((item[0], item[1]))
+    else:
+        raise ConfigError(f"{where}: bits must be a table of pattern = bits (or a list of [pattern, bits])")
+    rules = []
+    for pat, b in pairs:
+        if not isinstance(pat, str) or not pat:
+            raise ConfigError(f"{where}: pattern {pat!r} must be a non-empty string")
+        rules.append((pat, check_bits(b, f"{where}: pattern {pat!r}")))
+    meth = data.get("method", {})
+    if isinstance(meth, str):
+        meth = {"name": meth}
+    if not isinstance(meth, dict):
+        raise ConfigError(f"{where}: method must be a table (name = 'rtn', options ...)")
+    meth = dict(meth)
+    mname = meth.pop("name", "rtn")
+    if not isinstance(mname, str):
+        raise ConfigError(f"{where}: method name must be a string")
+    try:
+        opts = get_method(mname).canonical_options(meth)
+    except ConfigError as e:
+        raise ConfigError(f"{where}: {e}") from None
+    return BitmapSpec(name=disp.strip(), rules=tuple(rules), default=default, rest_bits=int(rest),
+                      method=mname, options=opts)
+
+
+def load_bitmap_file(path: Path) -> BitmapSpec:
+    """Read a .toml or .json bit-map file."""
+    path = Path(path)
+    fmt = {".toml": "toml", ".json": "json"}.get(path.suffix.lower())
+    if fmt is None:
+        raise ConfigError(f"bit map {path}: unknown file type {path.suffix!r}; valid: .toml, .json")
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as e:
+        raise InputError(f"cannot read bit map {path}: {e}") from None
+    return parse_bitmap_text(text, fmt, name=path.stem)
+
+
+def resolve_bitmap(spec: BitmapSpec, model: nn.Module, source: str = "custom") -> ResolvedVariant:
+    """Apply a BitmapSpec's ordered rules to the model's quantizable layers."""
+    layers = list(quantizable_linears(model))
+    if not layers:
+        raise ConfigError("the model has no Linear layer under 'encoder.' or 'predictor.' to quantize")
+    for pat, _ in spec.rules:
+        if not any(fnmatch.fnmatchcase(n, pat) for n in layers):
+            examples = ", ".join(layers[:3] + layers[-2:])
+            raise ConfigError(
+                f"bit map {spec.name!r}: pattern {pat!r} matches no quantizable layer; patterns are globs over "
+                f"Linear module names under 'encoder.' and 'predictor.', e.g. {examples} "
+                "(see 'mbq quantize fp32 --list-layers')"
+            )
+    bitmap = {}
+    for n in layers:
+        bitmap[n] = next((b for pat, b in spec.rules if fnmatch.fnmatchcase(n, pat)), spec.default)
+    return ResolvedVariant(
+        name=spec.name,
+        bitmap=bitmap,
+        method=spec.method,
+        options=spec.options,
+        rest_bits=spec.rest_bits,
+        family=derive_family(bitmap, spec.rest_bits),
+        encoder_bits=_uniform_bits(bitmap, "encoder"),
+        predictor_bits=_uniform_bits(bitmap, "predictor"),
+        source=source,
+    )
+
+
+def _looks_like_path(spec: str) -> bool:
+    return spec.lower().endswith((".toml", ".json")) or "/" in spec or "\\" in spec
+
+
+def resolve_variant(spec: str | Path, model: nn.Module) -> ResolvedVariant:
+    """A variant name or bit-map file path -> ResolvedVariant for this model.
+
+    model: any nn.Module with the WorldModelNet names (meta device is fine; nothing is allocated).
+    """
+    if isinstance(spec, ResolvedVariant):
+        return spec
+    if isinstance(spec, Path) or _looks_like_path(str(spec)):
+        path = Path(spec)
+        if not path.is_file():
+            raise InputError(f"bit-map file {path} does not exist")
+        return resolve_bitmap(load_bitmap_file(path), model, source=str(path))
+    return _resolve_named(parse_variant_name(str(spec)), model)
+
+
+def describe_name(name: str) -> str:
+    """One sentence on what a variant name means (for `mbq variants show`)."""
+    s = parse_variant_name(name)
+    if s.rest_bits == 16:
+        return "every float tensor stored in half precision. " + FP16_NOTE
+    if s.retention_pct is not None:
+        txt = (f"predictor INT4; encoder INT4 except {s.retention_pct} % of its blocks kept at fp32, "
+               f"{'deepest' if s.retention_order == 'tail' else 'first'} blocks first")
+        if s.alias_of:
+            txt += f" (the original study's name of {s.alias_of})"
+        return txt
+    txt = f"encoder {_bits_str(s.encoder)}, predictor {_bits_str(s.predictor)}"
+    if s.options:
+        txt += ", " + ", ".join(f"{k}={v}" for k, v in s.options.items())
+    return txt
