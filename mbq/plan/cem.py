@@ -1,0 +1,139 @@
+"""Batched cross-entropy method (CEM) in the world model's normalised action space.
+
+One call optimises the plans of E episodes at once. Every CEM step pushes all E x S candidate
+action sequences through the world model together (one batched forward per rollout step, shape
+(E*S, ...)), so the Python overhead does not grow with the number of episodes.
+
+The algorithm is DINO-WM's (reference: dino-wm.md section 3):
+- mean = 0 (or a given warm start), std = var_scale, per episode and per action entry;
+- `samples` candidates per episode: candidate 0 is the mean itself, the others mean + std * N(0, 1);
+- cost = MSE of the LAST predicted frame's visual patch features against the goal latent
+  + alpha * MSE of its proprio embedding;
+- the `topk` cheapest candidates are the elites; mean, std <- the elites' mean and (unbiased) std;
+- `opt_steps` iterations; the final mean is the plan.
+
+Oracle early stop, per episode (a deliberate difference from the original): the original runs the
+current mean plan of every episode in the real environment after each step and stops CEM once EVERY
+episode of the batch has succeeded. That makes an episode's plan depend on which other episodes share
+its batch. Here each episode stops optimising as soon as ITS OWN mean plan succeeds, so its outcome is
+a function of its own start, goal and noise seed only.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable, Sequence
+
+import numpy as np
+import torch
+
+from mbq.plan.budgets import Budget
+from mbq.plan.protocol import Latent, WorldModel
+
+# oracle(plans (Ea, H, A) normalised, episode indices (Ea,) into the batch) -> success (Ea,) bool
+Oracle = Callable[[torch.Tensor, np.ndarray], np.ndarray]
+
+
+@dataclass(frozen=True)
+class CEMResult:
+    """What one batched CEM call returns.
+
+    actions: (E, H, A) the optimised mean plans (normalised action space).
+    steps_run: (E,) int, optimisation steps each episode ran (< opt_steps after an oracle stop).
+    oracle_stopped: (E,) bool, True where the oracle stop ended optimisation early.
+    final_cost: (E,) float, objective of the last step's best candidate.
+    """
+
+    actions: torch.Tensor
+    steps_run: np.ndarray
+    oracle_stopped: np.ndarray
+    final_cost: np.ndarray
+
+
+def last_frame_cost(pred: Latent, goal: Latent, alpha: float, samples: int) -> torch.Tensor:
+    """DINO-WM's last-frame objective.
+
+    pred: Latent with batch E*S (episode-major: S candidates of episode 0 first), T frames;
+    goal: Latent with batch E and T = 1. Returns the cost, shape (E, S):
+    mean over (P, Dv) of the squared visual error + alpha * mean over Dp of the squared proprio error.
+    """
+    e = goal.visual.shape[0]
+    # Reshape instead of expanding the goal, so no (E*S, P, Dv) copy of it is materialised.
+    v = pred.visual[:, -1].reshape(e, samples, *pred.visual.shape[2:])
+    p = pred.proprio[:, -1].reshape(e, samples, pred.proprio.shape[-1])
+    gv = goal.visual[:, -1].unsqueeze(1)
+    gp = goal.proprio[:, -1].unsqueeze(1)
+    cost_v = (v - gv).square().flatten(2).mean(dim=2)
+    cost_p = (p - gp).square().mean(dim=2)
+    return cost_v + alpha * cost_p
+
+
+def draw_candidates(
+    mean: torch.Tensor, std: torch.Tensor, generators: Sequence[torch.Generator], samples: int
+) -> torch.Tensor:
+    """Candidates for each episode: (E, S, H, A), candidate 0 equal to the mean.
+
+    mean, std: (E, H, A). Each episode's noise comes from its own CPU generator, drawn in a fixed
+    shape (S - 1, H, A), so an episode's candidates never depend on the other episodes.
+    """
+    e, h, a = mean.shape
+    noise = torch.stack([torch.randn((samples - 1, h, a), generator=g, dtype=torch.float32) for g in generators])
+    noise = noise.to(device=mean.device, dtype=mean.dtype)
+    rest = mean.unsqueeze(1) + std.unsqueeze(1) * noise
+    return torch.cat([mean.unsqueeze(1), rest], dim=1)
+
+
+def cem_plan(
+    model: WorldModel,
+    z0: Latent,
+    z_goal: Latent,
+    generators: Sequence[torch.Generator],
+    budget: Budget,
+    *,
+    action_dim: int,
+    oracle: Oracle | None = None,
+    init_mean: torch.Tensor | None = None,
+) -> CEMResult:
+    """Optimise goal_H-step plans for E episodes together.
+
+    z0: Latent of the current observations, batch E, T = 1 (or num_hist frames).
+    z_goal: Latent of the goal observations, batch E, T = 1.
+    generators: E torch.Generators (CPU), one per episode, advanced in place.
+    action_dim: A, the normalised model action width (frameskip * raw action dim).
+    oracle: called after every optimisation step but the last with the current mean plans of the
+        episodes still optimising; episodes it reports as successful stop optimising (their mean is
+        kept). Pass None for no early stop.
+    init_mean: optional (E, H, A) warm start (default zeros).
+    Returns a CEMResult; actions has shape (E, goal_H, A).
+    """
+    e = z_goal.visual.shape[0]
+    if len(generators) != e or z0.visual.shape[0] != e:
+        raise ValueError(f"cem_plan: {e} goals, {z0.visual.shape[0]} observations, {len(generators)} generators")
+    s, k, h = budget.samples, budget.topk, budget.goal_H
+    dev, dt = z_goal.visual.device, z_goal.visual.dtype
+    mean = torch.zeros((e, h, action_dim), device=dev, dtype=dt) if init_mean is None else init_mean.clone()
+    std = torch.full((e, h, action_dim), float(budget.var_scale), device=dev, dtype=dt)
+    active = np.ones(e, dtype=bool)
+    steps_run = np.zeros(e, dtype=np.int64)
+    stopped = np.zeros(e, dtype=bool)
+    final_cost = np.full(e, np.nan)
+    for step in range(budget.opt_steps):
+        idx = np.flatnonzero(active)
+        if idx.size == 0:
+            break
+        it = torch.from_numpy(idx).to(dev)
+        cand = draw_candidates(mean[it], std[it], [generators[i] for i in idx], s)  # (Ea, S, H, A)
+        z_start = Latent(z0.visual[it], z0.proprio[it]).expand_batch(s)
+        pred = model.rollout(z_start, cand.reshape(idx.size * s, h, action_dim))
+        cost = last_frame_cost(pred, Latent(z_goal.visual[it], z_goal.proprio[it]), budget.alpha, s)  # (Ea, S)
+        best = torch.topk(cost, k, dim=1, largest=False, sorted=True)
+        elites = torch.gather(cand, 1, best.indices[:, :, None, None].expand(-1, -1, h, action_dim))
+        mean[it] = elites.mean(dim=1)
+        std[it] = elites.std(dim=1)
+        steps_run[idx] += 1
+        final_cost[idx] = best.values[:, 0].double().cpu().numpy()
+        if oracle is not None and step < budget.opt_steps - 1:
+            ok = np.asarray(oracle(mean[it], idx), dtype=bool)
+            stopped[idx[ok]] = True
+            active[idx[ok]] = False
+    return CEMResult(actions=mean, steps_run=steps_run, oracle_stopped=stopped, final_cost=final_cost)

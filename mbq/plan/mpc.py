@@ -1,0 +1,427 @@
+"""Batched model-predictive control over the Wall environment: `plan_episodes`.
+
+All episodes of a call are planned together: each MPC iteration runs one batched CEM (all episodes
+and all their candidates through the world model at once) and steps the environment for all episodes
+through `mbq.env.step_batch`. The planner is a pure function: it holds no logger, file or database;
+it returns one `EpisodeResult` per episode and, if asked, hands each result to a callback as soon as
+the episode is finished (so a caller can commit it).
+
+MPC (reference: dino-wm.md section 3), per iteration:
+1. encode the current observation, plan goal_H model actions with a fresh CEM (mean 0);
+2. execute ALL of them (goal_H * frameskip env steps through step_batch);
+3. success latches at the env step where the distance to the goal first drops below 4.5 pixels;
+   from that step on the episode holds still (zero action) and stays successful;
+4. replan from the reached state; stop at max_iter iterations (or when every episode succeeded).
+
+Deliberate differences from the original, documented here and in the README:
+- the oracle early stop (when the budget enables it) is per episode, not per batch (see mbq.plan.cem);
+  the oracle judges a mean plan by the same rule as execution (success at any of its env steps);
+- success is latched at the env step where it happened, not only at the end of an MPC iteration;
+- a succeeded episode is not planned again (the original keeps planning every episode of the batch
+  until max_iter and discards the plans of succeeded ones; the outcome is the same, the work is not).
+
+Determinism: each episode draws its CEM noise from its own torch.Generator seeded with
+`EpisodeSpec.noise_seed` (see `episode_noise_seed`), so its outcome does not depend on the other
+episodes of the batch, their order, or the process. The batched model calls rely on the model's row
+results not depending on the batch size. Rollouts always have a large batch (episodes x samples); the
+small calls (encoding observations, the open-loop divergence rollouts) are made in fixed-size blocks
+of `_BLOCK` rows, padded, because CPU kernels switch to other code paths (with other rounding) for a
+handful of rows. tests/test_plan_determinism.py checks bit-identical results across compositions.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Sequence
+
+import numpy as np
+import torch
+
+from mbq.errors import ConfigError, InputError
+from mbq.plan.budgets import Budget
+from mbq.plan.cem import cem_plan
+from mbq.plan.protocol import Latent, WorldModel
+from mbq.records import SIGNALS
+
+SUCCESS_RADIUS = 4.5  # canvas pixels (dino-wm.md section 1); mbq.env.SUCCESS_RADIUS once it lands
+_BLOCK = 32  # rows per small model call (encode, open-loop divergence rollouts)
+_NOISE_SEED_VERSION = "mbq-plan-noise/v1"
+_SIGNAL_KEYS = ("div_visual_emb", "div_proprio_emb", "visual_dist", "div_visual_emb_fpenc")
+assert set(_SIGNAL_KEYS) == set(SIGNALS), "EpisodeResult.signals must carry exactly mbq.records.SIGNALS"
+
+
+def episode_noise_seed(goal_set_id: str, seed: int, episode: int) -> int:
+    """The CEM noise seed of one paired episode: a stable hash of (goal set, seed, episode).
+
+    sha256-based, so identical in every process, platform and Python version (unlike hash()).
+    Returns a non-negative int below 2**63 (fits SQLite's INTEGER and torch.Generator.manual_seed).
+    """
+    if not isinstance(goal_set_id, str):
+        raise TypeError("goal_set_id must be a str")
+    payload = f"{_NOISE_SEED_VERSION}|{goal_set_id}|{int(seed)}|{int(episode)}".encode()
+    return int.from_bytes(hashlib.sha256(payload).digest()[:8], "big") & (2**63 - 1)
+
+
+@dataclass(frozen=True, eq=False)
+class EpisodeSpec:
+    """One episode to plan.
+
+    start, goal: (2,) float (x, y) canvas pixels; wall_x, door_y: the layout; noise_seed: seeds the
+    episode's own CEM noise generator (use `episode_noise_seed`).
+    """
+
+    start: np.ndarray
+    goal: np.ndarray
+    wall_x: int
+    door_y: int
+    noise_seed: int
+
+    def __post_init__(self) -> None:
+        for name in ("start", "goal"):
+            v = np.array(getattr(self, name), dtype=np.float64).reshape(-1)
+            if v.shape != (2,) or not np.all(np.isfinite(v)):
+                raise InputError(f"episode {name} must be two finite numbers (x, y), got {getattr(self, name)!r}")
+            v.setflags(write=False)
+            object.__setattr__(self, name, v)
+        for name in ("wall_x", "door_y", "noise_seed"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
+                raise InputError(f"episode {name} must be an integer, got {v!r}")
+            object.__setattr__(self, name, int(v))
+        if not 0 <= self.noise_seed < 2**64:
+            raise InputError(f"noise_seed must be in [0, 2**64), got {self.noise_seed}")
+
+    @property
+    def init_dist(self) -> float:
+        return float(np.linalg.norm(self.goal - self.start))
+
+
+@dataclass(frozen=True)
+class EpisodeResult:
+    """The outcome of one planned episode, with diagnostics; the caller decides what to store.
+
+    success: True if the state came within SUCCESS_RADIUS of the goal at any executed env step.
+    final_dist: Euclidean distance (pixels) from the final state to the goal.
+    init_dist: start-goal distance (pixels).
+    mpc_iters: MPC iterations planned for this episode (it stops at success).
+    env_steps: env steps executed until the episode finished (success step, or all of them).
+    success_step: the env step (1-based) at which success latched; None if it never did.
+    wall_time_s: this episode's share of the batched call's wall time: every phase's time is split
+        evenly among the episodes it served, so the shares of a batch add up to its wall time.
+    forward_passes: predictor forward passes spent on this episode, counted per candidate and
+        predicted frame (samples x goal_H per CEM step run).
+    cem_steps: CEM optimisation steps run in total (smaller than mpc_iters * opt_steps after oracle stops).
+    final_state: (x, y) of the final state.
+    signals: dict with the keys of mbq.records.SIGNALS (NaN where not measurable):
+        div_visual_emb: L2 norm of encoder(real final obs).visual - predicted final latent visual, the
+            prediction being the open-loop rollout of all executed actions from the initial observation;
+        div_proprio_emb: the same for the proprio embedding;
+        visual_dist: mean absolute pixel difference between final and goal image (0..255, model img_size);
+        div_visual_emb_fpenc: div_visual_emb with the reference (full-precision) model's encoder on the
+            real final observation; NaN without a reference model.
+    div_visual_sq, div_proprio_sq: the squared norms behind div_visual_emb / div_proprio_emb (summed
+        in float64), so a caller can form the original's batch Frobenius norm (`batch_visual_divergence`).
+    """
+
+    success: bool
+    final_dist: float
+    init_dist: float
+    mpc_iters: int
+    env_steps: int
+    wall_time_s: float
+    forward_passes: int
+    final_state: tuple[float, float]
+    signals: dict[str, float] = field(default_factory=dict)
+    div_visual_sq: float = math.nan
+    div_proprio_sq: float = math.nan
+    success_step: int | None = None
+    cem_steps: int = 0
+
+
+def batch_visual_divergence(results: Sequence[EpisodeResult], proprio: bool = False) -> float:
+    """The original's batch definition: ONE Frobenius norm over the whole batch of differences.
+
+    = sqrt(sum over episodes of the squared per-episode norms); it grows with the number of episodes
+    (it is not divided by it). proprio=True gives the proprio-embedding version.
+    """
+    sq = [r.div_proprio_sq if proprio else r.div_visual_sq for r in results]
+    return float(math.sqrt(math.fsum(sq))) if sq else math.nan
+
+
+def render_batch(states, img_size, wall_x, door_y):  # pragma: no cover - replaced when mbq.env lands
+    from mbq.env import render_batch as f
+
+    return f(states, img_size, wall_x, door_y)
+
+
+def step_batch(states, actions, wall_x, door_y):  # pragma: no cover - replaced when mbq.env lands
+    from mbq.env import step_batch as f
+
+    return f(states, actions, wall_x, door_y)
+
+
+def _model_device(model: WorldModel) -> torch.device:
+    params = getattr(model, "parameters", None)
+    if callable(params):
+        for p in params():
+            return p.device
+    return torch.device("cpu")
+
+
+def _encode_blocked(model: WorldModel, images: np.ndarray, proprio: np.ndarray, device: torch.device) -> Latent:
+    """model.encode in fixed-size blocks of _BLOCK rows (the last one padded with copies)."""
+    n = images.shape[0]
+    vis, pro = [], []
+    for lo in range(0, n, _BLOCK):
+        im = images[lo : lo + _BLOCK]
+        pr = proprio[lo : lo + _BLOCK]
+        m = im.shape[0]
+        if m < _BLOCK:
+            im = np.concatenate([im, np.repeat(im[-1:], _BLOCK - m, axis=0)])
+            pr = np.concatenate([pr, np.repeat(pr[-1:], _BLOCK - m, axis=0)])
+        z = model.encode(
+            torch.from_numpy(np.ascontiguousarray(im)).to(device),
+            torch.from_numpy(np.ascontiguousarray(pr, dtype=np.float32)).to(device),
+        )
+        vis.append(z.visual[:m])
+        pro.append(z.proprio[:m])
+    return Latent(torch.cat(vis), torch.cat(pro))
+
+
+def _rollout_blocked(model: WorldModel, z0: Latent, actions: torch.Tensor) -> Latent:
+    """model.rollout in fixed-size blocks of _BLOCK sequences; returns only the last frame (T = 1)."""
+    n = actions.shape[0]
+    vis, pro = [], []
+    for lo in range(0, n, _BLOCK):
+        zv, zp, a = z0.visual[lo : lo + _BLOCK], z0.proprio[lo : lo + _BLOCK], actions[lo : lo + _BLOCK]
+        m = a.shape[0]
+        if m < _BLOCK:
+            pad = _BLOCK - m
+            zv = torch.cat([zv, zv[-1:].expand(pad, *zv.shape[1:])])
+            zp = torch.cat([zp, zp[-1:].expand(pad, *zp.shape[1:])])
+            a = torch.cat([a, a[-1:].expand(pad, *a.shape[1:])])
+        z = model.rollout(Latent(zv.contiguous(), zp.contiguous()), a.contiguous())
+        vis.append(z.visual[:m, -1:])
+        pro.append(z.proprio[:m, -1:])
+    return Latent(torch.cat(vis), torch.cat(pro))
+
+
+class _ActionMap:
+    """The model's action normalisation, read off `denormalize_actions` and checked to be affine.
+
+    Needed to express a held step (raw action 0) in the normalised space for the open-loop
+    divergence rollout, exactly as the original masks succeeded episodes with normalize(0).
+    """
+
+    def __init__(self, model: WorldModel, device: torch.device, dtype: torch.dtype):
+        fs, ad = int(model.frameskip), int(model.action_dim)
+        self.fs, self.ad, self.width = fs, ad, fs * ad
+        zero = torch.zeros((1, 1, self.width), device=device, dtype=dtype)
+        one = torch.ones_like(zero)
+        lo = model.denormalize_actions(zero).double().reshape(self.width).cpu()
+        scale = model.denormalize_actions(one).double().reshape(self.width).cpu() - lo
+        probe = torch.linspace(-2.0, 2.0, 3 * self.width, dtype=torch.float64).reshape(1, 3, self.width)
+        got = model.denormalize_actions(probe.to(device=device, dtype=dtype)).double().cpu().reshape(1, 3, self.width)
+        want = lo + scale * probe
+        if got.shape != want.shape or not torch.allclose(got, want, rtol=1e-4, atol=1e-4) or torch.any(scale == 0):
+            raise ConfigError(
+                "world model's denormalize_actions must be an invertible per-entry affine map, "
+                "time-major within each model action (B, H, frameskip*action_dim) -> (B, H*frameskip, action_dim)"
+            )
+        # The normalised value of a raw zero action, per entry of one model action.
+        self.norm_zero = (-lo / scale).to(dtype=dtype, device=device)
+
+    def to_raw(self, model: WorldModel, actions: torch.Tensor) -> np.ndarray:
+        """(E, H, A) normalised -> (E, H*fs, action_dim) float64 raw env actions."""
+        return model.denormalize_actions(actions).double().cpu().numpy()
+
+
+def plan_episodes(
+    model: WorldModel,
+    specs: Sequence[EpisodeSpec],
+    budget: Budget,
+    *,
+    reference_model: WorldModel | None = None,
+    on_episode_done: Callable[[int, EpisodeResult], None] | None = None,
+) -> list[EpisodeResult]:
+    """Plan every episode in `specs` with batched CEM + MPC under `budget`.
+
+    model: a WorldModel (frameskip must equal budget.frameskip).
+    specs: E episodes (start, goal, layout, noise seed); planned together.
+    reference_model: optional full-precision model whose encoder measures div_visual_emb_fpenc.
+    on_episode_done(index, result): called once per episode, as soon as it is finished (index into specs).
+    Returns E EpisodeResults in the order of `specs`.
+    """
+    specs = list(specs)
+    if not specs:
+        return []
+    if budget.frameskip != int(model.frameskip):
+        raise ConfigError(f"budget {budget.name!r} has frameskip {budget.frameskip} but the model uses {model.frameskip}")
+    with torch.inference_mode():
+        run = _MPCRun(model, specs, budget, reference_model, on_episode_done)
+        run.run()
+    return run.results  # type: ignore[return-value]
+
+
+class _MPCRun:
+    """The state of one batched MPC call (arrays over the E episodes)."""
+
+    def __init__(self, model, specs, budget, reference_model, on_episode_done):
+        t_start = time.perf_counter()
+        self.model, self.budget, self.reference_model, self.callback = model, budget, reference_model, on_episode_done
+        self.device = _model_device(model)
+        self.e = e = len(specs)
+        self.img = int(model.img_size)
+        self.starts = np.stack([s.start for s in specs])
+        self.goals = np.stack([s.goal for s in specs])
+        self.wall_x = np.array([s.wall_x for s in specs], dtype=np.int64)
+        self.door_y = np.array([s.door_y for s in specs], dtype=np.int64)
+        self.results: list[EpisodeResult | None] = [None] * e
+        self.wall_time = np.zeros(e)
+        self.goal_img = render_batch(self.goals, self.img, self.wall_x, self.door_y)
+        self.z_goal = _encode_blocked(model, self.goal_img, self.goals, self.device)
+        self.z_init = _encode_blocked(
+            model, render_batch(self.starts, self.img, self.wall_x, self.door_y), self.starts, self.device
+        )
+        self.dtype = self.z_init.visual.dtype
+        self.amap = _ActionMap(model, self.device, self.dtype)
+        self.gens = [torch.Generator(device="cpu").manual_seed(s.noise_seed) for s in specs]
+        self.state = self.starts.copy()
+        self.succeeded = np.linalg.norm(self.state - self.goals, axis=1) < SUCCESS_RADIUS
+        self.success_step = np.where(self.succeeded, 0, -1)
+        self.env_steps = np.zeros(e, dtype=np.int64)
+        self.mpc_iters = np.zeros(e, dtype=np.int64)
+        self.cem_steps = np.zeros(e, dtype=np.int64)
+        # Executed actions in the normalised space, (E, max_iter * H, A), filled as iterations run:
+        # the open-loop divergence rollout replays them from the initial observation.
+        self.executed = torch.empty((e, budget.max_iter * budget.goal_H, self.amap.width), dtype=self.dtype, device=self.device)
+        self.wall_time += (time.perf_counter() - t_start) / e
+
+    def _oracle_for(self, rows: np.ndarray):
+        def oracle(plans: torch.Tensor, idx: np.ndarray) -> np.ndarray:
+            ep = rows[idx]
+            raw = self.amap.to_raw(self.model, plans)
+            return _simulate(self.state[ep], raw, self.goals[ep], self.wall_x[ep], self.door_y[ep])[0]
+
+        return oracle
+
+    def run(self) -> None:
+        b, model = self.budget, self.model
+        h, fs, ad = b.goal_H, self.amap.fs, self.amap.ad
+        already = np.flatnonzero(self.succeeded)  # started inside the goal radius: nothing to plan
+        if already.size:
+            self._finish(already)
+        for it in range(b.max_iter):
+            act = np.flatnonzero(~self.succeeded)
+            if act.size == 0:
+                break
+            t0 = time.perf_counter()
+            if it == 0:
+                z_cur = Latent(self.z_init.visual[act], self.z_init.proprio[act])
+            else:
+                obs = render_batch(self.state[act], self.img, self.wall_x[act], self.door_y[act])
+                z_cur = _encode_blocked(model, obs, self.state[act], self.device)
+            out = cem_plan(
+                model,
+                z_cur,
+                Latent(self.z_goal.visual[act], self.z_goal.proprio[act]),
+                [self.gens[i] for i in act],
+                b,
+                action_dim=self.amap.width,
+                oracle=self._oracle_for(act) if b.oracle_stop else None,
+            )
+            self.cem_steps[act] += out.steps_run
+            raw = self.amap.to_raw(model, out.actions)  # (Ea, H*fs, 2)
+            ok, step_at, new_state = _simulate(self.state[act], raw, self.goals[act], self.wall_x[act], self.door_y[act])
+            n_exec = np.where(ok, step_at, h * fs)  # env steps really executed this iteration
+            # Steps after success executed the zero action: record them as normalize(0).
+            held = torch.arange(h * fs, device=self.device)[None, :] >= torch.from_numpy(n_exec).to(self.device)[:, None]
+            nz = self.amap.norm_zero.reshape(fs, ad).repeat(h, 1)  # (H*fs, 2)
+            norm = torch.where(held[:, :, None], nz[None], out.actions.reshape(act.size, h * fs, ad))
+            self.executed[torch.from_numpy(act).to(self.device), it * h : (it + 1) * h] = norm.reshape(act.size, h, -1)
+            self.state[act] = new_state
+            self.success_step[act[ok]] = self.env_steps[act[ok]] + step_at[ok]
+            self.env_steps[act] += n_exec
+            self.succeeded[act[ok]] = True
+            self.mpc_iters[act] += 1
+            self.wall_time[act] += (time.perf_counter() - t0) / act.size
+            done = act[ok] if it < b.max_iter - 1 else act
+            if done.size:
+                self._finish(done)
+
+    def _finish(self, done: np.ndarray) -> None:
+        """Measure the divergence signals of the finished episodes (batched) and emit their results."""
+        t0 = time.perf_counter()
+        model, b = self.model, self.budget
+        fin_img = render_batch(self.state[done], self.img, self.wall_x[done], self.door_y[done])
+        z_fin = _encode_blocked(model, fin_img, self.state[done], self.device)
+        n_act = int(self.mpc_iters[done[0]]) * b.goal_H
+        if np.any(self.mpc_iters[done] * b.goal_H != n_act):
+            raise RuntimeError("episodes finishing together must have executed the same number of actions")
+        tdone = torch.from_numpy(done).to(self.device)
+        z0 = Latent(self.z_init.visual[tdone], self.z_init.proprio[tdone])
+        pred = _rollout_blocked(model, z0, self.executed[tdone, :n_act]) if n_act else z0.frame(-1)
+        dv = (z_fin.visual[:, -1] - pred.visual[:, -1]).double().flatten(1)
+        dp = (z_fin.proprio[:, -1] - pred.proprio[:, -1]).double().flatten(1)
+        sq_v = dv.square().sum(dim=1).cpu().numpy()
+        sq_p = dp.square().sum(dim=1).cpu().numpy()
+        fpenc = np.full(done.size, np.nan)
+        if self.reference_model is not None:
+            z_ref = _encode_blocked(self.reference_model, fin_img, self.state[done], _model_device(self.reference_model))
+            if z_ref.visual.shape[1:] != z_fin.visual.shape[1:]:
+                raise ConfigError("the reference model's latent shape differs from the planning model's")
+            d = z_ref.visual[:, -1].to(device=self.device, dtype=pred.visual.dtype) - pred.visual[:, -1]
+            fpenc = d.double().flatten(1).norm(dim=1).cpu().numpy()
+        vis_dist = np.abs(fin_img.astype(np.float64) - self.goal_img[done]).reshape(done.size, -1).mean(axis=1)
+        final_dist = np.linalg.norm(self.state[done] - self.goals[done], axis=1)
+        self.wall_time[done] += (time.perf_counter() - t0) / done.size
+        for j, i in enumerate(done):
+            ok = bool(self.success_step[i] >= 0)
+            r = EpisodeResult(
+                success=ok,
+                final_dist=float(final_dist[j]),
+                init_dist=float(np.linalg.norm(self.goals[i] - self.starts[i])),
+                mpc_iters=int(self.mpc_iters[i]),
+                env_steps=int(self.env_steps[i]),
+                wall_time_s=float(self.wall_time[i]),
+                forward_passes=int(self.cem_steps[i]) * b.samples * b.goal_H,
+                final_state=(float(self.state[i, 0]), float(self.state[i, 1])),
+                signals={
+                    "div_visual_emb": float(math.sqrt(sq_v[j])),
+                    "div_proprio_emb": float(math.sqrt(sq_p[j])),
+                    "visual_dist": float(vis_dist[j]),
+                    "div_visual_emb_fpenc": float(fpenc[j]),
+                },
+                div_visual_sq=float(sq_v[j]),
+                div_proprio_sq=float(sq_p[j]),
+                success_step=int(self.success_step[i]) if ok else None,
+                cem_steps=int(self.cem_steps[i]),
+            )
+            self.results[i] = r
+            if self.callback is not None:
+                self.callback(int(i), r)
+
+
+def _simulate(state: np.ndarray, raw: np.ndarray, goals: np.ndarray, wall_x: np.ndarray, door_y: np.ndarray):
+    """Execute raw action sequences in the real environment with success latching.
+
+    state: (N, 2); raw: (N, T, 2); goals: (N, 2); wall_x, door_y: (N,). Each episode steps until its
+    distance to the goal drops below SUCCESS_RADIUS, then holds still. Returns (success (N,) bool,
+    1-based step of success (N,) int (T where none), final states (N, 2)).
+    """
+    n, t_total = raw.shape[0], raw.shape[1]
+    s = state.astype(np.float64, copy=True)
+    ok = np.zeros(n, dtype=bool)
+    step_at = np.full(n, t_total, dtype=np.int64)
+    for t in range(t_total):
+        live = np.flatnonzero(~ok)
+        if live.size == 0:
+            break
+        s[live] = step_batch(s[live], raw[live, t], wall_x[live], door_y[live])
+        hit = np.linalg.norm(s[live] - goals[live], axis=1) < SUCCESS_RADIUS
+        ok[live[hit]] = True
+        step_at[live[hit]] = t + 1
+    return ok, step_at, s
