@@ -4,7 +4,9 @@ Pure core: imports torch, numpy and safetensors only (never typer, rich, sqlmode
 """
 
 from mbq.quant.apply import apply_variant, quantize_layers
+from mbq.quant.artifact import ArtifactInfo, load_artifact, read_artifact_json, write_artifact
 from mbq.quant.groups import GROUPS, group_of, quantizable_linears
+from mbq.quant.info import aliases_of, variant_info
 from mbq.quant.methods import METHODS, QuantizedWeight, dequantize, get_method, register_method
 from mbq.quant.size import GroupSize, SizeReport, size_report
 from mbq.quant.variants import (
@@ -16,6 +18,12 @@ from mbq.quant.variants import (
 )
 
 __all__ = [
+    "ArtifactInfo",
+    "aliases_of",
+    "load_artifact",
+    "read_artifact_json",
+    "variant_info",
+    "write_artifact",
     "GROUPS",
     "METHODS",
     "GroupSize",

@@ -1,0 +1,209 @@
+"""Packed artifacts: a folder with `weights.safetensors` and `variant.json`.
+
+weights.safetensors holds, for every Linear at 2..8 bits, `<layer>.weight:codes` (uint8, the codes
+bit-packed tightly by `pack.py`, row-major over (O, I)), `<layer>.weight:scales` (float32 (O, G)) and,
+for asymmetric variants, `<layer>.weight:zeros` (uint8, zero points packed at the same width); every
+other state-dict tensor is stored once (a tensor shared by several names is stored under its first
+name, the others are listed as aliases) at its storage width: float16 where the variant says 16
+(all floats under `fp16`), else unchanged. variant.json holds the resolved variant, the per-layer
+shapes, the aliases, the paper-convention sizes and the sha256 of the weights file, which
+`load_artifact` verifies before reading anything (IntegrityError on a tampered or truncated file).
+Loading never unpickles.
+"""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from safetensors import SafetensorError
+from safetensors.torch import load as st_load
+from safetensors.torch import save as st_save
+from torch import nn
+
+from mbq.errors import ConfigError, IntegrityError, InputError
+from mbq.quant.apply import _check_layers, float_width, quantize_layers
+from mbq.quant.methods import QuantizedWeight, dequantize, n_groups, qmax_of
+from mbq.quant.pack import pack_codes, unpack_codes
+from mbq.quant.size import SizeReport, size_report
+from mbq.quant.variants import ResolvedVariant
+
+WEIGHTS_FILE = "weights.safetensors"
+JSON_FILE = "variant.json"
+ARTIFACT_FORMAT = "mbq.artifact"
+ARTIFACT_VERSION = 1
+
+
+@dataclass(frozen=True)
+class ArtifactInfo:
+    """A written artifact. disk_bytes = weights file + JSON file; sha256 = of the weights file."""
+
+    folder: Path
+    weights_path: Path
+    json_path: Path
+    weights_bytes: int
+    disk_bytes: int
+    sha256: str
+    sizes: SizeReport
+
+
+def _dtype_name(dt: torch.dtype) -> str:
+    return str(dt).removeprefix("torch.")
+
+
+def _to_numpy_u8(t: torch.Tensor) -> np.ndarray:
+    return t.contiguous().numpy().astype(np.uint8, copy=False)
+
+
+@torch.no_grad()
+def write_artifact(
+    model: nn.Module, resolved: ResolvedVariant, folder: Path, *, extra_meta: dict[str, Any] | None = None
+) -> ArtifactInfo:
+    """Quantize `model` under `resolved` and write the packed artifact into `folder` (created).
+
+    model: real-device nn.Module. extra_meta: JSON-able facts to record (e.g. the model's weight hash).
+    """
+    folder = Path(folder)
+    qweights = quantize_layers(model, resolved)
+    tensors: dict[str, torch.Tensor] = {}
+    layers: dict[str, dict[str, Any]] = {}
+    for name, qw in qweights.items():
+        key = f"{name}.weight"
+        tensors[f"{key}:codes"] = torch.from_numpy(pack_codes(_to_numpy_u8(qw.codes), qw.bits))
+        tensors[f"{key}:scales"] = qw.scales.to(torch.float32).contiguous()
+        if qw.zeros is not None:
+            tensors[f"{key}:zeros"] = torch.from_numpy(pack_codes(_to_numpy_u8(qw.zeros), qw.bits))
+        layers[name] = {"shape": list(qw.shape), "bits": qw.bits, "group_size": qw.group_size,
+                        "symmetric": qw.symmetric}
+    quantized = {f"{n}.weight" for n in qweights}
+    first_key: dict[int, str] = {}
+    aliases: dict[str, str] = {}
+    dtypes: dict[str, str] = {}
+    for key, t in model.state_dict(keep_vars=True).items():
+        if t.is_meta:
+            raise ConfigError("cannot write an artifact of a meta-device model; load real weights first")
+        if id(t) in first_key:
+            aliases[key] = first_key[id(t)]
+            continue
+        first_key[id(t)] = key
+        dtypes[key] = _dtype_name(t.dtype)
+        if key in quantized:
+            continue
+        data = t.detach()
+        if data.is_floating_point() and float_width(key, resolved) == 16:
+            data = data.to(torch.float16)
+        tensors[key] = data.contiguous().clone()
+    blob = st_save(tensors, metadata={"format": ARTIFACT_FORMAT, "variant_hash": resolved.content_hash})
+    sha = hashlib.sha256(blob).hexdigest()
+    folder.mkdir(parents=True, exist_ok=True)
+    wpath, jpath = folder / WEIGHTS_FILE, folder / JSON_FILE
+    tmp = wpath.with_suffix(".tmp")
+    tmp.write_bytes(blob)
+    tmp.replace(wpath)
+    sizes = size_report(model, resolved)
+    doc = {
+        "format": ARTIFACT_FORMAT,
+        "version": ARTIFACT_VERSION,
+        "weights_file": WEIGHTS_FILE,
+        "weights_sha256": sha,
+        "weights_bytes": len(blob),
+        "variant": resolved.to_dict(),
+        "layers": layers,
+        "dtypes": dtypes,
+        "aliases": aliases,
+        "sizes": sizes.to_dict(),
+        "meta": extra_meta or {},
+    }
+    text = json.dumps(doc, indent=1, sort_keys=True)
+    jpath.write_text(text, encoding="utf-8")
+    disk = len(blob) + len(text.encode())
+    sizes = SizeReport(sizes.variant, sizes.content_hash, sizes.groups, disk)
+    return ArtifactInfo(folder, wpath, jpath, len(blob), disk, sha, sizes)
+
+
+def read_artifact_json(folder: Path) -> dict[str, Any]:
+    """The artifact's variant.json, checked for format and version."""
+    jpath = Path(folder) / JSON_FILE
+    try:
+        doc = json.loads(jpath.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise InputError(f"{folder} is not an mbq artifact folder ({JSON_FILE} is missing)") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise IntegrityError(f"{jpath} is malformed: {e}") from None
+    if not isinstance(doc, dict) or doc.get("format") != ARTIFACT_FORMAT:
+        raise IntegrityError(f"{jpath} is not an mbq artifact description")
+    if doc.get("version") != ARTIFACT_VERSION:
+        raise IntegrityError(f"{jpath}: artifact version {doc.get('version')!r} is not supported (expected 1)")
+    return doc
+
+
+def _qw_from(stored: dict[str, torch.Tensor], name: str, spec: dict[str, Any]) -> QuantizedWeight:
+    key = f"{name}.weight"
+    o, i = (int(x) for x in spec["shape"])
+    bits, gs = int(spec["bits"]), spec["group_size"]
+    try:
+        codes = unpack_codes(stored[f"{key}:codes"].numpy(), bits, o * i).reshape(o, i)
+        scales = stored[f"{key}:scales"]
+        zeros = None
+        if not spec["symmetric"]:
+            zeros = torch.from_numpy(unpack_codes(stored[f"{key}:zeros"].numpy(), bits, o * n_groups(i, gs)))
+            zeros = zeros.reshape(o, -1)
+    except KeyError as e:
+        raise IntegrityError(f"artifact lacks the tensor {e.args[0]!r}") from None
+    if tuple(scales.shape) != (o, n_groups(i, gs)):
+        raise IntegrityError(f"artifact scales of {name} have shape {tuple(scales.shape)}")
+    if spec["symmetric"] and int(codes.max(initial=0)) > 2 * qmax_of(bits):
+        raise IntegrityError(f"artifact codes of {name} exceed the symmetric range")
+    return QuantizedWeight(torch.from_numpy(codes), scales, zeros, bits, gs)
+
+
+@torch.no_grad()
+def load_artifact(folder: Path, model_template: nn.Module) -> nn.Module:
+    """Load a packed artifact into a copy of `model_template` (same architecture, real device).
+
+    Returns the dequantized model in eval mode; its weights are bit-identical to
+    `apply_variant(model, variant)` of the model the artifact was written from.
+    Raises IntegrityError if the weights file does not match its recorded sha256.
+    """
+    folder = Path(folder)
+    doc = read_artifact_json(folder)
+    wpath = folder / doc.get("weights_file", WEIGHTS_FILE)
+    try:
+        blob = wpath.read_bytes()
+    except FileNotFoundError:
+        raise IntegrityError(f"artifact weights file {wpath} is missing") from None
+    if hashlib.sha256(blob).hexdigest() != doc.get("weights_sha256"):
+        raise IntegrityError(f"{wpath} does not match its recorded sha256 (tampered or truncated); rewrite it")
+    try:
+        stored = st_load(blob)
+    except (SafetensorError, ValueError) as e:
+        raise IntegrityError(f"{wpath} is not a valid safetensors file: {e}") from None
+    resolved = ResolvedVariant.from_json(doc["variant"])
+    _check_layers(model_template, resolved)
+    layers: dict[str, dict[str, Any]] = doc["layers"]
+    aliases: dict[str, str] = doc.get("aliases", {})
+    template_sd = model_template.state_dict()
+    sd: dict[str, torch.Tensor] = {}
+    for key, t in template_sd.items():
+        if t.is_meta:
+            raise ConfigError("load_artifact needs a template model on a real device, not meta")
+        src = aliases.get(key, key)
+        mod = src.removesuffix(".weight")
+        if src.endswith(".weight") and mod in layers:
+            w = dequantize(_qw_from(stored, mod, layers[mod]))
+        elif src in stored:
+            w = stored[src]
+        else:
+            raise IntegrityError(f"artifact lacks the tensor {src!r} the model needs")
+        if tuple(w.shape) != tuple(t.shape):
+            raise IntegrityError(f"artifact tensor {key!r} has shape {tuple(w.shape)}, model expects {tuple(t.shape)}")
+        sd[key] = w.to(t.dtype)
+    model = copy.deepcopy(model_template)
+    model.load_state_dict(sd, strict=True)
+    return model.eval()
