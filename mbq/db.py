@@ -775,9 +775,13 @@ class Registry:
             return hits[0]
         raise UnknownNameError("variant", name_or_hash, sorted(r.name for r in rows), "variants stored in the registry")
 
-    def upsert_budget(self, name: str, fields: dict[str, Any]) -> int:
-        """The id of the budget; a different setting under a name already stored is refused."""
-        content_hash = hashlib.sha256(_json(fields).encode()).hexdigest()
+    def upsert_budget(self, name: str, fields: dict[str, Any], content_hash: str | None = None) -> int:
+        """The id of the budget (identity: content_hash of its settings, by default a hash of `fields`).
+
+        Other settings under a stored name, or stored settings under a new name, are refused: results
+        are grouped by budget name, so one name must mean one setting.
+        """
+        content_hash = content_hash or hashlib.sha256(_json(fields).encode()).hexdigest()
         with self.session() as s:
             row = s.exec(select(BudgetRow).where(BudgetRow.name == name)).first()
             if row is not None:

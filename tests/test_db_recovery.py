@@ -1,0 +1,99 @@
+"""Run states, claims and heartbeats: a run left `running` by a dead process is recovered."""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+from datetime import datetime, timedelta, timezone
+
+import pytest
+import sqlalchemy as sa
+
+from mbq.db import RunRow, open_registry
+
+
+@pytest.fixture
+def reg_run(tmp_path):
+    reg = open_registry(tmp_path / "r.db")
+    mid = reg.upsert_model("tiny", "a" * 64)
+    vid = reg.upsert_variant("v" * 64, "fp32", family="full")
+    bid = reg.upsert_budget("tiny", {"goal_H": 2})
+    reg.add_goals("wall", "wall", {}, "t", [dict(seed=1, episode=0, start_x=1, start_y=1, goal_x=2, goal_y=2, init_dist=1.4)])
+    return reg, reg.get_or_create_run(mid, vid, bid, reg.goal_set("wall").id, 1, 1)
+
+
+def _set(reg, run_id, **values):
+    with reg.session() as s:
+        s.exec(sa.update(RunRow).where(RunRow.id == run_id).values(**values))
+
+
+def _ago(seconds):
+    return (datetime.now(timezone.utc) - timedelta(seconds=seconds)).isoformat()
+
+
+def _dead_pid():
+    p = subprocess.Popen([sys.executable, "-c", "pass"])
+    p.wait()
+    return p.pid
+
+
+def test_claim_marks_running_with_owner_and_attempt(reg_run):
+    reg, run = reg_run
+    assert reg.claim_run(run, grace_s=60, code_version="mbq test") == (True, "")
+    r = reg.run(run)
+    assert (r.state, r.attempt, r.pid, r.host, r.code_version) == ("running", 1, os.getpid(), socket.gethostname(), "mbq test")
+    assert r.heartbeat is not None
+
+
+def test_live_owner_keeps_its_run(reg_run):
+    reg, run = reg_run
+    _set(reg, run, state="running", pid=1, host="elsewhere", heartbeat=_ago(5), attempt=1)
+    claimed, note = reg.claim_run(run, grace_s=60)
+    assert not claimed and "pid 1 on elsewhere" in note
+    assert reg.recover_stale_runs(grace_s=60) == []
+    assert reg.run(run).state == "running"
+
+
+def test_stale_heartbeat_is_recovered(reg_run):
+    reg, run = reg_run
+    _set(reg, run, state="running", pid=1, host="elsewhere", heartbeat=_ago(600), attempt=1)
+    assert reg.recover_stale_runs(grace_s=60) == [run]
+    r = reg.run(run)
+    assert r.state == "pending" and r.pid is None and "recovered" in r.error
+    claimed, _ = reg.claim_run(run, grace_s=60)
+    assert claimed and reg.run(run).attempt == 2
+
+
+def test_dead_process_on_this_host_is_recovered_at_once(reg_run):
+    reg, run = reg_run
+    _set(reg, run, state="running", pid=_dead_pid(), host=socket.gethostname(), heartbeat=_ago(1), attempt=1)
+    claimed, note = reg.claim_run(run, grace_s=3600)
+    assert claimed and "process is gone" in note
+
+
+def test_heartbeat_moves_only_for_the_owner(reg_run):
+    reg, run = reg_run
+    reg.claim_run(run, grace_s=60)
+    _set(reg, run, heartbeat=_ago(100))
+    reg.heartbeat([run])
+    fresh = datetime.fromisoformat(reg.run(run).heartbeat)
+    assert (datetime.now(timezone.utc) - fresh).total_seconds() < 10
+    _set(reg, run, pid=1, heartbeat=_ago(100))
+    reg.heartbeat([run])
+    assert (datetime.now(timezone.utc) - datetime.fromisoformat(reg.run(run).heartbeat)).total_seconds() > 90
+
+
+def test_finish_states(reg_run):
+    reg, run = reg_run
+    reg.claim_run(run, grace_s=60)
+    reg.finish_run(run, "pending")
+    r = reg.run(run)
+    assert (r.state, r.pid, r.finished_at) == ("pending", None, None)
+    reg.claim_run(run, grace_s=60)
+    reg.finish_run(run, "failed", error="boom")
+    r = reg.run(run)
+    assert (r.state, r.error) == ("failed", "boom") and r.finished_at
+    with pytest.raises(ValueError):
+        reg.finish_run(run, "running")

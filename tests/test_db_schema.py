@@ -1,0 +1,146 @@
+"""Registry opening: pragmas, migrations (blank and checked-in v1), refusals with clear errors."""
+
+from __future__ import annotations
+
+import shutil
+import sqlite3
+from pathlib import Path
+
+import pytest
+import sqlalchemy as sa
+from sqlmodel import SQLModel
+
+from mbq import db
+from mbq.db import SCHEMA_VERSION, open_registry
+from mbq.errors import RegistryError
+
+V1 = Path(__file__).parent / "data" / "registry_v1.db"
+
+
+def _pragma(reg, name):
+    with reg.engine.connect() as c:
+        return c.exec_driver_sql(f"PRAGMA {name}").scalar()
+
+
+def test_blank_registry_is_migrated_with_wal_and_pragmas(tmp_path):
+    reg = open_registry(tmp_path / "r.db")
+    assert reg.schema_version() == SCHEMA_VERSION
+    assert _pragma(reg, "journal_mode") == "wal"
+    assert _pragma(reg, "foreign_keys") == 1
+    assert _pragma(reg, "busy_timeout") == db.BUSY_TIMEOUT_MS
+    names = [n for _, n, _ in db.MIGRATIONS]
+    with sqlite3.connect(tmp_path / "r.db") as c:
+        rows = c.execute("SELECT version, name FROM schema_version ORDER BY version").fetchall()
+    assert rows == list(enumerate(names, start=1))
+
+
+def test_schema_built_by_migrations_matches_table_models(tmp_path):
+    reg = open_registry(tmp_path / "r.db")
+    insp = sa.inspect(reg.engine)
+    tables = set(insp.get_table_names()) - {"schema_version"}
+    assert tables == set(SQLModel.metadata.tables)
+    for name, table in SQLModel.metadata.tables.items():
+        assert {c["name"] for c in insp.get_columns(name)} == {c.name for c in table.columns}, name
+
+
+def test_reopening_applies_each_migration_once(tmp_path):
+    open_registry(tmp_path / "r.db").close()
+    open_registry(tmp_path / "r.db").close()
+    with sqlite3.connect(tmp_path / "r.db") as c:
+        assert c.execute("SELECT COUNT(*) FROM schema_version").fetchone()[0] == SCHEMA_VERSION
+
+
+def test_checked_in_v1_registry_is_migrated_and_keeps_its_rows(tmp_path):
+    path = tmp_path / "old.db"
+    shutil.copy(V1, path)
+    with sqlite3.connect(path) as c:
+        assert c.execute("SELECT MAX(version) FROM schema_version").fetchone()[0] == 1
+    reg = open_registry(path)
+    assert reg.schema_version() == SCHEMA_VERSION
+    eps = reg.episode_records()
+    assert [(e.variant, e.budget, e.seed, e.episode, e.success) for e in eps] == [
+        ("uniform_int4", "bA", 1, 0, True),
+        ("uniform_int4", "bA", 1, 1, False),
+    ]
+    assert eps[1].signals == {"div_visual_emb": 4.0}
+    (run,) = reg.run_records()
+    assert run.success_rate == 0.5 and run.size_mib == 1.25
+    # the tables migration 2 added work on the migrated file
+    reg.finish_run(1)
+    assert reg.run_signals(1)["batch_div_visual_emb"] == pytest.approx((3.0**2 + 4.0**2) ** 0.5)
+
+
+def test_registry_from_newer_mbq_is_refused(tmp_path):
+    path = tmp_path / "r.db"
+    open_registry(path).close()
+    with sqlite3.connect(path) as c:
+        c.execute("INSERT INTO schema_version VALUES (?, 'future', 'x')", (SCHEMA_VERSION + 1,))
+    with pytest.raises(RegistryError, match="newer mbq"):
+        open_registry(path)
+
+
+def test_non_sqlite_file_is_a_registry_error(tmp_path):
+    path = tmp_path / "r.db"
+    path.write_text("this is a CSV, not a database\n" * 50)
+    with pytest.raises(RegistryError, match="not an mbq registry"):
+        open_registry(path)
+
+
+def test_truncated_registry_is_a_registry_error(tmp_path):
+    path = tmp_path / "r.db"
+    shutil.copy(V1, path)
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 3])
+    with pytest.raises(RegistryError, match="damaged|not a usable"):
+        reg = open_registry(path)
+        reg.episode_records()
+
+
+def test_read_only_registry_reads_and_refuses_writes(tmp_path):
+    path = tmp_path / "r.db"
+    shutil.copy(V1, path)
+    open_registry(path).close()  # upgrade once
+    ro = open_registry(path, readonly=True)
+    assert len(ro.episode_records()) == 2
+    with pytest.raises(RegistryError, match="read-only"):
+        ro.upsert_model("m", "h" * 64)
+
+
+def test_read_only_open_of_missing_or_old_registry_says_what_to_do(tmp_path):
+    with pytest.raises(RegistryError, match="no registry"):
+        open_registry(tmp_path / "none.db", readonly=True)
+    path = tmp_path / "old.db"
+    shutil.copy(V1, path)
+    with pytest.raises(RegistryError, match="cannot be upgraded"):
+        open_registry(path, readonly=True)
+    with sqlite3.connect(path) as c:  # and it was left as it was
+        assert c.execute("SELECT MAX(version) FROM schema_version").fetchone()[0] == 1
+
+
+def test_journal_mode_other_than_wal_is_refused():
+    with pytest.raises(RegistryError, match="WAL"):
+        db._check_journal_mode("delete", Path("x.db"))
+    db._check_journal_mode("wal", Path("x.db"))
+
+
+def test_write_sessions_take_the_write_lock_at_begin(tmp_path):
+    path = tmp_path / "r.db"
+    reg = open_registry(path)
+    other = sqlite3.connect(path, timeout=0, isolation_level=None)
+    with reg.session() as s:
+        s.exec(sa.select(sa.literal(1)))  # a read only: a deferred BEGIN would not lock yet
+        with pytest.raises(sqlite3.OperationalError, match="locked"):
+            other.execute("BEGIN IMMEDIATE")
+    other.execute("BEGIN IMMEDIATE")  # free again after commit
+    other.execute("ROLLBACK")
+    with reg.read() as s:  # read sessions do not block writers
+        s.exec(sa.select(sa.literal(1)))
+        other.execute("BEGIN IMMEDIATE")
+        other.execute("ROLLBACK")
+
+
+def test_default_path_and_artifacts_dir(tmp_path):
+    reg = open_registry()  # MBQ_DB points into tmp_path (conftest)
+    assert reg.path == tmp_path / "mbq.db"
+    assert reg.artifacts_dir == tmp_path / "mbq-artifacts"
+    assert open_registry(tmp_path / "study.db").artifacts_dir == tmp_path / "study-artifacts"
