@@ -1,0 +1,45 @@
+"""DINO-WM-style world models: configurations, the network, checkpoints and training.
+
+Contract names (others code against these):
+
+- `build_model(preset_or_config, device="cpu", seed=0)` -> WorldModelNet (device="meta" to size it)
+- `load_model(ref="default", device="cpu")` -> WorldModelNet in eval mode ('default' = shipped model)
+- `save_checkpoint(model, out_dir, ...)`, `load_checkpoint(path)`, `read_metadata(path)`,
+  `weight_hash(state_dict)`, `default_model_path()`
+- `ModelConfig` / `EncoderConfig` / `PredictorConfig` / `DecoderConfig`, `PRESETS`, `get_preset`
+- `WorldModelNet` (implements mbq.plan.protocol.WorldModel), `Normalization`, `param_counts`, `GROUPS`
+- training: `mbq.model.train.train_world_model`, `TrainConfig`, `TRAIN_PRESETS` (imported lazily
+  there, since training is not needed to plan)
+"""
+
+from mbq.model.checkpoint import (
+    build_model,
+    default_model_path,
+    load_checkpoint,
+    load_model,
+    read_metadata,
+    save_checkpoint,
+    weight_hash,
+)
+from mbq.model.config import PRESETS, DecoderConfig, EncoderConfig, ModelConfig, PredictorConfig, get_preset
+from mbq.model.world import GROUPS, Normalization, WorldModelNet, param_counts
+
+__all__ = [
+    "GROUPS",
+    "PRESETS",
+    "DecoderConfig",
+    "EncoderConfig",
+    "ModelConfig",
+    "Normalization",
+    "PredictorConfig",
+    "WorldModelNet",
+    "build_model",
+    "default_model_path",
+    "get_preset",
+    "load_checkpoint",
+    "load_model",
+    "param_counts",
+    "read_metadata",
+    "save_checkpoint",
+    "weight_hash",
+]
