@@ -393,3 +393,13 @@ def test_stats_core_is_pure():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert out.returncode == 0, out.stdout + out.stderr
+
+
+def test_sources_are_never_mixed():
+    eps = [ep(A, "bA", 1, 0, True), ep(B, "bA", 1, 0, False)]
+    other = [EpisodeRecord(B.name, B.content_hash, "bA", 1, 0, True, 10.0, source="import:x.csv")]
+    with pytest.raises(InputError, match="--source"):
+        S.paired_units(eps + other, A.content_hash, B.content_hash, "bA")
+    with pytest.raises(InputError, match="sources"):
+        S.difficulty_bins(eps + other, [A, B], "bA")
+    assert S.single_source(eps) == "mbq"

@@ -36,6 +36,7 @@ from mbq.stats.units import (
     dedupe_runs,
     paired_units,
     runs_from_episodes,
+    single_source,
 )
 
 __all__ = [
@@ -81,6 +82,7 @@ __all__ = [
     "run_level_summary",
     "runs_from_episodes",
     "sign_test_p",
+    "single_source",
     "sign_test_power",
     "spearman_bootstrap_ci",
     "study_table",

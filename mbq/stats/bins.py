@@ -17,7 +17,7 @@ import numpy as np
 from mbq.errors import InputError
 from mbq.records import EpisodeRecord, VariantInfo
 from mbq.stats._result import Result
-from mbq.stats.units import budgets_of, dedupe_episodes, outcomes_by_unit
+from mbq.stats.units import budgets_of, dedupe_episodes, outcomes_by_unit, single_source
 
 # Protocol defaults (tertiles at bA, halves at bB); any other budget gets tertiles.
 DEFAULT_BINS = {"bA": 3, "bB": 2}
@@ -81,6 +81,7 @@ def difficulty_bins(
     if not variants:
         raise InputError("difficulty bins need at least one variant")
     k = default_n_bins(budget) if n_bins is None else int(n_bins)
+    single_source(episodes)
     kept, _ = dedupe_episodes(episodes)
     per_var = [outcomes_by_unit(kept, v.content_hash, budget) for v in variants]
     dist: dict[tuple, float] = {}

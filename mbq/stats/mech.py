@@ -18,7 +18,7 @@ from mbq.errors import InputError
 from mbq.records import RunRecord
 from mbq.stats._result import Result
 from mbq.stats.paired import DEFAULT_LEVEL, DEFAULT_RESAMPLES, DEFAULT_SEED, _check_boot_args
-from mbq.stats.units import dedupe_runs
+from mbq.stats.units import dedupe_runs, single_source
 
 # Signal name -> how to read it from a RunRecord. "final_dist" is the run's mean final state distance.
 MECH_SIGNALS = ("final_dist", "div_visual_emb", "div_proprio_emb")
@@ -124,6 +124,7 @@ def mechanistic(
     """
     _check_boot_args(n_resamples, level)
     sel = list(runs) if budgets is None else [r for r in runs if r.budget in set(budgets)]
+    single_source(sel)
     kept, dedup = dedupe_runs(sel)
     rows = []
     for s in signals:

@@ -9,7 +9,7 @@ import numpy as np
 
 from mbq.records import RunRecord
 from mbq.stats._result import Result
-from mbq.stats.units import dedupe_runs
+from mbq.stats.units import dedupe_runs, single_source
 
 
 @dataclass(frozen=True)
@@ -46,6 +46,7 @@ def run_level_ci(success_rates: Sequence[float]) -> tuple[float, float | None, f
 
 def run_level_summary(runs: Sequence[RunRecord]) -> tuple[RunLevelCI, ...]:
     """One RunLevelCI per (variant hash, budget), in first-seen order; duplicates dropped (first wins)."""
+    single_source(runs)
     kept, _ = dedupe_runs(runs)
     groups: dict[tuple[str, str], list[RunRecord]] = {}
     for r in kept:

@@ -16,7 +16,7 @@ from mbq.records import EpisodeRecord, VariantInfo
 from mbq.stats._result import Result
 from mbq.stats.multiple import holm
 from mbq.stats.paired import DEFAULT_LEVEL, DEFAULT_RESAMPLES, DEFAULT_SEED, PairedResult, paired_result
-from mbq.stats.units import VariantIndex, budgets_of, dedupe_episodes
+from mbq.stats.units import VariantIndex, budgets_of, dedupe_episodes, single_source
 
 _ASYM_NAME = re.compile(r"^e\d+p\d+$")
 
@@ -42,6 +42,7 @@ def default_comparisons(
     episodes: Sequence[EpisodeRecord], index: VariantIndex, budgets: Sequence[str] | None = None
 ) -> list[tuple[str, VariantInfo, VariantInfo, str]]:
     """The (kind, A, B, budget) comparisons the data supports, in table order."""
+    single_source(episodes)
     kept, _ = dedupe_episodes(episodes)
     present: dict[str, set[str]] = {}
     for r in kept:

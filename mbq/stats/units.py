@@ -95,6 +95,21 @@ def dedupe_runs(records: Sequence[RunRecord]) -> tuple[list[RunRecord], Dedup]:
     return kept, Dedup(len(records), len(kept), len(dropped), conflicts)
 
 
+def single_source(records: Iterable[EpisodeRecord | RunRecord]) -> str | None:
+    """The one source of the records (None if there are none); InputError if they mix sources.
+
+    Units of different sources are different episodes (other goals, other pipeline), so they are never
+    paired, pooled or deduplicated against each other: callers pick one source first.
+    """
+    found = sorted({r.source for r in records})
+    if len(found) > 1:
+        raise InputError(
+            f"the results come from {len(found)} sources ({', '.join(found)}); statistics use one at a time "
+            "(choose one with --source)"
+        )
+    return found[0] if found else None
+
+
 # --------------------------------------------------------------------------------------------------
 # Variant names -> identities
 
@@ -191,6 +206,7 @@ def paired_units(episodes: Sequence[EpisodeRecord], hash_a: str, hash_b: str, bu
         raise InputError(
             "the two variants are one configuration (same content hash); a paired comparison needs two"
         )
+    single_source(episodes)
     kept, dedup = dedupe_episodes(episodes)
     a = outcomes_by_unit(kept, hash_a, budget)
     b = outcomes_by_unit(kept, hash_b, budget)
@@ -222,6 +238,7 @@ def runs_from_episodes(episodes: Sequence[EpisodeRecord]) -> list[RunRecord]:
     success_rate = mean success; mean_final_dist = mean of the defined final distances; signals = mean
     of each signal over the episodes that have it. Duplicates are dropped first.
     """
+    single_source(episodes)
     kept, _ = dedupe_episodes(episodes)
     groups: dict[tuple[str, str, int], list[EpisodeRecord]] = {}
     for r in kept:
