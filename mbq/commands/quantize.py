@@ -1,7 +1,182 @@
-"""`mbq quantize` commands (being built)."""
+"""`mbq quantize` and `mbq variants`: resolve a variant, write its packed artifact, show sizes."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+from typing import Annotated
 
 import typer
+from rich import box
+from rich.table import Table
+
+from mbq.commands.common import console
+from mbq.errors import ConfigError
+
+ModelRef = Annotated[
+    str,
+    typer.Option(
+        "--model",
+        "-m",
+        envvar="MBQ_MODEL",
+        help="'default' (the shipped model), a checkpoint path, or (for variants list/show only) a "
+        "preset name such as 'dinowm', sized on the meta device without weights.",
+    ),
+]
+
+
+def _load(ref: str, *, allow_preset: bool):
+    """Resolve --model to an nn.Module (a preset on the meta device when allowed)."""
+    from mbq import model as mbqmodel
+
+    if allow_preset and ref in getattr(mbqmodel, "PRESETS", {}) and not Path(ref).exists():
+        return mbqmodel.build_model(ref, device="meta"), f"preset {ref} (meta device)"
+    loaded = mbqmodel.load_model(ref)
+    net = getattr(loaded, "model", loaded)  # contract: LoadedModel(.model) or the net itself
+    return net, ref
+
+
+def _check_name(variant: str) -> None:
+    """Reject an unknown variant name before loading any model (a path is checked when resolved)."""
+    from mbq.quant.variants import _looks_like_path, parse_variant_name
+
+    if not _looks_like_path(variant):
+        parse_variant_name(variant)
+
+
+def _safe(name: str) -> str:
+    return re.sub(r"[^A-Za-z0-9_.-]+", "_", name)[:60] or "variant"
+
+
+def _mib(b: int) -> str:
+    return f"{b / 2**20:.3f}"
+
+
+def _bits_label(b: int) -> str:
+    return "fp32" if b == 32 else "fp16" if b == 16 else f"int{b}"
+
+
+def _group_label(rv, group: str) -> str:
+    widths = set(rv.layers_by_group().get(group, {}).values())
+    return _bits_label(widths.pop()) if len(widths) == 1 else "mixed" if widths else "-"
+
+
+def _size_table(rep, title: str) -> Table:
+    t = Table(title=title)
+    t.add_column("group")
+    t.add_column("paper MiB", justify="right")
+    t.add_column("packed bytes", justify="right")
+    t.add_column("values", justify="right")
+    t.add_column("int layers", justify="right")
+    for g, s in rep.groups.items():
+        t.add_row(g, f"{s.paper_mib:.3f}", f"{s.payload_bytes:,}", f"{s.numel:,}", str(s.n_quantized))
+    t.add_row("total", f"{rep.total_mib:.3f}", f"{rep.payload_bytes:,}", f"{rep.numel:,}",
+              str(sum(s.n_quantized for s in rep.groups.values())), style="bold")
+    return t
+
+
+def quantize(
+    variant: Annotated[str, typer.Argument(help="Variant name (see 'mbq variants list') or a .toml/.json bit map.")],
+    model: ModelRef = "default",
+    out: Annotated[
+        Path | None,
+        typer.Option("--out", "-o", file_okay=False,
+                     help="Artifact folder (default ./mbq-artifacts/variants/<short hash>-<name>/)."),
+    ] = None,
+    list_layers: Annotated[
+        bool, typer.Option("--list-layers", help="Print every Linear layer with group, shape and bits; write nothing.")
+    ] = False,
+) -> None:
+    """Quantize the model under VARIANT and write the packed artifact (safetensors + JSON)."""
+    from mbq.quant import resolve_variant, size_report, write_artifact
+    from mbq.quant.groups import all_linears, group_of
+
+    _check_name(variant)
+    net, label = _load(model, allow_preset=list_layers)
+    rv = resolve_variant(variant, net)
+    if list_layers:
+        t = Table(title=f"{rv.name} [{rv.short_hash}] on {label}")
+        for c in ("layer", "group", "shape (O x I)", "bits"):
+            t.add_column(c)
+        for name, mod in all_linears(net).items():
+            b = rv.bitmap.get(name)
+            shown = "fp32 (never quantized)" if b is None else _bits_label(b)
+            t.add_row(name, group_of(name), f"{mod.out_features} x {mod.in_features}", shown)
+        console.print(t)
+        return
+    folder = out or Path("mbq-artifacts") / "variants" / f"{rv.short_hash}-{_safe(rv.name)}"
+    meta = {"model": label, "model_weight_hash": getattr(net, "weight_hash", None) or
+            (getattr(net, "info", None) or {}).get("weight_hash")}
+    with console.status(f"quantizing {rv.name} ..."):
+        info = write_artifact(net, rv, folder, extra_meta=meta)
+    rep = size_report(net, rv, disk_bytes=info.disk_bytes)
+    console.print(_size_table(rep, f"{rv.name}  [{rv.short_hash}]  family {rv.family}, method {rv.method}"))
+    console.print(f"wrote {folder}  ({info.disk_bytes:,} bytes on disk: weights {info.weights_bytes:,}, "
+                  f"sha256 {info.sha256[:16]}...)")
+
+
+variants_app = typer.Typer(help="Named quantization variants and bit maps.", no_args_is_help=True)
+
+
+@variants_app.command("list")
+def variants_list(model: ModelRef = "default") -> None:
+    """Every named variant with its content hash and sizes for the model."""
+    from mbq.quant import list_variant_names, resolve_variant, size_report
+
+    net, label = _load(model, allow_preset=True)
+    t = Table(title=f"variants on {label} (MiB: the study's size convention)", box=box.SIMPLE_HEAD, pad_edge=False)
+    t.add_column("name", no_wrap=True)
+    t.add_column("hash", no_wrap=True)
+    t.add_column("family", no_wrap=True)
+    t.add_column("enc", no_wrap=True)
+    t.add_column("pred", no_wrap=True)
+    t.add_column("MiB", justify="right", no_wrap=True)
+    t.add_column("same as", overflow="fold")
+    first: dict[str, str] = {}
+    for n in list_variant_names():
+        rv = resolve_variant(n, net)
+        rep = size_report(net, rv)
+        same = first.setdefault(rv.content_hash, n)
+        t.add_row(n, rv.content_hash[:8], rv.family, _group_label(rv, "encoder"), _group_label(rv, "predictor"),
+                  f"{rep.total_mib:.3f}", "" if same == n else same)
+    console.print(t)
+    console.print("Names also accepted: eEpP (E, P in 2..8, 16, 32), ret<pct>_tail|head, suffixes _asym and "
+                  "_g32|_g64|_g128 (e.g. uniform_int4_asym_g128), or a .toml/.json bit-map file.")
+
+
+@variants_app.command("show")
+def variants_show(
+    variant: Annotated[str, typer.Argument(help="Variant name or a .toml/.json bit map.")],
+    model: ModelRef = "default",
+) -> None:
+    """What a variant means, its identity, bits per group and sizes."""
+    from mbq.quant import aliases_of, describe_name, resolve_variant, size_report
+    from mbq.quant.variants import FP16_NOTE
+
+    _check_name(variant)
+    net, label = _load(model, allow_preset=True)
+    rv = resolve_variant(variant, net)
+    try:
+        desc = describe_name(rv.name) if rv.source == "named" else f"bit map from {rv.source}"
+    except ConfigError:
+        desc = ""
+    console.print(f"[bold]{rv.name}[/bold]: {desc}")
+    if rv.source == "named" and rv.name == "fp32":
+        console.print(FP16_NOTE)
+    console.print(f"content hash {rv.content_hash}")
+    console.print(f"family {rv.family}; method {rv.method} {dict(rv.options)}; other tensors stored at {rv.rest_bits} bits")
+    al = aliases_of(rv, net)
+    if al:
+        console.print(f"same configuration as: {', '.join(al)}")
+    for g, layers in rv.layers_by_group().items():
+        counts: dict[int, int] = {}
+        for b in layers.values():
+            counts[b] = counts.get(b, 0) + 1
+        console.print(f"  {g}: " + ", ".join(f"{c} layer(s) at {b} bits" for b, c in sorted(counts.items())))
+    console.print(_size_table(size_report(net, rv), f"sizes on {label}"))
 
 
 def register(app: typer.Typer) -> None:
-    """Add this module's commands to the root app."""
+    """Add `mbq quantize` and the `mbq variants` sub-app."""
+    app.command("quantize")(quantize)
+    app.add_typer(variants_app, name="variants")

@@ -513,7 +513,7 @@ def describe_name(name: str) -> str:
     """One sentence on what a variant name means (for `mbq variants show`)."""
     s = parse_variant_name(name)
     if s.rest_bits == 16:
-        return "every float tensor stored in half precision. " + FP16_NOTE
+        return FP16_NOTE
     if s.retention_pct is not None:
         txt = (f"predictor INT4; encoder INT4 except {s.retention_pct} % of its blocks kept at fp32, "
                f"{'deepest' if s.retention_order == 'tail' else 'first'} blocks first")
