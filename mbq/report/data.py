@@ -1,0 +1,282 @@
+"""Everything a report shows, computed once from plain records by mbq.stats.
+
+`ReportData` takes the records the registry returned (or synthetic ones) and exposes the stats
+results each table and figure needs. A piece whose data is missing raises `Missing` with a note that
+names the command which would produce the data; the builder turns it into a skipped section.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from functools import cached_property
+from typing import Any, Sequence
+
+from mbq import stats
+from mbq.errors import MbqError
+from mbq.records import EpisodeRecord, RunRecord, VariantInfo
+from mbq.report.frontier import FrontierPoint, pareto_flags
+
+DEFAULT_SIZE_TOLERANCE = 0.15
+
+PLAN_HINT = "`mbq plan --variant fp32 --variant uniform_int4 --variant mixed_int4 --budget bA`"
+IMPORT_HINT = "`mbq import outcomes FILE.csv`"
+
+
+class Missing(Exception):
+    """A report piece cannot be built from the data at hand; `note` says what would produce it."""
+
+    def __init__(self, note: str):
+        super().__init__(note)
+        self.note = note
+
+
+@dataclass(frozen=True)
+class ReportInputs:
+    """The records and settings a report is built from.
+
+    comparisons: (A, B) variant names declared by a study (used for the matchups table and appended
+    to the paired effects); empty means the study's defaults.
+    budgets: restrict every piece to these budgets (None = all present).
+    """
+
+    episodes: Sequence[EpisodeRecord]
+    runs: Sequence[RunRecord] = ()
+    variants: Sequence[VariantInfo] = ()
+    provenance: dict[str, Any] = field(default_factory=dict)
+    comparisons: Sequence[tuple[str, str]] = ()
+    budgets: Sequence[str] | None = None
+    seed: int = stats.DEFAULT_SEED
+    n_resamples: int = stats.DEFAULT_RESAMPLES
+    size_tolerance: float = DEFAULT_SIZE_TOLERANCE
+    title: str = "mbq study report"
+    source: str | None = None  # which registry source the records came from, for the provenance
+
+
+class ReportData:
+    """Lazily computed stats results for one report (each property is computed at most once)."""
+
+    def __init__(self, inputs: ReportInputs):
+        self.inputs = inputs
+        want = None if inputs.budgets is None else set(inputs.budgets)
+        self.episodes = [r for r in inputs.episodes if want is None or r.budget in want]
+        self._runs_in = [r for r in inputs.runs if want is None or r.budget in want]
+
+    # -- basics -------------------------------------------------------------------------------------
+
+    @cached_property
+    def index(self) -> stats.VariantIndex:
+        return stats.VariantIndex.build(self.inputs.variants, self.episodes)
+
+    @cached_property
+    def families(self) -> dict[str, str]:
+        """variant hash -> family."""
+        return {v.content_hash: v.family for v in self.index.variants}
+
+    @cached_property
+    def runs(self) -> list[RunRecord]:
+        """Run-level records: the stored ones first, then cells only the episodes have.
+
+        mbq.stats's duplicate rule (first wins) then keeps a stored run over the one aggregated from
+        its episodes, so imported summaries are used as given.
+        """
+        return list(self._runs_in) + stats.runs_from_episodes(self.episodes)
+
+    def require_results(self) -> None:
+        if not self.episodes and not self._runs_in:
+            raise Missing(f"no results in the registry: run {PLAN_HINT} or {IMPORT_HINT}")
+
+    # -- frontier points --------------------------------------------------------------------------
+
+    @cached_property
+    def points(self) -> list[FrontierPoint]:
+        """One point per (variant, budget): run-level success and CI (mbq.stats), sizes, Pareto flag."""
+        self.require_results()
+        summary = stats.run_level_summary(self.runs)
+        infos = {v.content_hash: v for v in self.index.variants}
+        raw = []
+        for s in summary:
+            v = infos.get(s.variant_hash) or VariantInfo(s.variant, s.variant_hash, "custom")
+            size = v.size_mib if v.size_mib is not None else s.size_mib
+            raw.append((s, v, size))
+        out = []
+        for budget in sorted({s.budget for s, _, _ in raw}):
+            here = [(s, v, size) for s, v, size in raw if s.budget == budget]
+            flags = pareto_flags([size for _, _, size in here], [s.mean for s, _, _ in here])
+            for (s, v, size), flag in zip(here, flags):
+                out.append(FrontierPoint(
+                    variant=v.name, variant_hash=v.content_hash, family=v.family, budget=budget, size_mib=size,
+                    disk_bytes=v.disk_bytes, success=s.mean, ci_low=s.ci_low, ci_high=s.ci_high, n_seeds=s.n_seeds,
+                    pareto=flag, encoder_bits=v.encoder_bits, predictor_bits=v.predictor_bits,
+                    retention_pct=v.retention_pct, retention_order=v.retention_order,
+                ))
+        return out
+
+    def sized_points(self) -> list[FrontierPoint]:
+        pts = [p for p in self.points if p.size_mib is not None]
+        if not pts:
+            raise Missing("no variant has a recorded size: sizes are recorded when `mbq plan` or "
+                          "`mbq quantize VARIANT` runs on a model (imports carry them with --summary)")
+        return pts
+
+    # -- paired statistics ----------------------------------------------------------------------
+
+    def _need_episodes(self) -> None:
+        self.require_results()
+        if not self.episodes:
+            raise Missing(f"no per-episode outcomes (only run-level ones): run {PLAN_HINT} "
+                          f"or import per-episode outcomes with {IMPORT_HINT}")
+
+    @cached_property
+    def study(self) -> stats.StudyTable:
+        """The study's default comparisons with Holm-adjusted p values (as `mbq stats all`)."""
+        self._need_episodes()
+        table = stats.study_table(self.episodes, self.index, seed=self.inputs.seed,
+                                  n_resamples=self.inputs.n_resamples)
+        if not table.rows and not self.declared:
+            raise Missing("no default comparison has data (mixed_intB with uniform_intB at one budget, or an "
+                          "asymmetric eEpP with uniform_int4/mixed_int4): run e.g. "
+                          "`mbq plan --variant mixed_int4 --variant uniform_int4 --budget bA`")
+        return table
+
+    def _declared_pairs(self) -> list[tuple[VariantInfo, VariantInfo]]:
+        out = []
+        for a, b in self.inputs.comparisons:
+            va, vb = self.index.resolve(a), self.index.resolve(b)
+            if va.content_hash != vb.content_hash:
+                out.append((va, vb))
+        return out
+
+    @cached_property
+    def declared(self) -> list[Any]:
+        """PairedResults of the declared comparisons not already among the defaults, per budget."""
+        if not self.inputs.comparisons:
+            return []
+        self._need_episodes()
+        defaults = {(k, a.content_hash, b.content_hash, bud)
+                    for k, a, b, bud in stats.default_comparisons(self.episodes, self.index)}
+        have = {(a, b, bud) for _, a, b, bud in defaults}
+        out = []
+        for va, vb in self._declared_pairs():
+            comp = stats.compare_paired(self.episodes, va, vb, pooled=False, seed=self.inputs.seed,
+                                        n_resamples=self.inputs.n_resamples)
+            out += [r for r in comp.per_budget if (va.content_hash, vb.content_hash, r.budget) not in have]
+        return out
+
+    @cached_property
+    def matchup_tables(self) -> list[Any]:
+        """Matchups of the declared comparisons, else of the strict replication's pairs present."""
+        self._need_episodes()
+        pairs = self._declared_pairs() if self.inputs.comparisons else self._strict_pairs()
+        out = []
+        for va, vb in pairs:
+            t = stats.matchups(self.episodes, va, vb)
+            if any(r.n_units for r in t.rows):
+                out.append(t)
+        if not out:
+            raise Missing("no strict-replication pair has shared episodes (mixed_intB vs uniform_intB, "
+                          "tail- vs head-first retention): run e.g. "
+                          "`mbq plan --variant ret50_tail --variant ret50_head --budget bA`")
+        return out
+
+    def _strict_pairs(self) -> list[tuple[VariantInfo, VariantInfo]]:
+        have = {r.variant_hash for r in self.episodes}
+        pairs = []
+        for bits in (8, 6, 4, 3, 2):
+            m, u = self.index.get(f"mixed_int{bits}"), self.index.get(f"uniform_int{bits}")
+            if m and u and m.content_hash in have and u.content_hash in have and m.content_hash != u.content_hash:
+                pairs.append((m, u))
+        ret = [v for v in self.index.variants if v.family == "retention" and v.content_hash in have]
+        for t in sorted((v for v in ret if v.retention_order == "tail"), key=lambda v: v.retention_pct or 0):
+            for h in ret:
+                if h.retention_order == "head" and h.retention_pct == t.retention_pct:
+                    pairs.append((t, h))
+        return pairs
+
+    @cached_property
+    def bins(self) -> list[Any]:
+        """Difficulty bins per budget over the variants present there (protocol default bin counts)."""
+        self._need_episodes()
+        from mbq.report.figures import budget_sort_key, variant_sort_key
+
+        out = []
+        pts = {(p.variant_hash, p.budget): p for p in self.points}
+        for budget in sorted({r.budget for r in self.episodes}, key=budget_sort_key):
+            hashes = {r.variant_hash for r in self.episodes if r.budget == budget}
+            infos = [v for v in self.index.variants if v.content_hash in hashes]
+            infos.sort(key=lambda v: variant_sort_key(pts[(v.content_hash, budget)]) if (v.content_hash, budget) in pts else (99,))
+            out.append(stats.difficulty_bins(self.episodes, infos, budget))
+        return out
+
+    @cached_property
+    def mech(self) -> stats.MechResult:
+        """Spearman rho between run-level success and each divergence signal."""
+        self.require_results()
+        try:
+            res = stats.mechanistic(self.runs, seed=self.inputs.seed, n_resamples=self.inputs.n_resamples)
+        except MbqError as e:
+            raise Missing(str(e)) from e
+        if not any(r.rho is not None for r in res.rows):
+            raise Missing("no run-level divergence signals with spread: `mbq plan` records them per episode; "
+                          "for imported results add `--mech FILE` to `mbq import outcomes`")
+        return res
+
+    @cached_property
+    def near_size_pairs(self) -> list[tuple[FrontierPoint, FrontierPoint, Any]]:
+        """Pairs of variants from different families within the size tolerance, with their paired delta."""
+        tol = self.inputs.size_tolerance
+        from mbq.report.figures import budget_sort_key
+
+        pts = self.sized_points()
+        infos = {v.content_hash: v for v in self.index.variants}
+        seen, out = set(), []
+        for budget in sorted({p.budget for p in pts}, key=budget_sort_key):
+            here = sorted((p for p in pts if p.budget == budget), key=lambda p: p.size_mib)
+            for a in here:
+                cands = [b for b in here if b.family != a.family and b.variant_hash != a.variant_hash
+                         and abs(b.size_mib - a.size_mib) <= tol * max(a.size_mib, b.size_mib)]
+                if not cands:
+                    continue
+                b = min(cands, key=lambda b: abs(b.size_mib - a.size_mib))
+                lo, hi = sorted((a, b), key=lambda p: (p.size_mib, p.variant))
+                key = (budget, lo.variant_hash, hi.variant_hash)
+                if key in seen:
+                    continue
+                seen.add(key)
+                res = None
+                if self.episodes:
+                    r = stats.paired_result(self.episodes, infos[lo.variant_hash], infos[hi.variant_hash], budget,
+                                            seed=self.inputs.seed, n_resamples=self.inputs.n_resamples)
+                    res = r if r.stats.n_units else None
+                out.append((lo, hi, res))
+        if not out:
+            raise Missing(f"no two variants of different families lie within {tol:.0%} of each other's size; "
+                          "plan a variant of matching size, e.g. `mbq plan --variant e8p4 --budget bA`")
+        out.sort(key=lambda t: (budget_sort_key(t[0].budget), t[0].size_mib))
+        return out
+
+    # -- selections for figures --------------------------------------------------------------------
+
+    def focus_hashes(self) -> list[str]:
+        """Up to five variants for bar charts: full precision, the 4-bit uniform/mixed pair, one asymmetric."""
+        chosen: list[str] = []
+        vs = list(self.index.variants)
+        have = {r.variant_hash for r in self.episodes}
+        rules = [
+            lambda v: v.family == "full",
+            lambda v: v.family == "uniform" and v.predictor_bits == 4,
+            lambda v: v.family == "mixed" and v.predictor_bits == 4,
+            lambda v: v.family == "asymmetric" and v.encoder_bits == 8,
+            lambda v: v.family == "retention" and v.retention_pct == 50 and v.retention_order == "tail",
+        ]
+        for rule in rules:
+            for v in vs:
+                if rule(v) and v.content_hash in have and v.content_hash not in chosen:
+                    chosen.append(v.content_hash)
+                    break
+        if len(chosen) < 2:  # a registry without the usual names: take the first variants shown
+            for v in vs:
+                if v.content_hash in have and v.content_hash not in chosen:
+                    chosen.append(v.content_hash)
+                if len(chosen) >= 4:
+                    break
+        return chosen[:5]

@@ -1,0 +1,534 @@
+"""The report's eight figures. Each takes result objects (never the database), an optional axes (or
+sequence of axes for multi-panel figures), and returns the matplotlib Figure.
+
+The numbers drawn come from mbq.stats results (run-level CIs, paired deltas, bins, Spearman rho);
+the only arithmetic here is layout, plus the least-squares line of the mechanistic scatter, which is a
+visual guide and is labelled as such (the statistic reported is rho).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Sequence
+
+import numpy as np
+
+from mbq.report import palette  # sets the Agg backend first
+from mbq.report.frontier import FrontierPoint, frontier_order, pareto_flags
+from mbq.report.labels import place_labels
+
+import matplotlib.pyplot as plt  # noqa: E402
+from matplotlib.axes import Axes  # noqa: E402
+from matplotlib.figure import Figure  # noqa: E402
+from matplotlib.lines import Line2D  # noqa: E402
+
+BUDGET_ORDER = ("bA", "bB", "bB_light", "dinowm")
+FIGURE_KEYS = (
+    "frontier",
+    "budget-sensitivity",
+    "retention",
+    "difficulty",
+    "mechanistic",
+    "bit-ladder",
+    "allocation-map",
+    "forest",
+)
+
+_FAMILY_ORDER = {f: i for i, f in enumerate(palette.FAMILY_STYLES)}
+
+
+def budget_sort_key(name: str):
+    """Known budgets in protocol order, others alphabetically after them."""
+    return (BUDGET_ORDER.index(name), "") if name in BUDGET_ORDER else (len(BUDGET_ORDER), name)
+
+
+def variant_sort_key(p) -> tuple:
+    """Display order of variants: family, then bits from high to low, then name."""
+    bits = p.predictor_bits if getattr(p, "predictor_bits", None) is not None else 99
+    enc = p.encoder_bits if getattr(p, "encoder_bits", None) is not None else 99
+    ret = getattr(p, "retention_pct", None)
+    return (_FAMILY_ORDER.get(p.family, 99), -bits, -enc, ret if ret is not None else -1, p.variant)
+
+
+def _panels(n: int, axes, width_per: float = 3.4, height: float = 2.9, sharey: bool = True):
+    """A row of n panels, or the caller's axes."""
+    if axes is not None:
+        axes = list(np.atleast_1d(axes))
+        if len(axes) < n:
+            raise ValueError(f"need {n} axes, got {len(axes)}")
+        return axes[0].figure, axes[:n]
+    fig, ax = plt.subplots(1, n, figsize=(max(width_per * n, 3.6), height), sharey=sharey, squeeze=False,
+                           layout="constrained")
+    return fig, list(ax[0])
+
+
+def _family_legend(ax, families: Sequence[str], *, pareto: bool = False, loc="lower right", **kw):
+    handles = [
+        Line2D([], [], linestyle="none", marker=palette.family_style(f).marker, color=palette.family_style(f).color,
+               label=palette.family_style(f).label, markersize=5)
+        for f in sorted(set(families), key=lambda f: _FAMILY_ORDER.get(f, 99))
+    ]
+    if pareto:
+        handles.append(Line2D([], [], linestyle="-", marker="*", color="#222222", markerfacecolor="none",
+                              markersize=9, lw=0.8, label="Pareto frontier"))
+    return ax.legend(handles=handles, loc=loc, frameon=False, **kw)
+
+
+def _errorbar(ax: Axes, x, y, lo, hi, *, color, marker, size=5.0, **kw):
+    yerr = np.array([[max(y - lo, 0.0)], [max(hi - y, 0.0)]])
+    return ax.errorbar([x], [y], yerr=yerr, fmt=marker, color=color, markersize=size, capsize=2,
+                       elinewidth=0.8, markeredgewidth=0.6, markeredgecolor="white", **kw)
+
+
+def _success_axis(ax: Axes, label: str = "success rate"):
+    ax.set_ylim(-0.04, 1.06)
+    ax.set_ylabel(label)
+
+
+def _by_budget(points: Sequence[Any]) -> dict[str, list]:
+    out: dict[str, list] = {}
+    for p in points:
+        out.setdefault(p.budget, []).append(p)
+    return {b: out[b] for b in sorted(out, key=budget_sort_key)}
+
+
+# --- (1) frontier ---------------------------------------------------------------------------------
+
+
+def frontier_figure(points: Sequence[FrontierPoint], axes=None) -> Figure:
+    """Success against paper-convention size, one panel per budget.
+
+    Run-level CI bars, stars on the non-dominated points, the frontier joined in size order, labels on
+    the Pareto points. Points without a size are left out (the table still lists them).
+    """
+    pts = [p for p in points if p.size_mib is not None]
+    if not pts:
+        raise ValueError("frontier figure: no point has a size")
+    groups = _by_budget(pts)
+    with palette.report_style():
+        fig, axs = _panels(len(groups), axes, width_per=3.6, height=3.1)
+        for ax, (budget, ps) in zip(axs, groups.items()):
+            for p in ps:
+                st = palette.family_style(p.family)
+                _errorbar(ax, p.size_mib, p.success, p.ci_low, p.ci_high, color=st.color, marker=st.marker,
+                          zorder=3, gid=f"point:{p.variant}")
+            flags = [p.pareto for p in ps]
+            order = frontier_order([p.size_mib for p in ps], [p.success for p in ps], flags)
+            front = [ps[i] for i in order]
+            if front:
+                ax.plot([p.size_mib for p in front], [p.success for p in front], color="#222222", lw=0.8,
+                        ls="--", zorder=2, gid="frontier-line")
+                ax.scatter([p.size_mib for p in front], [p.success for p in front], gid="pareto-stars",
+                           **palette.PARETO_STAR)
+            ax.set_title(f"budget {budget}")
+            ax.set_xlabel("model size (MiB, packed convention)")
+            _success_axis(ax)
+            lo, hi = min(p.size_mib for p in ps), max(p.size_mib for p in ps)
+            pad = 0.08 * (hi - lo) if hi > lo else max(1.0, 0.1 * hi)
+            ax.set_xlim(lo - pad, hi + pad * 2.2)
+        _family_legend(fig, [p.family for p in pts], pareto=True, loc="outside lower center",
+                       ncol=min(4, len({p.family for p in pts}) + 1))
+        fig.canvas.draw()  # fix the layout before labels are placed in display coordinates
+        for ax, ps in zip(axs, groups.values()):
+            front = [p for p in ps if p.pareto]
+            place_labels(ax, [p.size_mib for p in front], [p.success for p in front], [p.variant for p in front],
+                         avoid_xy=[(p.size_mib, p.success) for p in ps],
+                         avoid_bars=[(p.size_mib, p.ci_low, p.ci_high) for p in ps])
+    return fig
+
+
+# --- (2) budget sensitivity -------------------------------------------------------------------------
+
+
+def budget_sensitivity_figure(points: Sequence[FrontierPoint], ax: Axes | None = None) -> Figure:
+    """Success of each variant under each budget, side by side (variants run under two or more budgets)."""
+    budgets_of: dict[str, set] = {}
+    for p in points:
+        budgets_of.setdefault(p.variant_hash, set()).add(p.budget)
+    pts = [p for p in points if len(budgets_of[p.variant_hash]) >= 2]
+    if not pts:
+        raise ValueError("budget sensitivity: no variant was run under two budgets")
+    budgets = sorted({p.budget for p in pts}, key=budget_sort_key)
+    variants = []
+    for p in sorted(pts, key=variant_sort_key):
+        if p.variant not in variants:
+            variants.append(p.variant)
+    with palette.report_style():
+        if ax is None:
+            fig, ax = plt.subplots(figsize=(max(3.6, 0.55 * len(variants) + 1.5), 3.0), layout="constrained")
+        fig = ax.figure
+        width = 0.7 / len(budgets)
+        fam = {p.variant: p.family for p in pts}
+        for j, b in enumerate(budgets):
+            color = palette.series_color(j)
+            xs, ys = [], []
+            for p in pts:
+                if p.budget != b:
+                    continue
+                x = variants.index(p.variant) + (j - (len(budgets) - 1) / 2) * width
+                _errorbar(ax, x, p.success, p.ci_low, p.ci_high, color=color,
+                          marker=palette.family_style(p.family).marker, zorder=3, gid=f"point:{b}:{p.variant}")
+                xs.append(x)
+                ys.append(p.success)
+        ax.set_xticks(range(len(variants)))
+        ax.set_xticklabels(variants, rotation=35, ha="right")
+        for lab in ax.get_xticklabels():
+            lab.set_color(palette.family_style(fam[lab.get_text()]).color)
+        ax.set_xlim(-0.6, len(variants) - 0.4)
+        ax.grid(axis="x", visible=False)
+        _success_axis(ax)
+        ax.legend(handles=[Line2D([], [], ls="none", marker="o", color=palette.series_color(j), label=f"budget {b}")
+                           for j, b in enumerate(budgets)], frameon=False, loc="upper right",
+                  ncol=len(budgets))
+    return fig
+
+
+# --- (3) encoder retention ---------------------------------------------------------------------------
+
+
+def retention_level(p) -> int | None:
+    """Percent of encoder blocks kept at full precision, for points on the INT4 retention ladder.
+
+    0 % is uniform INT4 and 100 % is predictor-only INT4 (mbq recognises those as the same
+    configurations as ret0/ret100), so those two variants are the ladder's ends for every order.
+    """
+    if p.retention_pct is not None:
+        return p.retention_pct
+    if p.family == "uniform" and p.encoder_bits == 4 and p.predictor_bits == 4:
+        return 0
+    if p.family == "mixed" and p.predictor_bits == 4:
+        return 100
+    return None
+
+
+def retention_figure(points: Sequence[FrontierPoint], ax: Axes | None = None) -> Figure:
+    """Success against the share of encoder blocks kept at full precision (INT4 elsewhere), with CI."""
+    ladder = [p for p in points if retention_level(p) is not None]
+    if not any(p.family == "retention" for p in ladder):
+        raise ValueError("retention curve: no retention variant")
+    orders = sorted({p.retention_order or "tail" for p in ladder if p.family == "retention"})
+    budgets = sorted({p.budget for p in ladder if p.family == "retention"}, key=budget_sort_key)
+    with palette.report_style():
+        if ax is None:
+            fig, ax = plt.subplots(figsize=(3.8, 3.0), layout="constrained")
+        fig = ax.figure
+        k = 0
+        handles = []
+        for b in budgets:
+            for order in orders:
+                series = sorted(
+                    (p for p in ladder if p.budget == b and (p.family != "retention" or (p.retention_order or "tail") == order)),
+                    key=retention_level,
+                )
+                if not any(p.family == "retention" for p in series):
+                    continue
+                color = palette.series_color(k)
+                dx = (k - 0.5 * (len(budgets) * len(orders) - 1)) * 1.2  # keep overlapping bars apart
+                xs = [retention_level(p) + dx for p in series]
+                ys = [p.success for p in series]
+                ls = "-" if order == "tail" else ":"
+                ax.plot(xs, ys, color=color, ls=ls, lw=1.2, zorder=2)
+                for x, p in zip(xs, series):
+                    _errorbar(ax, x, p.success, p.ci_low, p.ci_high, color=color,
+                              marker=palette.family_style("retention").marker, zorder=3,
+                              gid=f"point:{b}:{order}:{retention_level(p)}")
+                label = f"{b}, {order}-first" if len(orders) > 1 or len(budgets) > 1 else f"{order}-first"
+                handles.append(Line2D([], [], color=color, ls=ls, marker=palette.family_style("retention").marker,
+                                      label=label, markersize=5))
+                k += 1
+        ax.set_xticks([0, 25, 50, 75, 100])
+        ax.set_xlim(-8, 108)
+        ax.set_xlabel("encoder blocks kept at full precision (%)")
+        _success_axis(ax)
+        ax.legend(handles=handles, frameon=False, loc="upper left")
+    return fig
+
+
+# --- (6) bit ladder ------------------------------------------------------------------------------------
+
+
+def bit_ladder_figure(points: Sequence[FrontierPoint], axes=None) -> Figure:
+    """Uniform and mixed success over bit widths (high to low), one panel per budget; fp as a band."""
+    ladder = [p for p in points if p.family in ("uniform", "mixed") and p.predictor_bits is not None]
+    if not ladder:
+        raise ValueError("bit ladder: no uniform or mixed variant")
+    groups = _by_budget(ladder)
+    full = {b: [p for p in points if p.family == "full" and p.budget == b] for b in groups}
+    all_bits = sorted({p.predictor_bits for p in ladder}, reverse=True)
+    with palette.report_style():
+        fig, axs = _panels(len(groups), axes, width_per=3.2, height=2.9)
+        for ax, (b, ps) in zip(axs, groups.items()):
+            for fp in full[b][:1]:
+                ax.axhspan(fp.ci_low, fp.ci_high, color="#000000", alpha=0.08, lw=0)
+                ax.axhline(fp.success, color="#000000", lw=0.9, ls="--", label=f"{fp.variant}")
+            for fam in ("uniform", "mixed"):
+                series = sorted((p for p in ps if p.family == fam), key=lambda p: -p.predictor_bits)
+                if not series:
+                    continue
+                st = palette.family_style(fam)
+                off = -0.08 if fam == "uniform" else 0.08
+                xs = [all_bits.index(p.predictor_bits) + off for p in series]
+                ax.plot(xs, [p.success for p in series], color=st.color, lw=1.2, zorder=2)
+                for x, p in zip(xs, series):
+                    _errorbar(ax, x, p.success, p.ci_low, p.ci_high, color=st.color, marker=st.marker, zorder=3,
+                              gid=f"point:{b}:{p.variant}")
+            ax.set_xticks(range(len(all_bits)))
+            ax.set_xticklabels([f"{bits}" for bits in all_bits])
+            ax.set_xlim(-0.5, len(all_bits) - 0.5)
+            ax.set_xlabel("bits (predictor; encoder too for uniform)")
+            ax.set_title(f"budget {b}")
+            _success_axis(ax)
+        handles = [Line2D([], [], color=palette.family_style(f).color, marker=palette.family_style(f).marker,
+                          label=palette.family_style(f).label, markersize=5) for f in ("uniform", "mixed")]
+        if any(full.values()):
+            handles.append(Line2D([], [], color="#000000", ls="--", label="full precision (band: CI)"))
+        axs[-1].legend(handles=handles, frameon=False, loc="lower left")
+    return fig
+
+
+# --- (7) asymmetric allocation map ---------------------------------------------------------------------
+
+
+def _group_bits(bits: int | None, family: str, group: str) -> float | None:
+    """Bits of one group for the map; full-precision groups sit on the 'fp' row/column."""
+    if bits is not None:
+        return float(min(bits, 32))
+    fp_groups = {"full": ("encoder", "predictor"), "mixed": ("encoder",)}
+    return 32.0 if group in fp_groups.get(family, ()) else None
+
+
+def allocation_map_figure(points: Sequence[FrontierPoint], axes=None) -> Figure:
+    """Encoder bits against predictor bits; colour = success, marker area = size, stars on Pareto points.
+
+    Only variants with one bit width per group are placed (retention ladders and custom maps are not).
+    """
+    cells = []
+    for p in points:
+        e = _group_bits(p.encoder_bits, p.family, "encoder")
+        q = _group_bits(p.predictor_bits, p.family, "predictor")
+        if e is not None and q is not None and p.family != "retention":
+            cells.append((p, e, q))
+    if not cells:
+        raise ValueError("allocation map: no variant with per-group bit widths")
+    budgets = sorted({p.budget for p, _, _ in cells}, key=budget_sort_key)
+    ticks = sorted({e for _, e, _ in cells} | {q for _, _, q in cells})
+    pos = {t: i for i, t in enumerate(ticks)}
+    names = ["fp" if t >= 16 and t == 32 else ("fp16" if t == 16 else f"{int(t)}") for t in ticks]
+    sizes = [p.size_mib for p, _, _ in cells if p.size_mib is not None]
+    smax = max(sizes) if sizes else 1.0
+
+    def area(s):
+        return 40.0 if s is None else 30.0 + 320.0 * (s / smax)
+
+    with palette.report_style():
+        fig, axs = _panels(len(budgets), axes, width_per=3.3, height=3.2, sharey=True)
+        sc = None
+        for ax, b in zip(axs, budgets):
+            here = [(p, e, q) for p, e, q in cells if p.budget == b]
+            sc = ax.scatter([pos[e] for _, e, _ in here], [pos[q] for _, _, q in here],
+                            c=[p.success for p, _, _ in here], s=[area(p.size_mib) for p, _, _ in here],
+                            cmap="viridis", vmin=0, vmax=1, edgecolors="#333333", linewidths=0.5, zorder=3,
+                            gid="cells")
+            star = [(e, q) for p, e, q in here if p.pareto]
+            if star:
+                ax.scatter([pos[e] for e, _ in star], [pos[q] for _, q in star], marker="*", s=55, c="white",
+                           edgecolors="#111111", linewidths=0.6, zorder=4, gid="pareto-stars")
+            ax.set_xticks(range(len(ticks)))
+            ax.set_xticklabels(names)
+            ax.set_yticks(range(len(ticks)))
+            ax.set_yticklabels(names)
+            ax.set_xlim(-0.6, len(ticks) - 0.4)
+            ax.set_ylim(-0.6, len(ticks) - 0.4)
+            ax.set_xlabel("encoder bits")
+            ax.set_title(f"budget {b}")
+            ax.set_aspect("equal", adjustable="box")
+        axs[0].set_ylabel("predictor bits")
+        cb = fig.colorbar(sc, ax=axs, shrink=0.85, pad=0.02)
+        cb.set_label("success rate")
+        ref = [s for s in (smax * 0.25, smax * 0.5, smax) if s > 0]
+        handles = [Line2D([], [], ls="none", marker="o", markersize=math.sqrt(area(s)), markerfacecolor="#bbbbbb",
+                          markeredgecolor="#333333", markeredgewidth=0.5, label=f"{s:.0f} MiB") for s in ref]
+        handles.append(Line2D([], [], ls="none", marker="*", markersize=8, markerfacecolor="white",
+                              markeredgecolor="#111111", label="Pareto"))
+        fig.legend(handles=handles, frameon=False, loc="outside lower center", ncol=len(handles), fontsize=7.5,
+                   columnspacing=1.6)
+    return fig
+
+
+# --- (4) difficulty-conditioned success -----------------------------------------------------------------
+
+
+def difficulty_figure(bins: Sequence[Any], families: dict[str, str] | None = None, axes=None) -> Figure:
+    """Grouped bars: success per variant in each start-goal distance bin, one panel per budget.
+
+    Args:
+        bins: mbq.stats.bins.BinsResult per budget.
+        families: variant hash -> family, for the colours (unknown hashes draw as custom).
+    """
+    bins = [b for b in bins if b.cells]
+    if not bins:
+        raise ValueError("difficulty figure: no bins")
+    families = families or {}
+    bins = sorted(bins, key=lambda b: budget_sort_key(b.budget))
+    order: list[tuple[str, str]] = []
+    for b in bins:
+        for c in b.cells:
+            if (c.variant, families.get(c.variant_hash, "custom")) not in order:
+                order.append((c.variant, families.get(c.variant_hash, "custom")))
+    colors = palette.variant_colors(order)
+    with palette.report_style():
+        fig, axs = _panels(len(bins), axes, width_per=3.4, height=3.0)
+        for ax, b in zip(axs, bins):
+            names = []
+            for c in b.cells:
+                if c.variant not in names:
+                    names.append(c.variant)
+            w = 0.8 / max(len(names), 1)
+            for j, name in enumerate(names):
+                cells = sorted((c for c in b.cells if c.variant == name), key=lambda c: c.bin)
+                xs = [c.bin + (j - (len(names) - 1) / 2) * w for c in cells]
+                ys = [c.success if c.success is not None else 0.0 for c in cells]
+                ax.bar(xs, ys, width=w * 0.92, color=colors[name], edgecolor="white", linewidth=0.4,
+                       label=name, gid=f"bars:{b.budget}:{name}")
+            ax.set_xticks(range(b.n_bins))
+            ax.set_xticklabels([f"{_bin_name(i, b.n_bins)}\n{b.edges[i]:.0f}–{b.edges[i + 1]:.0f} px\nn={b.units_per_bin[i]}"
+                                for i in range(b.n_bins)])
+            ax.grid(axis="x", visible=False)
+            ax.set_title(f"budget {b.budget}")
+            ax.set_xlabel("start-goal distance bin")
+            ax.set_ylim(0, 1.05)
+            ax.set_ylabel("success rate")
+        handles, labels = [], []
+        for ax in axs:
+            for h, l in zip(*ax.get_legend_handles_labels()):
+                if l not in labels:
+                    handles.append(h)
+                    labels.append(l)
+        fig.legend(handles, labels, loc="outside lower center", ncol=min(len(labels), 4), frameon=False)
+    return fig
+
+
+def _bin_name(i: int, k: int) -> str:
+    if k == 2:
+        return ("near", "far")[i]
+    if k == 3:
+        return ("near", "middle", "far")[i]
+    return f"bin {i + 1}"
+
+
+# --- (5) mechanistic scatter ------------------------------------------------------------------------------
+
+SIGNAL_LABELS = {
+    "final_dist": "mean final state distance (px)",
+    "div_visual_emb": "visual-embedding divergence",
+    "div_proprio_emb": "proprio-embedding divergence",
+}
+
+
+def mechanistic_figure(
+    mech: Any,
+    runs: Sequence[Any],
+    families: dict[str, str] | None = None,
+    *,
+    signals: Sequence[str] | None = None,
+    axes=None,
+) -> Figure:
+    """Run-level success against each divergence signal, with a least-squares guide line and rho.
+
+    Args:
+        mech: mbq.stats.mech.MechResult (rho, CI and n per signal are taken from it).
+        runs: the run-level records the result was computed on, already deduplicated by mbq.stats.
+        families: variant hash -> family.
+        signals: which signals get a panel (default: every signal of `mech` with a defined rho).
+    """
+    from mbq.stats.mech import run_signal
+
+    families = families or {}
+    rows = {r.signal: r for r in mech.rows}
+    wanted = list(signals) if signals is not None else [r.signal for r in mech.rows if r.rho is not None]
+    wanted = [s for s in wanted if s in rows]
+    if not wanted:
+        raise ValueError("mechanistic figure: no signal with a defined correlation")
+    budgets = set(mech.budgets)
+    with palette.report_style():
+        fig, axs = _panels(len(wanted), axes, width_per=3.2, height=3.0)
+        fams_seen = []
+        for ax, s in zip(axs, wanted):
+            pts = [(run_signal(r, s), r.success_rate, families.get(r.variant_hash, "custom"))
+                   for r in runs if r.budget in budgets]
+            pts = [p for p in pts if p[0] is not None]
+            for fam in sorted({f for _, _, f in pts}, key=lambda f: _FAMILY_ORDER.get(f, 99)):
+                st = palette.family_style(fam)
+                xs = [x for x, _, f in pts if f == fam]
+                ys = [y for _, y, f in pts if f == fam]
+                ax.scatter(xs, ys, color=st.color, marker=st.marker, s=22, edgecolors="white", linewidths=0.4,
+                           zorder=3, gid=f"points:{s}:{fam}")
+                fams_seen.append(fam)
+            xs = np.array([x for x, _, _ in pts], dtype=float)
+            ys = np.array([y for _, y, _ in pts], dtype=float)
+            if xs.size >= 2 and np.ptp(xs) > 0:
+                slope, icpt = np.polyfit(xs, ys, 1)  # a visual guide only; the statistic shown is rho
+                gx = np.linspace(xs.min(), xs.max(), 50)
+                ax.plot(gx, slope * gx + icpt, color="#444444", lw=1.0, ls="--", zorder=2, gid="trend")
+            row = rows[s]
+            txt = f"Spearman ρ = {row.rho:.2f}" if row.rho is not None else "ρ undefined"
+            if row.ci_low is not None:
+                txt += f"\n95% CI [{row.ci_low:.2f}, {row.ci_high:.2f}]"
+            txt += f"\nn = {row.n_points} runs"
+            ax.text(0.97, 0.97, txt, transform=ax.transAxes, ha="right", va="top", fontsize=7.5,
+                    bbox=dict(boxstyle="round,pad=0.3", fc="white", ec="#cccccc", lw=0.5))
+            ax.set_xlabel(SIGNAL_LABELS.get(s, s))
+            _success_axis(ax, "run-level success rate")
+        _family_legend(fig, fams_seen, loc="outside lower center", ncol=min(6, len(set(fams_seen))))
+    return fig
+
+
+# --- (8) forest plot ------------------------------------------------------------------------------------
+
+
+def forest_figure(results: Sequence[Any], families: dict[str, str] | None = None, ax: Axes | None = None) -> Figure:
+    """Paired deltas (A - B success) with their bootstrap CIs, one row per comparison and budget.
+
+    Args:
+        results: mbq.stats.paired.PairedResult objects, in display order (top to bottom).
+        families: variant hash -> family (row colour follows variant A).
+    """
+    rows = [r for r in results if r.stats.delta is not None]
+    if not rows:
+        raise ValueError("forest plot: no comparison with paired units")
+    families = families or {}
+    n = len(rows)
+    with palette.report_style():
+        if ax is None:
+            fig, ax = plt.subplots(figsize=(7.0, 0.28 * n + 1.0), layout="constrained")
+        fig = ax.figure
+        ys = np.arange(n)[::-1]
+        for y, r in zip(ys, rows):
+            st = palette.family_style(families.get(r.hash_a, "custom"))
+            s = r.stats
+            pooled = r.budget == "pooled"
+            ax.plot([s.ci_low, s.ci_high], [y, y], color=st.color, lw=1.4 if pooled else 1.0, zorder=2)
+            ax.scatter([s.delta], [y], color=st.color, marker="D" if pooled else "o", s=28 if pooled else 20,
+                       edgecolors="white", linewidths=0.4, zorder=3, gid=f"delta:{r.variant_a}:{r.variant_b}:{r.budget}")
+        ax.axvline(0, color="#555555", lw=0.8, zorder=1)
+        for k in range(1, n):  # a faint rule between comparisons (rows of one comparison stay together)
+            if (rows[k].variant_a, rows[k].variant_b) != (rows[k - 1].variant_a, rows[k - 1].variant_b):
+                ax.axhline(ys[k] + 0.5, color="#dddddd", lw=0.6, zorder=0)
+        ax.set_yticks(ys)
+        ax.set_yticklabels([f"{r.variant_a} vs {r.variant_b} · {r.budget}" for r in rows])
+        ax.set_ylim(-0.7, n - 0.3)
+        ax.grid(axis="y", visible=False)
+        lim = max(0.25, max(max(abs(r.stats.ci_low), abs(r.stats.ci_high)) for r in rows) * 1.08)
+        ax.set_xlim(-lim, lim)
+        ax.set_xlabel("paired success difference, A − B (95% bootstrap CI)")
+        # numbers as a right-hand column, outside the data area, so they never collide with whiskers
+        for y, r in zip(ys, rows):
+            s = r.stats
+            ax.annotate(f"{s.delta:+.2f} [{s.ci_low:+.2f}, {s.ci_high:+.2f}]  p{_p(s.p_sign)}  n={s.n_units}",
+                        (1.0, y), xycoords=("axes fraction", "data"), xytext=(6, 0), textcoords="offset points",
+                        va="center", ha="left", fontsize=7, family="monospace")
+    return fig
+
+
+def _p(p: float) -> str:
+    return "<0.001" if p < 0.001 else f"={p:.3f}"

@@ -1,0 +1,81 @@
+"""Synthetic study records for the report tests: the paper's variant set with made-up outcomes.
+
+Outcomes are drawn from a fixed generator with success probabilities that favour predictor-only
+quantization, so the figures have structure to look at; nothing here is a real result.
+"""
+
+from __future__ import annotations
+
+import hashlib
+
+import numpy as np
+
+from mbq.records import EpisodeRecord, VariantInfo
+
+# name, family, encoder bits, predictor bits, retention %, order, paper MiB, success probability
+SPECS = [
+    ("fp32", "full", None, None, None, None, 143.2, 0.80),
+    ("uniform_int8", "uniform", 8, 8, None, None, 40.1, 0.70),
+    ("mixed_int8", "mixed", None, 8, None, None, 100.3, 0.78),
+    ("uniform_int6", "uniform", 6, 6, None, None, 31.0, 0.55),
+    ("mixed_int6", "mixed", None, 6, None, None, 96.0, 0.75),
+    ("uniform_int4", "uniform", 4, 4, None, None, 21.9, 0.25),
+    ("mixed_int4", "mixed", None, 4, None, None, 91.4, 0.65),
+    ("uniform_int3", "uniform", 3, 3, None, None, 17.3, 0.10),
+    ("mixed_int3", "mixed", None, 3, None, None, 89.2, 0.45),
+    ("e8p4", "asymmetric", 8, 4, None, None, 35.6, 0.55),
+    ("e6p4", "asymmetric", 6, 4, None, None, 29.0, 0.40),
+    ("e4p8", "asymmetric", 4, 8, None, None, 26.3, 0.35),
+    ("e4p6", "asymmetric", 4, 6, None, None, 24.1, 0.30),
+    ("ret25_tail", "retention", None, 4, 25, "tail", 39.0, 0.30),
+    ("ret50_tail", "retention", None, 4, 50, "tail", 56.0, 0.40),
+    ("ret75_tail", "retention", None, 4, 75, "tail", 73.0, 0.55),
+    ("ret50_head", "retention", None, 4, 50, "head", 56.0, 0.33),
+]
+
+BB_VARIANTS = {"fp32", "uniform_int6", "mixed_int6", "uniform_int4", "mixed_int4", "uniform_int3", "mixed_int3", "e8p4"}
+
+
+def vhash(name: str) -> str:
+    return hashlib.sha256(name.encode()).hexdigest()
+
+
+def variant_infos(names=None) -> list[VariantInfo]:
+    out = []
+    for name, fam, e, p, r, o, mib, _ in SPECS:
+        if names is not None and name not in names:
+            continue
+        aliases = ("ret0_tail",) if name == "uniform_int4" else (("ret100_tail",) if name == "mixed_int4" else ())
+        out.append(VariantInfo(name=name, content_hash=vhash(name), family=fam, encoder_bits=e, predictor_bits=p,
+                               retention_pct=r, retention_order=o, size_mib=mib, disk_bytes=int(mib * 2**20 * 1.003),
+                               aliases=aliases))
+    return out
+
+
+def episodes(seed: int = 0, n_episodes: int = 10, names=None, budgets=("bA", "bB")) -> list[EpisodeRecord]:
+    """Episodes of every variant at bA (seeds 1-3) and of the budget-check set at bB (seeds 1-2)."""
+    rng = np.random.default_rng(seed)
+    seeds = {"bA": (1, 2, 3), "bB": (1, 2), "bB_light": (1, 2)}
+    # one start-goal distance per (seed, episode): the goals are shared by every variant and budget
+    dist = {(s, e): float(rng.uniform(8, 45)) for s in (1, 2, 3) for e in range(n_episodes)}
+    out = []
+    for name, fam, _e, _p, _r, _o, _mib, prob in SPECS:
+        if names is not None and name not in names:
+            continue
+        for b in budgets:
+            if b != "bA" and name not in BB_VARIANTS and names is None:
+                continue
+            for s in seeds[b]:
+                for e in range(n_episodes):
+                    d0 = dist[(s, e)]
+                    p = np.clip(prob + (0.1 if b != "bA" else 0.0) - 0.008 * (d0 - 25), 0.02, 0.98)
+                    ok = bool(rng.random() < p)
+                    fd = float(rng.uniform(0, 4) if ok else rng.uniform(5, 25))
+                    out.append(EpisodeRecord(
+                        variant=name, variant_hash=vhash(name), budget=b, seed=s, episode=e, success=ok,
+                        init_dist=d0, final_dist=fd,
+                        signals={"div_visual_emb": float((1 - prob) * 40 + rng.normal(0, 3)),
+                                 "div_proprio_emb": float((1 - prob) * 5 + rng.normal(0, 1)),
+                                 "visual_dist": float(rng.uniform(5, 30))},
+                    ))
+    return out
