@@ -763,6 +763,18 @@ class Registry:
                 row.artifact_path = artifact_path
             s.add(row)
 
+    def model_paths(self) -> dict[str, str]:
+        """Recorded model name -> checkpoint path (the most recent model of each name with a path)."""
+        with self.read() as s:
+            return {m.name: m.path for m in s.exec(select(ModelRow).order_by(ModelRow.id)) if m.path}
+
+    def variant_name(self, variant_id: int) -> str:
+        with self.read() as s:
+            row = s.get(VariantRow, variant_id)
+            if row is None:
+                raise RegistryError(f"variant {variant_id} is not in registry {self.path}")
+            return row.name
+
     def find_variant(self, name_or_hash: str) -> VariantRow:
         """A stored variant by display name, alias, or (prefix of) content hash."""
         with self.read() as s:
@@ -910,6 +922,21 @@ class Registry:
     def stored_episodes(self, run_id: int) -> set[int]:
         with self.read() as s:
             return set(s.exec(select(EpisodeRow.episode).where(EpisodeRow.run_id == run_id)))
+
+    def close_run_if_complete(self, run_id: int, release: bool = False) -> bool:
+        """Mark a run `done` when all its target episodes are stored; returns whether it is complete.
+
+        release=True (the caller held the run): an incomplete run goes back to `pending`.
+        """
+        run = self.run(run_id)
+        stored = self.stored_episodes(run_id)
+        complete = all(e in stored for e in range(run.n_episodes))
+        if complete:
+            if run.state != "done" or release:
+                self.finish_run(run_id, "done")
+        elif release:
+            self.finish_run(run_id, "pending")
+        return complete
 
     def claim_run(self, run_id: int, grace_s: float, code_version: str | None = None) -> tuple[bool, str]:
         """Atomically mark a run `running` by this process.

@@ -1,7 +1,112 @@
-"""`mbq goals` commands (being built)."""
+"""`mbq goals`: store the explicit start and goal states every variant and budget is planned on."""
+
+from __future__ import annotations
+
+import json
+from collections import defaultdict
+from typing import Annotated, Optional
 
 import typer
+from rich.table import Table
+
+from mbq.commands.common import DEFAULT_DB, DbOption, console
+
+goals_app = typer.Typer(
+    name="goals",
+    help="Make the paired goals (start and goal states per seed and episode) and list them.",
+    invoke_without_command=True,
+    no_args_is_help=False,
+)
+
+SeedsOption = Annotated[
+    int, typer.Option("--seeds", min=1, max=10_000, help="Seeds 1..N (each seed has its own episodes).")
+]
+EpisodesOption = Annotated[int, typer.Option("--episodes", "-n", min=1, max=100_000, help="Episodes per seed.")]
+NameOption = Annotated[str, typer.Option("--name", help="Goal set name (default: the env's name, 'wall').")]
+
+
+def seed_list(seeds: int | None, seed: list[int] | None, default: int = 3) -> list[int]:
+    """--seed N (repeatable) wins over --seeds N (= 1..N)."""
+    if seed:
+        bad = [s for s in seed if s < 0]
+        if bad:
+            raise typer.BadParameter(f"seeds must be >= 0, got {bad[0]}", param_hint="--seed")
+        return sorted(set(seed))
+    return list(range(1, (seeds or default) + 1))
+
+
+@goals_app.callback()
+def goals(
+    ctx: typer.Context,
+    env: Annotated[str, typer.Option("--env", help="Environment (only 'wall' for now).")] = "wall",
+    seeds: SeedsOption = 3,
+    seed: Annotated[Optional[list[int]], typer.Option("--seed", help="Explicit seed (repeatable); overrides --seeds.")] = None,
+    episodes: EpisodesOption = 10,
+    name: NameOption = "",
+    layout: Annotated[
+        Optional[str], typer.Option("--layout", help="Wall layout W,D for a new goal set (default: the fixed 32,30).")
+    ] = None,
+    db: DbOption = DEFAULT_DB,
+) -> None:
+    """Store start and goal states for seeds x episodes (idempotent; more episodes append)."""
+    if ctx.invoked_subcommand is not None:
+        return
+    from mbq.db import open_registry
+    from mbq.errors import UnknownNameError
+    from mbq.execute import layout_dict, ensure_goals
+
+    if env != "wall":
+        raise UnknownNameError("env", env, ["wall"])
+    if not name:
+        lay = layout_dict(layout)
+        name = env if lay == layout_dict(None) else f"{env}-W{lay['W']}-D{lay['D']}"
+    seed_ids = seed_list(seeds, seed)
+    with open_registry(db) as reg:
+        added, existing = ensure_goals(reg, name, seed_ids, episodes, env=env, layout=layout)
+        n_total = len(reg.goals(name))
+    console.print(
+        f"goal set [bold]{name}[/]: {added} new, {existing} already stored "
+        f"(seeds {_ranges(seed_ids)}, episodes 0..{episodes - 1}); {n_total} goals in {db}"
+    )
+
+
+@goals_app.command("show")
+def show(
+    name: NameOption = "wall",
+    seed: Annotated[Optional[list[int]], typer.Option("--seed", help="Only this seed (repeatable).")] = None,
+    db: DbOption = DEFAULT_DB,
+) -> None:
+    """List a goal set's start and goal states with their start-goal distances."""
+    from mbq.db import open_registry
+
+    with open_registry(db, readonly=True) as reg:
+        gs = reg.goal_set(name)
+        rows = reg.goals(name, seeds=seed or None)
+    layout = json.loads(gs.layout_json) if gs else {}
+    t = Table(title=f"goal set {name} (env {gs.env if gs else '?'}, layout {layout})")
+    for col in ("seed", "episode", "start (x, y)", "goal (x, y)", "start-goal dist"):
+        t.add_column(col, justify="right")
+    per_seed: dict[int, list[float]] = defaultdict(list)
+    for g in rows:
+        t.add_row(
+            str(g.seed), str(g.episode), f"({g.start_x:.2f}, {g.start_y:.2f})", f"({g.goal_x:.2f}, {g.goal_y:.2f})",
+            f"{g.init_dist:.2f}",
+        )
+        per_seed[g.seed].append(g.init_dist)
+    console.print(t)
+    for s, d in sorted(per_seed.items()):
+        console.print(f"seed {s}: {len(d)} episodes, mean start-goal distance {sum(d) / len(d):.2f} px")
+
+
+def _ranges(xs: list[int]) -> str:
+    if xs and xs == list(range(xs[0], xs[-1] + 1)) and len(xs) > 2:
+        return f"{xs[0]}..{xs[-1]}"
+    return ", ".join(map(str, xs))
 
 
 def register(app: typer.Typer) -> None:
     """Add this module's commands to the root app."""
+    app.add_typer(goals_app)
+
+
+__all__ = ["goals_app", "register", "seed_list"]

@@ -1,0 +1,511 @@
+"""Orchestration between the registry and the core: goals, and planning the episodes not yet stored.
+
+`mbq goals` and `mbq plan` call into here; so will a later `mbq study` with workers. The work is split
+in three separable steps, so that workers can compute while the parent process stays the only writer:
+
+1. `prepare_plan` (parent, writes): resolve the model, variants and budget, record them, make missing
+   goals, recover runs left `running` by dead processes, create the runs, and list the `EpisodeTask`s
+   that are not yet stored, grouped per variant (`VariantWork`);
+2. `compute_episodes` (pure, any process): plan a list of tasks with `mbq.plan.plan_episodes` on a
+   model built once for the variant, handing each finished `EpisodeResult` to a callback;
+3. `commit_episode` (parent, writes): store one result under its natural key (run, episode).
+
+`plan_cells` runs the three in one process: it claims each run (state `running`, heartbeat every
+`HEARTBEAT_S` from a background thread), commits every episode as soon as the planner finishes it,
+and closes each run as `done` (all its episodes stored) or back to `pending`. On Ctrl-C the runs it
+holds go back to `pending` and `Interrupted` is raised: what finished is committed, and the same
+command resumes with exactly the missing episodes.
+
+Goals: for goal set G, seed s and episode e the start and goal states are drawn by
+`mbq.env.sample_start_goal(np.random.default_rng([s, e]), layout)`, a generator keyed by
+(seed, episode) only, so a goal never depends on how many episodes were asked for or in which order,
+and asking for more episodes later appends without touching the stored ones. The stored states, not
+the formula, are what planning uses.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import subprocess
+import threading
+from dataclasses import dataclass, field
+from functools import lru_cache
+from pathlib import Path
+from typing import Any, Callable, Iterable, Protocol, Sequence
+
+import numpy as np
+
+from mbq import __version__
+from mbq.db import DuplicateError, GoalRow, Registry
+from mbq.errors import InputError, Interrupted, RegistryError, UnknownNameError
+
+DEFAULT_GOAL_SET = "wall"
+GOAL_SAMPLER = "mbq.env.sample_start_goal(numpy.random.default_rng([seed, episode]), layout)"
+HEARTBEAT_S = 20.0  # how often a running process refreshes its runs' heartbeat
+GRACE_S = 300.0  # a `running` run whose heartbeat is older than this is taken as abandoned
+MAX_BATCH = 64  # episodes per planner call (all their samples go through the model together)
+
+
+# ----------------------------------------------------------------------------------------------------
+# provenance
+# ----------------------------------------------------------------------------------------------------
+
+
+@lru_cache(maxsize=1)
+def code_version() -> str:
+    """'mbq <version>' plus the git commit of the source tree when it is a checkout ('+dirty' if modified)."""
+    root = Path(__file__).resolve().parent.parent
+    if not (root / ".git").exists():
+        return f"mbq {__version__}"
+    try:
+        commit = subprocess.run(
+            ["git", "-C", str(root), "rev-parse", "--short=12", "HEAD"], capture_output=True, text=True, timeout=5
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no", "--", "mbq"],
+            capture_output=True, text=True, timeout=5,
+        ).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return f"mbq {__version__}"
+    return f"mbq {__version__} ({commit}{'+dirty' if dirty else ''})" if commit else f"mbq {__version__}"
+
+
+# ----------------------------------------------------------------------------------------------------
+# goals
+# ----------------------------------------------------------------------------------------------------
+
+
+def layout_dict(layout: Any = None) -> dict[str, int]:
+    """A layout as stored with a goal set, {"W": wall_x, "D": door_y}; None = the fixed Wall layout."""
+    from mbq.env import Layout  # noqa: PLC0415 - the env is only needed when goals are made or planned
+
+    return Layout.parse(layout).as_dict()
+
+
+def draw_goals(seeds: Iterable[int], episodes: Iterable[int], layout: Any = None) -> list[dict[str, Any]]:
+    """Start and goal states for every (seed, episode): see the module docstring for the keying.
+
+    layout: anything `mbq.env.Layout.parse` takes (None = the fixed layout).
+    Returns dicts with seed, episode, start_x, start_y, goal_x, goal_y, layout, init_dist.
+    """
+    from mbq.env import Layout, sample_start_goal  # noqa: PLC0415
+
+    lay = Layout.parse(layout)
+    stored = lay.as_dict()
+    out = []
+    for s in seeds:
+        for e in episodes:
+            if s < 0 or e < 0:
+                raise InputError(f"seeds and episodes must be >= 0 (got seed {s}, episode {e})")
+            start, goal = sample_start_goal(np.random.default_rng([s, e]), lay)
+            start, goal = np.asarray(start, dtype=float), np.asarray(goal, dtype=float)
+            out.append(
+                dict(
+                    seed=int(s),
+                    episode=int(e),
+                    start_x=float(start[0]),
+                    start_y=float(start[1]),
+                    goal_x=float(goal[0]),
+                    goal_y=float(goal[1]),
+                    layout=stored,
+                    init_dist=float(np.linalg.norm(goal - start)),
+                )
+            )
+    return out
+
+
+def ensure_goals(
+    reg: Registry, name: str, seeds: Sequence[int], n_episodes: int, env: str = "wall", layout: dict | None = None
+) -> tuple[int, int]:
+    """Make sure goal set `name` has episodes 0..n_episodes-1 for every seed; returns (added, existing).
+
+    A new goal set takes `layout` (default: the fixed Wall layout); an existing one keeps its own.
+    """
+    if env != "wall":
+        raise UnknownNameError("env", env, ["wall"])
+    if n_episodes < 1:
+        raise InputError(f"--episodes must be at least 1 (got {n_episodes})")
+    gs = reg.goal_set(name)
+    if gs is not None:
+        stored = json.loads(gs.layout_json)
+        if layout is not None and layout_dict(layout) != stored:
+            raise InputError(
+                f"goal set {name!r} has layout W={stored['W']}, D={stored['D']}; give another --name for another layout"
+            )
+        layout = stored
+    layout = layout_dict(layout)
+    have = {(g.seed, g.episode) for g in reg.goals(name)} if gs is not None else set()
+    missing = [(s, e) for s in seeds for e in range(n_episodes) if (s, e) not in have]
+    rows = [g for s, e in missing for g in draw_goals([s], [e], layout)]
+    added, _ = reg.add_goals(name, env, layout, GOAL_SAMPLER, rows)
+    return added, len(seeds) * n_episodes - added
+
+
+# ----------------------------------------------------------------------------------------------------
+# what to plan
+# ----------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class EpisodeTask:
+    """One paired episode to plan and where its result goes (run, goal, index)."""
+
+    run_id: int
+    goal_id: int
+    seed: int
+    episode: int
+    start: tuple[float, float]
+    goal: tuple[float, float]
+    wall_x: int
+    door_y: int
+    noise_seed: int
+
+    def spec(self):
+        from mbq.plan import EpisodeSpec  # noqa: PLC0415
+
+        return EpisodeSpec(
+            start=np.array(self.start), goal=np.array(self.goal), wall_x=self.wall_x, door_y=self.door_y,
+            noise_seed=self.noise_seed,
+        )
+
+
+@dataclass
+class VariantWork:
+    """A variant and the tasks still to plan with it (all seeds)."""
+
+    name: str
+    resolved: Any  # mbq.quant.ResolvedVariant
+    variant_id: int
+    tasks: list[EpisodeTask] = field(default_factory=list)
+
+
+@dataclass
+class PlanSetup:
+    """Everything `prepare_plan` resolved and recorded."""
+
+    model: Any  # the full-precision model (also the reference model for div_visual_emb_fpenc)
+    model_id: int
+    model_name: str
+    budget: Any  # mbq.plan.Budget
+    budget_id: int
+    goal_set: str
+    seeds: list[int]
+    n_episodes: int
+    work: list[VariantWork]
+    run_ids: dict[tuple[int, int], int]  # (variant_id, seed) -> run id
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def n_tasks(self) -> int:
+        return sum(len(w.tasks) for w in self.work)
+
+
+def resolve_model(reg: Registry, ref: str) -> tuple[Any, str, str | None]:
+    """Load a model: a name recorded in the registry (its checkpoint path), 'default', or a checkpoint path.
+
+    Returns (model, name to record, path).
+    """
+    from mbq.model import default_model_path, load_model  # noqa: PLC0415
+
+    if ref == "default":
+        return load_model("default"), "default", str(default_model_path())
+    if not Path(ref).exists():
+        known = reg.model_paths()
+        if ref in known:
+            return load_model(known[ref]), ref, known[ref]
+        try:
+            load_model(ref)  # raises UnknownNameError with the checkpoint hint
+        except UnknownNameError as e:
+            raise UnknownNameError("model", ref, ["default", *sorted(known)], e.args[0].split("(", 1)[-1].rstrip(")"))
+    path = Path(ref).resolve()
+    return load_model(path), Path(ref).name or str(path), str(path)
+
+
+def prepare_plan(
+    reg: Registry,
+    *,
+    model_ref: str,
+    variants: Sequence[str],
+    budget: Any,
+    seeds: Sequence[int],
+    n_episodes: int,
+    goal_set: str = DEFAULT_GOAL_SET,
+    grace_s: float = GRACE_S,
+) -> PlanSetup:
+    """Resolve and record model, variants and budget; make goals; create runs; list missing episodes."""
+    from mbq.plan import episode_noise_seed  # noqa: PLC0415
+    from mbq.quant import aliases_of, resolve_variant, size_report  # noqa: PLC0415
+
+    if not variants:
+        raise InputError("give at least one --variant")
+    seeds = sorted(set(int(s) for s in seeds))
+    notes: list[str] = []
+    for rid in reg.recover_stale_runs(grace_s):
+        notes.append(f"run {rid}: recovered (its process stopped without finishing)")
+    added, _ = ensure_goals(reg, goal_set, seeds, n_episodes)
+    if added:
+        notes.append(f"goal set {goal_set!r}: made {added} new goals")
+
+    model, model_name, model_path = resolve_model(reg, model_ref)
+    info = getattr(model, "info", {}) or {}
+    whash = info.get("weight_hash")
+    if not whash:
+        from mbq.model import weight_hash  # noqa: PLC0415
+
+        whash = weight_hash(model.state_dict())
+    model_id = reg.upsert_model(model_name, whash, model_path, info.get("config"))
+    budget_id = reg.upsert_budget(budget.name, budget.settings(), budget.content_hash)
+    gs_row = reg.goal_set(goal_set)
+    goals = {(g.seed, g.episode): g for g in reg.goals(goal_set, seeds=seeds, episodes=n_episodes)}
+
+    work: list[VariantWork] = []
+    by_hash: dict[str, VariantWork] = {}
+    run_ids: dict[tuple[int, int], int] = {}
+    for name in variants:
+        rv = resolve_variant(name, model)
+        if rv.content_hash in by_hash:
+            notes.append(f"{name} is the same configuration as {by_hash[rv.content_hash].name}: planned once")
+            reg.upsert_variant(rv.content_hash, name)
+            continue
+        vid = reg.upsert_variant(
+            rv.content_hash,
+            rv.name,
+            bitmap=dict(rv.bitmap),
+            method=rv.method,
+            options=dict(rv.options),
+            family=rv.family,
+            encoder_bits=rv.encoder_bits,
+            predictor_bits=rv.predictor_bits,
+            retention_pct=rv.retention_pct,
+            retention_order=rv.retention_order,
+            config=rv.to_dict(),
+        )
+        for alias in aliases_of(rv, model):
+            reg.upsert_variant(rv.content_hash, alias)
+        rep = size_report(model, rv)
+        reg.set_variant_size(vid, model_id, size_mib=rep.total_mib, groups={g: rep.mib(g) for g in rep.groups})
+        vw = VariantWork(name=reg.variant_name(vid), resolved=rv, variant_id=vid)
+        if vw.name != name:
+            notes.append(f"{name} is stored as {vw.name} (same configuration)")
+        by_hash[rv.content_hash] = vw
+        work.append(vw)
+        for seed in seeds:
+            rid = reg.get_or_create_run(model_id, vid, budget_id, gs_row.id, seed, n_episodes)
+            run_ids[(vid, seed)] = rid
+            stored = reg.stored_episodes(rid)
+            todo = [e for e in range(n_episodes) if e not in stored]
+            if not todo:
+                notes.append(f"{vw.name}/{budget.name}/{seed}: all {n_episodes} episodes stored, skipped")
+                reg.close_run_if_complete(rid)
+                continue
+            if len(todo) < n_episodes:
+                notes.append(f"{vw.name}/{budget.name}/{seed}: {n_episodes - len(todo)} episodes stored, {len(todo)} to plan")
+            for e in todo:
+                g: GoalRow = goals[(seed, e)]
+                lay = json.loads(g.layout_json)
+                vw.tasks.append(
+                    EpisodeTask(
+                        run_id=rid, goal_id=g.id, seed=seed, episode=e, start=(g.start_x, g.start_y),
+                        goal=(g.goal_x, g.goal_y), wall_x=lay["W"], door_y=lay["D"],
+                        noise_seed=episode_noise_seed(goal_set, seed, e),
+                    )
+                )
+    return PlanSetup(
+        model=model, model_id=model_id, model_name=model_name, budget=budget, budget_id=budget_id,
+        goal_set=goal_set, seeds=seeds, n_episodes=n_episodes, work=work, run_ids=run_ids, notes=notes,
+    )
+
+
+# ----------------------------------------------------------------------------------------------------
+# computing and writing
+# ----------------------------------------------------------------------------------------------------
+
+
+def build_variant_model(base_model: Any, resolved: Any) -> Any:
+    """The model quantized under `resolved` (a copy; the base model stays full precision)."""
+    from mbq.quant import apply_variant  # noqa: PLC0415
+
+    return apply_variant(copy.deepcopy(base_model), resolved).eval()
+
+
+def compute_episodes(
+    model: Any,
+    tasks: Sequence[EpisodeTask],
+    budget: Any,
+    *,
+    reference_model: Any = None,
+    on_done: Callable[[EpisodeTask, Any], None] | None = None,
+    max_batch: int = MAX_BATCH,
+) -> list[Any]:
+    """Plan `tasks` (pure: no registry); on_done(task, EpisodeResult) as each episode finishes."""
+    from mbq.plan import plan_episodes  # noqa: PLC0415
+
+    results = []
+    for start in range(0, len(tasks), max_batch):
+        chunk = list(tasks[start : start + max_batch])
+        cb = None if on_done is None else (lambda i, r, chunk=chunk: on_done(chunk[i], r))
+        results += plan_episodes(model, [t.spec() for t in chunk], budget, reference_model=reference_model, on_episode_done=cb)
+    return results
+
+
+def commit_episode(reg: Registry, task: EpisodeTask, result: Any) -> bool:
+    """Store one result; False when that episode is already stored (it is then left as it was)."""
+    try:
+        reg.record_episode(
+            task.run_id,
+            task.goal_id,
+            task.episode,
+            success=result.success,
+            init_dist=result.init_dist,
+            final_dist=result.final_dist,
+            mpc_iters=result.mpc_iters,
+            env_steps=result.env_steps,
+            wall_time_s=result.wall_time_s,
+            forward_passes=result.forward_passes,
+            final_xy=result.final_state,
+            signals=result.signals,
+        )
+    except DuplicateError:
+        return False
+    return True
+
+
+class Progress(Protocol):
+    """What `plan_cells` reports to (the CLI renders it with rich)."""
+
+    def start(self, total: int) -> None: ...
+    def variant(self, name: str, n_tasks: int) -> None: ...
+    def advance(self, task: EpisodeTask, result: Any) -> None: ...
+
+
+class _Heartbeat:
+    """Refreshes the heartbeat of the runs this process holds, from a daemon thread."""
+
+    def __init__(self, reg: Registry, run_ids: Iterable[int], every_s: float):
+        self.reg, self.run_ids, self.every_s = reg, set(run_ids), every_s
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._loop, name="mbq-heartbeat", daemon=True)
+
+    def _loop(self) -> None:
+        while not self._stop.wait(self.every_s):
+            try:
+                self.reg.heartbeat(sorted(self.run_ids))
+            except RegistryError:
+                pass  # a busy registry delays one beat; the grace period is many beats long
+
+    def __enter__(self) -> "_Heartbeat":
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join(timeout=5)
+
+
+@dataclass
+class PlanOutcome:
+    """What `plan_cells` did."""
+
+    run_ids: list[int]  # every run of the requested cells
+    planned: int = 0  # episodes planned and committed now
+    skipped_busy: list[str] = field(default_factory=list)  # runs held by another live process
+    notes: list[str] = field(default_factory=list)
+
+
+def plan_cells(
+    reg: Registry,
+    *,
+    model_ref: str,
+    variants: Sequence[str],
+    budget: Any,
+    seeds: Sequence[int],
+    n_episodes: int,
+    goal_set: str = DEFAULT_GOAL_SET,
+    progress: Progress | None = None,
+    grace_s: float = GRACE_S,
+    heartbeat_s: float = HEARTBEAT_S,
+    max_batch: int = MAX_BATCH,
+) -> PlanOutcome:
+    """Plan every requested (variant, seed) episode not yet stored, committing each as it finishes."""
+    setup = prepare_plan(
+        reg, model_ref=model_ref, variants=variants, budget=budget, seeds=seeds, n_episodes=n_episodes,
+        goal_set=goal_set, grace_s=grace_s,
+    )
+    outcome = PlanOutcome(run_ids=sorted(set(setup.run_ids.values())), notes=list(setup.notes))
+    version = code_version()
+
+    # Claim the runs with work; a run held by another live process is left to it.
+    claimed: set[int] = set()
+    for vw in setup.work:
+        for rid in sorted({t.run_id for t in vw.tasks}):
+            ok, note = reg.claim_run(rid, grace_s, code_version=version)
+            if ok:
+                claimed.add(rid)
+                if note:
+                    outcome.notes.append(f"run {rid}: {note}")
+            else:
+                outcome.skipped_busy.append(f"run {rid}: {note}")
+        vw.tasks = [t for t in vw.tasks if t.run_id in claimed]
+    total = sum(len(w.tasks) for w in setup.work)
+    if progress is not None:
+        progress.start(total)
+
+    def on_done(task: EpisodeTask, result: Any) -> None:
+        if commit_episode(reg, task, result):
+            outcome.planned += 1
+        if progress is not None:
+            progress.advance(task, result)
+
+    try:
+        with _Heartbeat(reg, claimed, heartbeat_s):
+            for vw in setup.work:
+                if not vw.tasks:
+                    continue
+                if progress is not None:
+                    progress.variant(vw.name, len(vw.tasks))
+                model = build_variant_model(setup.model, vw.resolved)
+                compute_episodes(model, vw.tasks, setup.budget, reference_model=setup.model, on_done=on_done, max_batch=max_batch)
+                for rid in sorted({t.run_id for t in vw.tasks}):
+                    reg.close_run_if_complete(rid, release=True)
+                    claimed.discard(rid)
+                del model
+    except KeyboardInterrupt:
+        _release(reg, claimed, "pending", None)
+        raise Interrupted(
+            f"interrupted after committing {outcome.planned} episode(s); the runs are resumable: "
+            "rerun the same command to plan the missing episodes"
+        ) from None
+    except BaseException as e:
+        _release(reg, claimed, "failed", f"{type(e).__name__}: {e}")
+        raise
+    return outcome
+
+
+def _release(reg: Registry, run_ids: Iterable[int], state: str, error: str | None) -> None:
+    """Close the runs this process still holds: done if complete, else `state`."""
+    for rid in sorted(run_ids):
+        try:
+            if not reg.close_run_if_complete(rid):
+                reg.finish_run(rid, state, error=error)
+        except RegistryError:
+            pass  # the recovery on the next invocation puts it right
+
+
+__all__ = [
+    "DEFAULT_GOAL_SET",
+    "EpisodeTask",
+    "PlanOutcome",
+    "PlanSetup",
+    "VariantWork",
+    "build_variant_model",
+    "code_version",
+    "commit_episode",
+    "compute_episodes",
+    "draw_goals",
+    "ensure_goals",
+    "layout_dict",
+    "plan_cells",
+    "prepare_plan",
+    "resolve_model",
+]
