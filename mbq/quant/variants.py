@@ -53,7 +53,7 @@ from torch import nn
 
 from mbq.errors import ConfigError, InputError, IntegrityError, UnknownNameError
 from mbq.quant.groups import encoder_block_of, group_of, n_encoder_blocks, quantizable_linears
-from mbq.quant.methods import INT_BITS, get_method
+from mbq.quant.methods import GROUP_SIZES, INT_BITS, get_method
 from mbq.records import FAMILIES
 
 FLOAT_BITS: tuple[int, ...] = (16, 32)
@@ -267,11 +267,14 @@ def parse_variant_name(name: str) -> NamedSpec:
     options: dict[str, Any] = {}
     if asym:
         options["symmetric"] = False
-    if g is not None:
-        options["group_size"] = int(g)
 
     def bad(msg: str) -> UnknownNameError:
         return UnknownNameError("variant", name, list_variant_names(), msg)
+
+    if g is not None:
+        if int(g) not in GROUP_SIZES:
+            raise bad(f"group size {int(g)}: valid _g32, _g64, _g128")
+        options["group_size"] = int(g)
 
     def int_bits(s: str) -> int:
         b = int(s)
@@ -393,6 +396,8 @@ def parse_bitmap_text(text: str, fmt: str, name: str = "custom") -> BitmapSpec:
             data = tomllib.loads(text)
         except tomllib.TOMLDecodeError as e:
             raise ConfigError(f"{where}: malformed TOML: {e}") from None
+        except RecursionError:
+            raise ConfigError(f"{where}: TOML nested too deeply") from None
     elif fmt == "json":
         try:
             data = json.loads(text)
@@ -404,7 +409,10 @@ def parse_bitmap_text(text: str, fmt: str, name: str = "custom") -> BitmapSpec:
         raise ConfigError(f"{where}: unknown format {fmt!r}; valid: toml, json")
     if not isinstance(data, dict):
         raise ConfigError(f"{where}: the top level must be a table/object with keys {', '.join(_TOP_KEYS)}")
-    _check_finite(data, "")
+    try:
+        _check_finite(data, "")
+    except RecursionError:
+        raise ConfigError(f"{where}: nested too deeply") from None
     unknown = [str(k) for k in data if k not in _TOP_KEYS]
     if unknown:
         raise ConfigError(f"{where}: unknown key(s) {', '.join(unknown)}; valid: {', '.join(_TOP_KEYS)}")
