@@ -492,7 +492,21 @@ def load_bundle(
     for hsh, originals in first_name.items():
         infos = [resolver(mbq_name(o)) for o in originals]
         best = next((i for i in infos if i.family != "retention"), infos[0])
-        aliases = sorted({*(i.name for i in infos), *originals} - {best.name})
+        # An original name becomes an alias only where mbq gives that very name the same configuration:
+        # encfp16_50 does, but the original's "fp16" (an FP32 baseline) must not shadow mbq's real-half fp16.
+        same = set()
+        for o in originals:
+            try:
+                if resolver(o).content_hash == hsh:
+                    same.add(o)
+            except MbqError:
+                pass
+            if o not in same and o != mbq_name(o):
+                notes.append(
+                    f"the original's {o} is mbq's {mbq_name(o)}; {o!r} is not recorded as an alias because it "
+                    "names a different configuration in mbq"
+                )
+        aliases = sorted({*(i.name for i in infos), *same} - {best.name})
         variants.append(replace(best, aliases=tuple(aliases)))
         display[hsh] = best.name
         if len(originals) > 1:
