@@ -233,22 +233,27 @@ def prepare_plan(
     goal_set: str = DEFAULT_GOAL_SET,
     grace_s: float = GRACE_S,
 ) -> PlanSetup:
-    """Resolve and record model, variants and budget; make goals; create runs; list missing episodes."""
+    """Resolve and record model, variants and budget; make goals; create runs; list missing episodes.
+
+    Everything that can be wrong with the request (unknown model or variant, bad bit-map file) is found
+    before the registry is written to.
+    """
     from mbq.plan import episode_noise_seed  # noqa: PLC0415
     from mbq.quant import aliases_of, resolve_variant, size_report  # noqa: PLC0415
 
     if not variants:
         raise InputError("give at least one --variant")
     seeds = sorted(set(int(s) for s in seeds))
+    model, model_name, model_path = resolve_model(reg, model_ref)
+    resolved = [(name, resolve_variant(name, model)) for name in variants]
+
     notes: list[str] = []
     for rid in reg.recover_stale_runs(grace_s):
         notes.append(f"run {rid}: recovered (its process stopped without finishing)")
     added, _ = ensure_goals(reg, goal_set, seeds, n_episodes)
     if added:
         notes.append(f"goal set {goal_set!r}: made {added} new goals")
-
-    model, model_name, model_path = resolve_model(reg, model_ref)
-    info = getattr(model, "info", {}) or {}
+    info = getattr(model, "info", None) or {}
     whash = info.get("weight_hash")
     if not whash:
         from mbq.model import weight_hash  # noqa: PLC0415
@@ -262,8 +267,7 @@ def prepare_plan(
     work: list[VariantWork] = []
     by_hash: dict[str, VariantWork] = {}
     run_ids: dict[tuple[int, int], int] = {}
-    for name in variants:
-        rv = resolve_variant(name, model)
+    for name, rv in resolved:
         if rv.content_hash in by_hash:
             notes.append(f"{name} is the same configuration as {by_hash[rv.content_hash].name}: planned once")
             reg.upsert_variant(rv.content_hash, name)
@@ -295,12 +299,13 @@ def prepare_plan(
             run_ids[(vid, seed)] = rid
             stored = reg.stored_episodes(rid)
             todo = [e for e in range(n_episodes) if e not in stored]
+            cell = f"{vw.name}/{budget.name}/{seed}"
             if not todo:
-                notes.append(f"{vw.name}/{budget.name}/{seed}: all {n_episodes} episodes stored, skipped")
+                notes.append(f"{cell}: all {n_episodes} episodes already stored, skipped")
                 reg.close_run_if_complete(rid)
                 continue
             if len(todo) < n_episodes:
-                notes.append(f"{vw.name}/{budget.name}/{seed}: {n_episodes - len(todo)} episodes stored, {len(todo)} to plan")
+                notes.append(f"{cell}: {n_episodes - len(todo)} episodes already stored, {len(todo)} to plan")
             for e in todo:
                 g: GoalRow = goals[(seed, e)]
                 lay = json.loads(g.layout_json)
