@@ -40,13 +40,13 @@ from typing import Callable, Sequence
 import numpy as np
 import torch
 
+from mbq.env import SUCCESS_RADIUS, check_states, render_batch, step_batch
 from mbq.errors import ConfigError, InputError
 from mbq.plan.budgets import Budget
 from mbq.plan.cem import cem_plan
 from mbq.plan.protocol import Latent, WorldModel
 from mbq.records import SIGNALS
 
-SUCCESS_RADIUS = 4.5  # canvas pixels (dino-wm.md section 1); mbq.env.SUCCESS_RADIUS once it lands
 _BLOCK = 32  # rows per small model call (encode, open-loop divergence rollouts)
 _NOISE_SEED_VERSION = "mbq-plan-noise/v1"
 _SIGNAL_KEYS = ("div_visual_emb", "div_proprio_emb", "visual_dist", "div_visual_emb_fpenc")
@@ -93,6 +93,8 @@ class EpisodeSpec:
             object.__setattr__(self, name, int(v))
         if not 0 <= self.noise_seed < 2**64:
             raise InputError(f"noise_seed must be in [0, 2**64), got {self.noise_seed}")
+        # Raises InputError for states outside the arena or inside the wall, and for bad layouts.
+        check_states(np.stack([self.start, self.goal]), (self.wall_x, self.door_y))
 
     @property
     def init_dist(self) -> float:
@@ -151,18 +153,6 @@ def batch_visual_divergence(results: Sequence[EpisodeResult], proprio: bool = Fa
     return float(math.sqrt(math.fsum(sq))) if sq else math.nan
 
 
-def render_batch(states, img_size, wall_x, door_y):  # pragma: no cover - replaced when mbq.env lands
-    from mbq.env import render_batch as f
-
-    return f(states, img_size, wall_x, door_y)
-
-
-def step_batch(states, actions, wall_x, door_y):  # pragma: no cover - replaced when mbq.env lands
-    from mbq.env import step_batch as f
-
-    return f(states, actions, wall_x, door_y)
-
-
 def _model_device(model: WorldModel) -> torch.device:
     params = getattr(model, "parameters", None)
     if callable(params):
@@ -219,12 +209,11 @@ class _ActionMap:
     def __init__(self, model: WorldModel, device: torch.device, dtype: torch.dtype):
         fs, ad = int(model.frameskip), int(model.action_dim)
         self.fs, self.ad, self.width = fs, ad, fs * ad
-        zero = torch.zeros((1, 1, self.width), device=device, dtype=dtype)
-        one = torch.ones_like(zero)
-        lo = model.denormalize_actions(zero).double().reshape(self.width).cpu()
-        scale = model.denormalize_actions(one).double().reshape(self.width).cpu() - lo
-        probe = torch.linspace(-2.0, 2.0, 3 * self.width, dtype=torch.float64).reshape(1, 3, self.width)
-        got = model.denormalize_actions(probe.to(device=device, dtype=dtype)).double().cpu().reshape(1, 3, self.width)
+        # Probe in float64 where the model allows it, so the map is read without float32 rounding.
+        try:
+            lo, scale, got, probe = self._probe(model, device, torch.float64)
+        except (RuntimeError, TypeError):
+            lo, scale, got, probe = self._probe(model, device, dtype)
         want = lo + scale * probe
         if got.shape != want.shape or not torch.allclose(got, want, rtol=1e-4, atol=1e-4) or torch.any(scale == 0):
             raise ConfigError(
@@ -233,6 +222,15 @@ class _ActionMap:
             )
         # The normalised value of a raw zero action, per entry of one model action.
         self.norm_zero = (-lo / scale).to(dtype=dtype, device=device)
+
+    def _probe(self, model: WorldModel, device: torch.device, dtype: torch.dtype):
+        w = self.width
+        zero = torch.zeros((1, 1, w), device=device, dtype=dtype)
+        lo = model.denormalize_actions(zero).double().reshape(w).cpu()
+        scale = model.denormalize_actions(torch.ones_like(zero)).double().reshape(w).cpu() - lo
+        probe = torch.linspace(-2.0, 2.0, 3 * w, dtype=torch.float64).reshape(1, 3, w)
+        got = model.denormalize_actions(probe.to(device=device, dtype=dtype)).double().cpu().reshape(1, 3, w)
+        return lo, scale, got, probe
 
     def to_raw(self, model: WorldModel, actions: torch.Tensor) -> np.ndarray:
         """(E, H, A) normalised -> (E, H*fs, action_dim) float64 raw env actions."""
@@ -260,9 +258,18 @@ def plan_episodes(
         return []
     if budget.frameskip != int(model.frameskip):
         raise ConfigError(f"budget {budget.name!r} has frameskip {budget.frameskip} but the model uses {model.frameskip}")
-    with torch.inference_mode():
-        run = _MPCRun(model, specs, budget, reference_model, on_episode_done)
-        run.run()
+    # Planning is inference: dropout off. Modules left in training mode are switched to eval for the
+    # call and restored afterwards, so the caller's object is unchanged.
+    modes = [(m, m.training) for m in (model, reference_model) if isinstance(m, torch.nn.Module)]
+    try:
+        for m, _ in modes:
+            m.eval()
+        with torch.inference_mode():
+            run = _MPCRun(model, specs, budget, reference_model, on_episode_done)
+            run.run()
+    finally:
+        for m, was_training in modes:
+            m.train(was_training)
     return run.results  # type: ignore[return-value]
 
 
