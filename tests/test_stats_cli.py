@@ -166,3 +166,42 @@ def test_import_app_is_exposed_for_other_importers():
     from mbq.commands.imports import import_app
 
     assert any(c.name == "outcomes" for c in import_app.registered_commands)
+
+
+def _own_registry(path: Path, models: tuple[str, ...]) -> None:
+    """A registry with this registry's own runs (written through the registry API, no planning)."""
+    from mbq.db import open_registry
+
+    reg = open_registry(path)
+    gl = [dict(seed=1, episode=e, start_x=10.0, start_y=10.0, goal_x=50.0, goal_y=10.0 + e, init_dist=40.0 + e) for e in range(4)]
+    reg.add_goals("wall", "wall", {"wall_x": 32, "door_y": 30}, "test", gl)
+    goals = {g.episode: g.id for g in reg.goals("wall")}
+    budget = reg.upsert_budget("bA", {"goal_H": 9})
+    va = reg.upsert_variant("a" * 64, "mixed_int4", family="mixed", predictor_bits=4)
+    vb = reg.upsert_variant("b" * 64, "uniform_int4", family="uniform", encoder_bits=4, predictor_bits=4)
+    outcomes = {va: [1, 1, 1, 0], vb: [0, 0, 1, 0]}
+    for mi, m in enumerate(models):
+        mid = reg.upsert_model(m, f"{mi}" * 64)
+        for vid, ys in outcomes.items():
+            run = reg.get_or_create_run(mid, vid, budget, reg.goal_set("wall").id, 1, 4)
+            for e, y in enumerate(ys):
+                reg.record_episode(run, goals[e], e, success=bool(y), init_dist=40.0 + e, final_dist=1.0)
+    reg.close()
+
+
+def test_own_runs_and_model_choice(tmp_path):
+    one = tmp_path / "one.db"
+    _own_registry(one, ("m1",))
+    r = run("stats", "paired", "mixed_int4", "uniform_int4", "--json", "--db", one)
+    assert r.exit_code == 0, r.output
+    d = json.loads(r.output)
+    assert d["source"] == "mbq"
+    st = d["per_budget"][0]["stats"]
+    assert (st["n_units"], st["a_only"], st["b_only"], st["both"], st["neither"]) == (4, 2, 0, 1, 1)
+    two = tmp_path / "two.db"
+    _own_registry(two, ("m1", "m2"))
+    r = run("stats", "paired", "mixed_int4", "uniform_int4", "--db", two)
+    assert r.exit_code == 1 and "several models" in r.output and "--model" in r.output
+    r = run("stats", "paired", "mixed_int4", "uniform_int4", "--model", "m2", "--json", "--db", two)
+    assert r.exit_code == 0, r.output
+    assert json.loads(r.output)["per_budget"][0]["stats"]["n_units"] == 4  # not 8: the other model's units stay out

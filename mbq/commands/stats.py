@@ -32,6 +32,10 @@ SourceOpt = Annotated[
 SeedOpt = Annotated[int, typer.Option("--seed", help="Seed of the bootstrap (recorded in the output).")]
 ResamplesOpt = Annotated[int, typer.Option("--resamples", min=1, help="Bootstrap resamples.")]
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print machine-readable JSON instead of tables.")]
+ModelSel = Annotated[
+    str | None, typer.Option("--model", "-m", help="This registry's runs of one model (name or weight hash), if it has several.")
+]
+GoalsSel = Annotated[str | None, typer.Option("--goals", help="This registry's runs on one goal set, if it has several.")]
 
 
 class BinsChoice(str, Enum):
@@ -69,24 +73,41 @@ def _pick_source(present: list[str], wanted: str | None) -> str:
     return present[0]
 
 
-def _load(db, source: str | None, budget: str, *, runs: bool = False) -> _Data:
+def _one_of(kind: str, option: str, found: set[str], wanted: str | None) -> None:
+    """Statistics pair units of one model and one goal set; ask for a choice when there are several."""
+    if wanted is None and len(found) > 1:
+        raise InputError(
+            f"this registry's own results come from several {kind}s ({', '.join(sorted(found))}); "
+            f"units of different {kind}s are not comparable, so choose one with {option}"
+        )
+
+
+def _load(
+    db, source: str | None, budget: str, *, runs: bool = False, model: str | None = None, goals: str | None = None
+) -> _Data:
     from mbq.db import open_registry
     from mbq.stats import VariantIndex, budgets_of
 
     path = db if db is not None else DEFAULT_DB
     reg = open_registry(path, readonly=True)
     try:
-        all_eps = reg.episode_records()
-        all_runs = reg.run_records() if runs else None
-        infos = reg.variant_infos()
+        present = list(reg.sources())
+        src = _pick_source(present, source)
+        filters: dict[str, Any] = {"source": src}
+        if src == "mbq":
+            done = [r for r in reg.run_summaries() if r.n_done > 0]
+            _one_of("model", "--model", {r.model for r in done}, model)
+            _one_of("goal set", "--goals", {r.goal_set for r in done}, goals)
+            filters.update(model=model, goal_set=goals)
+        elif model is not None or goals is not None:
+            raise InputError("--model and --goals select among this registry's own runs (--source mbq)")
+        eps = reg.episode_records(**filters)
+        rr = reg.run_records(**filters) if runs else None
+        infos = reg.variant_infos(model=model) if src == "mbq" else reg.variant_infos(source=src)
     finally:
         close = getattr(reg, "close", None)
         if close:
             close()
-    present = sorted({r.source for r in all_eps} | {r.source for r in (all_runs or [])})
-    src = _pick_source(present, source)
-    eps = [r for r in all_eps if r.source == src]
-    rr = [r for r in all_runs if r.source == src] if all_runs is not None else None
     have = {r.variant_hash for r in eps} | {r.variant_hash for r in (rr or [])}
     index = VariantIndex.build([v for v in infos if v.content_hash in have], eps)
     budgets = sorted(set(budgets_of(eps)) | {r.budget for r in (rr or [])})
@@ -161,6 +182,8 @@ def paired(
     variant_b: Annotated[str, typer.Argument(metavar="B", help="Variant B.")],
     budget: BudgetOpt = "all",
     source: SourceOpt = None,
+    model: ModelSel = None,
+    goals: GoalsSel = None,
     seed: SeedOpt = 0,
     resamples: ResamplesOpt = 4000,
     as_json: JsonOpt = False,
@@ -169,7 +192,7 @@ def paired(
     """Paired delta A - B with a bootstrap CI and the exact sign test, per budget and pooled."""
     from mbq.stats import compare_paired
 
-    d = _load(db, source, budget)
+    d = _load(db, source, budget, model=model, goals=goals)
     a, b = d.index.resolve(variant_a), d.index.resolve(variant_b)
     if a.content_hash == b.content_hash:
         raise InputError(f"{variant_a} and {variant_b} are one configuration (content hash {a.content_hash[:12]})")
@@ -199,13 +222,15 @@ def matchups_cmd(
     variant_b: Annotated[str, typer.Argument(metavar="B", help="Variant B.")],
     budget: BudgetOpt = "all",
     source: SourceOpt = None,
+    model: ModelSel = None,
+    goals: GoalsSel = None,
     as_json: JsonOpt = False,
     db: DbOption = DEFAULT_DB,
 ) -> None:
     """Contingency table (A-only wins, B-only wins, both succeed, both fail) per budget and pooled."""
     from mbq.stats import matchups
 
-    d = _load(db, source, budget)
+    d = _load(db, source, budget, model=model, goals=goals)
     a, b = d.index.resolve(variant_a), d.index.resolve(variant_b)
     if a.content_hash == b.content_hash:
         raise InputError(f"{variant_a} and {variant_b} are one configuration (content hash {a.content_hash[:12]})")
@@ -231,13 +256,15 @@ def bins_cmd(
     ] = BinsChoice.auto,
     budget: BudgetOpt = "all",
     source: SourceOpt = None,
+    model: ModelSel = None,
+    goals: GoalsSel = None,
     as_json: JsonOpt = False,
     db: DbOption = DEFAULT_DB,
 ) -> None:
     """Success per variant by start-goal distance quantile bins (edges shared by all variants)."""
     from mbq.stats import difficulty_bins
 
-    d = _load(db, source, budget)
+    d = _load(db, source, budget, model=model, goals=goals)
     infos = []
     for v in variants:
         info = d.index.resolve(v)
@@ -268,6 +295,8 @@ def bins_cmd(
 def mech_cmd(
     budget: BudgetOpt = "all",
     source: SourceOpt = None,
+    model: ModelSel = None,
+    goals: GoalsSel = None,
     seed: SeedOpt = 0,
     resamples: ResamplesOpt = 4000,
     as_json: JsonOpt = False,
@@ -276,7 +305,7 @@ def mech_cmd(
     """Spearman rho between run-level success and each run-level divergence signal, with bootstrap CIs."""
     from mbq.stats import mechanistic
 
-    d = _load(db, source, budget, runs=True)
+    d = _load(db, source, budget, runs=True, model=model, goals=goals)
     res = mechanistic(d.runs or [], budgets=d.budgets, seed=seed, n_resamples=resamples)
     if as_json:
         _emit_json({**_meta(d, seed, resamples), **res.to_dict()})
@@ -297,6 +326,8 @@ def mech_cmd(
 def all_cmd(
     budget: BudgetOpt = "all",
     source: SourceOpt = None,
+    model: ModelSel = None,
+    goals: GoalsSel = None,
     seed: SeedOpt = 0,
     resamples: ResamplesOpt = 4000,
     as_json: JsonOpt = False,
@@ -305,7 +336,7 @@ def all_cmd(
     """The study's default comparisons (mixed vs uniform per bit width, asymmetric vs INT4) with Holm p."""
     from mbq.stats import study_table
 
-    d = _load(db, source, budget)
+    d = _load(db, source, budget, model=model, goals=goals)
     tab = study_table(d.episodes, d.index, budgets=d.budgets, seed=seed, n_resamples=resamples)
     if as_json:
         _emit_json({**_meta(d, seed, resamples), **tab.to_dict()})
