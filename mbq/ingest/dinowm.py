@@ -701,6 +701,18 @@ def config_from_hydra(
 # 5. Weights: mapping and shape checks
 
 
+def _infer_dim_head(settings: HydraSettings, ckpt: DinoWMCheckpoint) -> HydraSettings:
+    """DINO-WM's predictor config leaves dim_head at its default (64) and hydra.yaml then omits it; a run
+    that set it otherwise is recognised from the first to_qkv weight (3 * heads * dim_head rows)."""
+    pred_cfg = settings.raw.get("predictor")
+    if isinstance(pred_cfg, dict) and "dim_head" in pred_cfg:
+        return settings
+    qkv = ckpt.state_dict("predictor").get("transformer.layers.0.0.to_qkv.weight")
+    if qkv is None or qkv.ndim != 2 or qkv.shape[0] % (3 * settings.predictor_heads):
+        return settings  # the shape check reports the problem with the tensor's name
+    return replace(settings, predictor_dim_head=qkv.shape[0] // (3 * settings.predictor_heads))
+
+
 def _check_module_attrs(ckpt: DinoWMCheckpoint, settings: HydraSettings, source: str) -> None:
     """Cross-check what the pickled modules say about themselves against hydra.yaml and mbq's maths."""
     pred = ckpt.modules["predictor"]
@@ -955,6 +967,7 @@ def import_dinowm(
         raise InputError("--device cuda was asked for, but CUDA is not available here; use --device cpu")
     say(f"reading {ckpt_path} (restricted unpickler)")
     ckpt = read_checkpoint(ckpt_path, extra_dropped=extra_dropped)
+    settings = _infer_dim_head(settings, ckpt)
     _check_module_attrs(ckpt, settings, str(ckpt_path))
     if settings.decoder is not None and "decoder" not in ckpt.modules:
         settings = replace(settings, decoder=None)
