@@ -1,7 +1,70 @@
-"""`mbq frontier` commands (being built)."""
+"""`mbq frontier`: the success-vs-size frontier per budget, as a table and a figure."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated
 
 import typer
+from rich.table import Table
+
+from mbq.commands.common import DEFAULT_DB, DbOption, console
+from mbq.commands.report import BudgetsOpt, ModelFilterOpt, SourceOpt, load_inputs
+
+
+def frontier(
+    budget: BudgetsOpt = None,
+    out: Annotated[Path | None, typer.Option("--out", "-o", file_okay=False,
+                                             help="Also write frontier.pdf/.png and the table (.tex, .md) here.")] = None,
+    source: SourceOpt = None,
+    model: ModelFilterOpt = None,
+    as_json: Annotated[bool, typer.Option("--json", help="Print the points as JSON.")] = False,
+    db: DbOption = DEFAULT_DB,
+) -> None:
+    """Success against model size per budget: run-level CI and the Pareto flag of every variant."""
+    from mbq.report.build import save_figure
+    from mbq.report.data import Missing, ReportData
+    from mbq.report.figures import frontier_figure
+    from mbq.report.tables import frontier_table
+    from mbq.errors import MbqError
+
+    data = ReportData(load_inputs(db, source, model, budget))
+    try:
+        points = data.points
+    except Missing as e:
+        raise MbqError(e.note) from e
+    if as_json:
+        typer.echo(json.dumps({"source": data.inputs.source, "points": [p.to_dict() for p in points]}, indent=2))
+    else:
+        t = Table(title=f"success-size frontier  [{data.inputs.source}]")
+        for c in ("budget", "variant", "family", "size MiB", "disk MiB", "success", "95% CI", "seeds", "Pareto"):
+            t.add_column(c, justify="left" if c in ("budget", "variant", "family") else "right")
+        tab = frontier_table(points)
+        for row in tab.rows:
+            from mbq.report.render import _plain_cell
+
+            cells = [_plain_cell(c) for c in row]
+            cells[-1] = "★" if row[-1] else ""
+            t.add_row(*cells, style="bold" if row[-1] else None)
+        console.print(t)
+        console.print("success: run-level mean over seeds; CI: mean ± 1.96 sd/√seeds clipped to [0, 1]; "
+                      "★: no other variant is smaller and more successful")
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        tab = frontier_table(points)
+        (out / "frontier-table.tex").write_text(tab.to_latex())
+        (out / "frontier-table.md").write_text(tab.to_markdown())
+        try:
+            fig = frontier_figure(data.sized_points())
+        except Missing as e:
+            console.print(f"[yellow]no figure:[/yellow] {e.note}")
+        else:
+            for p in save_figure(fig, out / "frontier"):
+                console.print(f"wrote {p}")
+        console.print(f"wrote {out / 'frontier-table.tex'} and {out / 'frontier-table.md'}")
 
 
 def register(app: typer.Typer) -> None:
-    """Add this module's commands to the root app."""
+    """Add `mbq frontier` to the root app."""
+    app.command("frontier")(frontier)

@@ -1,7 +1,141 @@
-"""`mbq report` commands (being built)."""
+"""`mbq report`: every table and figure of the study, generated from the registry.
+
+The only place the report touches the registry: records are read here and handed to the pure
+builders in mbq.report, which compute every number through mbq.stats.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import Annotated
 
 import typer
 
+from mbq.commands.common import DEFAULT_DB, DbOption, console, err_console
+from mbq.errors import ConfigError, InputError, UnknownNameError
+
+SourceOpt = Annotated[
+    str | None,
+    typer.Option("--source", help="Whose results: 'mbq' (this registry's runs) or an imported source "
+                                  "('import:NAME' or NAME). Needed only when the registry holds several."),
+]
+ModelFilterOpt = Annotated[
+    str | None,
+    typer.Option("--model", "-m", help="Only runs of this model (name or weight hash); sizes are of this model."),
+]
+BudgetsOpt = Annotated[
+    list[str] | None,
+    typer.Option("--budget", "-b", help="Only these budgets (repeat the option); default: every budget with results."),
+]
+
+
+def load_inputs(db: Path | None, source: str | None, model: str | None, budgets: list[str] | None, **settings):
+    """Read one source's records from the registry into ReportInputs (read-only)."""
+    from mbq.db import open_registry
+    from mbq.report.data import ReportInputs
+
+    reg = open_registry(db if db is not None else DEFAULT_DB, readonly=True)
+    try:
+        present = reg.sources()
+        src = _pick_source(present, source)
+        kw = {"source": src}
+        if model is not None:
+            if not src == "mbq":
+                raise ConfigError("--model filters this registry's own runs; imported sources have no model")
+            kw["model"] = model
+        episodes = reg.episode_records(**kw)
+        runs = reg.run_records(**kw)
+        variants = reg.variant_infos(model=model) if src == "mbq" else reg.variant_infos(source=src)
+        prov = reg.provenance()
+    finally:
+        reg.close()
+    if src != "mbq":  # the registry's own models, budgets and goal sets say nothing about an import
+        prov = {**prov, "models": [], "code_versions": [], "goal_sets": [], "budgets": {},
+                "external_sources": [s for s in prov.get("external_sources", []) if f"import:{s.get('name')}" == src]}
+    else:
+        prov = {**prov, "external_sources": []}
+    have = {r.budget for r in episodes} | {r.budget for r in runs}
+    for b in budgets or []:
+        if b not in have:
+            raise UnknownNameError("budget", b, sorted(have), hint=f"budgets with results in {src}")
+    hashes = {r.variant_hash for r in episodes} | {r.variant_hash for r in runs}
+    return ReportInputs(
+        episodes=episodes, runs=runs, variants=[v for v in variants if v.content_hash in hashes], provenance=prov,
+        budgets=budgets or None, source=src, **settings,
+    )
+
+
+def _pick_source(present: list[str], wanted: str | None) -> str:
+    if wanted is not None:
+        for cand in (wanted, f"import:{wanted}"):
+            if cand in present:
+                return cand
+        raise UnknownNameError("source", wanted, present, hint="sources with results in the registry")
+    if not present:
+        raise InputError("the registry has no results yet; run `mbq plan` or `mbq import outcomes FILE.csv` first")
+    if len(present) > 1:
+        raise InputError(f"the registry holds results of several sources ({', '.join(present)}); "
+                         "choose one with --source")
+    return present[0]
+
+
+def _piece_help() -> str:
+    from mbq.report.build import PIECES
+
+    tables = ", ".join(p.key for p in PIECES if p.kind == "table")
+    figs = ", ".join(p.key for p in PIECES if p.kind == "figure")
+    return f"Build one piece only. Tables: {tables}. Figures: {figs}."
+
+
+def report(
+    latex: Annotated[bool, typer.Option("--latex", help="Write main.tex (booktabs tables, PDF figures).")] = False,
+    markdown: Annotated[bool, typer.Option("--markdown", help="Write report.md with 300-dpi PNG figures.")] = False,
+    out: Annotated[Path | None, typer.Option("--out", "-o", file_okay=False,
+                                             help="Output folder (default ./report). With --only TABLE and no "
+                                                  "--out, the table is printed to stdout.")] = None,
+    only: Annotated[str | None, typer.Option("--only", help="Build one table or figure (see the list below).")] = None,
+    compile_pdf: Annotated[bool, typer.Option("--compile", help="Compile main.tex with pdflatex (needs --latex).")] = False,
+    source: SourceOpt = None,
+    model: ModelFilterOpt = None,
+    budget: BudgetsOpt = None,
+    title: Annotated[str, typer.Option("--title", help="Report title.")] = "mbq study report",
+    seed: Annotated[int, typer.Option("--seed", help="Bootstrap seed (recorded in the report).")] = 0,
+    resamples: Annotated[int, typer.Option("--resamples", min=1, help="Bootstrap resamples.")] = 4000,
+    db: DbOption = DEFAULT_DB,
+) -> None:
+    """Write the study report: five tables, eight figures and a provenance section, all from the registry.
+
+    Sections whose data is missing are skipped with a note naming the command that would produce it.
+    """
+    from mbq.report.build import build_report, piece, render_table
+
+    if latex == markdown:
+        raise ConfigError("choose one format: --latex or --markdown")
+    fmt = "latex" if latex else "markdown"
+    if only is not None:
+        p = piece(only)
+        if compile_pdf:
+            raise ConfigError("--compile builds the whole report; drop --only")
+        if p.kind == "table" and out is None:
+            inputs = load_inputs(db, source, model, budget, title=title, seed=seed, n_resamples=resamples)
+            sys.stdout.write(render_table(inputs, only, fmt))
+            return
+    inputs = load_inputs(db, source, model, budget, title=title, seed=seed, n_resamples=resamples)
+    out = out if out is not None else Path("report")
+    with err_console.status("building the report") as status:
+        res = build_report(inputs, out, fmt, only=only, compile_pdf=compile_pdf,
+                           on_piece=lambda k: status.update(f"building {k}"))
+    for path in res.files:
+        console.print(f"wrote {path}")
+    if res.main is not None:
+        console.print(f"[bold]report:[/bold] {res.main}")
+    if res.pdf is not None:
+        console.print(f"[bold]pdf:[/bold] {res.pdf}")
+    for key, note in res.skipped:
+        console.print(f"[yellow]skipped {key}:[/yellow] {note}")
+
 
 def register(app: typer.Typer) -> None:
-    """Add this module's commands to the root app."""
+    """Add `mbq report` to the root app."""
+    app.command("report", help=(report.__doc__ or "") + "\n\n" + _piece_help())(report)

@@ -301,6 +301,9 @@ def _latex_document(title: str, built: dict[str, Any], skipped, prov) -> str:
         r"\usepackage{booktabs}",
         r"\usepackage{graphicx}",
         r"\usepackage{caption}",
+        r"\usepackage[section]{placeins}",  # figures stay in their section
+        r"\renewcommand{\topfraction}{0.9}\renewcommand{\bottomfraction}{0.8}",
+        r"\renewcommand{\textfraction}{0.07}\renewcommand{\floatpagefraction}{0.75}",
         r"\usepackage[hidelinks]{hyperref}",
         r"\setlength{\parindent}{0pt}\setlength{\parskip}{0.5em}",
         rf"\title{{{latex_escape(title)}}}",
@@ -322,14 +325,13 @@ def _latex_document(title: str, built: dict[str, Any], skipped, prov) -> str:
                 w, _h = obj
                 width = r"\linewidth" if w >= TEXTWIDTH_IN else f"{w:.2f}in"
                 L += [
-                    r"\begin{figure}[htbp]",
+                    r"\begin{figure}[!htbp]",
                     r"\centering",
                     rf"\includegraphics[width={width}]{{figures/{p.key}.pdf}}",
                     rf"\caption{{{latex_escape(p.caption)}}}",
                     rf"\label{{fig:{p.key}}}",
                     r"\end{figure}",
                 ]
-        L.append(r"\clearpage" if sec in ("Outcomes", "Bit allocation", "Paired effects") else "")
     L.append(r"\section{Provenance}")
     L.append(r"\begin{itemize}\itemsep0pt\small")
     for k, v in prov:

@@ -34,6 +34,8 @@ FIGURE_KEYS = (
     "forest",
 )
 
+MAX_WIDTH_IN = 7.0
+
 _FAMILY_ORDER = {f: i for i, f in enumerate(palette.FAMILY_STYLES)}
 
 
@@ -57,6 +59,8 @@ def _panels(n: int, axes, width_per: float = 3.4, height: float = 2.9, sharey: b
         if len(axes) < n:
             raise ValueError(f"need {n} axes, got {len(axes)}")
         return axes[0].figure, axes[:n]
+    # a page is about 6.5 in wide: wider figures would be shrunk and their fonts with them
+    width_per = min(width_per, MAX_WIDTH_IN / n)
     fig, ax = plt.subplots(1, n, figsize=(max(width_per * n, 3.6), height), sharey=sharey, squeeze=False,
                            layout="constrained")
     return fig, list(ax[0])
@@ -74,10 +78,14 @@ def _family_legend(ax, families: Sequence[str], *, pareto: bool = False, loc="lo
     return ax.legend(handles=handles, loc=loc, frameon=False, **kw)
 
 
-def _errorbar(ax: Axes, x, y, lo, hi, *, color, marker, size=5.0, **kw):
+def _errorbar(ax: Axes, x, y, lo, hi, *, color, marker, size=5.0, gid=None, **kw):
+    """One point with its CI bar; `gid` tags the marker line only (tests count points by it)."""
     yerr = np.array([[max(y - lo, 0.0)], [max(hi - y, 0.0)]])
-    return ax.errorbar([x], [y], yerr=yerr, fmt=marker, color=color, markersize=size, capsize=2,
+    cont = ax.errorbar([x], [y], yerr=yerr, fmt=marker, color=color, markersize=size, capsize=2,
                        elinewidth=0.8, markeredgewidth=0.6, markeredgecolor="white", **kw)
+    if gid is not None:
+        cont.lines[0].set_gid(gid)
+    return cont
 
 
 def _success_axis(ax: Axes, label: str = "success rate"):
@@ -155,7 +163,8 @@ def budget_sensitivity_figure(points: Sequence[FrontierPoint], ax: Axes | None =
             variants.append(p.variant)
     with palette.report_style():
         if ax is None:
-            fig, ax = plt.subplots(figsize=(max(3.6, 0.55 * len(variants) + 1.5), 3.0), layout="constrained")
+            fig, ax = plt.subplots(figsize=(min(MAX_WIDTH_IN, max(3.6, 0.5 * len(variants) + 1.5)), 3.0),
+                                   layout="constrained")
         fig = ax.figure
         width = 0.7 / len(budgets)
         fam = {p.variant: p.family for p in pts}
@@ -404,7 +413,7 @@ def difficulty_figure(bins: Sequence[Any], families: dict[str, str] | None = Non
                 if l not in labels:
                     handles.append(h)
                     labels.append(l)
-        fig.legend(handles, labels, loc="outside lower center", ncol=min(len(labels), 4), frameon=False)
+        fig.legend(handles, labels, loc="outside lower center", ncol=min(len(labels), 5), frameon=False)
     return fig
 
 
@@ -451,7 +460,7 @@ def mechanistic_figure(
         raise ValueError("mechanistic figure: no signal with a defined correlation")
     budgets = set(mech.budgets)
     with palette.report_style():
-        fig, axs = _panels(len(wanted), axes, width_per=3.2, height=3.0)
+        fig, axs = _panels(len(wanted), axes, width_per=3.2, height=2.8)
         fams_seen = []
         for ax, s in zip(axs, wanted):
             pts = [(run_signal(r, s), r.success_rate, families.get(r.variant_hash, "custom"))

@@ -11,7 +11,7 @@ from __future__ import annotations
 from typing import Sequence
 
 from matplotlib.axes import Axes
-from matplotlib.text import Annotation
+from matplotlib.text import Annotation, Text
 from matplotlib.transforms import Bbox
 
 # Offsets in points, nearest first; right-side candidates come first because labels read left to right.
@@ -57,6 +57,7 @@ def place_labels(
         (px, plo), (_, phi) = to_disp((x, lo)), to_disp((x, hi))
         obstacles.append(Bbox.from_extents(px - 2 * pt, min(plo, phi), px + 2 * pt, max(plo, phi)))
     placed: list[Bbox] = []
+    leaders: list[tuple[tuple[float, float], tuple[float, float]]] = []
     out: list[Annotation] = []
     # Place from left to right so neighbouring labels see each other in a stable order.
     for i in sorted(range(len(texts)), key=lambda k: (xs[k], ys[k])):
@@ -69,9 +70,19 @@ def place_labels(
             )
             # labels must not make constrained layout shrink the axes after they were placed
             ann.set_in_layout(False)
-            box = ann.get_window_extent(renderer).expanded(1.06, 1.15)
+            box = _text_box(ann, renderer).expanded(1.06, 1.15)
             cost = sum(_overlap(box, b) for b in placed) * 4 + sum(_overlap(box, b) for b in obstacles)
             cost += _outside(box, axes_box) * 8
+            anchor = to_disp((xs[i], ys[i]))
+            # a leader (drawn when the label sits far away) must cross neither labels nor other leaders,
+            # and a label must not sit on an earlier leader
+            far = (dx * dx + dy * dy) ** 0.5 > _LEADER_PT
+            seg = (tuple(anchor), _nearest_on_box(box, anchor))
+            penalty = box.width * box.height
+            if far:
+                cost += penalty * sum(_seg_hits_box(seg, b) for b in placed)
+                cost += penalty * sum(_segs_cross(seg, other) for other in leaders)
+            cost += penalty * sum(_seg_hits_box(other, box) for other in leaders)
             if best_cost is None or cost < best_cost:
                 if best is not None:
                     best[0].remove()
@@ -82,6 +93,8 @@ def place_labels(
                 break
         ann, box, dx, dy = best
         if (dx * dx + dy * dy) ** 0.5 > _LEADER_PT:
+            anchor = to_disp((xs[i], ys[i]))
+            leaders.append((tuple(anchor), _nearest_on_box(box, anchor)))
             ann.remove()
             ann = ax.annotate(
                 texts[i], (xs[i], ys[i]), xytext=(dx, dy), textcoords="offset points", fontsize=fontsize,
@@ -89,10 +102,43 @@ def place_labels(
                 arrowprops=dict(arrowstyle="-", lw=0.5, color="#666666", shrinkA=0, shrinkB=3),
             )
             ann.set_in_layout(False)
-            box = ann.get_window_extent(renderer).expanded(1.06, 1.15)
+            box = _text_box(ann, renderer).expanded(1.06, 1.15)
         placed.append(box)
         out.append((i, ann))
     return [a for _, a in sorted(out, key=lambda t: t[0])]
+
+
+def _nearest_on_box(box: Bbox, p) -> tuple[float, float]:
+    return (min(max(p[0], box.x0), box.x1), min(max(p[1], box.y0), box.y1))
+
+
+def _segs_cross(s1, s2) -> bool:
+    """Proper intersection of two segments (touching end points do not count)."""
+
+    def orient(a, b, c):
+        v = (b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0])
+        return 0 if abs(v) < 1e-9 else (1 if v > 0 else -1)
+
+    (p1, p2), (q1, q2) = s1, s2
+    return orient(p1, p2, q1) * orient(p1, p2, q2) < 0 and orient(q1, q2, p1) * orient(q1, q2, p2) < 0
+
+
+def _seg_hits_box(seg, box: Bbox) -> bool:
+    """Whether a segment passes through the inside of a box (end points on its border do not count)."""
+    (x0, y0), (x1, y1) = seg
+    b = box.shrunk(0.98, 0.9)
+    if max(x0, x1) < b.x0 or min(x0, x1) > b.x1 or max(y0, y1) < b.y0 or min(y0, y1) > b.y1:
+        return False
+    if b.contains(x0, y0) or b.contains(x1, y1):
+        return True
+    corners = [(b.x0, b.y0), (b.x1, b.y0), (b.x1, b.y1), (b.x0, b.y1)]
+    return any(_segs_cross(seg, (corners[k], corners[(k + 1) % 4])) for k in range(4))
+
+
+def _text_box(ann: Annotation, renderer) -> Bbox:
+    # Annotation's own extent includes its leader line, which may cross other boxes harmlessly
+    ann.update_positions(renderer)
+    return Text.get_window_extent(ann, renderer)
 
 
 def _overlap(a: Bbox, b: Bbox) -> float:
@@ -111,5 +157,5 @@ def labels_overlap(annotations: Sequence[Annotation]) -> bool:
     if not annotations:
         return False
     renderer = annotations[0].figure.canvas.get_renderer()
-    boxes = [a.get_window_extent(renderer) for a in annotations]
+    boxes = [_text_box(a, renderer) for a in annotations]
     return any(_overlap(boxes[i], boxes[j]) > 0 for i in range(len(boxes)) for j in range(i + 1, len(boxes)))
