@@ -237,3 +237,25 @@ def test_difficulty_bins_on_shared_files_match_plain_python(bundle):
     fp_low = [int(r["success"]) for r in raw if r["variant"] == "fp16" and float(r["goal_distance_init"]) <= median]
     cell = next(c for c in res.cells if c.variant == "fp32" and c.bin == 0)
     assert (cell.n, cell.successes) == (len(fp_low), sum(fp_low))
+
+
+def test_variant_names_never_name_files(tmp_path):
+    bitmap = tmp_path / "evil.toml"
+    bitmap.write_text('default = 4\n')
+    text = HEADER + f"r,{bitmap},bA,1,2,0,1,30.5,p,d\n"
+    f = O.parse_text(text, "t.csv")  # the real resolver
+    assert not f.episodes and "not a variant name" in f.problems[0].message
+
+
+@settings(max_examples=40, deadline=None)
+@given(name=st.one_of(
+    st.from_regex(r"\A(uniform_int|mixed_int|encfp16_|ret|e)[0-9]{0,4}(p[0-9]{0,3})?(_tail|_head|_g[0-9]{1,3}|_asym)?\Z"),
+    st.text(max_size=15),
+))
+def test_fuzz_variant_names_with_the_real_resolver(name):
+    text = HEADER + "r," + name.replace(",", "").replace('"', "").replace("\n", "").replace("\r", "") + ",bA,1,2,0,1,30.5,p,d\n"
+    try:
+        f = O.parse_text(text, "t.csv")
+    except MbqError:
+        return
+    assert len(f.episodes) + len(f.problems) == f.n_rows

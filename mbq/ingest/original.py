@@ -55,6 +55,7 @@ FORMATS: dict[str, tuple[tuple[str, ...], str, str]] = {
 _DETECT_ORDER = (EPISODES, MECH, SUMMARY)
 
 _ENC_RET = re.compile(r"^encfp16_(\d+)$")
+_PLAIN_NAME = re.compile(r"^[A-Za-z0-9_.-]{1,100}$")
 
 # An mbq variant name -> VariantInfo (content hash, family, bits, size); raises an MbqError if unknown.
 Resolver = Callable[[str], VariantInfo]
@@ -290,6 +291,9 @@ def parse_text(
     resolved: dict[str, VariantInfo | MbqError] = {}
 
     def info_of(original: str) -> VariantInfo:
+        if not _PLAIN_NAME.match(original):
+            # a CSV must not make mbq read bit-map files named in it: only plain variant names resolve
+            raise _RowError(f"variant {original!r} is not a variant name (letters, digits, _ . - only)")
         if original not in resolved:
             try:
                 resolved[original] = resolver(mbq_name(original))
