@@ -12,6 +12,7 @@ COMMAND_MODULES: list[str] = [
     "plan",
     "stats",
     "imports",
+    "dinowm",
     "frontier",
     "report",
     "study",
