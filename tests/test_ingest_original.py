@@ -14,9 +14,8 @@ from mbq.errors import InputError, MbqError, UnknownNameError
 from mbq.ingest import original as O
 from mbq.records import VariantInfo
 
-TESTDATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "testdata"
-if not TESTDATA.is_dir():  # the shared folder sits beside the repository
-    TESTDATA = Path("/work/shared/testdata")
+# copies of ../shared/testdata (the original study's files), so the tests run from a clean clone
+TESTDATA = Path(__file__).resolve().parent / "data" / "original"
 EPISODES = TESTDATA / "dino-mbquant_episode_outcomes_transition_run_v2.csv"
 SUMMARY = TESTDATA / "dino-mbquant_summary_transition_run_v2.csv"
 MECH = TESTDATA / "dino-mbquant_mechanistic_metrics.csv"
@@ -259,3 +258,11 @@ def test_fuzz_variant_names_with_the_real_resolver(name):
     except MbqError:
         return
     assert len(f.episodes) + len(f.problems) == f.n_rows
+
+
+def test_vendored_copies_equal_the_shared_reference():
+    shared = Path(__file__).resolve().parents[2] / "shared" / "testdata"
+    if not shared.is_dir():
+        pytest.skip("the shared reference folder is not beside this checkout")
+    for p in (EPISODES, SUMMARY, MECH):
+        assert p.read_bytes() == (shared / p.name).read_bytes()

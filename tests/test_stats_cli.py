@@ -11,9 +11,8 @@ from typer.testing import CliRunner
 
 from mbq.cli import app
 
-TESTDATA = Path("/work/shared/testdata")
-if not TESTDATA.is_dir():
-    TESTDATA = Path(__file__).resolve().parents[2] / "shared" / "testdata"
+# copies of ../shared/testdata (the original study's files), so the tests run from a clean clone
+TESTDATA = Path(__file__).resolve().parent / "data" / "original"
 EPISODES = TESTDATA / "dino-mbquant_episode_outcomes_transition_run_v2.csv"
 SUMMARY = TESTDATA / "dino-mbquant_summary_transition_run_v2.csv"
 MECH = TESTDATA / "dino-mbquant_mechanistic_metrics.csv"
