@@ -341,7 +341,8 @@ def step_batch(states: Any, actions: Any, wall_x: Any = DEFAULT_WALL_X, door_y: 
         raise InputError(f"states {s.shape} and actions {a.shape} must have the same shape")
     p1 = s.reshape(-1, 2)
     w, d = _layout_arrays(wall_x, door_y, p1.shape[0])
-    p2 = p1 + ACTION_SCALE * a.reshape(-1, 2)
+    with np.errstate(over="ignore"):
+        p2 = p1 + ACTION_SCALE * a.reshape(-1, 2)
     if not np.all(np.isfinite(p2)):
         raise InputError("actions are too large: the proposed positions overflow")
     return _resolve(p1, p2, w, d).reshape(s.shape)
@@ -399,19 +400,29 @@ def wall_mask(wall_x: Any = DEFAULT_WALL_X, door_y: Any = DEFAULT_DOOR_Y) -> np.
     return m[0] if scalar else m
 
 
+_WIN = 15  # the dot's window: beyond 6.5 px from its nearest pixel 255 g < 0.2, so uint8(255 g) = 0
+_WIN_OFFSETS = np.arange(_WIN) - _WIN // 2
+
+
 def _dot_green(states: np.ndarray) -> np.ndarray:
     """(N, 65, 65) uint8 green/blue value 255 - uint8(255 g) of the max-normalised Gaussian dot.
 
-    The Gaussian on the pixel grid is separable and so is its maximum, so g = gy (x) gx with each factor
-    divided by its own maximum: the same values as normalising the 2-d grid, at 130 instead of 4225
-    exponentials per frame.
+    g = exp(-|c - p|^2 / (2 sigma^2)) divided by its maximum over the canvas. The Gaussian is separable
+    and so is its maximum, which sits at the pixel nearest p: g = gy (x) gx with each factor written as
+    exp(-k ((c - p)^2 - (c* - p)^2)), c* the nearest pixel (stable even for a dot far off the canvas).
+    Only a 15 x 15 window around c* can have uint8(255 g) > 0; the rest of the canvas is 255.
     """
+    n = states.shape[0]
     k = 1.0 / (2.0 * DOT_SIGMA * DOT_SIGMA)
-    gx = np.exp(-((_PIX[None, :] - states[:, 0:1]) ** 2) * k)  # (N, 65) over columns
-    gy = np.exp(-((_PIX[None, :] - states[:, 1:2]) ** 2) * k)  # (N, 65) over rows
-    gx /= gx.max(axis=1, keepdims=True)
-    gy /= gy.max(axis=1, keepdims=True)
-    return 255 - ((gy * 255.0)[:, :, None] * gx[:, None, :]).astype(np.uint8)
+    near = np.clip(np.rint(states), 0, CANVAS - 1)  # (N, 2) nearest pixel (x, y)
+    centre = np.clip(near, _WIN // 2, CANVAS - 1 - _WIN // 2)  # keep the window on the canvas
+    idx = (centre[:, :, None] + _WIN_OFFSETS[None, None, :]).astype(np.intp)  # (N, 2, WIN)
+    d2 = (idx - states[:, :, None]) ** 2 - ((near - states) ** 2)[:, :, None]
+    g = np.exp(-k * d2)  # (N, 2, WIN): [:, 0] over columns, [:, 1] over rows
+    win = 255 - ((g[:, 1] * 255.0)[:, :, None] * g[:, 0][:, None, :]).astype(np.uint8)
+    out = np.full((n, CANVAS, CANVAS), 255, dtype=np.uint8)
+    out[np.arange(n)[:, None, None], idx[:, 1][:, :, None], idx[:, 0][:, None, :]] = win
+    return out
 
 
 def _resize(frames: np.ndarray, r: np.ndarray) -> np.ndarray:
@@ -445,18 +456,16 @@ def render_batch(
         return out
     layouts, inverse = np.unique(np.stack([w, d], axis=1), axis=0, return_inverse=True)
     inverse = inverse.reshape(-1)
-    masks = wall_mask(layouts[:, 0], layouts[:, 1])  # (L, 65, 65)
+    # 255 off the wall, 0 on it: the red channel, and the cap that keeps the dot off the wall pixels
+    open_ = np.where(wall_mask(layouts[:, 0], layouts[:, 1]), 0, 255).astype(np.uint8)  # (L, 65, 65)
     resize = img_size != CANVAS
-    if resize:
-        r = _resize_matrix(CANVAS, img_size)
-        red = _resize(np.where(masks, 0.0, 255.0).astype(np.float32), r)
-    else:
-        red = np.where(masks, 0, 255).astype(np.uint8)
+    r = _resize_matrix(CANVAS, img_size) if resize else None
+    red = _resize(open_.astype(np.float32), r) if resize else open_
+    single = layouts.shape[0] == 1  # broadcast instead of gathering per frame
     for lo in range(0, n, chunk):
         hi = min(n, lo + chunk)
-        idx = inverse[lo:hi]
-        green = _dot_green(s[lo:hi])
-        green[masks[idx]] = 0
+        idx = slice(0, 1) if single else inverse[lo:hi]
+        green = np.minimum(_dot_green(s[lo:hi]), open_[idx])
         if resize:
             green = _resize(green.astype(np.float32), r)
         out[lo:hi, :, :, 0] = red[idx]
@@ -465,7 +474,7 @@ def render_batch(
     return out
 
 
-# -------------------------------------------------------------------------------------------- Gymnasium
+# ---- Gymnasium
 
 
 class WallEnv(gym.Env):
