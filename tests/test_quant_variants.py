@@ -213,3 +213,16 @@ def test_fuzz_parser_structured(doc):
     except MbqError:
         return
     assert all(b in (2, 3, 4, 5, 6, 7, 8, 16, 32) for b in rv.bitmap.values())
+
+
+def test_resolved_variant_is_immutable_picklable_and_json_friendly(model):
+    import pickle
+
+    rv = resolve_variant("uniform_int4_g32", model)
+    back = pickle.loads(pickle.dumps(rv))
+    assert back == rv and back.content_hash == rv.content_hash
+    assert json.loads(json.dumps(rv.bitmap)) == dict(rv.bitmap)
+    with pytest.raises(TypeError):
+        rv.bitmap["encoder.blocks.0.attn.qkv"] = 8  # type: ignore[index]
+    with pytest.raises(TypeError):
+        rv.options.update(group_size=None)  # type: ignore[union-attr]

@@ -204,6 +204,19 @@ def load_artifact(folder: Path, model_template: nn.Module) -> nn.Module:
         if tuple(w.shape) != tuple(t.shape):
             raise IntegrityError(f"artifact tensor {key!r} has shape {tuple(w.shape)}, model expects {tuple(t.shape)}")
         sd[key] = w.to(t.dtype)
-    model = copy.deepcopy(model_template)
-    model.load_state_dict(sd, strict=True)
+    model = _structural_copy(model_template)
+    model.load_state_dict(sd, strict=True, assign=True)
     return model.eval()
+
+
+def _structural_copy(template: nn.Module) -> nn.Module:
+    """A deep copy of `template` whose state-dict tensors are meta placeholders (to be assigned), so
+    the template's weights are never copied only to be overwritten. Other attributes (e.g.
+    non-persistent buffers such as attention masks) are copied as usual."""
+    memo: dict[int, Any] = {}
+    for t in template.state_dict(keep_vars=True).values():
+        if id(t) in memo:
+            continue
+        ph = torch.empty_like(t, device="meta")
+        memo[id(t)] = nn.Parameter(ph, requires_grad=t.requires_grad) if isinstance(t, nn.Parameter) else ph
+    return copy.deepcopy(template, memo)

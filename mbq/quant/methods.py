@@ -96,15 +96,20 @@ def _grouped(w: torch.Tensor, group_size: int | None) -> torch.Tensor:
 
 
 def dequantize(qw: QuantizedWeight) -> torch.Tensor:
-    """QuantizedWeight -> (O, I) float32 weight. The one inverse shared by memory and disk paths."""
+    """QuantizedWeight -> (O, I) float32 weight. The one inverse shared by memory and disk paths.
+
+    (code - zero) * scale in float32, computed in place on one fresh buffer (same arithmetic as the
+    out-of-place form, fewer passes over memory: loading speed matters).
+    """
     o, i = qw.shape
-    codes = _grouped(qw.codes.to(torch.float32), qw.group_size)
+    wg = _grouped(qw.codes.to(torch.float32), qw.group_size)
     if qw.zeros is None:
-        q = codes - float(qmax_of(qw.bits))
+        wg.sub_(float(qmax_of(qw.bits)))
     else:
-        q = codes - qw.zeros.to(torch.float32).unsqueeze(-1)
-    w = q * qw.scales.to(torch.float32).unsqueeze(-1)
-    return w.reshape(o, -1)[:, :i].contiguous()
+        wg.sub_(qw.zeros.to(torch.float32).unsqueeze(-1))
+    wg.mul_(qw.scales.to(torch.float32).unsqueeze(-1))
+    w = wg.reshape(o, -1)
+    return w if w.shape[1] == i else w[:, :i].contiguous()
 
 
 class RTN:

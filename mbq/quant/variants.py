@@ -46,7 +46,6 @@ import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from types import MappingProxyType
 from typing import Any
 
 from torch import nn
@@ -85,6 +84,26 @@ def check_bits(bits: Any, where: str) -> int:
     return bits
 
 
+class FrozenDict(dict):
+    """A read-only dict: JSON-serialisable and picklable like a dict, but not mutable, so a
+    variant's content cannot drift from its hash."""
+
+    def _readonly(self, *a: Any, **k: Any) -> None:
+        raise TypeError("a resolved variant is immutable; build a new one instead")
+
+    __setitem__ = __delitem__ = clear = pop = popitem = setdefault = update = _readonly  # type: ignore[assignment]
+    __ior__ = _readonly  # type: ignore[assignment]
+
+    def __reduce__(self):
+        return (FrozenDict, (dict(self),))
+
+    def __copy__(self) -> FrozenDict:
+        return self
+
+    def __deepcopy__(self, memo: dict) -> FrozenDict:
+        return self
+
+
 @dataclass(frozen=True)
 class ResolvedVariant:
     """A variant resolved against one model's layer names.
@@ -120,8 +139,8 @@ class ResolvedVariant:
             raise ConfigError(f"family {self.family!r} is not one of {', '.join(FAMILIES)}")
         if self.retention_order not in (None, "tail", "head"):
             raise ConfigError(f"retention_order must be 'tail' or 'head', not {self.retention_order!r}")
-        object.__setattr__(self, "bitmap", MappingProxyType(dict(sorted(bitmap.items()))))
-        object.__setattr__(self, "options", MappingProxyType(options))
+        object.__setattr__(self, "bitmap", FrozenDict(sorted(bitmap.items())))
+        object.__setattr__(self, "options", FrozenDict(options))
         h = hashlib.sha256(self.identity_json().encode()).hexdigest()
         if self.content_hash and self.content_hash != h:
             raise IntegrityError(f"variant {self.name!r}: recorded hash {self.content_hash[:12]} != content {h[:12]}")

@@ -1,0 +1,69 @@
+"""Load time of packed quantized artifacts against full-precision weights.
+
+    .venv/bin/python benchmarks/bench_quant_load.py [--preset dinowm] [--repeat 5]
+
+Writes fp32, fp16 and packed artifacts of a randomly initialised model into a temporary folder, then
+times (best of --repeat) `load_artifact` of each, and the model's own checkpoint loader on the fp32
+checkpoint, and prints each time with its ratio to the fp32 baseline (ratio <= 1: no slower).
+Also times quantize+pack (write) for reference. Figures only; nothing is asserted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+from mbq.model import build_model, load_checkpoint, save_checkpoint
+from mbq.quant import load_artifact, resolve_variant, write_artifact
+
+
+def best_of(fn, repeat: int) -> float:
+    times = []
+    for _ in range(repeat):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return min(times)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--preset", default="dinowm")
+    ap.add_argument("--repeat", type=int, default=5)
+    ap.add_argument("--threads", type=int, default=0, help="torch threads (0 = leave the default)")
+    ap.add_argument("--variants", default="uniform_int4,uniform_int3,mixed_int6,uniform_int4_asym_g128")
+    args = ap.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    t = time.perf_counter()
+    model = build_model(args.preset, seed=0).eval()
+    print(f"preset {args.preset}: {sum(v.numel() for v in model.state_dict().values()):,} values, "
+          f"built in {time.perf_counter() - t:.1f} s, torch threads {torch.get_num_threads()}")
+    with tempfile.TemporaryDirectory() as tmp:
+        root = Path(tmp)
+        ck = save_checkpoint(model, root / "ckpt")
+        base_ck = best_of(lambda: load_checkpoint(ck), args.repeat)
+        rows = []
+        fp32 = write_artifact(model, resolve_variant("fp32", model), root / "fp32")
+        base = best_of(lambda: load_artifact(root / "fp32", model), args.repeat)
+        rows.append(("fp32 artifact (baseline)", fp32.weights_bytes, None, base))
+        rows.append(("fp32 checkpoint (load_checkpoint)", (ck / "model.safetensors").stat().st_size, None, base_ck))
+        for name in ["fp16", *[v for v in args.variants.split(",") if v]]:
+            rv = resolve_variant(name, model)
+            t = time.perf_counter()
+            info = write_artifact(model, rv, root / name)
+            wt = time.perf_counter() - t
+            lt = best_of(lambda: load_artifact(root / name, model), args.repeat)
+            rows.append((name, info.weights_bytes, wt, lt))
+    print(f"{'artifact':36s} {'file MiB':>9s} {'write s':>8s} {'load s':>8s} {'load / fp32':>11s}")
+    for name, nbytes, wt, lt in rows:
+        w = f"{wt:8.3f}" if wt is not None else " " * 8
+        print(f"{name:36s} {nbytes / 2**20:9.2f} {w} {lt:8.3f} {lt / base:11.2f}")
+
+
+if __name__ == "__main__":
+    main()
