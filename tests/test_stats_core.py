@@ -403,3 +403,15 @@ def test_sources_are_never_mixed():
     with pytest.raises(InputError, match="sources"):
         S.difficulty_bins(eps + other, [A, B], "bA")
     assert S.single_source(eps) == "mbq"
+
+
+@pytest.mark.parametrize("alpha", [0.01, 0.05, 0.2])
+def test_power_rejection_region_equals_binomtest(alpha):
+    from mbq.stats.power import critical_counts
+
+    ks = np.arange(0, 36)
+    c = critical_counts(ks, alpha)
+    for k, ck in zip(ks.tolist(), c.tolist()):
+        for x in range(k + 1):
+            rejects = k > 0 and sps.binomtest(x, k, 0.5).pvalue <= alpha
+            assert rejects == (ck >= 0 and (x <= ck or x >= k - ck)), (k, x, ck)
