@@ -26,6 +26,19 @@ def _mib(x: float | None) -> Num | None:
     return None if x is None else Num(x, 1)
 
 
+def _without_empty(table: Table, column: str) -> Table:
+    """The table without `column` when no row has a value in it (e.g. no artifact was written)."""
+    from dataclasses import replace
+
+    j = list(table.columns).index(column)
+    if any(r[j] is not None for r in table.rows):
+        return table
+    align = table.alignment
+    return replace(table, columns=[c for k, c in enumerate(table.columns) if k != j],
+                   rows=[[c for k, c in enumerate(r) if k != j] for r in table.rows], align=align[:j] + align[j + 1:],
+                   notes=tuple(n for n in table.notes if not n.startswith("Disk")))
+
+
 def core_outcomes_table(points: Sequence[FrontierPoint]) -> Table:
     """Success per budget (run-level mean and CI) and size per variant, one row per variant."""
     from mbq.report.figures import variant_sort_key
@@ -47,15 +60,15 @@ def core_outcomes_table(points: Sequence[FrontierPoint]) -> Table:
             p = by_var[h].get(b)
             row += [None, None, None] if p is None else [Num(p.success), Interval(p.ci_low, p.ci_high), p.n_seeds]
         rows.append(row)
-    return Table(
+    return _without_empty(Table(
         key="core-outcomes",
         title="Core outcomes",
         caption="Planning success per budget and model size per variant.",
         columns=cols,
         rows=rows,
         align="ll" + "r" * (len(cols) - 2),
-        notes=(RUN_CI_NOTE, "Size: the paper's idealised packed convention; Disk: bytes of mbq's packed artifact."),
-    )
+        notes=(RUN_CI_NOTE, "Size: the paper's idealised packed-size convention.", "Disk: bytes of mbq's packed artifact."),
+    ), "Disk (MiB)")
 
 
 def frontier_table(points: Sequence[FrontierPoint]) -> Table:
@@ -69,7 +82,7 @@ def frontier_table(points: Sequence[FrontierPoint]) -> Table:
                      Interval(p.ci_low, p.ci_high), p.n_seeds, bool(p.pareto)])
         if i + 1 < len(pts) and pts[i + 1].budget != p.budget:
             rules.add(i)
-    return Table(
+    return _without_empty(Table(
         key="frontier-table",
         title="Success-size frontier",
         caption="Variants by size within each budget; Pareto marks the non-dominated points (smaller and more successful).",
@@ -78,7 +91,7 @@ def frontier_table(points: Sequence[FrontierPoint]) -> Table:
         align="lllrrrrrc",
         rules_after=frozenset(rules),
         notes=(RUN_CI_NOTE, "Variants without a recorded size are never on the frontier."),
-    )
+    ), "Disk (MiB)")
 
 
 def paired_effects_table(study_rows: Sequence[Any], extra: Sequence[Any] = ()) -> Table:
