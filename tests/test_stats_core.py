@@ -387,7 +387,7 @@ def test_study_table_default_comparisons_and_holm():
 
 def test_stats_core_is_pure():
     code = (
-        "import sys, mbq.stats, mbq.stats.power, mbq.stats.study; "
+        "import sys, mbq.stats, mbq.stats.power, mbq.stats.study, mbq.ingest.original; "
         "bad = [m for m in ('typer', 'rich', 'sqlmodel', 'sqlalchemy', 'mbq.db', 'matplotlib') if m in sys.modules]; "
         "print(bad); sys.exit(1 if bad else 0)"
     )
