@@ -379,7 +379,7 @@ def commit_episode(reg: Registry, task: EpisodeTask, result: Any) -> bool:
 class Progress(Protocol):
     """What `plan_cells` reports to (the CLI renders it with rich)."""
 
-    def start(self, total: int) -> None: ...
+    def start(self, total: int) -> None: ...  # called again when the total shrinks
     def variant(self, name: str, n_tasks: int) -> None: ...
     def advance(self, task: EpisodeTask, result: Any) -> None: ...
 
@@ -388,14 +388,26 @@ class _Heartbeat:
     """Refreshes the heartbeat of the runs this process holds, from a daemon thread."""
 
     def __init__(self, reg: Registry, run_ids: Iterable[int], every_s: float):
-        self.reg, self.run_ids, self.every_s = reg, set(run_ids), every_s
+        self.reg, self.every_s = reg, every_s
+        self._ids = set(run_ids)
+        self._lock = threading.Lock()
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._loop, name="mbq-heartbeat", daemon=True)
 
+    def add(self, run_id: int) -> None:
+        with self._lock:
+            self._ids.add(run_id)
+
+    def discard(self, run_id: int) -> None:
+        with self._lock:
+            self._ids.discard(run_id)
+
     def _loop(self) -> None:
         while not self._stop.wait(self.every_s):
+            with self._lock:
+                ids = sorted(self._ids)
             try:
-                self.reg.heartbeat(sorted(self.run_ids))
+                self.reg.heartbeat(ids)
             except RegistryError:
                 pass  # a busy registry delays one beat; the grace period is many beats long
 
@@ -440,19 +452,7 @@ def plan_cells(
     outcome = PlanOutcome(run_ids=sorted(set(setup.run_ids.values())), notes=list(setup.notes))
     version = code_version()
 
-    # Claim the runs with work; a run held by another live process is left to it.
-    claimed: set[int] = set()
-    for vw in setup.work:
-        for rid in sorted({t.run_id for t in vw.tasks}):
-            ok, note = reg.claim_run(rid, grace_s, code_version=version)
-            if ok:
-                claimed.add(rid)
-                if note:
-                    outcome.notes.append(f"run {rid}: {note}")
-            else:
-                outcome.skipped_busy.append(f"run {rid}: {note}")
-        vw.tasks = [t for t in vw.tasks if t.run_id in claimed]
-    total = sum(len(w.tasks) for w in setup.work)
+    total = setup.n_tasks
     if progress is not None:
         progress.start(total)
 
@@ -462,19 +462,27 @@ def plan_cells(
         if progress is not None:
             progress.advance(task, result)
 
+    claimed: set[int] = set()
     try:
-        with _Heartbeat(reg, claimed, heartbeat_s):
+        with _Heartbeat(reg, claimed, heartbeat_s) as beat:
             for vw in setup.work:
+                before = len(vw.tasks)
+                vw.tasks = _claim(reg, vw.tasks, grace_s, version, outcome, beat)
+                claimed.update(t.run_id for t in vw.tasks)
+                if len(vw.tasks) != before and progress is not None:
+                    total -= before - len(vw.tasks)
+                    progress.start(total)
                 if not vw.tasks:
                     continue
                 if progress is not None:
                     progress.variant(vw.name, len(vw.tasks))
                 model = build_variant_model(setup.model, vw.resolved)
                 compute_episodes(model, vw.tasks, setup.budget, reference_model=setup.model, on_done=on_done, max_batch=max_batch)
+                del model
                 for rid in sorted({t.run_id for t in vw.tasks}):
                     reg.close_run_if_complete(rid, release=True)
+                    beat.discard(rid)
                     claimed.discard(rid)
-                del model
     except KeyboardInterrupt:
         _release(reg, claimed, "pending", None)
         raise Interrupted(
@@ -485,6 +493,30 @@ def plan_cells(
         _release(reg, claimed, "failed", f"{type(e).__name__}: {e}")
         raise
     return outcome
+
+
+def _claim(
+    reg: Registry, tasks: list[EpisodeTask], grace_s: float, version: str, outcome: PlanOutcome, beat: "_Heartbeat"
+) -> list[EpisodeTask]:
+    """Claim the runs of `tasks` just before planning them; keep the tasks of the runs now held.
+
+    A run held by another live process is left to it. Another process may have planned some episodes
+    since `prepare_plan` looked, so what is stored is read again after the claim.
+    """
+    keep: list[EpisodeTask] = []
+    for rid in sorted({t.run_id for t in tasks}):
+        ok, note = reg.claim_run(rid, grace_s, code_version=version)
+        if not ok:
+            outcome.skipped_busy.append(f"run {rid}: {note}")
+            continue
+        if note:
+            outcome.notes.append(f"run {rid}: {note}")
+        if reg.close_run_if_complete(rid):  # finished by someone else meanwhile: closed as done here
+            continue
+        beat.add(rid)
+        stored = reg.stored_episodes(rid)
+        keep += [t for t in tasks if t.run_id == rid and t.episode not in stored]
+    return keep
 
 
 def _release(reg: Registry, run_ids: Iterable[int], state: str, error: str | None) -> None:

@@ -52,7 +52,10 @@ class _RichProgress:
         self.ok = self.n = 0
 
     def start(self, total: int) -> None:
-        self.task = self.p.add_task("planning", total=total)
+        if self.task is None:
+            self.task = self.p.add_task("planning", total=total)
+        else:  # runs taken by another process leave fewer episodes to plan
+            self.p.update(self.task, total=total)
 
     def variant(self, name: str, n_tasks: int) -> None:
         self.name, self.ok, self.n = name, 0, 0
