@@ -415,3 +415,12 @@ def test_power_rejection_region_equals_binomtest(alpha):
         for x in range(k + 1):
             rejects = k > 0 and sps.binomtest(x, k, 0.5).pvalue <= alpha
             assert rejects == (ck >= 0 and (x <= ck or x >= k - ck)), (k, x, ck)
+
+
+def test_duplicate_count_is_about_the_compared_variants():
+    other = VariantInfo("fp32", "h_fp", "full")
+    eps = [ep(A, "bA", 1, 0, True), ep(B, "bA", 1, 0, False), ep(other, "bA", 1, 0, True), ep(other, "bA", 1, 0, True)]
+    r = S.paired_result(eps, A, B, "bA", n_resamples=10)
+    assert r.n_duplicates_dropped == 0
+    r = S.paired_result(eps + [ep(B, "bA", 1, 0, True)], A, B, "bA", n_resamples=10)
+    assert r.n_duplicates_dropped == 1 and r.stats.b_only == 0 and r.stats.a_only == 1  # first B record kept

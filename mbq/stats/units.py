@@ -207,7 +207,9 @@ def paired_units(episodes: Sequence[EpisodeRecord], hash_a: str, hash_b: str, bu
             "the two variants are one configuration (same content hash); a paired comparison needs two"
         )
     single_source(episodes)
-    kept, dedup = dedupe_episodes(episodes)
+    # duplicates are counted among the two variants' records only (within the budget asked for)
+    mine = [r for r in episodes if r.variant_hash in (hash_a, hash_b) and (budget is None or r.budget == budget)]
+    kept, dedup = dedupe_episodes(mine)
     a = outcomes_by_unit(kept, hash_a, budget)
     b = outcomes_by_unit(kept, hash_b, budget)
     common = sorted(set(a) & set(b))
