@@ -134,3 +134,12 @@ def test_real_model_plugs_into_rollout(tmp_path):
     ref = net.rollout(net.encode(imgs, torch.full((2, 2), 30.0)), torch.zeros(2, 3, net.frameskip * net.action_dim))
     assert out.visual.shape == ref.visual.shape and torch.isfinite(out.visual).all()
     assert not torch.equal(out.visual, ref.visual)  # quantization changed the predictions
+
+
+def test_variant_of_another_model_is_refused(model):
+    other = SynthWorld(d=13, blocks=5, pred_layers=2)
+    rv = resolve_variant("uniform_int4", other)
+    with pytest.raises(ConfigError, match="another model"):
+        apply_variant(model, rv)
+    with pytest.raises(ConfigError, match="another model"):
+        size_report(model, rv)

@@ -48,10 +48,6 @@ def _safe(name: str) -> str:
     return re.sub(r"[^A-Za-z0-9_.-]+", "_", name)[:60] or "variant"
 
 
-def _mib(b: int) -> str:
-    return f"{b / 2**20:.3f}"
-
-
 def _bits_label(b: int) -> str:
     return "fp32" if b == 32 else "fp16" if b == 16 else f"int{b}"
 
@@ -62,15 +58,20 @@ def _group_label(rv, group: str) -> str:
 
 
 def _size_table(rep, title: str) -> Table:
+    """Per group: paper-convention MiB and the bytes its tensors take in the artifact file."""
     t = Table(title=title)
     t.add_column("group")
     t.add_column("paper MiB", justify="right")
-    t.add_column("packed bytes", justify="right")
+    t.add_column("bytes in file", justify="right")
     t.add_column("values", justify="right")
     t.add_column("int layers", justify="right")
     for g, s in rep.groups.items():
         t.add_row(g, f"{s.paper_mib:.3f}", f"{s.payload_bytes:,}", f"{s.numel:,}", str(s.n_quantized))
-    t.add_row("total", f"{rep.total_mib:.3f}", f"{rep.payload_bytes:,}", f"{rep.numel:,}",
+    total = rep.payload_bytes
+    if rep.disk_bytes is not None:
+        t.add_row("header + JSON", "", f"{rep.disk_bytes - rep.payload_bytes:,}", "", "")
+        total = rep.disk_bytes
+    t.add_row("total", f"{rep.total_mib:.3f}", f"{total:,}", f"{rep.numel:,}",
               str(sum(s.n_quantized for s in rep.groups.values())), style="bold")
     return t
 

@@ -14,18 +14,21 @@ import torch
 from torch import nn
 
 from mbq.errors import ConfigError
-from mbq.quant.groups import all_linears
+from mbq.quant.groups import all_linears, quantizable_linears
 from mbq.quant.methods import INT_BITS, QuantizedWeight, dequantize, get_method
 from mbq.quant.variants import ResolvedVariant
 
 
 def _check_layers(model: nn.Module, resolved: ResolvedVariant) -> dict[str, nn.Linear]:
+    """The model's Linear layers, after checking the bit map covers exactly its quantizable ones."""
     linears = all_linears(model)
-    missing = [n for n in resolved.bitmap if n not in linears]
-    if missing:
+    quant = set(quantizable_linears(model))
+    missing = [n for n in resolved.bitmap if n not in quant]
+    extra = sorted(quant - set(resolved.bitmap))
+    if missing or extra:
+        what = f"{missing[0]!r} is not a quantizable Linear of this model" if missing else f"{extra[0]!r} is not in its bit map"
         raise ConfigError(
-            f"variant {resolved.name!r} was resolved for another model: {len(missing)} layer(s) such as "
-            f"{missing[0]!r} are not Linear layers of this one; resolve it against this model"
+            f"variant {resolved.name!r} was resolved for another model ({what}); resolve it against this model"
         )
     return linears
 
