@@ -90,3 +90,12 @@ def test_different_noise_seeds_give_different_plans():
     other = EpisodeSpec(s.start, s.goal, s.wall_x, s.door_y, s.noise_seed + 1)
     a, c = plan_episodes(LinearToyModel(), [s, other], b)
     assert a.final_state != c.final_state
+
+
+def test_benchmark_helper_compares_batched_and_looped_outcomes():
+    from mbq.plan.bench import bench_planner, bench_specs
+
+    b = Budget("t", goal_H=2, opt_steps=2, max_iter=1, samples=16, topk=4)
+    r = bench_planner(LinearToyModel(), b, bench_specs(3))
+    assert r.identical is True and r.episodes == 3 and r.loop_s > 0 and r.speedup > 0
+    assert set(r.to_dict()) >= {"episodes_per_min", "speedup", "batched_s", "loop_s", "identical"}
