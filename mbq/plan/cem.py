@@ -30,6 +30,8 @@ import torch
 from mbq.plan.budgets import Budget
 from mbq.plan.protocol import Latent, WorldModel
 
+MIN_BATCH = 32  # smallest batch handed to the model (see _rollout_min_batch)
+
 # oracle(plans (Ea, H, A) normalised, episode indices (Ea,) into the batch) -> success (Ea,) bool
 Oracle = Callable[[torch.Tensor, np.ndarray], np.ndarray]
 
@@ -83,6 +85,24 @@ def draw_candidates(
     return torch.cat([mean.unsqueeze(1), rest], dim=1)
 
 
+def _rollout_min_batch(model: WorldModel, z0: Latent, actions: torch.Tensor) -> Latent:
+    """model.rollout, with batches below MIN_BATCH padded (copies of the last row) and cut back.
+
+    CPU kernels take other code paths, with other rounding, for a handful of rows; padding keeps an
+    episode's result independent of how many episodes share its call even for tiny sample counts.
+    """
+    n = actions.shape[0]
+    if n >= MIN_BATCH:
+        return model.rollout(z0, actions)
+    pad = MIN_BATCH - n
+
+    def grow(t: torch.Tensor) -> torch.Tensor:
+        return torch.cat([t, t[-1:].expand(pad, *t.shape[1:])])
+
+    out = model.rollout(Latent(grow(z0.visual), grow(z0.proprio)), grow(actions))
+    return Latent(out.visual[:n], out.proprio[:n])
+
+
 def cem_plan(
     model: WorldModel,
     z0: Latent,
@@ -124,7 +144,7 @@ def cem_plan(
         it = torch.from_numpy(idx).to(dev)
         cand = draw_candidates(mean[it], std[it], [generators[i] for i in idx], s)  # (Ea, S, H, A)
         z_start = Latent(z0.visual[it], z0.proprio[it]).expand_batch(s)
-        pred = model.rollout(z_start, cand.reshape(idx.size * s, h, action_dim))
+        pred = _rollout_min_batch(model, z_start, cand.reshape(idx.size * s, h, action_dim))
         cost = last_frame_cost(pred, Latent(z_goal.visual[it], z_goal.proprio[it]), budget.alpha, s)  # (Ea, S)
         best = torch.topk(cost, k, dim=1, largest=False, sorted=True)
         elites = torch.gather(cand, 1, best.indices[:, :, None, None].expand(-1, -1, h, action_dim))

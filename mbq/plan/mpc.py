@@ -23,10 +23,12 @@ Deliberate differences from the original, documented here and in the README:
 Determinism: each episode draws its CEM noise from its own torch.Generator seeded with
 `EpisodeSpec.noise_seed` (see `episode_noise_seed`), so its outcome does not depend on the other
 episodes of the batch, their order, or the process. The batched model calls rely on the model's row
-results not depending on the batch size. Rollouts always have a large batch (episodes x samples); the
-small calls (encoding observations, the open-loop divergence rollouts) are made in fixed-size blocks
-of `_BLOCK` rows, padded, because CPU kernels switch to other code paths (with other rounding) for a
-handful of rows. tests/test_plan_determinism.py checks bit-identical results across compositions.
+results not depending on the batch size: CEM rollouts have a large batch (episodes x samples, padded
+to at least MIN_BATCH sequences), and the small calls (encoding observations, the open-loop divergence
+rollouts) are made in fixed-size blocks of `_BLOCK` rows, padded, because CPU kernels switch to other
+code paths (with other rounding) for a handful of rows. tests/test_plan_determinism.py checks
+bit-identical results across batch compositions, orders and processes, and benchmarks/bench_planner.py
+checks the batched and per-episode outcomes of the real model at the benchmark's thread count.
 """
 
 from __future__ import annotations
@@ -43,11 +45,11 @@ import torch
 from mbq.env import SUCCESS_RADIUS, check_states, render_batch, step_batch
 from mbq.errors import ConfigError, InputError
 from mbq.plan.budgets import Budget
-from mbq.plan.cem import cem_plan
+from mbq.plan.cem import MIN_BATCH, cem_plan
 from mbq.plan.protocol import Latent, WorldModel
 from mbq.records import SIGNALS
 
-_BLOCK = 32  # rows per small model call (encode, open-loop divergence rollouts)
+_BLOCK = MIN_BATCH  # rows per small model call (encode, open-loop divergence rollouts)
 _NOISE_SEED_VERSION = "mbq-plan-noise/v1"
 _SIGNAL_KEYS = ("div_visual_emb", "div_proprio_emb", "visual_dist", "div_visual_emb_fpenc")
 assert set(_SIGNAL_KEYS) == set(SIGNALS), "EpisodeResult.signals must carry exactly mbq.records.SIGNALS"
