@@ -269,3 +269,63 @@ def test_cli_imports_registers_and_refuses_to_overwrite(run1, tmp_path):
     assert r.exit_code == 1 and "already holds a checkpoint" in r.output
     r = runner.invoke(app, ["import", "dinowm", str(run1.run_dir), "--dinov2", str(run1.dinov2), "--name", "x"])
     assert r.exit_code == 1 and "statistics are missing" in r.output
+
+
+def test_unlisted_optimiser_classes_can_be_dropped_without_running_them(run1, tmp_path, monkeypatch):
+    import sys
+    import types
+
+    marker = tmp_path / "ran"
+
+    class Sched:  # an accelerate class mbq does not list; its code must never run on load
+        def __setstate__(self, state):
+            marker.touch()
+
+    mod = types.ModuleType("accelerate_extra")
+    Sched.__module__, Sched.__qualname__ = mod.__name__, "Sched"
+    mod.Sched = Sched
+    monkeypatch.setitem(sys.modules, mod.__name__, mod)
+    s = Sched()
+    s.lr = 0.1
+    ck = _copy(run1, tmp_path) / "checkpoints" / "model_latest.pth"
+    torch.save({"epoch": 1, "sched": s}, ck)
+    monkeypatch.delitem(sys.modules, mod.__name__)
+    with pytest.raises(UnsafePickleError, match=r"refused global accelerate_extra\.Sched"):
+        ing.read_checkpoint(ck)
+    with pytest.raises(InputError, match="no 'predictor' module"):  # admitted, dropped, and nothing else there
+        ing.read_checkpoint(ck, extra_dropped=("accelerate_extra.Sched",))
+    assert not marker.exists()
+
+
+def test_device_cuda_without_cuda_is_a_clear_error(run1, tmp_path):
+    if torch.cuda.is_available():
+        pytest.skip("CUDA is available here")
+    with pytest.raises(InputError, match="CUDA is not available"):
+        ing.import_dinowm(run1.run_dir, run1.dinov2, tmp_path / "m", stats=run1.stats, device="cuda")
+
+
+def test_unresolved_interpolations_are_followed(tmp_path):
+    text = hydra_text(Tiny()).replace("\nnum_hist: 3\n", "\nnum_hist: ${model.num_hist}\n")
+    text = text.replace("  num_hist: 3\n", "  num_hist: 3\n", 1)
+    (tmp_path / "hydra.yaml").write_text(text)
+    assert ing.read_hydra(tmp_path / "hydra.yaml").num_hist == 3
+
+
+from hypothesis import HealthCheck, given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+_YAML_ALPHABET = st.sampled_from(list("ab: -'\"[]{},#|>&*!\n  0123.e+_$") + ["\n  ", "\n- ", ": ", "null", "true"])
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(st.lists(_YAML_ALPHABET, max_size=60).map("".join) | st.text(max_size=80))
+def test_any_yaml_text_parses_or_raises_a_config_error(tmp_path, text):
+    try:
+        parse_yaml(text)
+    except ConfigError:
+        pass
+    (tmp_path / "hydra.yaml").write_text(text, encoding="utf-8")
+    try:
+        ing.read_hydra(tmp_path / "hydra.yaml")
+    except (ConfigError, InputError):
+        pass

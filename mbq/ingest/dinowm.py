@@ -39,7 +39,7 @@ from typing import Any, Callable
 import torch
 
 from mbq import __version__
-from mbq.errors import ConfigError, InputError, IntegrityError, MbqError
+from mbq.errors import ConfigError, InputError, IntegrityError, MbqError, UnsafePickleError
 from mbq.ingest import safe_pickle
 from mbq.ingest.safe_pickle import Dropped, ModuleShim
 
@@ -408,15 +408,31 @@ class HydraSettings:
         return d
 
 
-def _get(cfg: dict, path: str, source: str, kind: type, default: Any = ...) -> Any:
-    """The setting at a dotted path, checked to be of `kind` (int, float, bool or str)."""
+_INTERP = re.compile(r"\$\{([A-Za-z_][\w]*(?:\.[A-Za-z_][\w]*)*)\}$")
+
+
+def _lookup(cfg: dict, path: str, depth: int = 0) -> Any:
+    """The value at a dotted path; a plain `${other.key}` interpolation (left unresolved in a Hydra
+    `.hydra/config.yaml`) is followed to the key it names."""
     node: Any = cfg
     for part in path.split("."):
         node = node.get(part) if isinstance(node, dict) else None
         if node is None:
-            if default is ...:
-                raise ConfigError(f"{source}: missing setting '{path}' (DINO-WM writes it into hydra.yaml)")
-            return default
+            return None
+    if isinstance(node, str) and depth < 8:
+        m = _INTERP.match(node)
+        if m:
+            return _lookup(cfg, m.group(1), depth + 1)
+    return node
+
+
+def _get(cfg: dict, path: str, source: str, kind: type, default: Any = ...) -> Any:
+    """The setting at a dotted path, checked to be of `kind` (int, float, bool or str)."""
+    node = _lookup(cfg, path)
+    if node is None:
+        if default is ...:
+            raise ConfigError(f"{source}: missing setting '{path}' (DINO-WM writes it into hydra.yaml)")
+        return default
     is_num = isinstance(node, (int, float)) and not isinstance(node, bool)
     if kind is float and is_num:
         return float(node)
@@ -536,7 +552,10 @@ def read_checkpoint(path: str | os.PathLike, *, extra_dropped: tuple[str, ...] =
     policy = safe_pickle.DINOWM_POLICY
     if extra_dropped:
         policy = policy.extend(policy.name, dropped=extra_dropped)
-    obj = safe_pickle.load(p, policy)
+    try:
+        obj = safe_pickle.load(p, policy)
+    except UnsafePickleError as e:
+        raise UnsafePickleError(f"{e}{_refusal_hint(p, policy)}") from None
     if not isinstance(obj, dict):
         raise InputError(f"{p} holds a {type(obj).__name__}, not DINO-WM's dict of modules")
     modules: dict[str, ModuleShim] = {}
@@ -563,6 +582,24 @@ def read_checkpoint(path: str | os.PathLike, *, extra_dropped: tuple[str, ...] =
     if isinstance(epoch, torch.Tensor) and epoch.numel() == 1:
         epoch = int(epoch.item())
     return DinoWMCheckpoint(modules, epoch if isinstance(epoch, int) else None, dropped, other)
+
+
+def _refusal_hint(path: Path, policy: safe_pickle.Policy) -> str:
+    """Every global of the file outside the policy (read from the opcodes, nothing is run), and a hint."""
+    try:
+        names = safe_pickle.pickle_globals(path)
+    except MbqError:
+        return ""
+    refused = [n for n in names if tuple(n.rsplit(".", 1)) not in policy.table
+               and tuple(n.replace("__builtin__.", "builtins.", 1).rsplit(".", 1)) not in policy.table]
+    if not refused:
+        return ""
+    hint = f". All globals outside the allow-list: {', '.join(refused[:12])}{' ...' if len(refused) > 12 else ''}"
+    if any(n.startswith(("models.dino", "dinov2.", "torch.hub")) for n in refused):
+        hint += ". A run trained with train_encoder: true also pickles the encoder, which mbq does not read"
+    if any(n.startswith(("accelerate.", "torch.optim.", "torch.amp.", "torch.cuda.amp.")) for n in refused):
+        hint += ". Optimiser or accelerate classes can be admitted as inert dropped objects (--drop-class)"
+    return hint
 
 
 _DINOV2_WRAPPERS = ("model", "state_dict", "teacher", "student")
