@@ -56,6 +56,8 @@ def place_labels(
     for x, lo, hi in avoid_bars:
         (px, plo), (_, phi) = to_disp((x, lo)), to_disp((x, hi))
         obstacles.append(Bbox.from_extents(px - 2 * pt, min(plo, phi), px + 2 * pt, max(plo, phi)))
+    n_markers = len(texts) + len(avoid_xy)
+    anchors = [tuple(to_disp((x, y))) for x, y in zip(xs, ys)]
     placed: list[Bbox] = []
     leaders: list[tuple[tuple[float, float], tuple[float, float]]] = []
     out: list[Annotation] = []
@@ -82,6 +84,12 @@ def place_labels(
             if far:
                 cost += penalty * sum(_seg_hits_box(seg, b) for b in placed)
                 cost += penalty * sum(_segs_cross(seg, other) for other in leaders)
+                # a leader through another point's marker reads as pointing at that point
+                cost += penalty * sum(_seg_hits_box(seg, b) for b in obstacles[:n_markers] if not b.contains(*anchor))
+            else:
+                # without a leader, the label must sit nearer its own point than any other labelled point
+                own = _dist_to_box(box, anchor)
+                cost += penalty * sum(_dist_to_box(box, a) + 1.0 < own for k, a in enumerate(anchors) if k != i)
             cost += penalty * sum(_seg_hits_box(other, box) for other in leaders)
             if best_cost is None or cost < best_cost:
                 if best is not None:
@@ -106,6 +114,11 @@ def place_labels(
         placed.append(box)
         out.append((i, ann))
     return [a for _, a in sorted(out, key=lambda t: t[0])]
+
+
+def _dist_to_box(box: Bbox, p) -> float:
+    q = _nearest_on_box(box, p)
+    return ((q[0] - p[0]) ** 2 + (q[1] - p[1]) ** 2) ** 0.5
 
 
 def _nearest_on_box(box: Bbox, p) -> tuple[float, float]:
