@@ -1,7 +1,186 @@
-"""`mbq env` commands (being built)."""
+"""`mbq env render` (a PNG of a start/goal pair and a trajectory) and `mbq data wall` (a dataset).
+
+The core (mbq.env) is imported inside the commands so that `mbq --help` stays fast; matplotlib is
+used here only, never by the core.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Annotated, Optional
 
 import typer
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+from mbq.commands.common import console
+from mbq.errors import InputError
+
+env_app = typer.Typer(name="env", help="Look at the Wall environment.", no_args_is_help=True)
+data_app = typer.Typer(name="data", help="Generate training data.", no_args_is_help=True)
+
+
+def parse_point(text: str, option: str) -> tuple[float, float]:
+    """"X,Y" -> (x, y) floats; InputError naming the option otherwise."""
+    parts = text.replace(" ", "").split(",")
+    try:
+        x, y = (float(p) for p in parts)
+    except ValueError:
+        raise InputError(f"{option} takes two numbers X,Y (e.g. {option} 12.5,30), got {text!r}") from None
+    return x, y
+
+
+def read_actions(path: Path) -> list[tuple[float, float]]:
+    """A JSON list of [ax, ay] pairs (or {"actions": [...]}) -> list of pairs; InputError otherwise."""
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise InputError(f"cannot read actions from {path}: {e}") from None
+    if isinstance(data, dict):
+        data = data.get("actions")
+    if not isinstance(data, list):
+        raise InputError(f"{path} must hold a JSON list of [ax, ay] pairs (or {{\"actions\": [...]}})")
+    out = []
+    for i, a in enumerate(data):
+        ok = isinstance(a, list) and len(a) == 2 and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in a)
+        if not ok:
+            raise InputError(f"{path}: action {i} must be a pair of numbers [ax, ay], got {a!r}")
+        out.append((float(a[0]), float(a[1])))
+    return out
+
+
+@env_app.command("render")
+def render(
+    start: Annotated[str, typer.Option("--start", help="Start state X,Y in canvas pixels.")],
+    goal: Annotated[str, typer.Option("--goal", help="Goal state X,Y in canvas pixels.")],
+    layout: Annotated[Optional[str], typer.Option("--layout", help="Wall layout W,D (default 32,30).")] = None,
+    img_size: Annotated[int, typer.Option("--img-size", min=8, max=512, help="Side of the model's view.")] = 32,
+    actions: Annotated[
+        Optional[Path],
+        typer.Option("--actions", exists=True, dir_okay=False, help="JSON list of [ax, ay] actions to execute from the start."),
+    ] = None,
+    out: Annotated[Path, typer.Option("--out", "-o", dir_okay=False, help="PNG file to write.")] = Path("wall.png"),
+) -> None:
+    """Write a PNG of the world: the canvas with start, goal and trajectory, and the model's views."""
+    import numpy as np
+
+    from mbq.env import CANVAS, Layout, check_states, distance, render_batch, rollout_batch
+
+    lay = Layout.parse(layout)
+    s = check_states(parse_point(start, "--start"), lay)
+    g = check_states(parse_point(goal, "--goal"), lay)
+    acts = read_actions(actions) if actions is not None else []
+    traj = rollout_batch(s[None], np.array(acts, dtype=np.float64).reshape(1, -1, 2), lay.wall_x, lay.door_y)[0]
+    final = traj[-1]
+    canvas = render_batch(final[None], CANVAS, lay.wall_x, lay.door_y)[0]
+    views = render_batch(np.stack([s, g, final]), img_size, lay.wall_x, lay.door_y)
+    d_final = float(distance(final, g))
+    _figure(canvas, views, traj, g, lay, img_size, d_final, bool(acts), out)
+    msg = f"wrote {out}: start ({s[0]:.2f}, {s[1]:.2f}), goal ({g[0]:.2f}, {g[1]:.2f}), distance {float(distance(s, g)):.2f}"
+    if acts:
+        msg += (
+            f"; after {len(acts)} actions at ({final[0]:.2f}, {final[1]:.2f}), distance {d_final:.2f}, "
+            f"{'success' if d_final < 4.5 else 'no success'}"
+        )
+    console.print(msg, highlight=False)
+
+
+def _figure(canvas, views, traj, goal, lay, img_size: int, d_final: float, with_actions: bool, out: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n_views = 3 if with_actions else 2
+    fig, axes = plt.subplots(
+        1, 1 + n_views, figsize=(4.2 + 2.6 * n_views, 4.9), gridspec_kw={"width_ratios": [1.6] + [1] * n_views},
+        layout="constrained",
+    )
+    ax = axes[0]
+    ax.imshow(canvas, interpolation="nearest", extent=(-0.5, 64.5, 64.5, -0.5))
+    if len(traj) > 1:
+        ax.plot(traj[:, 0], traj[:, 1], "-", color="tab:blue", lw=1.2, marker=".", ms=3, label="trajectory")
+    ax.plot(*traj[0], "o", mfc="none", mec="tab:red", ms=10, mew=1.5, label="start")
+    ax.plot(*goal, "x", color="tab:green", ms=10, mew=2.5, label="goal")
+    ax.add_patch(plt.Circle(tuple(goal), 4.5, fill=False, ec="tab:green", ls="--", lw=1))
+    title = f"world 65x65, W={lay.wall_x}, D={lay.door_y}"
+    if with_actions:
+        title += f"\n{len(traj) - 1} steps, final distance {d_final:.2f}"
+    ax.set_title(title, fontsize=9)
+    ax.set_xlabel("x (column)")
+    ax.set_ylabel("y (row)")
+    ax.legend(loc="lower left", fontsize=7, framealpha=0.9)
+    names = ["start", "goal", "final"][:n_views]
+    for a, img, name in zip(axes[1:], views, names):
+        a.imshow(img, interpolation="nearest")
+        a.set_title(f"{name}, as the model sees it ({img_size}x{img_size})", fontsize=8)
+        a.set_xticks([])
+        a.set_yticks([])
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+
+
+@data_app.command("wall")
+def data_wall(
+    episodes: Annotated[int, typer.Option("--episodes", "-n", min=1, max=1_000_000, help="Number of episodes.")] = 1920,
+    length: Annotated[int, typer.Option("--length", "-T", min=1, max=10_000, help="Actions per episode (T + 1 frames).")] = 16,
+    seed: Annotated[int, typer.Option("--seed", min=0, help="Seed of the whole dataset.")] = 0,
+    out: Annotated[Path, typer.Option("--out", "-o", dir_okay=False, help="safetensors file to write.")] = Path(
+        "wall-data.safetensors"
+    ),
+    img_size: Annotated[int, typer.Option("--img-size", min=8, max=512, help="Image side.")] = 32,
+    door_share: Annotated[
+        float, typer.Option("--door-share", min=0.0, max=1.0, help="Share of episodes built to pass through the door.")
+    ] = 0.3,
+    random_layout: Annotated[
+        bool, typer.Option("--random-layout", help="A random layout per episode (W in [20,45), D in [10,55)).")
+    ] = False,
+) -> None:
+    """Generate random-walk (and door-passing) Wall trajectories with images and statistics."""
+    from mbq.env.data import generate_dataset, save_dataset
+
+    frames = episodes * (length + 1)
+    est = frames * img_size * img_size * 3
+    if est > 8 * 2**30:
+        raise InputError(f"{episodes} x {length + 1} frames at {img_size}px would need {est / 2**30:.1f} GiB; ask for fewer")
+    t0 = time.perf_counter()
+    columns = (
+        TextColumn("{task.description:<9}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), TimeRemainingColumn()
+    )
+    with Progress(*columns, console=console, transient=False) as progress:
+        tasks: dict[str, int] = {}
+
+        def report(stage: str, done: int, total: int) -> None:
+            if stage not in tasks:
+                tasks[stage] = progress.add_task(stage, total=total)
+            progress.update(tasks[stage], completed=done)
+
+        ds = generate_dataset(
+            episodes, length, seed, img_size=img_size, door_share=door_share, random_layout=random_layout, progress=report
+        )
+        digest = save_dataset(ds, out)
+    m, st = ds.meta, ds.stats
+    console.print(
+        f"wrote {out} ({out.stat().st_size / 2**20:.1f} MiB) in {time.perf_counter() - t0:.1f} s: {episodes} episodes x "
+        f"{length + 1} frames at {img_size}x{img_size}, layout {m['layout']}\n"
+        f"door episodes {m['door_episodes']} (crossing {m['door_crossed']}); episodes visiting both rooms {m['crossed']}\n"
+        f"action mean {_pair(st.action_mean)} std {_pair(st.action_std)}; "
+        f"proprio mean {_pair(st.proprio_mean)} std {_pair(st.proprio_std)}\n"
+        f"content hash {digest}",
+        highlight=False,
+    )
+
+
+def _pair(v) -> str:
+    return "(" + ", ".join(f"{float(x):.4g}" for x in v) + ")"
 
 
 def register(app: typer.Typer) -> None:
     """Add this module's commands to the root app."""
+    app.add_typer(env_app)
+    app.add_typer(data_app)
+
+
+__all__ = ["data_app", "env_app", "parse_point", "read_actions", "register"]
