@@ -123,3 +123,24 @@ def test_errors():
         _spec((10, 10), (np.nan, 20))
     with pytest.raises(InputError):
         EpisodeSpec(np.array([10.0, 10.0]), np.array([20.0, 20.0]), 32, 30, -1)
+
+
+def test_random_policy_floor_latches_like_the_planner():
+    from mbq.plan import random_policy_episodes
+
+    model = _scripted((0.0, 1.0))
+    specs = [_spec((10, 10), (10, 16)), _spec((10, 10), (10, 36)), _spec((10, 10), (25, 55))]
+    b = Budget("t", goal_H=1, opt_steps=1, max_iter=3, samples=8, topk=2)
+    r0, r1, r2 = random_policy_episodes(model, specs, b)
+    assert (r0.success, r0.env_steps, r0.mpc_iters) == (True, 1, 1)
+    assert (r1.success, r1.env_steps, r1.mpc_iters) == (True, 11, 3)
+    assert (r2.success, r2.env_steps, r2.mpc_iters, r2.success_step) == (False, 15, 3, None)
+    assert r2.final_state == pytest.approx((10.0, 40.0), abs=1e-4)
+    assert all(r.forward_passes == 0 and math.isnan(r.signals["div_visual_emb"]) for r in (r0, r1, r2))
+    # deterministic per episode, whatever the batch
+    toy = LinearToyModel()
+    specs = [_spec((10, 10), (24, 30), 1), _spec((20, 50), (12, 22), 2)]
+    a = random_policy_episodes(toy, specs, b)
+    c = random_policy_episodes(toy, specs[::-1], b)[::-1]
+    assert [x.final_state for x in a] == [x.final_state for x in c]
+    assert a[0].final_state != a[1].final_state

@@ -2,7 +2,8 @@
 
 Public API: budgets (`Budget`, `BUILTIN_BUDGETS`, `get_budget`, `load_budgets`), episodes
 (`EpisodeSpec`, `episode_noise_seed`), the batched planner (`plan_episodes` -> `EpisodeResult`),
-`batch_visual_divergence` (the original's batch-norm definition) and the batched CEM (`cem_plan`).
+`batch_visual_divergence` (the original's batch-norm definition), the batched CEM (`cem_plan`) and
+the random-policy floor (`random_policy_episodes`).
 """
 
 from mbq.plan.budgets import (
@@ -22,6 +23,7 @@ from mbq.plan.mpc import (
     batch_visual_divergence,
     episode_noise_seed,
     plan_episodes,
+    random_policy_episodes,
 )
 from mbq.plan.protocol import Latent, WorldModel
 
@@ -44,4 +46,5 @@ __all__ = [
     "load_budgets",
     "parse_budgets",
     "plan_episodes",
+    "random_policy_episodes",
 ]

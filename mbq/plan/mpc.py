@@ -434,3 +434,55 @@ def _simulate(state: np.ndarray, raw: np.ndarray, goals: np.ndarray, wall_x: np.
         ok[live[hit]] = True
         step_at[live[hit]] = t + 1
     return ok, step_at, s
+
+
+def random_policy_episodes(model: WorldModel, specs: Sequence[EpisodeSpec], budget: Budget) -> list[EpisodeResult]:
+    """The random-policy floor under `budget`: the same execution, random actions instead of plans.
+
+    Each episode executes max_iter * goal_H model actions drawn from N(0, var_scale^2) in the
+    normalised action space (from its own generator seeded with noise_seed), denormalised with the
+    model's statistics, with the same success latching and holding as `plan_episodes`. No world-model
+    forward pass is made (forward_passes = 0, the divergence signals are NaN; visual_dist is measured).
+    Returns one EpisodeResult per spec, in order.
+    """
+    specs = list(specs)
+    if not specs:
+        return []
+    if budget.frameskip != int(model.frameskip):
+        raise ConfigError(f"budget {budget.name!r} has frameskip {budget.frameskip} but the model uses {model.frameskip}")
+    t0 = time.perf_counter()
+    device = _model_device(model)
+    width = int(model.frameskip) * int(model.action_dim)
+    n_act = budget.max_iter * budget.goal_H
+    per_iter = budget.goal_H * int(model.frameskip)
+    with torch.inference_mode():
+        noise = torch.stack(
+            [torch.randn((n_act, width), generator=torch.Generator().manual_seed(s.noise_seed)) for s in specs]
+        )
+        raw = model.denormalize_actions((noise * budget.var_scale).to(device)).double().cpu().numpy()
+    starts = np.stack([s.start for s in specs])
+    goals = np.stack([s.goal for s in specs])
+    wx = np.array([s.wall_x for s in specs], dtype=np.int64)
+    dy = np.array([s.door_y for s in specs], dtype=np.int64)
+    ok, step_at, final = _simulate(starts, raw, goals, wx, dy)
+    img = int(model.img_size)
+    vis = np.abs(
+        render_batch(final, img, wx, dy).astype(np.float64) - render_batch(goals, img, wx, dy).astype(np.float64)
+    ).reshape(len(specs), -1).mean(axis=1)
+    share = (time.perf_counter() - t0) / len(specs)
+    nan = math.nan
+    return [
+        EpisodeResult(
+            success=bool(ok[i]),
+            final_dist=float(np.linalg.norm(final[i] - goals[i])),
+            init_dist=specs[i].init_dist,
+            mpc_iters=int(-(-int(step_at[i]) // per_iter)),
+            env_steps=int(step_at[i]),
+            wall_time_s=share,
+            forward_passes=0,
+            final_state=(float(final[i, 0]), float(final[i, 1])),
+            signals={"div_visual_emb": nan, "div_proprio_emb": nan, "visual_dist": float(vis[i]), "div_visual_emb_fpenc": nan},
+            success_step=int(step_at[i]) if ok[i] else None,
+        )
+        for i in range(len(specs))
+    ]
