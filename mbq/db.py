@@ -30,6 +30,7 @@ import hashlib
 import json
 import math
 import os
+import shutil
 import socket
 import sqlite3
 from dataclasses import dataclass, field
@@ -505,8 +506,17 @@ def _translate(e: BaseException, path: Path) -> RegistryError:
             f"{path} is not a usable mbq registry (not a SQLite database, or damaged/truncated: {msg}); "
             "point --db / MBQ_DB at another file"
         )
-    if "disk" in low and "full" in low:
-        return RegistryError(f"registry {path}: the disk is full ({msg}); free space and rerun to resume")
+    if ("disk" in low and "full" in low) or "disk i/o error" in low:
+        try:
+            free = shutil.disk_usage(path.resolve().parent).free
+        except OSError:
+            free = None
+        if "full" in low or (free is not None and free < 4 * 2**20):
+            return RegistryError(
+                f"registry {path}: the disk is full ({free if free is not None else '?'} bytes free; SQLite said: "
+                f"{msg}); nothing half-written was kept: free some space and rerun to resume"
+            )
+        return RegistryError(f"registry {path}: disk I/O error ({msg}); check the disk and rerun to resume")
     if "unable to open" in low:
         return RegistryError(f"cannot open registry {path} ({msg}); check the path and its folder")
     return RegistryError(f"registry {path}: {msg}")
@@ -567,6 +577,11 @@ class Registry:
             ok = size == 0 or _sqlite_header_ok(p)
         except OSError as e:
             raise RegistryError(f"cannot read registry {p}: {e.strerror}") from e
+        if not self.readonly and not (os.access(p, os.W_OK) and os.access(p.parent, os.W_OK)):
+            raise RegistryError(
+                f"registry {p} is read-only (the file or its folder cannot be written); read-only commands "
+                "such as `mbq runs list` and `mbq goals show` still work, write commands need a writable copy"
+            )
         if size == 0 and self.readonly:
             raise RegistryError(f"registry {p} is empty; create it with `mbq goals` or `mbq plan`")
         if not ok:
@@ -578,6 +593,15 @@ class Registry:
         if self.readonly:
             uri = f"file:{self.path.resolve().as_posix()}?mode=ro"
             conn = sqlite3.connect(uri, uri=True, timeout=BUSY_TIMEOUT_MS / 1000, check_same_thread=False)
+            try:
+                conn.execute("SELECT COUNT(*) FROM sqlite_master").fetchone()
+            except sqlite3.OperationalError:
+                # A WAL registry in a folder nobody may write to (read-only mount, another user's folder):
+                # SQLite cannot create the shared-memory file, so read it as an immutable file instead.
+                conn.close()
+                conn = sqlite3.connect(
+                    uri + "&immutable=1", uri=True, timeout=BUSY_TIMEOUT_MS / 1000, check_same_thread=False
+                )
         else:
             conn = sqlite3.connect(str(self.path), timeout=BUSY_TIMEOUT_MS / 1000, check_same_thread=False)
         # We issue BEGIN ourselves (IMMEDIATE for writes); pysqlite must not open transactions for us.

@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import os
 import shutil
 import sqlite3
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -144,3 +147,48 @@ def test_default_path_and_artifacts_dir(tmp_path):
     assert reg.path == tmp_path / "mbq.db"
     assert reg.artifacts_dir == tmp_path / "mbq-artifacts"
     assert open_registry(tmp_path / "study.db").artifacts_dir == tmp_path / "study-artifacts"
+
+
+_NO_MOUNT = "needs root and mount namespaces (unshare -m) to mount a read-only folder or a tiny tmpfs"
+
+
+def _can_mount() -> bool:
+    if os.geteuid() != 0 or shutil.which("unshare") is None:
+        return False
+    probe = subprocess.run(["unshare", "-m", "sh", "-c", "mount --bind / /mnt && mount -o remount,ro,bind /mnt"], capture_output=True)
+    return probe.returncode == 0
+
+
+@pytest.mark.skipif(not _can_mount(), reason=_NO_MOUNT)
+def test_registry_on_a_read_only_mount_reads_and_refuses_writes_clearly(tmp_path):
+    folder = tmp_path / "ro"
+    folder.mkdir()
+    shutil.copy(V1, folder / "r.db")
+    open_registry(folder / "r.db").close()  # upgrade; closing removes the -wal and -shm files
+    py = f"{sys.executable} -m mbq"
+    script = (
+        f"mount --bind {folder} {folder} && mount -o remount,ro,bind {folder} && "
+        f"{py} runs list --db {folder}/r.db && {py} goals --db {folder}/r.db --seeds 1 --episodes 1"
+    )
+    r = subprocess.run(["unshare", "-m", "sh", "-c", script], capture_output=True, text=True, timeout=120)
+    assert "uniform_int4" in r.stdout  # the read-only command worked
+    assert r.returncode == 1 and r.stderr.strip().startswith("error: registry") and "read-only" in r.stderr
+    assert "Traceback" not in r.stderr
+
+
+@pytest.mark.skipif(not _can_mount(), reason=_NO_MOUNT)
+def test_full_disk_is_a_clear_error_and_the_registry_stays_readable(tmp_path):
+    folder = tmp_path / "small"
+    folder.mkdir()
+    py = f"{sys.executable} -m mbq"
+    script = (
+        f"mount -t tmpfs -o size=400k tmpfs {folder} && cp {V1} {folder}/r.db && "
+        f"{py} goals --db {folder}/r.db --seeds 1 --episodes 1 >/dev/null && "
+        f"(dd if=/dev/zero of={folder}/fill bs=1k count=10000 2>/dev/null; true) && "
+        f"{{ {py} goals --db {folder}/r.db --seeds 50 --episodes 100; echo rc=$?; }} && "
+        f"{py} goals show --db {folder}/r.db"
+    )
+    r = subprocess.run(["unshare", "-m", "sh", "-c", script], capture_output=True, text=True, timeout=120)
+    assert "rc=1" in r.stdout, r.stdout + r.stderr
+    assert "the disk is full" in r.stderr and "Traceback" not in r.stderr
+    assert "seed 1: 2 episodes" in r.stdout  # unchanged and readable
