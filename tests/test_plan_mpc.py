@@ -144,3 +144,39 @@ def test_random_policy_floor_latches_like_the_planner():
     c = random_policy_episodes(toy, specs[::-1], b)[::-1]
     assert [x.final_state for x in a] == [x.final_state for x in c]
     assert a[0].final_state != a[1].final_state
+
+
+def test_batched_execution_matches_a_step_by_step_loop():
+    """_simulate (batched, latching) against a plain per-episode loop over the single-env rule."""
+    from mbq.plan.mpc import _simulate
+
+    rng = np.random.default_rng(0)
+    n, t = 12, 30
+    starts = np.column_stack([rng.uniform(8, 25, n), rng.uniform(8, 56, n)])
+    goals = starts + rng.normal(0, 8, (n, 2))
+    goals = np.clip(goals, 6, 26)
+    raw = rng.normal(0, 1.0, (n, t, 2))
+    ok, step_at, final = _simulate(starts, raw, goals, np.full(n, 32), np.full(n, 30))
+    for i in range(n):
+        s, hit = starts[i].copy(), None
+        for k in range(t):
+            s = step_batch(s[None], raw[i, k][None], 32, 30)[0]
+            if np.linalg.norm(s - goals[i]) < 4.5:
+                hit = k + 1
+                break
+        assert ok[i] == (hit is not None)
+        assert step_at[i] == (hit if hit is not None else t)
+        np.testing.assert_array_equal(final[i], s)
+    assert 0 < ok.sum() < n  # both kinds occur
+
+
+def test_training_mode_is_restored_and_reference_shape_is_checked():
+    from mbq.model import build_model
+
+    model = build_model("tiny", seed=1)
+    model.train()
+    b = Budget("t", goal_H=1, opt_steps=1, max_iter=1, samples=8, topk=2)
+    plan_episodes(model, [_spec((10, 10), (40, 50))], b)
+    assert model.training
+    with pytest.raises(ConfigError, match="reference model"):
+        plan_episodes(model, [_spec((10, 10), (40, 50))], b, reference_model=LinearToyModel(img_size=16))
