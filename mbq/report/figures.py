@@ -399,6 +399,9 @@ def difficulty_figure(bins: Sequence[Any], families: dict[str, str] | None = Non
                 ys = [c.success if c.success is not None else 0.0 for c in cells]
                 ax.bar(xs, ys, width=w * 0.92, color=colors[name], edgecolor="white", linewidth=0.4,
                        label=name, gid=f"bars:{b.budget}:{name}")
+                for x, c in zip(xs, cells):
+                    if c.success == 0:  # a zero-height bar is invisible: say it is a measured zero
+                        ax.text(x, 0.01, "0", ha="center", va="bottom", fontsize=6, color=colors[name])
             ax.set_xticks(range(b.n_bins))
             ax.set_xticklabels([f"{_bin_name(i, b.n_bins)}\n{b.edges[i]:.0f}–{b.edges[i + 1]:.0f} px\nn={b.units_per_bin[i]}"
                                 for i in range(b.n_bins)])
@@ -428,7 +431,7 @@ def _bin_name(i: int, k: int) -> str:
 # --- (5) mechanistic scatter ------------------------------------------------------------------------------
 
 SIGNAL_LABELS = {
-    "final_dist": "mean final state distance (px)",
+    "final_dist": "final state distance (px)",
     "div_visual_emb": "visual-embedding divergence",
     "div_proprio_emb": "proprio-embedding divergence",
 }
@@ -482,9 +485,10 @@ def mechanistic_figure(
             row = rows[s]
             txt = f"Spearman ρ = {row.rho:.2f}" if row.rho is not None else "ρ undefined"
             if row.ci_low is not None:
-                txt += f"\n95% CI [{row.ci_low:.2f}, {row.ci_high:.2f}]"
-            txt += f"\nn = {row.n_points} runs"
-            ax.text(0.97, 0.97, txt, transform=ax.transAxes, ha="right", va="top", fontsize=7.5,
+                txt += f"\n[{row.ci_low:.2f}, {row.ci_high:.2f}], n = {row.n_points}"
+            else:
+                txt += f"\nn = {row.n_points}"
+            ax.text(0.97, 0.97, txt, transform=ax.transAxes, ha="right", va="top", fontsize=6.5,
                     bbox=dict(boxstyle="round,pad=0.3", fc="white", ec="#cccccc", lw=0.5))
             ax.set_xlabel(SIGNAL_LABELS.get(s, s))
             _success_axis(ax, "run-level success rate")
