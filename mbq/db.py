@@ -1075,10 +1075,7 @@ class Registry:
         # The original's batch definition: one Frobenius norm over the run's episodes, i.e. the root of
         # the sum of the per-episode squared norms. It grows with the number of episodes (kept only to
         # compare with published numbers).
-        for run_signal, ep_signal in (
-            ("batch_div_visual_emb", "div_visual_emb"),
-            ("batch_div_proprio_emb", "div_proprio_emb"),
-        ):
+        for run_signal, ep_signal in zip(RUN_SIGNALS, ("div_visual_emb", "div_proprio_emb")):
             vals = list(
                 s.exec(
                     select(EpisodeSignalRow.value)
