@@ -33,6 +33,7 @@ checks the batched and per-episode outcomes of the real model at the benchmark's
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import math
 import time
@@ -143,6 +144,12 @@ class EpisodeResult:
     div_proprio_sq: float = math.nan
     success_step: int | None = None
     cem_steps: int = 0
+
+    def to_dict(self) -> dict:
+        """JSON-ready dict (NaN signals stay NaN floats; json.dumps writes them as NaN)."""
+        d = dataclasses.asdict(self)
+        d["final_state"] = list(self.final_state)
+        return d
 
 
 def batch_visual_divergence(results: Sequence[EpisodeResult], proprio: bool = False) -> float:
