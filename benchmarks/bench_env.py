@@ -1,0 +1,58 @@
+"""Speed of the Wall environment: batched steps, rendering, and dataset generation.
+
+    .venv/bin/python benchmarks/bench_env.py [--frames 100000] [--repeat 3]
+
+Prints best-of-repeat wall times and rates for step_batch (N states at once, against a Python loop
+of single-state calls), render_batch at 32 and 65 px for one fixed and for per-state random layouts,
+and generate_dataset at the original's size (1920 episodes x 17 frames). Figures only; nothing is
+asserted. CPU time is printed too, since wall time suffers when other jobs share the machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from mbq.env import render_batch, step_batch
+from mbq.env.data import generate_dataset
+
+
+def best_of(fn, repeat: int) -> tuple[float, float]:
+    wall, cpu = [], []
+    for _ in range(repeat):
+        t, c = time.perf_counter(), time.process_time()
+        fn()
+        wall.append(time.perf_counter() - t)
+        cpu.append(time.process_time() - c)
+    return min(wall), min(cpu)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--frames", type=int, default=100_000)
+    ap.add_argument("--repeat", type=int, default=3)
+    args = ap.parse_args()
+    rng = np.random.default_rng(0)
+    n = args.frames
+    s = rng.uniform(5, 59, size=(n, 2))
+    a = rng.normal(size=(n, 2))
+    w, d = rng.integers(20, 45, size=n), rng.integers(10, 55, size=n)
+
+    def line(name: str, t: tuple[float, float], count: int, unit: str) -> None:
+        print(f"{name:<44} {t[0]:8.3f} s wall {t[1]:8.3f} s cpu  {count / t[0]:12,.0f} {unit}/s")
+
+    line(f"step_batch, {n:,} states", best_of(lambda: step_batch(s, a), args.repeat), n, "steps")
+    k = min(n, 2000)
+    t_loop = best_of(lambda: [step_batch(s[i : i + 1], a[i : i + 1]) for i in range(k)], 1)
+    line(f"step_batch one state at a time, {k:,} calls", t_loop, k, "steps")
+    for size in (32, 65):
+        line(f"render_batch {size}px, fixed layout", best_of(lambda: render_batch(s, size), args.repeat), n, "frames")
+    line("render_batch 32px, random layout per frame", best_of(lambda: render_batch(s, 32, w, d), args.repeat), n, "frames")
+    t = best_of(lambda: generate_dataset(1920, 16, seed=0), 1)
+    line("generate_dataset 1920 x 17 frames, 32px", t, 1920 * 17, "frames")
+
+
+if __name__ == "__main__":
+    main()
