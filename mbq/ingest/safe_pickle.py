@@ -512,6 +512,17 @@ DINOWM_DROPPED_CLASSES: tuple[str, ...] = (
     "accelerate.utils.dataclasses.GradientAccumulationPlugin",
     "accelerate.utils.dataclasses.DataLoaderConfiguration",
     "accelerate.utils.dataclasses.ProjectConfiguration",
+    "accelerate.utils.dataclasses.SageMakerDistributedType",
+    "accelerate.utils.dataclasses.RNGType",
+    "accelerate.utils.dataclasses.LoggerType",
+    "accelerate.utils.dataclasses.AutocastKwargs",
+    "accelerate.utils.dataclasses.GradScalerKwargs",
+    "accelerate.utils.dataclasses.DistributedDataParallelKwargs",
+    "accelerate.utils.dataclasses.InitProcessGroupKwargs",
+    "accelerate.utils.dataclasses.DeepSpeedPlugin",
+    "accelerate.utils.dataclasses.FullyShardedDataParallelPlugin",
+    "accelerate.utils.dataclasses.MegatronLMPlugin",
+    "accelerate.utils.dataclasses.TorchTensorParallelPlugin",
     "torch.optim.adamw.AdamW",
     "torch.optim.adam.Adam",
     "torch.optim.sgd.SGD",
@@ -568,8 +579,15 @@ class _Archive:
                 self.close()
                 raise InputError(f"{path} was written on a {order}-endian machine; mbq reads only {sys.byteorder}-endian")
 
+    def _check_record(self, info: zipfile.ZipInfo) -> None:
+        # torch stores records uncompressed; a compressed record that inflates enormously is a zip bomb
+        if info.compress_type != zipfile.ZIP_STORED and info.file_size > 64 * max(info.compress_size, 1) + (1 << 20):
+            raise IntegrityError(f"{self.path}: record {info.filename} inflates {info.file_size} bytes from "
+                                 f"{info.compress_size}; refused")
+
     def pickle_bytes(self) -> bytes:
         try:
+            self._check_record(self.zf.getinfo(self.prefix + "data.pkl"))
             return self.zf.read(self.prefix + "data.pkl")
         except (zipfile.BadZipFile, zlib.error, OSError, EOFError) as e:
             raise IntegrityError(f"{self.path}: data.pkl cannot be read: {e}") from e
@@ -580,6 +598,7 @@ class _Archive:
             info = self.zf.getinfo(name)
         except KeyError:
             raise IntegrityError(f"{self.path}: storage record {name} is missing; the checkpoint is truncated") from None
+        self._check_record(info)
         itemsize = torch.empty((), dtype=dtype).element_size()
         if info.file_size != numel * itemsize:
             raise IntegrityError(
@@ -618,17 +637,15 @@ _PY2_MODULES = {"__builtin__": "builtins", "copy_reg": "copyreg"}
 
 
 class _RestrictedUnpickler(pickle.Unpickler):
-    def __init__(self, data: bytes, archive: _Archive, policy: Policy, seen: set[str]):
+    def __init__(self, data: bytes, archive: _Archive, policy: Policy):
         super().__init__(io.BytesIO(data))
-        self._archive, self._policy, self._seen = archive, policy, seen
+        self._archive, self._policy = archive, policy
         self._storages: dict[str, _Storage] = {}
 
     def find_class(self, module: str, name: str) -> Any:
         # protocol-2 pickles (torch.save's default) spell builtins the Python 2 way
         module = _PY2_MODULES.get(module, module)
-        obj = self._policy.lookup(module, name)
-        self._seen.add(f"{module}.{name}")
-        return obj
+        return self._policy.lookup(module, name)
 
     def persistent_load(self, pid: Any) -> Any:
         if not (isinstance(pid, tuple) and len(pid) >= 5 and pid[0] == "storage"):
@@ -659,7 +676,7 @@ def load(path: str | Path, policy: Policy = TENSOR_POLICY) -> Any:
     try:
         data = archive.pickle_bytes()
         try:
-            return _RestrictedUnpickler(data, archive, policy, set()).load()
+            return _RestrictedUnpickler(data, archive, policy).load()
         except (UnsafePickleError, IntegrityError, InputError):
             raise
         except RecursionError as e:
