@@ -83,7 +83,7 @@ def render(
             f"; after {len(acts)} actions at ({final[0]:.2f}, {final[1]:.2f}), distance {d_final:.2f}, "
             f"{'success' if d_final < 4.5 else 'no success'}"
         )
-    console.print(msg, highlight=False)
+    console.print(msg, highlight=False, soft_wrap=True)
 
 
 def _figure(canvas, views, traj, goal, lay, img_size: int, d_final: float, with_actions: bool, out: Path) -> None:
@@ -170,6 +170,7 @@ def data_wall(
         f"proprio mean {_pair(st.proprio_mean)} std {_pair(st.proprio_std)}\n"
         f"content hash {digest}",
         highlight=False,
+        soft_wrap=True,
     )
 
 
