@@ -1,7 +1,170 @@
-"""`mbq train` commands (being built)."""
+"""`mbq train` and `mbq models show`: train a world model; show a checkpoint's configuration and sizes."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Annotated, Optional
 
 import typer
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+from rich.table import Table
+
+from mbq.commands.common import console
+
+_PHASES = {
+    "data": "generating data",
+    "encoder": "encoder (masked patches)",
+    "encode": "encoding frames",
+    "predictor": "predictor + decoder",
+    "eval": "held-out rollout",
+}
+
+
+def train(
+    preset: Annotated[str, typer.Option("--preset", "-p", help="Model preset: tiny, wall-small (default), dinowm.")] = "wall-small",
+    data: Annotated[
+        Optional[Path],
+        typer.Option("--data", dir_okay=False, help="Dataset file ('mbq data wall'); generated and written here if missing."),
+    ] = None,
+    out: Annotated[Optional[Path], typer.Option("--out", "-o", file_okay=False, help="Checkpoint folder to write.")] = None,
+    seed: Annotated[int, typer.Option("--seed", min=0, help="Seed of initialisation, split, batches and masks.")] = 0,
+    epochs: Annotated[
+        Optional[float], typer.Option("--epochs", min=0.01, help="Predictor epochs (default: the preset's).")
+    ] = None,
+    threads: Annotated[
+        Optional[int], typer.Option("--threads", min=1, help="torch CPU threads (default: torch's choice).")
+    ] = None,
+) -> None:
+    """Train a world model: self-supervised encoder, then predictor and decoder on frozen latents."""
+    import dataclasses
+
+    import torch
+
+    from mbq.model import get_preset, save_checkpoint
+    from mbq.model.train import TRAIN_PRESETS, TrainConfig, Trajectories, generate_data, train_world_model
+
+    cfg = get_preset(preset)
+    tc = TRAIN_PRESETS.get(cfg.name, TrainConfig())
+    if epochs is not None:
+        tc = dataclasses.replace(tc, pred_epochs=float(epochs))
+    if threads is not None:
+        torch.set_num_threads(threads)
+    out = out or Path("runs") / f"{cfg.name}-seed{seed}"
+    t0 = time.perf_counter()
+    with Progress(
+        TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
+        TextColumn("{task.fields[info]}"), TimeElapsedColumn(), TimeRemainingColumn(), console=console,
+    ) as bar:
+        tasks: dict[str, int] = {}
+
+        def progress(phase: str, done: int, total: int, metrics: dict[str, float]) -> None:
+            if phase not in tasks:
+                tasks[phase] = bar.add_task(_PHASES.get(phase, phase), total=total, info="")
+            info = "  ".join(f"{k} {v:.4f}" for k, v in metrics.items())
+            bar.update(tasks[phase], completed=done, total=total, info=info)
+
+        from mbq.env.data import load_dataset, save_dataset
+
+        if data is not None and data.exists():
+            ds = load_dataset(data)
+        else:
+            ds = generate_data(tc.data, cfg.img_size, progress)
+            if data is not None:
+                save_dataset(ds, data)
+        trajectories = Trajectories.from_wall_dataset(ds)
+        result = train_world_model(cfg, trajectories, config=tc, seed=seed, progress=progress)
+    folder = save_checkpoint(
+        result.model, out, seed=seed, dataset_hash=result.dataset_hash, metrics=result.metrics,
+        extra={"name": cfg.name, "train_command": _command(preset, data, out, seed, epochs)},
+    )
+    _print_rollout(result.metrics.get("rollout", {}))
+    m = result.metrics
+    console.print(
+        f"predictor val loss {m.get('predictor_val_loss', float('nan')):.5f}, "
+        f"encoder val loss {m.get('encoder_val_loss', float('nan')):.5f}"
+    )
+    console.print(f"wrote {folder}  (weights sha256 {result.model.info['weight_hash'][:16]}...)")
+    console.print(f"training took {result.wall_time_s:.0f} s ({time.perf_counter() - t0:.0f} s with data)")
+
+
+def _command(preset: str, data: Path | None, out: Path, seed: int, epochs: float | None) -> str:
+    parts = ["mbq train", f"--preset {preset}", f"--seed {seed}", f"--out {out}"]
+    if data is not None:
+        parts.append(f"--data {data}")
+    if epochs is not None:
+        parts.append(f"--epochs {epochs:g}")
+    return " ".join(parts)
+
+
+def _print_rollout(r: dict) -> None:
+    if not r:
+        return
+    t = Table(title="open-loop rollout on held-out trajectories (model steps of 5 env steps)")
+    t.add_column("step", justify="right")
+    for c in ("visual MSE", "stand-still visual MSE", "proprio MSE", "position error px", "stand-still px"):
+        t.add_column(c, justify="right")
+    for k in range(len(r["visual_mse"])):
+        t.add_row(
+            str(k + 1), f"{r['visual_mse'][k]:.4f}", f"{r['still_visual_mse'][k]:.4f}", f"{r['proprio_mse'][k]:.4f}",
+            f"{r['pos_err_px'][k]:.2f}", f"{r['still_pos_err_px'][k]:.2f}",
+        )
+    console.print(t)
+
+
+models_app = typer.Typer(help="World-model checkpoints.", no_args_is_help=True)
+
+
+@models_app.command("show")
+def show(
+    ref: Annotated[str, typer.Argument(help="'default' (the shipped model), a checkpoint folder or model.json, or a preset name.")] = "default",
+    as_json: Annotated[bool, typer.Option("--json", help="Print the sidecar metadata as JSON.")] = False,
+) -> None:
+    """Show a model's configuration, parameter counts per group, and weight hash."""
+    from mbq.model import PRESETS, build_model, load_model, param_counts
+
+    if ref in PRESETS and not Path(ref).exists():
+        model, label = build_model(ref, device="meta"), f"preset {ref} (meta device, no weights)"
+    else:
+        model, label = load_model(ref), ref
+    info = model.info
+    if as_json:
+        console.print_json(json.dumps(info or {"config": model.config.to_dict()}))
+        return
+    cfg = model.config
+    e, p = cfg.encoder, cfg.predictor
+    console.print(f"[bold]{label}[/bold]  ({cfg.name})")
+    console.print(
+        f"encoder  ViT {e.depth} blocks, dim {e.dim}, {e.heads} heads, MLP {e.mlp_dim}, patch {e.patch_size} at "
+        f"{e.img_size} px ({e.num_patches} patches)"
+    )
+    console.print(
+        f"predictor depth {p.depth}, width {cfg.token_dim} ({cfg.visual_dim} + {cfg.proprio_emb_dim} + "
+        f"{cfg.action_emb_dim}), {p.heads} x {p.dim_head} heads, MLP {p.mlp_dim}, num_hist {cfg.num_hist}"
+    )
+    console.print(f"decoder  {cfg.decoder.kind if cfg.decoder else 'none'}; frameskip {cfg.frameskip}")
+    t = Table()
+    for c in ("group", "parameters", "Linear weights", "state-dict values"):
+        t.add_column(c, justify="right" if c != "group" else "left")
+    counts = param_counts(model)
+    for g, c in counts.items():
+        t.add_row(g, f"{c['params']:,}", f"{c['linear']:,}", f"{c['values']:,}")
+    t.add_row(
+        "total", *(f"{sum(c[k] for c in counts.values()):,}" for k in ("params", "linear", "values")), style="bold"
+    )
+    console.print(t)
+    if info:
+        console.print(f"weight hash {info.get('weight_hash')}")
+        console.print(f"seed {info.get('seed')}, dataset {str(info.get('dataset_hash'))[:16]}, code {info.get('code_version')}")
+        if info.get("train_command"):
+            console.print(f"made by: {info['train_command']}")
+        wall = (info.get("metrics") or {}).get("wall_time_s")
+        if wall is not None:
+            console.print(f"training took {wall:.0f} s")
 
 
 def register(app: typer.Typer) -> None:
     """Add this module's commands to the root app."""
+    app.command("train")(train)
+    app.add_typer(models_app, name="models")

@@ -11,7 +11,7 @@ Three presets (see PRESETS):
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
 from mbq.errors import ConfigError, UnknownNameError
@@ -228,5 +228,4 @@ __all__ = [
     "PRESETS",
     "PredictorConfig",
     "get_preset",
-    "replace",
 ]

@@ -113,7 +113,10 @@ class DinoViT(nn.Module):
         cls_pos, patch_pos = self.pos_embed[:, :1], self.pos_embed[:, 1:]
         dim = patch_pos.shape[-1]
         patch_pos = patch_pos.reshape(1, side, side, dim).permute(0, 3, 1, 2)
-        patch_pos = F.interpolate(patch_pos.float(), size=(gh, gw), mode="bicubic", antialias=False)
+        # DINOv2's own rule (scale factor (g + 0.1) / side, not a target size), so imported DINO-WM
+        # predictors see the features they were trained on
+        scale = ((gh + 0.1) / side, (gw + 0.1) / side)
+        patch_pos = F.interpolate(patch_pos.float(), scale_factor=scale, mode="bicubic", antialias=False)
         patch_pos = patch_pos.to(self.pos_embed.dtype).permute(0, 2, 3, 1).reshape(1, gh * gw, dim)
         return torch.cat([cls_pos, patch_pos], dim=1)
 

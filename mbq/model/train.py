@@ -1,0 +1,461 @@
+"""Training a world model on Wall trajectories (pure: no CLI, no files except through the arguments).
+
+Three phases, as DINO-WM with its frozen DINOv2 encoder:
+
+1. Encoder pretraining, self-supervised, on single Wall frames: **masked patch reconstruction**
+   (half of the patches replaced by DINOv2's ``mask_token``; a linear head, discarded afterwards,
+   reconstructs the pixels of every patch from its output token). Why this objective: DINOv2 itself
+   trains a masked-token objective (iBOT) through the same ``mask_token``, so the parameter is used
+   for what it exists for; on Wall frames the only thing that varies is the dot, so reconstructing
+   masked patches forces every token to carry where the dot is (not only the token whose patch holds
+   it), which gives the planner's visual cost a smooth shape; and it needs no augmentations, no
+   teacher and no large batches, so it trains in minutes on 2 cores. Contrastive or self-distillation
+   objectives (DINO) need augmentations that the Wall's single-dot frames do not support well.
+2. The encoder is frozen and every frame encoded once (cached). The predictor and the proprio/action
+   encoders train with DINO-WM's loss: MSE between predicted and target next-frame tokens over the
+   visual and proprio features (action features excluded, targets detached), frameskip model steps,
+   AdamW, with a short warm-up and cosine decay (DINO-WM uses a constant rate over 100 epochs; a
+   decaying rate gets more out of the few epochs a CPU affords).
+3. At the same time the decoder trains on the detached visual latents (reconstruction MSE).
+
+Trajectories are split into training and validation by trajectory; the normalisation statistics come
+from the training split only. At the end the open-loop rollout error on held-out trajectories is
+measured: from each held-out start frame, the model rolls out the true actions and is compared with the
+encoded real frames at every model step (visual and proprio MSE, and the dot position decoded from the
+proprio embedding, in canvas pixels), next to a stand-still baseline.
+
+Deterministic for a seed on a given machine: model initialisation, split, batches and masks all come
+from generators seeded here.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from typing import Any, Callable
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from mbq.errors import ConfigError, InputError
+from mbq.model.checkpoint import build_model
+from mbq.model.config import ModelConfig, get_preset
+from mbq.model.world import Normalization, WorldModelNet
+
+# progress(phase, done, total, metrics): phase in {"data", "encoder", "encode", "predictor", "eval"}.
+Progress = Callable[[str, int, int, dict[str, float]], None]
+
+
+@dataclass(frozen=True)
+class DataSpec:
+    """How to generate the training data if none is given (mbq.env.data.generate_dataset)."""
+
+    episodes: int = 2000
+    length: int = 40  # env steps (actions) per trajectory
+    door_share: float = 0.3
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Training hyper-parameters. Epochs count passes over the training frames (encoder) or over
+    the training transitions (predictor: every start offset of every training trajectory)."""
+
+    data: DataSpec = field(default_factory=DataSpec)
+    val_frac: float = 0.1
+    enc_epochs: float = 3.0
+    enc_batch: int = 256
+    enc_lr: float = 1e-3
+    mask_ratio: float = 0.5
+    pred_epochs: float = 8.0
+    pred_batch: int = 256
+    pred_lr: float = 5e-4
+    dec_lr: float = 1e-3
+    dec_batch: int = 64
+    weight_decay: float = 0.01
+    warmup_frac: float = 0.05
+    eval_steps: int = 6  # model steps of the held-out open-loop rollout
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.val_frac < 0.5:
+            raise ConfigError("val_frac must be in (0, 0.5)")
+        if self.enc_epochs < 0 or self.pred_epochs <= 0:
+            raise ConfigError("epochs must be positive")
+        if not 0.0 < self.mask_ratio < 1.0:
+            raise ConfigError("mask_ratio must be in (0, 1)")
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+TRAIN_PRESETS: dict[str, TrainConfig] = {
+    "tiny": TrainConfig(
+        data=DataSpec(episodes=48, length=15, door_share=0.3, seed=0),
+        val_frac=0.2, enc_epochs=2, enc_batch=64, pred_epochs=4, pred_batch=64, pred_lr=2e-3, eval_steps=2,
+    ),
+    "wall-small": TrainConfig(),
+    "dinowm": TrainConfig(pred_batch=32, enc_epochs=0),
+}
+
+
+@dataclass
+class Trajectories:
+    """Trajectories of equal length L (env steps).
+
+    images: (N, L+1, H, W, 3) uint8; proprio: (N, L+1, 2) float32 raw; actions: (N, L, 2) float32 raw.
+    """
+
+    images: torch.Tensor
+    proprio: torch.Tensor
+    actions: torch.Tensor
+    content_hash: str = ""
+
+    def __post_init__(self) -> None:
+        N, T1 = self.images.shape[:2]
+        if self.images.dtype != torch.uint8 or self.images.ndim != 5 or self.images.shape[-1] != 3:
+            raise InputError("trajectory images must be (N, L+1, H, W, 3) uint8")
+        if self.proprio.shape[:2] != (N, T1) or self.actions.shape[:2] != (N, T1 - 1):
+            raise InputError("trajectory images, proprio and actions disagree in length")
+        if not self.content_hash:
+            h = hashlib.sha256()
+            for t in (self.images, self.proprio, self.actions):
+                h.update(t.contiguous().numpy().tobytes())
+            self.content_hash = h.hexdigest()
+
+    @classmethod
+    def from_wall_dataset(cls, ds: Any) -> "Trajectories":
+        """From an mbq.env.data.WallDataset (no copy of the images)."""
+        return cls(
+            torch.from_numpy(ds.visual),
+            torch.from_numpy(ds.proprio),
+            torch.from_numpy(ds.actions.astype("float32", copy=False)),
+            content_hash=ds.content_hash,
+        )
+
+    @property
+    def length(self) -> int:
+        return self.actions.shape[1]
+
+    def subset(self, idx: torch.Tensor) -> "Trajectories":
+        return Trajectories(self.images[idx], self.proprio[idx], self.actions[idx], content_hash="subset")
+
+
+@dataclass
+class TrainResult:
+    """The trained model (eval mode, statistics set) and what the training measured."""
+
+    model: WorldModelNet
+    metrics: dict[str, Any]
+    dataset_hash: str
+    seed: int
+    wall_time_s: float
+
+
+def generate_data(spec: DataSpec, img_size: int, progress: Progress | None = None) -> Any:
+    """An mbq.env.data.WallDataset generated to `spec` (fixed layout W=32, D=30)."""
+    from mbq.env.data import generate_dataset
+
+    report = progress or (lambda *a: None)
+    return generate_dataset(
+        episodes=spec.episodes, length=spec.length, seed=spec.seed, img_size=img_size, door_share=spec.door_share,
+        progress=lambda stage, done, total: report("data", done, total, {}),
+    )
+
+
+def normalization_from(data: Trajectories) -> Normalization:
+    """Per-dimension mean/std of actions and proprio over all steps of `data`."""
+    a = data.actions.reshape(-1, data.actions.shape[-1]).double()
+    p = data.proprio.reshape(-1, data.proprio.shape[-1]).double()
+    return Normalization(
+        tuple(a.mean(0).tolist()), tuple(a.std(0).clamp_min(1e-6).tolist()),
+        tuple(p.mean(0).tolist()), tuple(p.std(0).clamp_min(1e-6).tolist()),
+    )
+
+
+def _lr_at(step: int, total: int, base: float, warmup_frac: float) -> float:
+    warm = max(1, int(total * warmup_frac))
+    if step < warm:
+        return base * (step + 1) / warm
+    return base * 0.5 * (1.0 + math.cos(math.pi * (step - warm) / max(1, total - warm)))
+
+
+def _patchify(x: torch.Tensor, p: int) -> torch.Tensor:
+    """(B, 3, H, W) -> (B, P, p*p*3), patches row-major as the ViT's tokens."""
+    B, C, H, W = x.shape
+    x = x.reshape(B, C, H // p, p, W // p, p).permute(0, 2, 4, 3, 5, 1)
+    return x.reshape(B, (H // p) * (W // p), p * p * C)
+
+
+def _pretrain_encoder(
+    model: WorldModelNet, frames: torch.Tensor, val_frames: torch.Tensor, tc: TrainConfig,
+    gen: torch.Generator, progress: Progress,
+) -> dict[str, float]:
+    """Masked patch reconstruction on frames (M, H, W, 3) uint8; returns validation metrics."""
+    enc = model.encoder
+    p = enc.patch_size
+    P = model.config.num_patches
+    n_mask = max(1, int(round(P * tc.mask_ratio)))
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(int(torch.randint(0, 2**31 - 1, (1,), generator=gen)))
+        head = nn.Linear(enc.cfg.dim, p * p * 3)
+    params = list(enc.parameters()) + list(head.parameters())
+    opt = torch.optim.AdamW(params, lr=tc.enc_lr, weight_decay=tc.weight_decay)
+    M = frames.shape[0]
+    steps_per_epoch = max(1, M // tc.enc_batch)
+    total = max(1, int(round(tc.enc_epochs * steps_per_epoch)))
+
+    def loss_on(imgs: torch.Tensor, masks: torch.Tensor) -> torch.Tensor:
+        x = model.preprocess(imgs)
+        pred = head(enc(x, masks))
+        return F.mse_loss(pred, _patchify(x, p))
+
+    def random_masks(n: int) -> torch.Tensor:
+        order = torch.rand(n, P, generator=gen).argsort(dim=1)
+        return order < n_mask  # a permutation per row: exactly n_mask True, at random places
+
+    enc.train()
+    step, perm, pos = 0, torch.randperm(M, generator=gen), 0
+    while step < total:
+        if pos + tc.enc_batch > M:
+            perm, pos = torch.randperm(M, generator=gen), 0
+        idx = perm[pos : pos + tc.enc_batch]
+        pos += tc.enc_batch
+        for g in opt.param_groups:
+            g["lr"] = _lr_at(step, total, tc.enc_lr, tc.warmup_frac)
+        loss = loss_on(frames[idx], random_masks(len(idx)))
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        step += 1
+        if step % 10 == 0 or step == total:
+            progress("encoder", step, total, {"loss": float(loss.detach())})
+    enc.eval()
+    vgen = torch.Generator().manual_seed(1234)
+    with torch.no_grad():
+        vm = (torch.rand(len(val_frames), P, generator=vgen).argsort(dim=1) < n_mask)
+        vloss = float(loss_on(val_frames, vm)) if len(val_frames) else float("nan")
+    return {"encoder_train_loss": float(loss.detach()), "encoder_val_loss": vloss, "encoder_steps": total}
+
+
+@torch.no_grad()
+def _encode_all(model: WorldModelNet, images: torch.Tensor, progress: Progress, batch: int = 512) -> torch.Tensor:
+    """(N, T, H, W, 3) uint8 -> (N, T, P, Dv) frozen-encoder features."""
+    N, T = images.shape[:2]
+    flat = images.reshape(N * T, *images.shape[2:])
+    out = []
+    for i in range(0, len(flat), batch):
+        out.append(model.encode_visual(flat[i : i + batch]))
+        progress("encode", min(i + batch, len(flat)), len(flat), {})
+    return torch.cat(out).reshape(N, T, *out[0].shape[1:])
+
+
+class _Cached:
+    """Encoded trajectories in the model's normalised units, ready for predictor batches."""
+
+    def __init__(self, model: WorldModelNet, data: Trajectories, visual: torch.Tensor):
+        self.images = data.images  # (N, L+1, H, W, 3) uint8, for the decoder's targets
+        self.visual = visual  # (N, L+1, P, Dv)
+        self.proprio = model.normalize_proprio(data.proprio.float())  # (N, L+1, 2) normalised
+        a = (data.actions.float() - model.action_mean) / model.action_std  # (N, L, 2)
+        fs = model.frameskip
+        N, L, d = a.shape
+        # model action starting at env step t: a[t : t + fs] flattened, for every t with t + fs <= L
+        self.actions = a.unfold(1, fs, 1).permute(0, 1, 3, 2).reshape(N, L - fs + 1, fs * d)
+        self.fs, self.L, self.N = fs, L, N
+
+
+def _window(model: WorldModelNet, c: _Cached, i: torch.Tensor, t: torch.Tensor, h: int):
+    """Source tokens of h frames starting at env step t (spaced frameskip) and their target features."""
+    fs = c.fs
+    ks = torch.arange(h + 1) * fs
+    ti = t[:, None] + ks[None]  # (B, h+1)
+    vis = c.visual[i[:, None], ti]  # (B, h+1, P, Dv)
+    prop = c.proprio[i[:, None], ti]  # (B, h+1, 2)
+    act = c.actions[i[:, None], ti[:, :h]]  # (B, h, A)
+    pe = model.proprio_encoder(prop)
+    ae = model.action_encoder(act)
+    src = model.tokens(vis[:, :h], pe[:, :h], ae)
+    tgt = torch.cat([vis[:, 1:], pe[:, 1:, None].expand(-1, -1, vis.shape[2], -1)], dim=-1).detach()
+    return src, tgt, vis
+
+
+def _train_predictor(
+    model: WorldModelNet, train: _Cached, val: _Cached, tc: TrainConfig, gen: torch.Generator, progress: Progress
+) -> dict[str, float]:
+    h = model.num_hist
+    span = h * train.fs
+    if train.L < span:
+        raise InputError(f"trajectories of {train.L} steps are too short for num_hist {h} x frameskip {train.fs}")
+    starts = train.L - span + 1
+    pairs = torch.stack(torch.meshgrid(torch.arange(train.N), torch.arange(starts), indexing="ij"), -1).reshape(-1, 2)
+    pred_params = (
+        list(model.predictor.parameters())
+        + list(model.proprio_encoder.parameters())
+        + list(model.action_encoder.parameters())
+    )
+    opt = torch.optim.AdamW(pred_params, lr=tc.pred_lr, weight_decay=tc.weight_decay)
+    dec_opt = None
+    if model.decoder is not None:
+        dec_opt = torch.optim.AdamW(model.decoder.parameters(), lr=tc.dec_lr, weight_decay=tc.weight_decay)
+    D_keep = model.config.visual_dim + model.config.proprio_emb_dim
+    steps_per_epoch = max(1, len(pairs) // tc.pred_batch)
+    total = max(1, int(round(tc.pred_epochs * steps_per_epoch)))
+    model.predictor.train()
+    step, perm, pos = 0, torch.randperm(len(pairs), generator=gen), 0
+    loss = dec_loss = torch.tensor(float("nan"))
+    while step < total:
+        if pos + tc.pred_batch > len(pairs):
+            perm, pos = torch.randperm(len(pairs), generator=gen), 0
+        b = pairs[perm[pos : pos + tc.pred_batch]]
+        pos += tc.pred_batch
+        lr = _lr_at(step, total, tc.pred_lr, tc.warmup_frac)
+        for g in opt.param_groups:
+            g["lr"] = lr
+        src, tgt, vis = _window(model, train, b[:, 0], b[:, 1], h)
+        pred = model.predict(src)
+        loss = F.mse_loss(pred[..., :D_keep], tgt)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        if dec_opt is not None:
+            for g in dec_opt.param_groups:
+                g["lr"] = _lr_at(step, total, tc.dec_lr, tc.warmup_frac)
+            # A slice of the batch is plenty for a visualisation decoder and keeps it off the critical path.
+            nd = min(len(b), tc.dec_batch)
+            target_img = model.preprocess(train.images[b[:nd, 0], b[:nd, 1]])
+            dec_loss = F.mse_loss(model.decoder(vis[:nd, 0].detach()), target_img)
+            dec_opt.zero_grad(set_to_none=True)
+            dec_loss.backward()
+            dec_opt.step()
+        step += 1
+        if step % 10 == 0 or step == total:
+            progress("predictor", step, total, {"loss": float(loss.detach()), "dec": float(dec_loss.detach())})
+    model.predictor.eval()
+    return {
+        "predictor_train_loss": float(loss.detach()),
+        "predictor_val_loss": _val_loss(model, val, D_keep),
+        "decoder_train_loss": float(dec_loss.detach()),
+        "predictor_steps": total,
+    }
+
+
+@torch.no_grad()
+def _val_loss(model: WorldModelNet, val: _Cached, D_keep: int) -> float:
+    h = model.num_hist
+    starts = val.L - h * val.fs + 1
+    if val.N == 0 or starts <= 0:
+        return float("nan")
+    i = torch.arange(val.N).repeat_interleave(starts)
+    t = torch.arange(starts).repeat(val.N)
+    total, n = 0.0, 0
+    for s in range(0, len(i), 1024):
+        src, tgt, _ = _window(model, val, i[s : s + 1024], t[s : s + 1024], h)
+        total += float(F.mse_loss(model.predict(src)[..., :D_keep], tgt, reduction="sum"))
+        n += tgt.numel()
+    return total / n
+
+
+@torch.no_grad()
+def rollout_error(model: WorldModelNet, data: Trajectories, steps: int) -> dict[str, list[float]]:
+    """Open-loop rollout error on `data` from each trajectory's first frame under its true actions.
+
+    Returns per model step k = 1..K (K = min(steps, L // frameskip)): visual MSE, proprio-embedding MSE,
+    the dot position error in canvas pixels (decoded from the proprio embedding by least squares),
+    and the stand-still baseline's visual MSE and position error (predicting frame 0 forever).
+    """
+    fs = model.frameskip
+    K = min(steps, data.length // fs)
+    if K < 1 or len(data.images) == 0:
+        return {}
+    z0 = model.encode(data.images[:, 0], data.proprio[:, 0].float())
+    acts = model.normalize_actions(data.actions[:, : K * fs].float())
+    pred = model.rollout(z0, acts)
+    idx = torch.arange(K + 1) * fs
+    truth_vis = torch.stack([model.encode_visual(data.images[:, j]) for j in idx.tolist()], dim=1)
+    truth_prop = model.encode_proprio(data.proprio[:, idx].float())
+    W = model.proprio_encoder.patch_embed.weight[:, :, 0]  # (Dp, 2)
+    bias = model.proprio_encoder.patch_embed.bias
+
+    def to_px(emb: torch.Tensor) -> torch.Tensor:
+        zn = torch.linalg.lstsq(W, (emb - bias).reshape(-1, W.shape[0]).T).solution.T
+        return zn.reshape(*emb.shape[:-1], -1) * model.proprio_std + model.proprio_mean
+
+    real_xy = data.proprio[:, idx].float()
+    pos_err = (to_px(pred.proprio) - real_xy).norm(dim=-1).mean(0)
+    still_err = (real_xy[:, :1] - real_xy).norm(dim=-1).mean(0)
+    vis_mse = ((pred.visual - truth_vis) ** 2).mean(dim=(0, 2, 3))
+    still_vis = ((truth_vis[:, :1] - truth_vis) ** 2).mean(dim=(0, 2, 3))
+    prop_mse = ((pred.proprio - truth_prop) ** 2).mean(dim=(0, 2))
+    r = lambda x: [round(float(v), 5) for v in x[1:]]  # noqa: E731
+    return {
+        "visual_mse": r(vis_mse),
+        "proprio_mse": r(prop_mse),
+        "pos_err_px": r(pos_err),
+        "still_visual_mse": r(still_vis),
+        "still_pos_err_px": r(still_err),
+    }
+
+
+def train_world_model(
+    preset: str | ModelConfig,
+    data: Trajectories,
+    *,
+    config: TrainConfig | None = None,
+    seed: int = 0,
+    progress: Progress | None = None,
+) -> TrainResult:
+    """Train a world model of `preset` on `data` (see the module docstring for the recipe).
+
+    Returns the trained model (eval mode) with metrics: losses, validation losses, and the held-out
+    open-loop rollout error. The caller saves it (mbq.model.save_checkpoint).
+    """
+    t0 = time.perf_counter()
+    cfg = get_preset(preset) if isinstance(preset, str) else preset
+    tc = config or TRAIN_PRESETS.get(cfg.name, TrainConfig())
+    progress = progress or (lambda *a: None)
+    if data.images.shape[2] != cfg.img_size:
+        raise InputError(f"the data's images are {data.images.shape[2]} px but the model needs {cfg.img_size} px")
+    gen = torch.Generator().manual_seed(seed)
+    N = data.images.shape[0]
+    n_val = max(1, int(round(N * tc.val_frac)))
+    if N - n_val < 1:
+        raise InputError(f"{N} trajectories are too few to split into training and validation")
+    perm = torch.randperm(N, generator=gen)
+    train_d, val_d = data.subset(perm[n_val:]), data.subset(perm[:n_val])
+    norm = normalization_from(train_d)
+    model = build_model(cfg, seed=seed, norm=norm)
+    metrics: dict[str, Any] = {"n_train": N - n_val, "n_val": n_val, "train_config": tc.to_dict()}
+    if tc.enc_epochs > 0:
+        frames = train_d.images.reshape(-1, *data.images.shape[2:])
+        val_frames = val_d.images[:, :: max(1, data.length // 4)].reshape(-1, *data.images.shape[2:])
+        metrics.update(_pretrain_encoder(model, frames, val_frames, tc, gen, progress))
+    for p in model.encoder.parameters():
+        p.requires_grad_(False)
+    train_c = _Cached(model, train_d, _encode_all(model, train_d.images, progress))
+    val_c = _Cached(model, val_d, _encode_all(model, val_d.images, progress))
+    metrics.update(_train_predictor(model, train_c, val_c, tc, gen, progress))
+    for p in model.parameters():
+        p.requires_grad_(True)
+    model.eval()
+    metrics["rollout"] = rollout_error(model, val_d, tc.eval_steps)
+    progress("eval", 1, 1, {})
+    wall = time.perf_counter() - t0
+    metrics["wall_time_s"] = round(wall, 1)
+    return TrainResult(model=model, metrics=metrics, dataset_hash=data.content_hash, seed=seed, wall_time_s=wall)
+
+
+__all__ = [
+    "DataSpec",
+    "Progress",
+    "TRAIN_PRESETS",
+    "TrainConfig",
+    "TrainResult",
+    "Trajectories",
+    "generate_data",
+    "normalization_from",
+    "rollout_error",
+    "train_world_model",
+]
