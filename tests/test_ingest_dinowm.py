@@ -329,3 +329,51 @@ def test_any_yaml_text_parses_or_raises_a_config_error(tmp_path, text):
         ing.read_hydra(tmp_path / "hydra.yaml")
     except (ConfigError, InputError):
         pass
+
+
+def _dinov2_reference(sd: dict, x: torch.Tensor, heads: int) -> torch.Tensor:
+    """DINOv2's forward_features(x)["x_norm_patchtokens"] written out from its state dict.
+
+    x: (B, 3, H, W) normalised images. The stored position grid is resized the way DINOv2 does it:
+    bicubic with scale factor (g + 0.1) / side.
+    """
+    import math
+
+    import torch.nn.functional as F
+
+    B = x.shape[0]
+    p = sd["patch_embed.proj.weight"].shape[-1]
+    tok = F.conv2d(x, sd["patch_embed.proj.weight"], sd["patch_embed.proj.bias"], stride=p).flatten(2).transpose(1, 2)
+    tok = torch.cat([sd["cls_token"].expand(B, -1, -1), tok], dim=1)
+    pos = sd["pos_embed"]
+    n, dim = pos.shape[1] - 1, pos.shape[2]
+    side, g = int(math.sqrt(n)), x.shape[-1] // p
+    grid = pos[:, 1:].reshape(1, side, side, dim).permute(0, 3, 1, 2)
+    grid = F.interpolate(grid, scale_factor=((g + 0.1) / side, (g + 0.1) / side), mode="bicubic")
+    tok = tok + torch.cat([pos[:, :1], grid.permute(0, 2, 3, 1).reshape(1, g * g, dim)], dim=1)
+    i = 0
+    while f"blocks.{i}.norm1.weight" in sd:
+        b = lambda k: sd[f"blocks.{i}.{k}"]  # noqa: B023, E731
+        h = F.layer_norm(tok, (dim,), b("norm1.weight"), b("norm1.bias"), eps=1e-6)
+        q, k, v = F.linear(h, b("attn.qkv.weight"), b("attn.qkv.bias")).reshape(B, -1, 3, heads, dim // heads).permute(2, 0, 3, 1, 4)
+        att = torch.softmax(q @ k.transpose(-1, -2) / math.sqrt(dim // heads), dim=-1) @ v
+        tok = tok + b("ls1.gamma") * F.linear(att.transpose(1, 2).reshape(B, -1, dim), b("attn.proj.weight"), b("attn.proj.bias"))
+        h = F.layer_norm(tok, (dim,), b("norm2.weight"), b("norm2.bias"), eps=1e-6)
+        h = F.linear(F.gelu(F.linear(h, b("mlp.fc1.weight"), b("mlp.fc1.bias"))), b("mlp.fc2.weight"), b("mlp.fc2.bias"))
+        tok = tok + b("ls2.gamma") * h
+        i += 1
+    return F.layer_norm(tok, (dim,), sd["norm.weight"], sd["norm.bias"], eps=1e-6)[:, 1:]
+
+
+def test_imported_encoder_computes_dinov2_features(run1, tmp_path):
+    from mbq.model import load_model
+
+    ing.import_dinowm(run1.run_dir, run1.dinov2, tmp_path / "m", stats=run1.stats)
+    model = load_model(tmp_path / "m")
+    sd = torch.load(run1.dinov2, weights_only=True)
+    side = model.img_size
+    images = torch.randint(0, 256, (2, side, side, 3), dtype=torch.uint8, generator=torch.Generator().manual_seed(5))
+    x = images.permute(0, 3, 1, 2).float() / 255.0
+    x = (x - 0.5) / 0.5  # DINO-WM's normalisation
+    with torch.no_grad():
+        _close(model.encode_visual(images), _dinov2_reference(sd, x, heads=run1.sizes.enc_dim // 64))
