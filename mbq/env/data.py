@@ -34,6 +34,7 @@ import hashlib
 import json
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 from typing import Any
 
@@ -46,6 +47,8 @@ from mbq.env.wall import (
     BORDER_MIN,
     DEFAULT_IMG_SIZE,
     DEFAULT_LAYOUT,
+    DOOR_HALF,
+    WALL_HALF,
     Layout,
     render_batch,
     sample_layout,
@@ -142,8 +145,9 @@ class WallDataset:
     def img_size(self) -> int:
         return int(self.visual.shape[2])
 
-    @property
+    @cached_property
     def content_hash(self) -> str:
+        """sha256 of the tensors (the arrays are treated as read-only once the dataset exists)."""
         return content_hash(self._tensors())
 
     def _tensors(self) -> dict[str, np.ndarray]:
@@ -186,7 +190,9 @@ def _free_starts(rng: np.random.Generator, w: np.ndarray, d: np.ndarray) -> np.n
         p = rng.uniform(BORDER_MIN + _MARGIN, BORDER_MAX - _MARGIN, size=(todo.size, 2))
         x, y = p[:, 0], p[:, 1]
         ww, dd = w[todo], d[todo]
-        bad = (x >= ww - 3 - _MARGIN) & (x <= ww + 3 + _MARGIN) & ((y < dd - 4) | (y > dd + 4))
+        bad = (
+            (x >= ww - WALL_HALF - _MARGIN) & (x <= ww + WALL_HALF + _MARGIN) & ((y < dd - DOOR_HALF) | (y > dd + DOOR_HALF))
+        )
         out[todo[~bad]] = p[~bad]
         todo = todo[bad]
     return out
@@ -197,7 +203,7 @@ def _simulate(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Simulate episodes (random walks, door-steered where `door`); returns states, float32 actions."""
     n = w.shape[0]
-    xl, xr = w - 3, w + 3
+    xl, xr = w - WALL_HALF, w + WALL_HALF
     # every draw is made up front in a fixed order, so a seed fixes the whole dataset
     bias = rng.uniform(0.0, 2 * np.pi, size=n)
     noise = rng.vonmises(0.0, KAPPA, size=(n, length))
@@ -236,7 +242,7 @@ def _simulate(
 
 def _crossed(states: np.ndarray, w: np.ndarray) -> np.ndarray:
     x = states[:, :, 0]
-    return np.any(x < (w - 3)[:, None], axis=1) & np.any(x > (w + 3)[:, None], axis=1)
+    return np.any(x < (w - WALL_HALF)[:, None], axis=1) & np.any(x > (w + WALL_HALF)[:, None], axis=1)
 
 
 def generate_dataset(
