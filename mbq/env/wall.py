@@ -258,54 +258,56 @@ def _crosses(a1: np.ndarray, a2: np.ndarray, line: Any) -> np.ndarray:
 
 
 def _resolve(p1: np.ndarray, p2: np.ndarray, w: np.ndarray, d: np.ndarray) -> np.ndarray:
-    """The collision rules for (N, 2) current states p1 and proposals p2 under per-element W, D."""
+    """The collision rules for (N, 2) current states p1 and proposals p2 under per-element W, D.
+
+    Every rule is evaluated for every lane and the results are selected with masks, so lanes a rule
+    does not apply to may divide by zero; call it under np.errstate(all="ignore").
+    """
     x1, y1 = p1[:, 0], p1[:, 1]
     x2, y2 = p2[:, 0], p2[:, 1]
     dx, dy = x2 - x1, y2 - y1
     xl, xr = w - WALL_HALF, w + WALL_HALF
     d_lo, d_hi = d - DOOR_HALF, d + DOOR_HALF
 
-    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+    def x_at(line_y: Any) -> np.ndarray:  # where the segment meets y = line_y
+        return np.where(dy == 0, x1, x1 + (line_y - y1) / dy * dx)
 
-        def x_at(line_y: Any) -> np.ndarray:  # where the segment meets y = line_y
-            return np.where(dy == 0, x1, x1 + (line_y - y1) / dy * dx)
+    def y_at(line_x: Any) -> np.ndarray:  # where the segment meets x = line_x
+        return np.where(dx == 0, y1, y1 + (line_x - x1) / dx * dy)
 
-        def y_at(line_x: Any) -> np.ndarray:  # where the segment meets x = line_x
-            return np.where(dx == 0, y1, y1 + (line_x - x1) / dx * dy)
+    # 1. door edges: returned at once, without clamping
+    x_hi = x_at(d_hi)
+    down = (dy > 0) & _crosses(y1, y2, d_hi) & (xl <= x_hi) & (x_hi <= xr)
+    x_lo = x_at(d_lo)
+    up = (dy < 0) & _crosses(y1, y2, d_lo) & (xl <= x_lo) & (x_lo <= xr)
+    door = np.where(
+        down[:, None],
+        np.stack([x_hi + PUSH_BACK, d_hi - PUSH_BACK], axis=1),
+        np.stack([x_lo + PUSH_BACK, d_lo + PUSH_BACK], axis=1),
+    )
 
-        # 1. door edges: returned at once, without clamping
-        x_hi = x_at(d_hi)
-        down = (dy > 0) & _crosses(y1, y2, d_hi) & (xl <= x_hi) & (x_hi <= xr)
-        x_lo = x_at(d_lo)
-        up = (dy < 0) & _crosses(y1, y2, d_lo) & (xl <= x_lo) & (x_lo <= xr)
-        door = np.where(
-            down[:, None],
-            np.stack([x_hi + PUSH_BACK, d_hi - PUSH_BACK], axis=1),
-            np.stack([x_lo + PUSH_BACK, d_lo + PUSH_BACK], axis=1),
-        )
+    # 2. vertical lines: the wall replaces the line on the far side of the room p1 is in
+    in_left_room = w > x1
+    left_line = np.where(in_left_room, BORDER_MIN, xr)
+    right_line = np.where(in_left_room, xl, BORDER_MAX)
 
-        # 2. vertical lines: the wall replaces the line on the far side of the room p1 is in
-        in_left_room = w > x1
-        left_line = np.where(in_left_room, BORDER_MIN, xr)
-        right_line = np.where(in_left_room, xl, BORDER_MAX)
+    def vertical(line_x: np.ndarray, has_hole: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        y = y_at(line_x)
+        in_hole = has_hole & (y >= d_lo) & (y <= d_hi)
+        return _crosses(x1, x2, line_x) & ~in_hole, y
 
-        def vertical(line_x: np.ndarray, has_hole: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-            y = y_at(line_x)
-            in_hole = has_hole & (y >= d_lo) & (y <= d_hi)
-            return _crosses(x1, x2, line_x) & ~in_hole, y
+    hit_l, y_l = vertical(left_line, ~in_left_room)
+    hit_r, y_r = vertical(right_line, in_left_room)
+    v_hit = hit_l | hit_r
+    vx = np.where(hit_l, left_line, right_line)
+    vy = np.where(hit_l, y_l, y_r)
 
-        hit_l, y_l = vertical(left_line, ~in_left_room)
-        hit_r, y_r = vertical(right_line, in_left_room)
-        v_hit = hit_l | hit_r
-        vx = np.where(hit_l, left_line, right_line)
-        vy = np.where(hit_l, y_l, y_r)
-
-        # 3. horizontal border lines, top first
-        hit_t = _crosses(y1, y2, BORDER_MIN)
-        hit_b = _crosses(y1, y2, BORDER_MAX)
-        h_hit = hit_t | hit_b
-        hy = np.where(hit_t, BORDER_MIN, BORDER_MAX)
-        hx = np.where(hit_t, x_at(BORDER_MIN), x_at(BORDER_MAX))
+    # 3. horizontal border lines, top first
+    hit_t = _crosses(y1, y2, BORDER_MIN)
+    hit_b = _crosses(y1, y2, BORDER_MAX)
+    h_hit = hit_t | hit_b
+    hy = np.where(hit_t, BORDER_MIN, BORDER_MAX)
+    hx = np.where(hit_t, x_at(BORDER_MIN), x_at(BORDER_MAX))
 
     # 4. the nearer hit wins (the vertical one only when strictly nearer), then push back
     dv = (x1 - vx) ** 2 + (y1 - vy) ** 2
@@ -345,7 +347,8 @@ def step_batch(states: Any, actions: Any, wall_x: Any = DEFAULT_WALL_X, door_y: 
         p2 = p1 + ACTION_SCALE * a.reshape(-1, 2)
     if not np.all(np.isfinite(p2)):
         raise InputError("actions are too large: the proposed positions overflow")
-    return _resolve(p1, p2, w, d).reshape(s.shape)
+    with np.errstate(all="ignore"):  # lanes a rule does not apply to may hold inf or NaN; never selected
+        return _resolve(p1, p2, w, d).reshape(s.shape)
 
 
 def rollout_batch(
