@@ -79,3 +79,46 @@ def episodes(seed: int = 0, n_episodes: int = 10, names=None, budgets=("bA", "bB
                                  "visual_dist": float(rng.uniform(5, 30))},
                     ))
     return out
+
+
+BUDGET_FIELDS = {
+    "bA": {"goal_H": 9, "opt_steps": 2, "max_iter": 2, "samples": 300, "topk": 30},
+    "bB": {"goal_H": 12, "opt_steps": 3, "max_iter": 3, "samples": 300, "topk": 30},
+}
+
+
+def own_registry(path, n_episodes: int = 6, names=None):
+    """A registry holding the synthetic episodes as this registry's own runs (source "mbq"), written
+    through the registry's API the way `mbq plan` writes: model, variants with sizes, budgets, goals, runs."""
+    from mbq.db import open_registry
+
+    eps = episodes(n_episodes=n_episodes, names=names)
+    reg = open_registry(path)
+    try:
+        model_id = reg.upsert_model("synthetic-wm", "ab" * 32, config={"preset": "tiny"})
+        vid = {}
+        for v in variant_infos(names):
+            vid[v.content_hash] = reg.upsert_variant(
+                v.content_hash, v.name, family=v.family, encoder_bits=v.encoder_bits, predictor_bits=v.predictor_bits,
+                retention_pct=v.retention_pct, retention_order=v.retention_order)
+            reg.set_variant_size(vid[v.content_hash], model_id, size_mib=v.size_mib, disk_bytes=v.disk_bytes)
+        bid = {b: reg.upsert_budget(b, f) for b, f in BUDGET_FIELDS.items()}
+        d0 = {(r.seed, r.episode): r.init_dist for r in eps}
+        reg.add_goals("wall", "wall", {"wall_x": 32, "door_y": 30}, "synthetic", [
+            {"seed": s, "episode": e, "start_x": 10.0, "start_y": 10.0, "goal_x": 10.0 + d, "goal_y": 10.0,
+             "layout": {"wall_x": 32, "door_y": 30}, "init_dist": d} for (s, e), d in sorted(d0.items())])
+        gs = reg.goal_set("wall")
+        goal_id = {(g.seed, g.episode): g.id for g in reg.goals("wall")}
+        runs: dict[tuple, int] = {}
+        for r in eps:
+            key = (r.variant_hash, r.budget, r.seed)
+            if key not in runs:
+                runs[key] = reg.get_or_create_run(model_id, vid[r.variant_hash], bid[r.budget], gs.id, r.seed, n_episodes)
+                reg.claim_run(runs[key], grace_s=60, code_version="0.1.0+synthetic")
+            reg.record_episode(runs[key], goal_id[(r.seed, r.episode)], r.episode, success=r.success,
+                               init_dist=r.init_dist, final_dist=r.final_dist, signals=r.signals)
+        for run_id in runs.values():
+            reg.finish_run(run_id, "done")
+    finally:
+        reg.close()
+    return path

@@ -34,6 +34,12 @@ def full_db(tmp_path_factory):
     return make_registry(tmp_path_factory.mktemp("reg") / "mbq.db")
 
 
+@pytest.fixture(scope="module")
+def own_db(tmp_path_factory):
+    """The synthetic study stored as this registry's own runs (source "mbq"), as `mbq plan` stores them."""
+    return S.own_registry(tmp_path_factory.mktemp("own") / "mbq.db", n_episodes=4)
+
+
 def mbq(*args):
     return runner.invoke(app, [str(a) for a in args])
 
@@ -46,11 +52,11 @@ def test_report_core_is_pure():
     assert proc.returncode == 0, proc.stdout + proc.stderr
 
 
-def test_full_latex_report_compiles(full_db, tmp_path):
+def test_full_latex_report_compiles(own_db, tmp_path):
     if not HAVE_PDFLATEX:
         pytest.skip("pdflatex not installed here (CI installs TeX Live and runs this test)")
     out = tmp_path / "tex"
-    r = mbq("report", "--latex", "--out", out, "--compile", "--resamples", 200, "--db", full_db)
+    r = mbq("report", "--latex", "--out", out, "--compile", "--resamples", 200, "--db", own_db)
     assert r.exit_code == 0, r.output
     tex = (out / "main.tex").read_text()
     assert "Not available" not in tex  # the synthetic study has every piece
@@ -62,7 +68,12 @@ def test_full_latex_report_compiles(full_db, tmp_path):
                                    "bit-ladder", "allocation-map", "forest"])
     for f in figs:
         assert (out / "figures" / f"{f}.pdf").stat().st_size > 3000
-    assert r"\section{Provenance}" in tex and "import:synthetic" in tex
+    assert r"\section{Provenance}" in tex
+    prov = tex.split(r"\section{Provenance}")[1].replace(r"\allowbreak{}", "").replace(r"\texttt{", "")
+    for fact in ("synthetic-wm (weights sha256 " + "ab" * 32 + "})", "0.1.0+synthetic", "goal\\_H=9, max\\_iter=2",
+                 "goal\\_H=12", "wall (wall; seeds 1, 2, 3; 12 start-goal pairs)", "268 paired episodes, 67 runs",
+                 "200 resamples, seed 0", "source mbq"):
+        assert fact in prov, fact
     assert r"uniform\_int4" in (out / "tables" / "core-outcomes.tex").read_text()
     pdf = out / "main.pdf"
     assert pdf.read_bytes()[:5] == b"%PDF-"
@@ -71,6 +82,7 @@ def test_full_latex_report_compiles(full_db, tmp_path):
         assert int(re.search(r"Pages:\s+(\d+)", info).group(1)) >= 5
     log = (out / "main.log").read_text(errors="replace")
     assert "undefined references" not in log and "Float too large" not in log
+    assert "Overfull \\hbox" not in log  # nothing runs into the margin (long hashes break)
 
 
 def test_markdown_report_with_png_figures(full_db, tmp_path):

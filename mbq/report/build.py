@@ -333,11 +333,22 @@ def _latex_document(title: str, built: dict[str, Any], skipped, prov) -> str:
                     r"\end{figure}",
                 ]
     L.append(r"\section{Provenance}")
-    L.append(r"\begin{itemize}\itemsep0pt\small")
+    L.append(r"\begin{itemize}\itemsep0pt\small\raggedright")
     for k, v in prov:
-        L.append(rf"\item \textbf{{{latex_escape(k)}:}} {latex_escape(v)}")
+        L.append(rf"\item \textbf{{{latex_escape(k)}:}} {_latex_hashes(latex_escape(v))}")
     L += [r"\end{itemize}", r"\end{document}", ""]
     return "\n".join(L)
+
+
+def _latex_hashes(text: str) -> str:
+    """Typeset long hex digests in monospace with break points, so they never run into the margin."""
+    import re
+
+    def tt(m):
+        h = m.group(0)
+        return r"\texttt{" + r"\allowbreak{}".join(h[i:i + 16] for i in range(0, len(h), 16)) + "}"
+
+    return re.sub(r"\b[0-9a-f]{16,}\b", tt, text)
 
 
 def _markdown_document(title: str, built: dict[str, Any], skipped, prov) -> str:
