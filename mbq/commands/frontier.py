@@ -37,14 +37,15 @@ def frontier(
     if as_json:
         typer.echo(json.dumps({"source": data.inputs.source, "points": [p.to_dict() for p in points]}, indent=2))
     else:
-        t = Table(title=f"success-size frontier  [{data.inputs.source}]")
-        for c in ("budget", "variant", "family", "size MiB", "disk MiB", "success", "95% CI", "seeds", "Pareto"):
-            t.add_column(c, justify="left" if c in ("budget", "variant", "family") else "right")
-        tab = frontier_table(points)
-        for row in tab.rows:
-            from mbq.report.render import _plain_cell
+        from mbq.report.render import cell_text
 
-            cells = [_plain_cell(c) for c in row]
+        tab = frontier_table(points)
+        t = Table(title=f"success-size frontier  [{data.inputs.source}]")
+        for c in tab.columns:
+            left = c in ("Budget", "Variant", "Family")
+            t.add_column(c, justify="left" if left else "right", no_wrap=c in ("Variant", "95% CI"))
+        for row in tab.rows:
+            cells = [cell_text(c) for c in row]
             cells[-1] = "★" if row[-1] else ""
             t.add_row(*cells, style="bold" if row[-1] else None)
         console.print(t)

@@ -159,14 +159,15 @@ class Table:
         out.append("| " + " | ".join(markdown_escape(c) for c in self.columns) + " |")
         out.append("| " + " | ".join(al.get(a, "---") for a in self.alignment) + " |")
         for row in self.rows:
-            out.append("| " + " | ".join(markdown_escape(_plain_cell(c)) for c in row) + " |")
+            out.append("| " + " | ".join(markdown_escape(cell_text(c)) for c in row) + " |")
         if self.notes:
             out.append("")
             out += [f"*{markdown_escape(n)}*  " for n in self.notes]
         return "\n".join(out) + "\n"
 
 
-def _plain_cell(c: Any) -> str:
+def cell_text(c: Any) -> str:
+    """A cell as plain text (what Markdown and terminal tables show)."""
     if c is None:
         return "–"
     if isinstance(c, (Num, Interval)):
@@ -186,7 +187,7 @@ def _latex_cell(c: Any) -> str:
     if isinstance(c, bool):
         return r"$\star$" if c else ""
     if isinstance(c, (Num, Interval, int, float)):
-        text = _plain_cell(c)
+        text = cell_text(c)
         # typeset numbers in math mode so a minus is a minus, not a hyphen
         return "$" + text.replace("%", r"\%").replace("<", "<") + "$"
     return latex_escape(c)
