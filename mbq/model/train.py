@@ -182,6 +182,22 @@ def _lr_at(step: int, total: int, base: float, warmup_frac: float) -> float:
     return base * 0.5 * (1.0 + math.cos(math.pi * (step - warm) / max(1, total - warm)))
 
 
+class _Curve:
+    """Mean training loss in `n` equal slices of the run, for the record and the tests."""
+
+    def __init__(self, total: int, n: int = 10):
+        self.total, self.n = total, n
+        self.sums, self.counts = [0.0] * n, [0] * n
+
+    def add(self, step: int, loss: float) -> None:
+        k = min(self.n - 1, step * self.n // self.total)
+        self.sums[k] += loss
+        self.counts[k] += 1
+
+    def means(self) -> list[float]:
+        return [round(s / c, 6) for s, c in zip(self.sums, self.counts) if c]
+
+
 def _patchify(x: torch.Tensor, p: int) -> torch.Tensor:
     """(B, 3, H, W) -> (B, P, p*p*3), patches row-major as the ViT's tokens."""
     B, C, H, W = x.shape
@@ -217,6 +233,7 @@ def _pretrain_encoder(
         return order < n_mask  # a permutation per row: exactly n_mask True, at random places
 
     enc.train()
+    curve = _Curve(total)
     step, perm, pos = 0, torch.randperm(M, generator=gen), 0
     while step < total:
         if pos + tc.enc_batch > M:
@@ -226,6 +243,7 @@ def _pretrain_encoder(
         for g in opt.param_groups:
             g["lr"] = _lr_at(step, total, tc.enc_lr, tc.warmup_frac)
         loss = loss_on(frames[idx], random_masks(len(idx)))
+        curve.add(step, float(loss.detach()))
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -237,7 +255,10 @@ def _pretrain_encoder(
     with torch.no_grad():
         vm = (torch.rand(len(val_frames), P, generator=vgen).argsort(dim=1) < n_mask)
         vloss = float(loss_on(val_frames, vm)) if len(val_frames) else float("nan")
-    return {"encoder_train_loss": float(loss.detach()), "encoder_val_loss": vloss, "encoder_steps": total}
+    return {
+        "encoder_train_loss": float(loss.detach()), "encoder_val_loss": vloss, "encoder_steps": total,
+        "encoder_loss_curve": curve.means(),
+    }
 
 
 @torch.no_grad()
@@ -304,6 +325,7 @@ def _train_predictor(
     steps_per_epoch = max(1, len(pairs) // tc.pred_batch)
     total = max(1, int(round(tc.pred_epochs * steps_per_epoch)))
     model.predictor.train()
+    curve = _Curve(total)
     step, perm, pos = 0, torch.randperm(len(pairs), generator=gen), 0
     loss = dec_loss = torch.tensor(float("nan"))
     while step < total:
@@ -317,6 +339,7 @@ def _train_predictor(
         src, tgt, vis = _window(model, train, b[:, 0], b[:, 1], h)
         pred = model.predict(src)
         loss = F.mse_loss(pred[..., :D_keep], tgt)
+        curve.add(step, float(loss.detach()))
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -339,6 +362,7 @@ def _train_predictor(
         "predictor_val_loss": _val_loss(model, val, D_keep),
         "decoder_train_loss": float(dec_loss.detach()),
         "predictor_steps": total,
+        "predictor_loss_curve": curve.means(),
     }
 
 

@@ -1,0 +1,78 @@
+"""Training: the tiny preset trains end to end, its losses go down, it is deterministic; the CLI."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from mbq.cli import app
+from mbq.errors import InputError
+from mbq.model import load_model
+from mbq.model.train import TRAIN_PRESETS, Trajectories, generate_data, train_world_model
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def tiny_data() -> Trajectories:
+    return Trajectories.from_wall_dataset(generate_data(TRAIN_PRESETS["tiny"].data, img_size=16))
+
+
+def test_tiny_trains_end_to_end_and_its_losses_go_down(tiny_data):
+    r = train_world_model("tiny", tiny_data, seed=0)
+    m = r.metrics
+    enc, pred = m["encoder_loss_curve"], m["predictor_loss_curve"]
+    assert enc[-1] < 0.8 * enc[0]
+    assert pred[-1] < 0.8 * pred[0]
+    assert m["n_train"] + m["n_val"] == tiny_data.images.shape[0]
+    roll = m["rollout"]
+    assert len(roll["pos_err_px"]) == TRAIN_PRESETS["tiny"].eval_steps
+    assert all(v == v for v in roll["visual_mse"])  # finite, measured
+    assert r.dataset_hash == tiny_data.content_hash and r.wall_time_s > 0
+    assert not r.model.training
+    # the statistics come from the data (training split), not the identity
+    assert abs(r.model.normalization.proprio_mean[0] - float(tiny_data.proprio[..., 0].mean())) < 5.0
+    assert all(p.requires_grad for p in r.model.parameters())
+
+
+def test_training_is_deterministic_for_a_seed_and_the_cli_reproduces_it(tiny_data, tmp_path):
+    tc = dataclasses.replace(TRAIN_PRESETS["tiny"], enc_epochs=1, pred_epochs=1)
+    a = train_world_model("tiny", tiny_data, config=tc, seed=3)
+    b = train_world_model("tiny", tiny_data, config=tc, seed=3)
+    c = train_world_model("tiny", tiny_data, config=tc, seed=4)
+    sa, sb, sc = a.model.state_dict(), b.model.state_dict(), c.model.state_dict()
+    assert all(torch.equal(sa[k], sb[k]) for k in sa)
+    assert not all(torch.equal(sa[k], sc[k]) for k in sa)
+
+    runner = CliRunner()
+    res = runner.invoke(app, ["train", "--preset", "tiny", "--seed", "3", "--epochs", "1", "--out", str(tmp_path / "ck")])
+    assert res.exit_code == 0, res.output
+    assert "training took" in res.output and "held-out" in res.output
+    cli_model = load_model(tmp_path / "ck")
+    tc_cli = dataclasses.replace(TRAIN_PRESETS["tiny"], pred_epochs=1)
+    d = train_world_model("tiny", tiny_data, config=tc_cli, seed=3)
+    sd, scli = d.model.state_dict(), cli_model.state_dict()
+    assert all(torch.equal(sd[k], scli[k]) for k in sd)
+    assert cli_model.info["train_command"].startswith("mbq train --preset tiny --seed 3")
+
+    res = runner.invoke(app, ["models", "show", str(tmp_path / "ck")])
+    assert res.exit_code == 0, res.output
+    assert cli_model.info["weight_hash"] in res.output
+    assert "predictor" in res.output and "encoder" in res.output
+
+
+def test_models_show_sizes_a_preset_without_weights():
+    res = CliRunner().invoke(app, ["models", "show", "dinowm"])
+    assert res.exit_code == 0, res.output
+    assert "21,233,664" in res.output and "19,857,408" in res.output and "53,736,023" in res.output
+
+
+def test_bad_training_input_is_one_clear_error(tiny_data, tmp_path):
+    with pytest.raises(InputError, match="px"):
+        train_world_model("wall-small", tiny_data)  # 16 px data for a 32 px model
+    res = CliRunner().invoke(app, ["train", "--preset", "nope"])
+    assert res.exit_code == 1
+    assert "tiny" in res.output and "wall-small" in res.output
