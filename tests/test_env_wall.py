@@ -104,6 +104,9 @@ def test_original_quirks_for_long_moves_are_kept():
     # (outside the wall columns), touches y = 4 at x = 37.99 -> (38.49, 4.5) -> x clamped to [4, 29]
     # -> 28.7. The move is 7.8 px long; the property tests stay below 6.4 px.
     np.testing.assert_allclose(step((31.99, 9), (3, -2.5), Layout(32, 10)), (28.7, 4.5), atol=1e-12)
+    # ... and the door edges come first: (28.9,20) -> (29.5,36) meets the wall face x = 29 at y = 22.7
+    # (outside the door), but it also crosses y = 34 at x = 29.425, and that rule returns at once
+    np.testing.assert_allclose(step((28.9, 20), (0.3, 8)), (29.925, 33.5), atol=1e-12)
 
 
 def test_batch_takes_one_layout_per_state():

@@ -31,10 +31,14 @@ Deliberate, documented differences from the original code (all on sets of measur
       move into the passage) could step straight into the wall on its next move.
 
 Faithfully kept quirks of the original (documented because property tests must bound move lengths):
-    a dot inside the door passage is tested only against the line behind it (rule 2 picks the room by
-    W > p1.x), so a long move out of the passage is not stopped by the far border and a border hit after
-    it is clamped into the other room. Neither can happen for moves shorter than about 7 px (|a| < 3.5);
-    the data generator's moves are at most 3.6 px. tests/test_env_wall.py pins both behaviours.
+    * a dot inside the door passage is tested only against the line behind it (rule 2 picks the room by
+      W > p1.x), so a long move out of the passage is not stopped by the far border (about 16 px or
+      more), and a border hit after leaving the passage is clamped back to the side the dot came from,
+      through the wall (7 px or more when the door is next to a border, D = 10; 32 px for D = 30);
+    * the door edges are tested first and return at once, so a move of 8 px or more that clips a wall
+      corner on its way into the passage stops at the door edge instead of at the wall face.
+    None of this happens for moves shorter than 7 px (|a| < 3.5); the data generator's moves are at most
+    3.6 px. tests/test_env_wall.py pins the first two behaviours.
 
 Rendering follows the original's drawing rules on the 65 x 65 canvas (white; wall and border pixels
 black; a red max-normalised Gaussian dot, sigma 1.7, never drawn over the wall) and then resizes to
