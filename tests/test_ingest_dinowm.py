@@ -186,6 +186,10 @@ def test_shape_mismatch_names_the_tensor(run1, tmp_path):
     torch.save(sd, bad)
     with pytest.raises(InputError, match=r"blocks\.1\.mlp\.fc2\.weight"):
         ing.import_dinowm(run1.run_dir, bad, tmp_path / "m2", stats=run1.stats)
+    # a whole pickled module instead of a state dict is refused, with what to do instead
+    torch.save(torch.nn.Linear(2, 2), bad)
+    with pytest.raises(UnsafePickleError, match=r"Linear.*plain state dict"):
+        ing.read_dinov2(bad)
     # and hydra.yaml disagreeing with the pickled modules on something shapes cannot show
     hy.write_text(run1.run_dir.joinpath("hydra.yaml").read_text().replace("heads: 2", "heads: 4"))
     with pytest.raises(InputError, match="heads"):

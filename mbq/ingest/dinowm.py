@@ -623,7 +623,13 @@ def read_dinov2(path: str | os.PathLike) -> dict[str, torch.Tensor]:
         except (SafetensorError, OSError, ValueError) as e:
             raise IntegrityError(f"{p} is not a readable safetensors file ({e})") from None
     else:
-        sd = safe_pickle.load_tensors(p)
+        try:
+            sd = safe_pickle.load_tensors(p)
+        except UnsafePickleError as e:
+            raise UnsafePickleError(
+                f"{e}. The DINOv2 file must be a plain state dict (torch.save(model.state_dict())) or a .safetensors "
+                "file; a whole pickled model is not read"
+            ) from None
     for _ in range(2):
         if isinstance(sd, dict) and len(sd) <= 3:
             inner = [sd[k] for k in _DINOV2_WRAPPERS if isinstance(sd.get(k), dict)]
