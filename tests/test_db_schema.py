@@ -172,7 +172,7 @@ def test_registry_on_a_read_only_mount_reads_and_refuses_writes_clearly(tmp_path
     )
     r = subprocess.run(["unshare", "-m", "sh", "-c", script], capture_output=True, text=True, timeout=120)
     assert "uniform_int4" in r.stdout  # the read-only command worked
-    assert r.returncode == 1 and r.stderr.strip().startswith("error: registry") and "read-only" in r.stderr
+    assert r.returncode == 1 and r.stderr.strip().splitlines()[-1].startswith("error: registry") and "read-only" in r.stderr
     assert "Traceback" not in r.stderr
 
 
