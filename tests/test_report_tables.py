@@ -102,7 +102,9 @@ def test_matchups_and_size_fairness(data):
     m = mt[0]
     first = t.rows[0]
     assert first[2:7] == [m.rows[0].n_units, m.rows[0].a_only, m.rows[0].b_only, m.rows[0].both, m.rows[0].neither]
-    assert sum(1 for r in t.rows if r[1] == "pooled") == len(mt)
+    # a pooled row only where a comparison spans two budgets (ret50 tail vs head was run at bA only)
+    assert sum(1 for r in t.rows if r[1] == "pooled") == sum(1 for m in mt if len(m.rows) > 2) == len(mt) - 2
+    assert len(t.rows) == sum(len(m.rows) if len(m.rows) > 2 else 1 for m in mt)
     pairs = data.near_size_pairs
     assert pairs
     for a, b, res in pairs:

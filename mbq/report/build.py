@@ -210,7 +210,7 @@ def build_report(
         else:
             path = out_dir / "tables" / (p.key + (".tex" if fmt == "latex" else ".md"))
             path.parent.mkdir(parents=True, exist_ok=True)
-            path.write_text(obj.to_latex() if fmt == "latex" else obj.to_markdown())
+            path.write_text(obj.to_latex(here=True) if fmt == "latex" else obj.to_markdown())
             res.files.append(path)
             built[p.key] = obj
     if only:
@@ -301,6 +301,7 @@ def _latex_document(title: str, built: dict[str, Any], skipped, prov) -> str:
         r"\usepackage{booktabs}",
         r"\usepackage{graphicx}",
         r"\usepackage{caption}",
+        r"\usepackage{float}",
         r"\usepackage[section]{placeins}",  # figures stay in their section
         r"\renewcommand{\topfraction}{0.9}\renewcommand{\bottomfraction}{0.8}",
         r"\renewcommand{\textfraction}{0.07}\renewcommand{\floatpagefraction}{0.75}",

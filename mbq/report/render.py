@@ -127,10 +127,14 @@ class Table:
     def alignment(self) -> str:
         return self.align or ("l" + "r" * (len(self.columns) - 1))
 
-    def to_latex(self, label: str | None = None) -> str:
-        """A complete table environment (booktabs, no vertical rules), ready to paste into a paper."""
+    def to_latex(self, label: str | None = None, here: bool = False) -> str:
+        """A complete table environment (booktabs, no vertical rules), ready to paste into a paper.
+
+        here=True places it exactly where it stands ([H], needs the float package), as the report does so
+        that a section heading never ends a page without its table.
+        """
         lines = [
-            r"\begin{table}[htbp]",
+            r"\begin{table}[H]" if here else r"\begin{table}[htbp]",
             r"\centering",
             r"\small",
             rf"\caption{{{latex_escape(self.caption)}}}",

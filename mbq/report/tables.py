@@ -169,7 +169,8 @@ def size_fairness_table(pairs: Sequence[tuple[FrontierPoint, FrontierPoint, Any]
 def matchups_table(tables: Sequence[Any]) -> Table:
     """Contingency counts per comparison, per budget and pooled (mbq.stats.paired.MatchupTable objects)."""
     rows, rules = [], set()
-    flat = [(t, r) for t in tables for r in t.rows]
+    # a pooled row equal to the only budget's row says nothing new
+    flat = [(t, r) for t in tables for r in t.rows if not (r.budget == "pooled" and len(t.rows) == 2)]
     for i, (t, r) in enumerate(flat):
         rows.append([f"{t.variant_a} vs {t.variant_b}", r.budget, r.n_units, r.a_only, r.b_only, r.both, r.neither,
                      Num(r.p_sign, kind="p")])
