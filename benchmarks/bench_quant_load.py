@@ -3,7 +3,7 @@
     .venv/bin/python benchmarks/bench_quant_load.py [--preset dinowm] [--repeat 5]
 
 Writes fp32, fp16 and packed artifacts of a randomly initialised model into a temporary folder, then
-times (best of --repeat) `load_artifact` of each, and the model's own checkpoint loader on the fp32
+times (best of --repeat interleaved rounds) `load_artifact` of each, and the model's own checkpoint loader on the fp32
 checkpoint, and prints each time with its ratio to the fp32 baseline (ratio <= 1: no slower).
 Also times quantize+pack (write) for reference. Figures only; nothing is asserted.
 """
@@ -46,19 +46,25 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)
         ck = save_checkpoint(model, root / "ckpt")
-        base_ck = best_of(lambda: load_checkpoint(ck), args.repeat)
-        rows = []
-        fp32 = write_artifact(model, resolve_variant("fp32", model), root / "fp32")
-        base = best_of(lambda: load_artifact(root / "fp32", model), args.repeat)
-        rows.append(("fp32 artifact (baseline)", fp32.weights_bytes, None, base))
-        rows.append(("fp32 checkpoint (load_checkpoint)", (ck / "model.safetensors").stat().st_size, None, base_ck))
-        for name in ["fp16", *[v for v in args.variants.split(",") if v]]:
+        loaders = {"fp32 artifact (baseline)": lambda: load_artifact(root / "fp32", model),
+                   "fp32 checkpoint (load_checkpoint)": lambda: load_checkpoint(ck)}
+        sizes = {"fp32 checkpoint (load_checkpoint)": (ck / "model.safetensors").stat().st_size}
+        writes: dict[str, float | None] = {"fp32 checkpoint (load_checkpoint)": None}
+        for name in ["fp32", "fp16", *[v for v in args.variants.split(",") if v]]:
             rv = resolve_variant(name, model)
             t = time.perf_counter()
             info = write_artifact(model, rv, root / name)
-            wt = time.perf_counter() - t
-            lt = best_of(lambda: load_artifact(root / name, model), args.repeat)
-            rows.append((name, info.weights_bytes, wt, lt))
+            label = "fp32 artifact (baseline)" if name == "fp32" else name
+            writes[label] = time.perf_counter() - t
+            sizes[label] = info.weights_bytes
+            loaders.setdefault(label, lambda folder=root / name: load_artifact(folder, model))
+        # interleaved rounds, best of each: the machine is shared, so drift hits every loader alike
+        best = {k: float("inf") for k in loaders}
+        for _ in range(args.repeat):
+            for k, fn in loaders.items():
+                best[k] = min(best[k], best_of(fn, 1))
+        base = best["fp32 artifact (baseline)"]
+        rows = [(k, sizes[k], writes[k], best[k]) for k in loaders]
     print(f"{'artifact':36s} {'file MiB':>9s} {'write s':>8s} {'load s':>8s} {'load / fp32':>11s}")
     for name, nbytes, wt, lt in rows:
         w = f"{wt:8.3f}" if wt is not None else " " * 8

@@ -65,3 +65,14 @@ def test_wrong_byte_count_is_integrity_error():
     packed = pack_codes(np.arange(10) % 8, 3)
     with pytest.raises(IntegrityError):
         unpack_codes(packed[:-1], 3, 10)
+
+
+@settings(max_examples=80, deadline=None)
+@given(code_arrays(), st.sampled_from([0.0, 1.0, 3.0, 127.0]))
+def test_unpack_levels_matches_codes(case, offset):
+    from mbq.quant.pack import unpack_levels
+
+    bits, arr = case
+    lv = unpack_levels(pack_codes(arr, bits), bits, arr.size, offset)
+    assert lv.dtype == np.float32
+    assert np.array_equal(lv, arr.reshape(-1).astype(np.float32) - np.float32(offset))

@@ -29,8 +29,8 @@ from torch import nn
 
 from mbq.errors import ConfigError, IntegrityError, InputError
 from mbq.quant.apply import _check_layers, float_width, quantize_layers
-from mbq.quant.methods import QuantizedWeight, dequantize, n_groups, qmax_of
-from mbq.quant.pack import pack_codes, unpack_codes
+from mbq.quant.methods import apply_affine, n_groups, qmax_of
+from mbq.quant.pack import pack_codes, unpack_codes, unpack_levels
 from mbq.quant.size import SizeReport, size_report
 from mbq.quant.variants import ResolvedVariant
 
@@ -143,24 +143,24 @@ def read_artifact_json(folder: Path) -> dict[str, Any]:
     return doc
 
 
-def _qw_from(stored: dict[str, torch.Tensor], name: str, spec: dict[str, Any]) -> QuantizedWeight:
+def _load_weight(stored: dict[str, torch.Tensor], name: str, spec: dict[str, Any]) -> torch.Tensor:
+    """Dequantized (O, I) float32 weight of one packed layer (same arithmetic as `dequantize`)."""
     key = f"{name}.weight"
     o, i = (int(x) for x in spec["shape"])
-    bits, gs = int(spec["bits"]), spec["group_size"]
+    bits, gs, sym = int(spec["bits"]), spec["group_size"], bool(spec["symmetric"])
+    ng = n_groups(i, gs)
     try:
-        codes = unpack_codes(stored[f"{key}:codes"].numpy(), bits, o * i).reshape(o, i)
-        scales = stored[f"{key}:scales"]
+        packed, scales = stored[f"{key}:codes"], stored[f"{key}:scales"]
         zeros = None
-        if not spec["symmetric"]:
-            zeros = torch.from_numpy(unpack_codes(stored[f"{key}:zeros"].numpy(), bits, o * n_groups(i, gs)))
-            zeros = zeros.reshape(o, -1)
+        if not sym:
+            zeros = torch.from_numpy(unpack_codes(stored[f"{key}:zeros"].numpy(), bits, o * ng)).reshape(o, ng)
     except KeyError as e:
         raise IntegrityError(f"artifact lacks the tensor {e.args[0]!r}") from None
-    if tuple(scales.shape) != (o, n_groups(i, gs)):
-        raise IntegrityError(f"artifact scales of {name} have shape {tuple(scales.shape)}")
-    if spec["symmetric"] and int(codes.max(initial=0)) > 2 * qmax_of(bits):
-        raise IntegrityError(f"artifact codes of {name} exceed the symmetric range")
-    return QuantizedWeight(torch.from_numpy(codes), scales, zeros, bits, gs)
+    if tuple(scales.shape) != (o, ng) or scales.dtype != torch.float32:
+        raise IntegrityError(f"artifact scales of {name} have shape {tuple(scales.shape)}, dtype {scales.dtype}")
+    offset = float(qmax_of(bits)) if sym else 0.0
+    levels = torch.from_numpy(unpack_levels(packed.numpy(), bits, o * i, offset).reshape(o, i))
+    return apply_affine(levels, scales, zeros, gs)
 
 
 @torch.no_grad()
@@ -196,13 +196,15 @@ def load_artifact(folder: Path, model_template: nn.Module) -> nn.Module:
         src = aliases.get(key, key)
         mod = src.removesuffix(".weight")
         if src.endswith(".weight") and mod in layers:
-            w = dequantize(_qw_from(stored, mod, layers[mod]))
+            w = _load_weight(stored, mod, layers[mod])
         elif src in stored:
             w = stored[src]
         else:
             raise IntegrityError(f"artifact lacks the tensor {src!r} the model needs")
         if tuple(w.shape) != tuple(t.shape):
             raise IntegrityError(f"artifact tensor {key!r} has shape {tuple(w.shape)}, model expects {tuple(t.shape)}")
+        if w.dtype == torch.float16 and t.dtype == torch.float32:
+            w = torch.from_numpy(w.numpy().astype(np.float32))  # exact; numpy for the reason in apply_affine
         sd[key] = w.to(t.dtype)
     model = _structural_copy(model_template)
     model.load_state_dict(sd, strict=True, assign=True)

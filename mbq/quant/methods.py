@@ -26,6 +26,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any, Protocol
 
+import numpy as np
 import torch
 
 from mbq.errors import ConfigError, UnknownNameError
@@ -96,20 +97,46 @@ def _grouped(w: torch.Tensor, group_size: int | None) -> torch.Tensor:
 
 
 def dequantize(qw: QuantizedWeight) -> torch.Tensor:
-    """QuantizedWeight -> (O, I) float32 weight. The one inverse shared by memory and disk paths.
-
-    (code - zero) * scale in float32, computed in place on one fresh buffer (same arithmetic as the
-    out-of-place form, fewer passes over memory: loading speed matters).
-    """
-    o, i = qw.shape
-    wg = _grouped(qw.codes.to(torch.float32), qw.group_size)
+    """QuantizedWeight -> (O, I) float32 weight. The one inverse shared by memory and disk paths."""
+    levels = qw.codes.to(torch.float32)
     if qw.zeros is None:
-        wg.sub_(float(qmax_of(qw.bits)))
+        levels.sub_(float(qmax_of(qw.bits)))
+    return apply_affine(levels, qw.scales, qw.zeros, qw.group_size)
+
+
+def apply_affine(
+    levels: torch.Tensor, scales: torch.Tensor, zeros: torch.Tensor | None, group_size: int | None
+) -> torch.Tensor:
+    """(levels - zero) * scale, in place where possible.
+
+    levels: (O, I) float32 holding code - qmax (symmetric) or the raw code (asymmetric, zeros given);
+    small integers, so exact in float32 however they were computed. scales/zeros: (O, G).
+    The artifact loader computes levels straight from packed bytes and calls this too, which is why
+    loaded weights are bit-identical to `dequantize`. On CPU the arithmetic runs in numpy: one IEEE
+    float32 subtract and multiply per element, exactly as torch would round them, but without
+    torch's OpenMP barriers, which stall badly when the CPU is oversubscribed.
+    """
+    o, i = levels.shape
+    if levels.device.type != "cpu":
+        wg = _grouped(levels, group_size)
+        if zeros is not None:
+            wg.sub_(zeros.to(levels.device, torch.float32).unsqueeze(-1))
+        wg.mul_(scales.to(levels.device, torch.float32).unsqueeze(-1))
+        w = wg.reshape(o, -1)
+        return w if w.shape[1] == i else w[:, :i].contiguous()
+    lv = levels.contiguous().numpy()
+    if group_size is None:
+        wg = lv.reshape(o, 1, i)
     else:
-        wg.sub_(qw.zeros.to(torch.float32).unsqueeze(-1))
-    wg.mul_(qw.scales.to(torch.float32).unsqueeze(-1))
+        g = n_groups(i, group_size)
+        wg = np.zeros((o, g * group_size), dtype=np.float32)
+        wg[:, :i] = lv
+        wg = wg.reshape(o, g, group_size)
+    if zeros is not None:
+        np.subtract(wg, zeros.numpy().astype(np.float32)[..., None], out=wg)
+    np.multiply(wg, scales.to(torch.float32).numpy()[..., None], out=wg)
     w = wg.reshape(o, -1)
-    return w if w.shape[1] == i else w[:, :i].contiguous()
+    return torch.from_numpy(w if w.shape[1] == i else np.ascontiguousarray(w[:, :i]))
 
 
 class RTN:

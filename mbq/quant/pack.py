@@ -79,3 +79,35 @@ def unpack_codes(packed: np.ndarray, bits: int, n: int) -> np.ndarray:
             v = b[:, lo].astype(np.uint16) | (b[:, lo + 1].astype(np.uint16) << np.uint16(8))
             out[:, j] = (v >> np.uint16(sh)).astype(np.uint8) & mask
     return out.reshape(-1)[:n]
+
+
+_LUTS: dict[tuple[int, float], np.ndarray] = {}
+
+
+def _byte_lut(bits: int, offset: float) -> np.ndarray:
+    """(256, 8 // bits) float32: the codes packed in each possible byte, minus offset."""
+    key = (bits, offset)
+    if key not in _LUTS:
+        b = np.arange(256)
+        cols = [(b >> (j * bits)) & ((1 << bits) - 1) for j in range(8 // bits)]
+        _LUTS[key] = np.stack(cols, axis=1).astype(np.float32) - np.float32(offset)
+    return _LUTS[key]
+
+
+def unpack_levels(packed: np.ndarray, bits: int, n: int, offset: float = 0.0) -> np.ndarray:
+    """Packed bytes -> 1-d float32 array of the n values code - offset (exact small integers).
+
+    The fast path of loading: for widths dividing 8 one table lookup per byte yields 8 // bits values
+    directly; other widths unpack the codes first, then look them up.
+    """
+    _check_bits(bits)
+    packed = np.ascontiguousarray(packed).reshape(-1)
+    if packed.dtype != np.uint8 or packed.size != packed_nbytes(n, bits):
+        raise IntegrityError(
+            f"packed codes have {packed.size} {packed.dtype} bytes, expected {packed_nbytes(n, bits)} uint8 "
+            f"for {n} x {bits}-bit codes"
+        )
+    if 8 % bits == 0:
+        return np.take(_byte_lut(bits, offset), packed, axis=0).reshape(-1)[:n]
+    lut = np.arange(1 << bits, dtype=np.float32) - np.float32(offset)
+    return np.take(lut, unpack_codes(packed, bits, n))
