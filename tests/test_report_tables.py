@@ -132,3 +132,21 @@ def test_every_table_compiles_with_awkward_names(tmp_path):
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stdout[-2000:]
     assert (tmp_path / "t.pdf").stat().st_size > 1000
+
+
+def test_declared_comparisons_drive_matchups_and_extend_paired_effects():
+    d = ReportData(ReportInputs(episodes=S.episodes(n_episodes=4), variants=S.variant_infos(), n_resamples=50,
+                                comparisons=[("ret50_tail", "ret50_head"), ("mixed_int4", "uniform_int4"),
+                                             ("e4p6", "not_run_yet")]))
+    assert [(m.variant_a, m.variant_b) for m in d.matchup_tables] == [("ret50_tail", "ret50_head"),
+                                                                      ("mixed_int4", "uniform_int4")]
+    # mixed_int4 vs uniform_int4 is a default comparison already: only the retention pair is added
+    assert [(r.variant_a, r.variant_b, r.budget) for r in d.declared] == [("ret50_tail", "ret50_head", "bA")]
+    t = T.paired_effects_table(d.study.rows, d.declared)
+    assert t.rows[-1][1:3] == ["ret50_tail", "ret50_head"] and t.rows[-1][-1] is None  # outside the Holm family
+    from mbq.report.data import Missing
+
+    none = ReportData(ReportInputs(episodes=S.episodes(n_episodes=2), variants=S.variant_infos(),
+                                   comparisons=[("a", "b")]))
+    with pytest.raises(Missing, match="mbq plan --variant a --variant b"):
+        none.matchup_tables

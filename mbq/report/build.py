@@ -47,7 +47,7 @@ def _difficulty_fig(d: ReportData):
 
 
 def _forest(d: ReportData):
-    rows = [r.result for r in d.study.rows] + list(d.declared)
+    rows = [r.result for r in d.study.rows] + list(d.declared_results())
     return F.forest_figure(rows, d.families)
 
 
@@ -87,7 +87,7 @@ PIECES: tuple[Piece, ...] = (
           _need(lambda d: F.retention_figure(d.points),
                 "run `mbq plan --variant ret25_tail --variant ret50_tail --variant ret75_tail --budget bA`")),
     Piece("paired-effects", "table", "Paired effects", "Paired effects.",
-          lambda d: T.paired_effects_table(d.study.rows, d.declared)),
+          lambda d: T.paired_effects_table(d.study.rows, d.declared_results())),
     Piece("forest", "figure", "Paired effects",
           "Paired success differences (A − B) with 95% percentile-bootstrap CIs over shared start-goal pairs; "
           "right: delta [CI], exact sign-test p and the number of pairs.",

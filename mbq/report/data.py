@@ -132,19 +132,31 @@ class ReportData:
         self._need_episodes()
         table = stats.study_table(self.episodes, self.index, seed=self.inputs.seed,
                                   n_resamples=self.inputs.n_resamples)
-        if not table.rows and not self.declared:
+        if not table.rows and not self.declared_results():
             raise Missing("no default comparison has data (mixed_intB with uniform_intB at one budget, or an "
                           "asymmetric eEpP with uniform_int4/mixed_int4): run e.g. "
                           "`mbq plan --variant mixed_int4 --variant uniform_int4 --budget bA`")
         return table
 
     def _declared_pairs(self) -> list[tuple[VariantInfo, VariantInfo]]:
+        """Declared comparisons whose two variants both have results (others wait for their runs)."""
         out = []
         for a, b in self.inputs.comparisons:
-            va, vb = self.index.resolve(a), self.index.resolve(b)
-            if va.content_hash != vb.content_hash:
+            va, vb = self.index.get(a), self.index.get(b)
+            if va is not None and vb is not None and va.content_hash != vb.content_hash:
                 out.append((va, vb))
+        if self.inputs.comparisons and not out:
+            names = ", ".join(f"{a} vs {b}" for a, b in self.inputs.comparisons)
+            raise Missing(f"no declared comparison ({names}) has results for both variants: plan them, e.g. "
+                          f"`mbq plan --variant {self.inputs.comparisons[0][0]} --variant {self.inputs.comparisons[0][1]} --budget bA`")
         return out
+
+    def declared_results(self) -> list[Any]:
+        """`declared`, or [] when no declared comparison has data yet."""
+        try:
+            return self.declared
+        except Missing:
+            return []
 
     @cached_property
     def declared(self) -> list[Any]:
