@@ -3,15 +3,16 @@
 `mbq goals` and `mbq plan` call into here; so will a later `mbq study` with workers. The work is split
 in three separable steps, so that workers can compute while the parent process stays the only writer:
 
-1. `prepare_plan` (parent, writes): resolve the model, variants and budget, record them, make missing
-   goals, recover runs left `running` by dead processes, create the runs, and list the `EpisodeTask`s
-   that are not yet stored, grouped per variant (`VariantWork`);
+1. `prepare_plan` (parent, writes): resolve the model, variants and budget (all checked before anything
+   is written), record them, make missing goals, recover runs left `running` by dead processes, create
+   the runs, and list the `EpisodeTask`s not yet stored, grouped per variant (`VariantWork`);
 2. `compute_episodes` (pure, any process): plan a list of tasks with `mbq.plan.plan_episodes` on a
    model built once for the variant, handing each finished `EpisodeResult` to a callback;
 3. `commit_episode` (parent, writes): store one result under its natural key (run, episode).
 
-`plan_cells` runs the three in one process: it claims each run (state `running`, heartbeat every
-`HEARTBEAT_S` from a background thread), commits every episode as soon as the planner finishes it,
+`plan_cells` runs the three in one process: it claims a variant's runs just before planning them
+(state `running`, heartbeat every `HEARTBEAT_S` from a background thread; a run another live process
+holds is left to it, so concurrent sweeps share the work), commits every episode as soon as the planner finishes it,
 and closes each run as `done` (all its episodes stored) or back to `pending`. On Ctrl-C the runs it
 holds go back to `pending` and `Interrupted` is raised: what finished is committed, and the same
 command resumes with exactly the missing episodes.
@@ -21,6 +22,9 @@ Goals: for goal set G, seed s and episode e the start and goal states are drawn 
 (seed, episode) only, so a goal never depends on how many episodes were asked for or in which order,
 and asking for more episodes later appends without touching the stored ones. The stored states, not
 the formula, are what planning uses.
+
+The core packages (env, model, quant, plan) are imported inside the functions that need them, so the
+registry-only commands (`mbq runs list`, `mbq goals show`) start without loading torch models.
 """
 
 from __future__ import annotations
@@ -78,7 +82,7 @@ def code_version() -> str:
 
 def layout_dict(layout: Any = None) -> dict[str, int]:
     """A layout as stored with a goal set, {"W": wall_x, "D": door_y}; None = the fixed Wall layout."""
-    from mbq.env import Layout  # noqa: PLC0415 - the env is only needed when goals are made or planned
+    from mbq.env import Layout
 
     return Layout.parse(layout).as_dict()
 
@@ -89,7 +93,7 @@ def draw_goals(seeds: Iterable[int], episodes: Iterable[int], layout: Any = None
     layout: anything `mbq.env.Layout.parse` takes (None = the fixed layout).
     Returns dicts with seed, episode, start_x, start_y, goal_x, goal_y, layout, init_dist.
     """
-    from mbq.env import Layout, sample_start_goal  # noqa: PLC0415
+    from mbq.env import Layout, sample_start_goal
 
     lay = Layout.parse(layout)
     stored = lay.as_dict()
@@ -162,7 +166,7 @@ class EpisodeTask:
     noise_seed: int
 
     def spec(self):
-        from mbq.plan import EpisodeSpec  # noqa: PLC0415
+        from mbq.plan import EpisodeSpec
 
         return EpisodeSpec(
             start=np.array(self.start), goal=np.array(self.goal), wall_x=self.wall_x, door_y=self.door_y,
@@ -206,7 +210,7 @@ def resolve_model(reg: Registry, ref: str) -> tuple[Any, str, str | None]:
 
     Returns (model, name to record, path).
     """
-    from mbq.model import default_model_path, load_model  # noqa: PLC0415
+    from mbq.model import default_model_path, load_model
 
     if ref == "default":
         return load_model("default"), "default", str(default_model_path())
@@ -214,12 +218,12 @@ def resolve_model(reg: Registry, ref: str) -> tuple[Any, str, str | None]:
         known = reg.model_paths()
         if ref in known:
             return load_model(known[ref]), ref, known[ref]
-        try:
-            load_model(ref)  # raises UnknownNameError with the checkpoint hint
-        except UnknownNameError as e:
-            raise UnknownNameError("model", ref, ["default", *sorted(known)], e.args[0].split("(", 1)[-1].rstrip(")"))
+        raise UnknownNameError(
+            "model", ref, ["default", *sorted(known)], "or a checkpoint folder / model.json written by `mbq train`"
+        )
     path = Path(ref).resolve()
-    return load_model(path), Path(ref).name or str(path), str(path)
+    folder = path.parent if path.is_file() else path  # a checkpoint folder, or its model.json
+    return load_model(path), folder.name, str(folder)
 
 
 def prepare_plan(
@@ -238,8 +242,8 @@ def prepare_plan(
     Everything that can be wrong with the request (unknown model or variant, bad bit-map file) is found
     before the registry is written to.
     """
-    from mbq.plan import episode_noise_seed  # noqa: PLC0415
-    from mbq.quant import aliases_of, resolve_variant, size_report  # noqa: PLC0415
+    from mbq.plan import episode_noise_seed
+    from mbq.quant import aliases_of, resolve_variant, size_report
 
     if not variants:
         raise InputError("give at least one --variant")
@@ -256,7 +260,7 @@ def prepare_plan(
     info = getattr(model, "info", None) or {}
     whash = info.get("weight_hash")
     if not whash:
-        from mbq.model import weight_hash  # noqa: PLC0415
+        from mbq.model import weight_hash
 
         whash = weight_hash(model.state_dict())
     model_id = reg.upsert_model(model_name, whash, model_path, info.get("config"))
@@ -329,7 +333,7 @@ def prepare_plan(
 
 def build_variant_model(base_model: Any, resolved: Any) -> Any:
     """The model quantized under `resolved` (a copy; the base model stays full precision)."""
-    from mbq.quant import apply_variant  # noqa: PLC0415
+    from mbq.quant import apply_variant
 
     return apply_variant(copy.deepcopy(base_model), resolved).eval()
 
@@ -344,7 +348,7 @@ def compute_episodes(
     max_batch: int = MAX_BATCH,
 ) -> list[Any]:
     """Plan `tasks` (pure: no registry); on_done(task, EpisodeResult) as each episode finishes."""
-    from mbq.plan import plan_episodes  # noqa: PLC0415
+    from mbq.plan import plan_episodes
 
     results = []
     for start in range(0, len(tasks), max_batch):
@@ -387,9 +391,9 @@ class Progress(Protocol):
 class _Heartbeat:
     """Refreshes the heartbeat of the runs this process holds, from a daemon thread."""
 
-    def __init__(self, reg: Registry, run_ids: Iterable[int], every_s: float):
+    def __init__(self, reg: Registry, every_s: float):
         self.reg, self.every_s = reg, every_s
-        self._ids = set(run_ids)
+        self._ids: set[int] = set()
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._loop, name="mbq-heartbeat", daemon=True)
@@ -402,12 +406,14 @@ class _Heartbeat:
         with self._lock:
             self._ids.discard(run_id)
 
+    def held(self) -> list[int]:
+        with self._lock:
+            return sorted(self._ids)
+
     def _loop(self) -> None:
         while not self._stop.wait(self.every_s):
-            with self._lock:
-                ids = sorted(self._ids)
             try:
-                self.reg.heartbeat(ids)
+                self.reg.heartbeat(self.held())
             except RegistryError:
                 pass  # a busy registry delays one beat; the grace period is many beats long
 
@@ -462,13 +468,12 @@ def plan_cells(
         if progress is not None:
             progress.advance(task, result)
 
-    claimed: set[int] = set()
+    beat = _Heartbeat(reg, heartbeat_s)  # also the list of runs this process holds
     try:
-        with _Heartbeat(reg, claimed, heartbeat_s) as beat:
+        with beat:
             for vw in setup.work:
                 before = len(vw.tasks)
                 vw.tasks = _claim(reg, vw.tasks, grace_s, version, outcome, beat)
-                claimed.update(t.run_id for t in vw.tasks)
                 if len(vw.tasks) != before and progress is not None:
                     total -= before - len(vw.tasks)
                     progress.start(total)
@@ -482,15 +487,14 @@ def plan_cells(
                 for rid in sorted({t.run_id for t in vw.tasks}):
                     reg.close_run_if_complete(rid, release=True)
                     beat.discard(rid)
-                    claimed.discard(rid)
     except KeyboardInterrupt:
-        _release(reg, claimed, "pending", None)
+        _release(reg, beat.held(), "pending", None)
         raise Interrupted(
             f"interrupted after committing {outcome.planned} episode(s); the runs are resumable: "
             "rerun the same command to plan the missing episodes"
         ) from None
     except BaseException as e:
-        _release(reg, claimed, "failed", f"{type(e).__name__}: {e}")
+        _release(reg, beat.held(), "failed", f"{type(e).__name__}: {e}")
         raise
     return outcome
 

@@ -97,3 +97,23 @@ def test_finish_states(reg_run):
     assert (r.state, r.error) == ("failed", "boom") and r.finished_at
     with pytest.raises(ValueError):
         reg.finish_run(run, "running")
+
+
+def test_heartbeat_thread_keeps_held_runs_fresh(reg_run):
+    import time
+
+    from mbq.execute import _Heartbeat
+
+    reg, run = reg_run
+    reg.claim_run(run, grace_s=60)
+    _set(reg, run, heartbeat=_ago(1000))
+    with _Heartbeat(reg, every_s=0.05) as beat:
+        beat.add(run)
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline:
+            age = (datetime.now(timezone.utc) - datetime.fromisoformat(reg.run(run).heartbeat)).total_seconds()
+            if age < 10:
+                break
+            time.sleep(0.05)
+    assert age < 10
+    assert reg.recover_stale_runs(grace_s=60) == []
