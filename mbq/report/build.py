@@ -166,7 +166,7 @@ def save_figure(fig, stem: Path) -> list[Path]:
 
 
 def build_report(
-    inputs: ReportInputs,
+    inputs: ReportInputs | ReportData,
     out_dir: Path,
     fmt: str = "latex",
     *,
@@ -177,7 +177,8 @@ def build_report(
     """Write the report (or one piece of it) under out_dir.
 
     Args:
-        inputs: records and settings (ReportInputs).
+        inputs: records and settings (ReportInputs), or a ReportData whose stats results were already
+            computed (they are reused, not recomputed).
         out_dir: target folder (created); figures go to out_dir/figures, tables also to out_dir/tables.
         fmt: "latex" (main.tex, PDF figures) or "markdown" (report.md, PNG figures).
         only: a piece key (see PIECE_KEYS) to build alone; no main file is written then.
@@ -187,7 +188,8 @@ def build_report(
     _check_fmt(fmt)
     if compile_pdf and fmt != "latex":
         raise ConfigError("--compile needs --latex")
-    data = ReportData(inputs)
+    data = inputs if isinstance(inputs, ReportData) else ReportData(inputs)
+    inputs = data.inputs
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     res = BuildResult(out_dir)
