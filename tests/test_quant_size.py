@@ -9,7 +9,7 @@ import pytest
 import torch
 from torch import nn
 
-from mbq.quant import list_variant_names, resolve_variant, size_report, variant_info
+from mbq.quant import from_original_name, list_variant_names, resolve_variant, size_report, variant_info
 from quant_synth import SynthWorld
 
 TESTDATA = Path(__file__).resolve().parents[2] / "shared" / "testdata"
@@ -48,7 +48,8 @@ def test_matches_original_study_sizes(dinowm):
     reported = {r["variant"]: float(r["model_size_mb"]) for r in rows}
     assert len(reported) >= 10
     for name, mib in reported.items():
-        mbq_name = "fp32" if name == "fp16" else name  # the original called its fp32 baseline 'fp16'
+        mbq_name = from_original_name(name)  # the original called its fp32 baseline 'fp16'
+        assert (mbq_name == "fp32") == (name == "fp16")
         got = size_report(dinowm, resolve_variant(mbq_name, dinowm)).total_mib
         assert got == pytest.approx(mib, abs=1e-9), name
     assert reported["encfp16_0"] == pytest.approx(68.12, abs=0.005)

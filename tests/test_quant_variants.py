@@ -87,7 +87,8 @@ def test_json_round_trip_and_tamper(model):
 
 
 @pytest.mark.parametrize("name", ["uniform_int9", "uniform_int1", "mixed_int16", "e9p4", "e4p1", "fp32_asym",
-                                  "ret101_tail", "uniform_int4_g48", "nope", "", "ret50_middle"])
+                                  "ret101_tail", "uniform_int4_g48", "nope", "", "ret50_middle",
+                                  "uniform_int\u0664"])
 def test_unknown_names_list_the_valid_ones(model, name):
     with pytest.raises(UnknownNameError) as e:
         resolve_variant(name, model)

@@ -12,6 +12,7 @@ from mbq.quant.size import GroupSize, SizeReport, size_report
 from mbq.quant.variants import (
     ResolvedVariant,
     describe_name,
+    from_original_name,
     list_variant_names,
     parse_bitmap_text,
     resolve_variant,
@@ -33,6 +34,7 @@ __all__ = [
     "apply_variant",
     "dequantize",
     "describe_name",
+    "from_original_name",
     "get_method",
     "group_of",
     "list_variant_names",

@@ -259,7 +259,8 @@ class NamedSpec:
 
 _NAME_RE = re.compile(
     r"^(?P<base>fp32|fp16|uniform_int\d+|mixed_int\d+|e\d+p\d+|ret\d+_(?:tail|head)|encfp16_\d+)"
-    r"(?P<asym>_asym)?(?:_g(?P<g>\d+))?$"
+    r"(?P<asym>_asym)?(?:_g(?P<g>\d+))?$",
+    re.ASCII,
 )
 
 
@@ -282,6 +283,7 @@ def parse_variant_name(name: str) -> NamedSpec:
     m = _NAME_RE.match(name.strip()) if isinstance(name, str) else None
     if not m:
         raise UnknownNameError("variant", str(name), list_variant_names(), _HINT)
+    name = name.strip()
     base, asym, g = m.group("base"), bool(m.group("asym")), m.group("g")
     options: dict[str, Any] = {}
     if asym:
@@ -333,6 +335,16 @@ def parse_variant_name(name: str) -> NamedSpec:
     if not 0 <= pct <= 100:
         raise bad(f"retention {pct} % is outside 0..100")
     return NamedSpec(name, 4, 4, retention_pct=pct, retention_order=order, options=options, alias_of=alias)
+
+
+# Names of the original study whose meaning differs in mbq (its 'fp16' stored fp32). Its encfp16_<pct>
+# names need no entry: they are accepted as they are and mean what they meant.
+ORIGINAL_NAMES: dict[str, str] = {"fp16": "fp32"}
+
+
+def from_original_name(name: str) -> str:
+    """The mbq variant name of a variant name used by the original study's pipeline."""
+    return ORIGINAL_NAMES.get(name, name)
 
 
 def kept_blocks(n_blocks: int, pct: int, order: str) -> list[int]:
