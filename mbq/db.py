@@ -637,6 +637,11 @@ class Registry:
                         f"{self.path} is damaged (SQLite integrity check: {check[0][0]}); restore it from a copy"
                     )
                 version = _schema_version(raw)
+                if version == 0 and raw.execute("SELECT COUNT(*) FROM sqlite_master").fetchone()[0]:
+                    raise RegistryError(
+                        f"{self.path} is a SQLite database of something else, not an mbq registry; "
+                        "point --db / MBQ_DB at another file"
+                    )
                 if version > SCHEMA_VERSION:
                     raise RegistryError(
                         f"registry {self.path} was written by a newer mbq (schema v{version}; this mbq knows up "

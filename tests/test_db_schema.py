@@ -89,6 +89,16 @@ def test_non_sqlite_file_is_a_registry_error(tmp_path):
         open_registry(path)
 
 
+def test_another_programs_sqlite_file_is_left_alone(tmp_path):
+    path = tmp_path / "other.db"
+    with sqlite3.connect(path) as c:
+        c.execute("CREATE TABLE photos (id INTEGER PRIMARY KEY)")
+    with pytest.raises(RegistryError, match="something else, not an mbq registry"):
+        open_registry(path)
+    with sqlite3.connect(path) as c:
+        assert [r[0] for r in c.execute("SELECT name FROM sqlite_master")] == ["photos"]
+
+
 def test_truncated_registry_is_a_registry_error(tmp_path):
     path = tmp_path / "r.db"
     shutil.copy(V1, path)
