@@ -645,7 +645,7 @@ class Registry:
                 if version > SCHEMA_VERSION:
                     raise RegistryError(
                         f"registry {self.path} was written by a newer mbq (schema v{version}; this mbq knows up "
-                        f"to v{SCHEMA_VERSION}); upgrade mbq (pip install -U mbq) to use it"
+                        f"to v{SCHEMA_VERSION}); upgrade mbq to use it"
                     )
                 if version < SCHEMA_VERSION:
                     if self.readonly:

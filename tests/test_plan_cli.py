@@ -200,3 +200,10 @@ def test_runs_list_and_show(tiny, tmp_path):
     assert r.exit_code == 0 and "mixed_int4/tiny/1" in r.output
     r = runner.invoke(app, ["runs", "show", "fp32/tiny/7"])
     assert r.exit_code == 1 and "unknown run 'fp32/tiny/7'; valid: 1=fp32/tiny/1" in r.output
+
+
+def test_state_choices_are_the_registry_states():
+    from mbq.commands.plan import RunState
+    from mbq.db import RUN_STATES
+
+    assert tuple(s.value for s in RunState) == RUN_STATES

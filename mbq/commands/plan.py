@@ -15,7 +15,7 @@ from mbq.commands.common import DEFAULT_DB, DbOption, ModelOption, console
 runs_app = typer.Typer(name="runs", help="List and show the runs stored in the registry.", no_args_is_help=True)
 
 
-class RunState(str, Enum):
+class RunState(str, Enum):  # = mbq.db.RUN_STATES (a test keeps them equal)
     pending = "pending"
     running = "running"
     done = "done"
@@ -31,15 +31,6 @@ def _budget(name: str, budgets_file: Path | None):
 
     extra = load_budgets(budgets_file) if budgets_file is not None else None
     return get_budget(name, extra)
-
-
-def _check_variant_names(names: list[str]) -> None:
-    """Reject unknown variant names before anything is loaded or written (a bit-map path is checked later)."""
-    from mbq.quant.variants import _looks_like_path, parse_variant_name
-
-    for n in names:
-        if not _looks_like_path(n):
-            parse_variant_name(n)
 
 
 class _RichProgress:
@@ -92,8 +83,11 @@ def plan(
     from mbq.db import open_registry
     from mbq.execute import plan_cells
 
+    from mbq.commands.quantize import _check_name
+
     b = _budget(budget, budgets_file)
-    _check_variant_names(variant)
+    for v in variant:  # unknown names fail before anything is loaded or written
+        _check_name(v)
     seed_ids = seed_list(seeds, seed)
     with open_registry(db) as reg:
         columns = (
