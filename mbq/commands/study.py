@@ -1,7 +1,235 @@
-"""`mbq study` commands (being built)."""
+"""`mbq study list|show|run`: a whole study from one TOML file, locally or on a Dask cluster."""
+
+from __future__ import annotations
+
+from enum import Enum
+from pathlib import Path
+from typing import Annotated, Any, Optional
 
 import typer
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+from rich.table import Table
+
+from mbq.commands.common import DEFAULT_DB, DbOption, console
+
+study_app = typer.Typer(
+    name="study",
+    help="Declarative studies: goals -> quantize -> plan -> stats -> frontier -> report from one TOML file.",
+    no_args_is_help=True,
+)
+
+StudyArg = Annotated[str, typer.Argument(help="A shipped study (demo, paper, strict) or a path to a study .toml file.")]
+OutOpt = Annotated[
+    Optional[Path],
+    typer.Option("--out", "-o", file_okay=False, help="Output folder for stats, frontier and report (default ./study-NAME)."),
+]
+
+
+class ExecutorKind(str, Enum):
+    local = "local"
+    dask = "dask"
+
+
+def _out(out: Path | None, name: str) -> Path:
+    return out if out is not None else Path(f"study-{name}")
+
+
+@study_app.command("list")
+def study_list() -> None:
+    """The shipped studies with their declared cells and episodes."""
+    from mbq.study import list_shipped_studies, load_study
+
+    t = Table(title="shipped studies (run one with `mbq study run NAME`)")
+    for c in ("name", "cells", "episodes", "budgets", "description"):
+        t.add_column(c, justify="right" if c in ("cells", "episodes") else "left")
+    for name in list_shipped_studies():
+        spec = load_study(name)
+        cells = spec.cells()
+        t.add_row(name, str(len(cells)), str(sum(c.episodes for c in cells)), ", ".join(spec.budget_names), spec.description)
+    console.print(t)
+    console.print("cells and episodes as declared; `mbq study show NAME` resolves them against the model "
+                  "(equal configurations collapse into one cell)")
+
+
+def _resolve(study: str, db: Path, *, write: bool):
+    from mbq.db import open_registry
+    from mbq.study import load_study
+    from mbq.study.runner import resolve_study
+
+    spec = load_study(study)
+    if write:
+        reg = open_registry(db)
+    else:
+        reg = open_registry(db, readonly=True) if Path(db).exists() else None
+    try:
+        rs = resolve_study(spec, reg)
+    except BaseException:
+        if reg is not None:
+            reg.close()
+        raise
+    return spec, rs, reg
+
+
+@study_app.command("show")
+def study_show(study: StudyArg, out: OutOpt = None, db: DbOption = DEFAULT_DB) -> None:
+    """Print the study's plan: budgets, cells (equal configurations collapsed), episodes and which are stored."""
+    from mbq.study.runner import study_status
+
+    spec, rs, reg = _resolve(study, db, write=False)
+    try:
+        status = study_status(reg, rs, _out(out, spec.name))
+    finally:
+        if reg is not None:
+            reg.close()
+    console.print(f"[bold]study {spec.name}[/bold]: {spec.description}  [dim]({spec.source})[/]")
+    console.print(f"model {rs.model_ref} (weights {rs.weight_hash[:12]}), goal set {spec.goal_set!r}, registry {db}")
+    for name, b in rs.budgets.items():
+        s = b.settings()
+        console.print(f"budget {name}: goal_H {s['goal_H']}, opt_steps {s['opt_steps']}, max_iter {s['max_iter']}, "
+                      f"samples {s['samples']}, topk {s['topk']}, oracle_stop {s['oracle_stop']}")
+    t = Table(title=f"{len(rs.cells)} cells", caption="episodes: stored / asked for")
+    for c in ("stage", "variant", "budget", "seed", "episodes", "status"):
+        t.add_column(c, justify="right" if c in ("seed", "episodes") else "left", overflow="fold")
+    for c in rs.cells:
+        n = min(status.stored.get(c.key, 0), c.episodes)
+        state = "done" if n >= c.episodes else ("partial" if n else "to plan")
+        also = f" (= {', '.join(c.names[1:])})" if len(c.names) > 1 else ""
+        t.add_row(", ".join(c.stages), c.variant + also, c.budget, str(c.seed), f"{n}/{c.episodes}", state,
+                  style="dim" if state == "done" else None)
+    console.print(t)
+    collapsed = rs.n_declared - len(rs.cells)
+    line = f"{rs.n_declared} declared cells -> {len(rs.cells)} distinct"
+    if collapsed:
+        line += (f" ({collapsed} declared cells are the same configuration as another and run once: "
+                 + ", ".join(f"{a} = {b}" for a, b in rs.collapsed) + ")")
+    console.print(line)
+    console.print(f"episodes: {status.episodes_done(rs)} of {rs.n_episodes} stored; cells done: "
+                  f"{status.cells_done(rs)} of {len(rs.cells)}")
+    if status.complete(rs):
+        console.print(f"complete: the report in {_out(out, spec.name)} is up to date")
+    elif status.cells_done(rs) == len(rs.cells):
+        console.print(f"all episodes stored; `mbq study run {study}` writes the missing artifacts and the report")
+    else:
+        console.print(f"run it with `mbq study run {study}` (add --workers N to plan cells in parallel)")
+
+
+class _RichStudyProgress:
+    """One line per step; while planning, bars of cells done / total and episodes done / total with an ETA."""
+
+    COLUMNS = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+               TextColumn("ETA"), TimeRemainingColumn())
+
+    def __init__(self, n_steps: int = 6):
+        self.p: Progress | None = None
+        self.cells = self.eps = None
+        self.n_steps, self.i = n_steps, 0
+
+    def step(self, name: str, detail: str = "") -> None:
+        self.close()
+        self.i += 1
+        console.print(f"[bold][{self.i}/{self.n_steps}] {name}[/bold]  {detail}")
+
+    def plan_start(self, cells_total: int, cells_done: int, episodes_total: int, episodes_done: int) -> None:
+        self.p = Progress(*self.COLUMNS, console=console, transient=False)
+        self.p.start()
+        self.cells = self.p.add_task("cells", total=cells_total, completed=cells_done)
+        self.eps = self.p.add_task("episodes", total=episodes_total, completed=episodes_done)
+
+    def unit_done(self, unit: Any, result: Any, n_success: int) -> None:
+        if self.p is None:
+            return
+        self.p.update(self.cells, advance=1, description=f"cells (last: {unit.label}, {n_success}/{len(result.episodes)} succeeded)")
+        self.p.update(self.eps, advance=len(result.episodes))
+
+    def note(self, text: str) -> None:
+        console.print(f"[dim]{text}[/]")
+
+    def close(self) -> None:
+        if self.p is not None:
+            self.p.stop()
+            self.p = None
+
+
+@study_app.command("run")
+def study_run(
+    study: StudyArg,
+    workers: Annotated[int, typer.Option("--workers", "-w", min=1, max=512, help="Local worker processes (1 = this process).")] = 1,
+    executor: Annotated[ExecutorKind, typer.Option("--executor", help="local: this machine; dask: a dask.distributed cluster.")] = ExecutorKind.local,
+    scheduler: Annotated[
+        Optional[str],
+        typer.Option("--scheduler", envvar="MBQ_DASK_SCHEDULER", help="Dask scheduler address (tcp://HOST:8786), with --executor dask."),
+    ] = None,
+    out: OutOpt = None,
+    resamples: Annotated[Optional[int], typer.Option("--resamples", min=100, help="Bootstrap resamples of the report (default 4000).")] = None,
+    db: DbOption = DEFAULT_DB,
+) -> None:
+    """Run the study: goals -> quantize -> plan -> stats -> frontier -> report, skipping what is stored.
+
+    The registry is written by this process only; workers (local processes or Dask workers) compute
+    the episodes and send them back. Each cell is committed as it returns: a killed study resumes with
+    the missing cells. A second run after completion does nothing and says so.
+    """
+    from mbq.errors import ConfigError
+    from mbq.study.executors import DaskExecutor, make_executor
+    from mbq.study.runner import run_study
+
+    if executor is ExecutorKind.local and scheduler:
+        raise ConfigError("--scheduler is for --executor dask")
+    if executor is ExecutorKind.dask and workers != 1:
+        raise ConfigError("--workers is for --executor local; a Dask cluster brings its own workers")
+    ex = make_executor(executor.value, workers=workers, scheduler=scheduler)
+    spec, rs, reg = _resolve(study, db, write=True)
+    out_dir = _out(out, spec.name)
+    try:
+        if isinstance(ex, DaskExecutor):
+            ex.connect()
+        progress = _RichStudyProgress()
+        try:
+            res = run_study(reg, rs, out_dir, executor=ex, progress=progress, n_resamples=resamples)
+        finally:
+            progress.close()
+    finally:
+        reg.close()
+        if isinstance(ex, DaskExecutor):
+            ex.close()
+    if res.nothing_to_do:
+        where = ", ".join(str(p) for p in res.report_main) or str(out_dir)
+        console.print(f"nothing to do: all {len(rs.cells)} cells ({rs.n_episodes} episodes) of study {spec.name} are "
+                      f"stored and the report is up to date")
+        console.print(f"[bold]report:[/bold] {where}")
+        return
+    for n in res.notes:
+        console.print(f"[dim]{n}[/]")
+    for n in res.skipped_busy:
+        console.print(f"[yellow]left to another process: {n}[/]")
+    if res.goals_added:
+        console.print(f"made {res.goals_added} goals")
+    if res.artifacts_written:
+        console.print(f"wrote {len(res.artifacts_written)} packed artifacts under {reg.artifacts_dir / 'variants'}")
+    console.print(f"planned {res.episodes_planned} episodes in {res.cells_planned} cells "
+                  f"({res.step_s.get('plan', 0):.0f} s)")
+    if res.points:
+        console.print(_frontier_table(res.points))
+    for key, note in res.skipped_pieces:
+        console.print(f"[yellow]report skipped {key}:[/yellow] {note}")
+    console.print(f"stats: {res.stats_file}   frontier: {res.frontier_file}")
+    for p in res.report_main:
+        console.print(f"[bold]report:[/bold] {p}")
+
+
+def _frontier_table(points) -> Table:
+    t = Table(title="success per variant and budget (run-level mean over seeds; * = Pareto-optimal)")
+    for c in ("budget", "variant", "size MiB", "success", "seeds", ""):
+        t.add_column(c, justify="left" if c in ("budget", "variant") else "right")
+    for p in sorted(points, key=lambda p: (p.budget, -(p.size_mib or 0), p.variant)):
+        t.add_row(p.budget, p.variant, "-" if p.size_mib is None else f"{p.size_mib:.3f}", f"{p.success:.2f}",
+                  str(p.n_seeds), "*" if p.pareto else "")
+    return t
 
 
 def register(app: typer.Typer) -> None:
-    """Add this module's commands to the root app."""
+    """Add the `mbq study` sub-app."""
+    app.add_typer(study_app)
+
+
+__all__ = ["register", "study_app"]

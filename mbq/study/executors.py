@@ -1,0 +1,308 @@
+"""Where a study's cells are computed: in this process, in local worker processes, or on a Dask cluster.
+
+The parent process (the study runner) is the only registry writer. A worker receives a `WorkUnit`,
+a pure, picklable description of one cell's missing episodes (checkpoint path and the weight hash it
+must have, the resolved variant as JSON, the budget's settings, the episodes' start/goal states and
+noise seeds) and returns a `UnitResult` with the planner's `EpisodeResult`s. Nothing in a worker
+touches the registry, so a worker can run on another machine that shares only the checkpoint path.
+
+Outcomes do not depend on where a unit runs: each episode's planner noise comes from its own
+generator seeded by `episode_noise_seed(goal set, seed, episode)`, and the planner's outcome is
+invariant to the composition of its batch.
+
+Executors:
+- `SerialExecutor`: units one after the other in this process;
+- `LocalExecutor(workers)`: a spawn-context `ProcessPoolExecutor` (spawn, not fork: a forked child
+  would inherit the parent's torch threads and SQLite handles);
+- `DaskExecutor(scheduler)`: `dask.distributed.Client.submit` to a running scheduler (an optional
+  extra, imported lazily: `pip install 'mbq[dask]'`).
+
+Each executor's `run(units)` yields `UnitResult`s as they complete (any order); closing the
+generator early (Ctrl-C, an error) cancels what has not started.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+import uuid
+from collections import OrderedDict
+from dataclasses import dataclass
+from typing import Any, Iterator, Protocol, Sequence
+
+from mbq.errors import ConfigError, IntegrityError
+
+DASK_INSTALL = "pip install 'mbq[dask]'"
+_CACHE_VARIANTS = 4  # quantized copies a worker keeps (units arrive grouped by variant)
+
+
+@dataclass(frozen=True)
+class EpisodeWork:
+    """One episode to plan: explicit start and goal states, layout and planner noise seed."""
+
+    episode: int
+    start: tuple[float, float]
+    goal: tuple[float, float]
+    wall_x: int
+    door_y: int
+    noise_seed: int
+
+
+@dataclass(frozen=True)
+class WorkUnit:
+    """One cell's missing episodes, as plain data (picklable, no registry handle, no tensors).
+
+    model_path: checkpoint folder readable where the unit runs; weight_hash: what its weights must hash to.
+    variant_json: `ResolvedVariant.to_json()`; budget: `Budget.to_dict()`.
+    threads: torch threads to use in the worker (None = leave the worker's setting).
+    """
+
+    run_id: int
+    label: str  # variant/budget/seed, for messages
+    model_path: str
+    weight_hash: str
+    variant_json: str
+    budget: dict[str, Any]
+    episodes: tuple[EpisodeWork, ...]
+    threads: int | None = None
+
+
+@dataclass(frozen=True)
+class UnitResult:
+    """What a worker sends back: the planner's results in the order of `unit.episodes`."""
+
+    run_id: int
+    episodes: tuple[int, ...]
+    results: tuple[Any, ...]  # mbq.plan.EpisodeResult
+    wall_s: float  # the unit's wall time in the worker, model loading included
+    worker: str  # host:pid that computed it
+
+
+# ----------------------------------------------------------------------------------------------------
+# the worker side (pure: no registry)
+# ----------------------------------------------------------------------------------------------------
+
+_models: dict[tuple[str, str], Any] = {}
+_variants: "OrderedDict[tuple[str, str], Any]" = OrderedDict()
+
+
+def _base_model(path: str, expected_hash: str):
+    """The full-precision model of a checkpoint, loaded once per process and checked against its hash."""
+    key = (path, expected_hash)
+    if key not in _models:
+        from mbq.model import load_model, weight_hash  # noqa: PLC0415
+
+        model = load_model(path)
+        got = weight_hash(model.state_dict())
+        if got != expected_hash:
+            raise IntegrityError(
+                f"the checkpoint at {path} has weight hash {got[:12]}, but the study was prepared for "
+                f"{expected_hash[:12]}; the file changed (or a worker sees another file under that path)"
+            )
+        _models[key] = model
+    return _models[key]
+
+
+def _variant_model(unit: WorkUnit, base: Any, resolved: Any):
+    key = (unit.weight_hash, resolved.content_hash)
+    if key in _variants:
+        _variants.move_to_end(key)
+        return _variants[key]
+    from mbq.quant import apply_variant  # noqa: PLC0415
+
+    model = apply_variant(base, resolved).eval()
+    _variants[key] = model
+    while len(_variants) > _CACHE_VARIANTS:
+        _variants.popitem(last=False)
+    return model
+
+
+def run_unit(unit: WorkUnit) -> UnitResult:
+    """Plan one unit's episodes (in whatever process this runs); pure apart from the model cache."""
+    import socket  # noqa: PLC0415
+
+    import numpy as np  # noqa: PLC0415
+    import torch  # noqa: PLC0415
+
+    from mbq.plan import Budget, EpisodeSpec, plan_episodes  # noqa: PLC0415
+    from mbq.quant import ResolvedVariant  # noqa: PLC0415
+
+    t0 = time.perf_counter()
+    if unit.threads:
+        torch.set_num_threads(unit.threads)
+    base = _base_model(unit.model_path, unit.weight_hash)
+    resolved = ResolvedVariant.from_json(unit.variant_json)
+    model = _variant_model(unit, base, resolved)
+    b = dict(unit.budget)
+    budget = Budget.from_dict(b.pop("name"), b)
+    specs = [
+        EpisodeSpec(start=np.array(e.start), goal=np.array(e.goal), wall_x=e.wall_x, door_y=e.door_y, noise_seed=e.noise_seed)
+        for e in unit.episodes
+    ]
+    results = plan_episodes(model, specs, budget, reference_model=base)
+    return UnitResult(
+        run_id=unit.run_id,
+        episodes=tuple(e.episode for e in unit.episodes),
+        results=tuple(results),
+        wall_s=time.perf_counter() - t0,
+        worker=f"{socket.gethostname()}:{os.getpid()}",
+    )
+
+
+def _init_local_worker(threads: int) -> None:
+    import torch  # noqa: PLC0415
+
+    torch.set_num_threads(threads)
+
+
+# ----------------------------------------------------------------------------------------------------
+# executors (the parent side)
+# ----------------------------------------------------------------------------------------------------
+
+
+class Executor(Protocol):
+    """Runs units somewhere and yields their results as they complete."""
+
+    name: str
+    n_workers: int
+
+    def describe(self) -> str: ...
+    def run(self, units: Sequence[WorkUnit]) -> Iterator[UnitResult]: ...
+
+
+class SerialExecutor:
+    """Every unit in this process, in order."""
+
+    name = "serial"
+    n_workers = 1
+
+    def describe(self) -> str:
+        return "serial (this process)"
+
+    def run(self, units: Sequence[WorkUnit]) -> Iterator[UnitResult]:
+        for u in units:
+            yield run_unit(u)
+
+
+class LocalExecutor:
+    """`workers` spawned processes on this machine, each with `threads` torch threads."""
+
+    name = "local"
+
+    def __init__(self, workers: int, threads: int | None = None):
+        if workers < 1:
+            raise ConfigError(f"--workers must be at least 1 (got {workers})")
+        self.n_workers = workers
+        # Split the cores between the workers: oversubscribed torch threads slow every worker down.
+        self.threads = threads or max(1, (os.cpu_count() or 1) // workers)
+
+    def describe(self) -> str:
+        return f"{self.n_workers} local worker processes ({self.threads} torch thread(s) each)"
+
+    def run(self, units: Sequence[WorkUnit]) -> Iterator[UnitResult]:
+        import multiprocessing as mp  # noqa: PLC0415
+        from concurrent.futures import ProcessPoolExecutor, as_completed  # noqa: PLC0415
+
+        if not units:
+            return
+        pool = ProcessPoolExecutor(
+            max_workers=min(self.n_workers, len(units)), mp_context=mp.get_context("spawn"),
+            initializer=_init_local_worker, initargs=(self.threads,),
+        )
+        futures = [pool.submit(run_unit, u) for u in units]
+        try:
+            for f in as_completed(futures):
+                yield f.result()
+        finally:
+            for f in futures:
+                f.cancel()
+            pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _import_distributed():
+    try:
+        import distributed  # noqa: PLC0415
+    except ImportError:
+        raise ConfigError(f"--executor dask needs dask.distributed, which is not installed: {DASK_INSTALL}") from None
+    return distributed
+
+
+class DaskExecutor:
+    """Units as tasks on a dask.distributed cluster (the scheduler at `address`).
+
+    The workers need mbq installed and the checkpoint readable under the same path.
+    threads: torch threads per task (default 1, to match one Dask thread per task).
+    """
+
+    name = "dask"
+
+    def __init__(self, address: str, threads: int | None = 1, timeout_s: float = 30.0):
+        if not address:
+            raise ConfigError("--executor dask needs --scheduler ADDRESS (e.g. tcp://10.0.0.5:8786)")
+        self.address, self.threads, self.timeout_s = address, threads, timeout_s
+        self.n_workers = 0
+        self._client = None
+
+    def describe(self) -> str:
+        return f"Dask cluster at {self.address}" + (f" ({self.n_workers} workers)" if self.n_workers else "")
+
+    def connect(self):
+        """Connect (once); raises ConfigError when the scheduler cannot be reached."""
+        if self._client is None:
+            distributed = _import_distributed()
+            try:
+                self._client = distributed.Client(self.address, timeout=self.timeout_s, set_as_default=False)
+            except (OSError, TimeoutError) as e:
+                raise ConfigError(f"cannot reach the Dask scheduler at {self.address}: {e}") from None
+            self.n_workers = len(self._client.scheduler_info(n_workers=-1).get("workers", {}))
+        return self._client
+
+    def close(self) -> None:
+        if self._client is not None:
+            self._client.close()
+            self._client = None
+
+    def run(self, units: Sequence[WorkUnit]) -> Iterator[UnitResult]:
+        if not units:
+            return
+        distributed = _import_distributed()
+        client = self.connect()
+        units = [u if u.threads is not None or self.threads is None else _with_threads(u, self.threads) for u in units]
+        # pure=False: a unit is cheap to describe but must run even if an identical one ran before
+        # (the parent decides what is missing; the cluster must not answer from a cache).
+        futures = [client.submit(run_unit, u, pure=False, key=f"mbq-run{u.run_id}-{uuid.uuid4().hex[:12]}") for u in units]
+        try:
+            for f in distributed.as_completed(futures, loop=client.loop):
+                yield f.result()
+        finally:
+            client.cancel(futures)
+
+
+def _with_threads(u: WorkUnit, threads: int) -> WorkUnit:
+    from dataclasses import replace  # noqa: PLC0415
+
+    return replace(u, threads=threads)
+
+
+def make_executor(kind: str = "local", *, workers: int = 1, scheduler: str | None = None) -> Executor:
+    """The executor for `mbq study run`: 'local' (serial when workers == 1) or 'dask'."""
+    if kind == "local":
+        return SerialExecutor() if workers <= 1 else LocalExecutor(workers)
+    if kind == "dask":
+        _import_distributed()
+        return DaskExecutor(scheduler or "")
+    raise ConfigError(f"unknown executor {kind!r}; valid: local, dask")
+
+
+__all__ = [
+    "DASK_INSTALL",
+    "DaskExecutor",
+    "EpisodeWork",
+    "Executor",
+    "LocalExecutor",
+    "SerialExecutor",
+    "UnitResult",
+    "WorkUnit",
+    "make_executor",
+    "run_unit",
+]

@@ -1,0 +1,688 @@
+"""Run a study end to end: goals -> quantize -> plan -> stats -> frontier -> report.
+
+A study file names variants, budgets and seeds; here they are resolved against the model, so cells
+are identified by content (variant content hash, budget, seed): two names of one configuration
+(ret0_tail and uniform_int4) make ONE cell, planned once and counted once.
+
+Every step skips what the registry already holds:
+- goals: made once per (goal set, seed, episode) and reused by every variant and budget;
+- quantize: a variant's packed artifact is written once per model (under the registry's artifacts folder);
+- plan: only the episodes not stored are planned (runs are claimed, so two studies sharing a registry
+  never plan one cell twice; runs of a killed study are recovered and resumed);
+- stats, frontier, report: rebuilt only when the study's stored results (or the study file, or mbq)
+  changed since the report was written, which a fingerprint in `<out>/study.json` records.
+A second `mbq study run` after completion therefore writes nothing and says so.
+
+The runner is the only registry writer; `mbq.study.executors` computes the episodes wherever it runs
+them and hands the results back, and each cell's episodes are committed as soon as they return.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterable, Protocol, Sequence
+
+from mbq.errors import ConfigError, IntegrityError, Interrupted, MbqError, UnknownNameError
+from mbq.study.executors import EpisodeWork, Executor, SerialExecutor, UnitResult, WorkUnit
+from mbq.study.spec import StudySpec
+
+STATE_FILE = "study.json"
+STATE_VERSION = 1
+
+
+# ----------------------------------------------------------------------------------------------------
+# resolving a study against its model
+# ----------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class StudyCell:
+    """One distinct unit of work: a configuration (content hash) under a budget for one seed.
+
+    names: every declared variant name that resolved to this configuration (first = display name).
+    """
+
+    variant: str
+    variant_hash: str
+    budget: str
+    seed: int
+    episodes: int
+    stages: tuple[str, ...]
+    names: tuple[str, ...]
+
+    @property
+    def key(self) -> tuple[str, str, int]:
+        return (self.variant_hash, self.budget, self.seed)
+
+    @property
+    def label(self) -> str:
+        return f"{self.variant}/{self.budget}/{self.seed}"
+
+
+@dataclass
+class ResolvedStudy:
+    """A study file resolved against a model: budgets, variants (name -> ResolvedVariant), distinct cells."""
+
+    spec: StudySpec
+    model: Any  # the full-precision model
+    model_ref: str  # what the registry resolves (as `mbq plan --model` takes it)
+    model_path: str  # the checkpoint folder workers load
+    weight_hash: str
+    budgets: dict[str, Any]  # name -> mbq.plan.Budget
+    variant_refs: dict[str, str]  # declared name -> what resolve_variant got (a bit-map path is made absolute)
+    variants: dict[str, Any]  # declared name -> mbq.quant.ResolvedVariant
+    cells: list[StudyCell]
+    n_declared: int  # declared (variant, budget, seed) cells, before collapsing equal configurations
+
+    @property
+    def n_episodes(self) -> int:
+        return sum(c.episodes for c in self.cells)
+
+    @property
+    def collapsed(self) -> list[tuple[str, str]]:
+        """(declared name, name it is the same configuration as), once per pair."""
+        out = []
+        for c in self.cells:
+            for n in c.names[1:]:
+                if (n, c.names[0]) not in out:
+                    out.append((n, c.names[0]))
+        return out
+
+    @property
+    def seeds(self) -> list[int]:
+        return sorted({c.seed for c in self.cells})
+
+    @property
+    def max_episodes(self) -> int:
+        return max(c.episodes for c in self.cells)
+
+    def cell_targets(self) -> dict[tuple[str, str, int], int]:
+        """(variant hash, budget, seed) -> episodes the study asks for."""
+        return {c.key: c.episodes for c in self.cells}
+
+
+def _study_dir(spec: StudySpec) -> Path | None:
+    p = Path(spec.source) if spec.source else None
+    return p.parent if p is not None and p.is_file() else None
+
+
+def _relative_to_study(ref: str, spec: StudySpec) -> str:
+    """A relative path in a study file means relative to the file (if it exists there)."""
+    d = _study_dir(spec)
+    if d is not None and not Path(ref).is_absolute() and (d / ref).exists():
+        return str((d / ref).resolve())
+    return ref
+
+
+def resolve_study(spec: StudySpec, reg: Any = None) -> ResolvedStudy:
+    """Resolve budgets, the model and the variants of `spec`; collapse equal configurations into one cell.
+
+    reg: an open Registry to resolve model names recorded there (None: 'default' or a checkpoint path).
+    Unknown budgets or variant names are reported before any model is loaded.
+    """
+    from mbq.model import default_model_path, load_model, weight_hash  # noqa: PLC0415
+    from mbq.plan import budgets_from_tables, get_budget  # noqa: PLC0415
+    from mbq.quant import resolve_variant  # noqa: PLC0415
+    from mbq.quant.variants import _looks_like_path, parse_variant_name  # noqa: PLC0415
+
+    user = budgets_from_tables(spec.budgets, source=spec.source or spec.name)
+    budgets = {b: get_budget(b, user) for b in spec.budget_names}
+    refs: dict[str, str] = {}
+    for name in spec.variants:
+        if _looks_like_path(name):
+            refs[name] = _relative_to_study(name, spec)
+        else:
+            parse_variant_name(name)
+            refs[name] = name
+
+    ref = spec.model if spec.model == "default" else _relative_to_study(spec.model, spec)
+    if reg is not None:
+        from mbq.execute import resolve_model  # noqa: PLC0415
+
+        model, _, path = resolve_model(reg, ref)
+    else:
+        model = load_model(ref)
+        path = str(default_model_path()) if ref == "default" else str(Path(ref).resolve())
+    whash = weight_hash(model.state_dict())
+    recorded = (getattr(model, "info", None) or {}).get("weight_hash")
+    if recorded and recorded != whash:
+        raise IntegrityError(f"the checkpoint at {path} records weight hash {recorded[:12]} but its weights hash to {whash[:12]}")
+    resolved = {name: resolve_variant(r, model) for name, r in refs.items()}
+
+    cells: dict[tuple[str, str, int], StudyCell] = {}
+    n_declared = 0
+    for c in spec.cells():
+        n_declared += 1
+        rv = resolved[c.variant]
+        key = (rv.content_hash, c.budget, c.seed)
+        old = cells.get(key)
+        if old is None:
+            cells[key] = StudyCell(c.variant, rv.content_hash, c.budget, c.seed, c.episodes, (c.stage,), (c.variant,))
+        else:
+            cells[key] = StudyCell(
+                old.variant, old.variant_hash, old.budget, old.seed, max(old.episodes, c.episodes),
+                tuple(dict.fromkeys(old.stages + (c.stage,))), tuple(dict.fromkeys(old.names + (c.variant,))),
+            )
+    return ResolvedStudy(
+        spec=spec, model=model, model_ref=ref, model_path=path, weight_hash=whash, budgets=budgets,
+        variant_refs=refs, variants=resolved, cells=list(cells.values()), n_declared=n_declared,
+    )
+
+
+# ----------------------------------------------------------------------------------------------------
+# what the registry holds
+# ----------------------------------------------------------------------------------------------------
+
+
+def stored_counts(reg: Any, rs: ResolvedStudy) -> dict[tuple[str, str, int], int]:
+    """Per cell key: how many of the study's episodes (0..episodes-1) are stored for this model and goal set."""
+    targets = rs.cell_targets()
+    out = {k: 0 for k in targets}
+    if reg is None:
+        return out
+    for r in _own_episode_records(reg, rs):
+        k = (r.variant_hash, r.budget, r.seed)
+        if k in targets and r.episode < targets[k]:
+            out[k] += 1
+    return out
+
+
+def _own_episode_records(reg: Any, rs: ResolvedStudy) -> list[Any]:
+    try:
+        return reg.episode_records(source="mbq", model=rs.weight_hash, goal_set=rs.spec.goal_set)
+    except UnknownNameError:  # the model or goal set is not recorded yet: nothing is stored
+        return []
+
+
+def study_inputs(reg: Any, rs: ResolvedStudy, *, seed: int = 0, n_resamples: int | None = None):
+    """ReportInputs of exactly the study's cells: this model, this goal set, episodes 0..n-1 of each cell."""
+    from mbq.report.data import ReportInputs  # noqa: PLC0415
+
+    targets = rs.cell_targets()
+    names = {c.variant_hash: c.variant for c in rs.cells}
+    episodes = [r for r in _own_episode_records(reg, rs)
+                if r.episode < targets.get((r.variant_hash, r.budget, r.seed), 0)]
+    try:
+        runs = reg.run_records(source="mbq", model=rs.weight_hash, goal_set=rs.spec.goal_set)
+    except UnknownNameError:
+        runs = []
+    # A stored run that holds more episodes than the study asks for would summarise others than the
+    # study's; the report then aggregates the study's episodes itself.
+    runs = [r for r in runs if (r.variant_hash, r.budget, r.seed) in targets
+            and r.n_episodes == targets[(r.variant_hash, r.budget, r.seed)]]
+    variants = [v for v in reg.variant_infos(model=rs.weight_hash) if v.content_hash in names]
+    kw = {} if n_resamples is None else {"n_resamples": n_resamples}
+    return ReportInputs(
+        episodes=episodes, runs=runs, variants=variants, provenance=reg.provenance(),
+        comparisons=[(c.a, c.b) for c in rs.spec.comparisons], budgets=None,
+        title=f"mbq study {rs.spec.name}" + (f": {rs.spec.description}" if rs.spec.description else ""),
+        source="mbq", seed=seed, **kw,
+    )
+
+
+def fingerprint(inputs: Any, rs: ResolvedStudy, formats: Sequence[str]) -> str:
+    """sha256 over what the report is made of: records, sizes, comparisons, the study's cells, formats, mbq.
+
+    mbq enters by its release version, not its git commit: a checkout that moves on does not make a
+    finished study's report stale.
+    """
+    from mbq import __version__  # noqa: PLC0415
+
+    def ep(r):
+        return [r.variant_hash, r.budget, r.seed, r.episode, r.success, r.init_dist, r.final_dist, sorted(r.signals.items())]
+
+    doc = {
+        "episodes": sorted(ep(r) for r in inputs.episodes),
+        "runs": sorted([r.variant_hash, r.budget, r.seed, r.n_episodes, r.success_rate, r.mean_final_dist,
+                        sorted(r.signals.items())] for r in inputs.runs),
+        "variants": sorted([v.content_hash, v.name, v.size_mib, v.disk_bytes] for v in inputs.variants),
+        "comparisons": [list(c) for c in inputs.comparisons],
+        "seed": inputs.seed,
+        "n_resamples": inputs.n_resamples,
+        "formats": sorted(formats),
+        "study": [[c.variant_hash, c.budget, c.seed, c.episodes] for c in rs.cells],
+        "title": inputs.title,
+        "mbq": __version__,
+    }
+    return hashlib.sha256(json.dumps(doc, sort_keys=True, default=str).encode()).hexdigest()
+
+
+def read_state(out_dir: Path) -> dict[str, Any]:
+    """The state file of a previous run in `out_dir` ({} when there is none or it is unreadable)."""
+    try:
+        d = json.loads((Path(out_dir) / STATE_FILE).read_text())
+    except (OSError, ValueError):
+        return {}
+    return d if isinstance(d, dict) and d.get("version") == STATE_VERSION else {}
+
+
+@dataclass
+class StudyStatus:
+    """Where a study stands in a registry (read-only)."""
+
+    stored: dict[tuple[str, str, int], int]
+    artifacts_missing: list[str]  # content hashes of the study's configurations without an artifact for this model
+    report_current: bool
+
+    def cells_done(self, rs: ResolvedStudy) -> int:
+        return sum(1 for c in rs.cells if self.stored.get(c.key, 0) >= c.episodes)
+
+    def episodes_done(self, rs: ResolvedStudy) -> int:
+        return sum(min(self.stored.get(c.key, 0), c.episodes) for c in rs.cells)
+
+    def complete(self, rs: ResolvedStudy) -> bool:
+        return self.cells_done(rs) == len(rs.cells) and not self.artifacts_missing and self.report_current
+
+
+def study_status(reg: Any, rs: ResolvedStudy, out_dir: Path | None = None, formats: Sequence[str] | None = None) -> StudyStatus:
+    """Stored episodes per cell, missing artifacts and whether the report in out_dir is current."""
+    stored = stored_counts(reg, rs)
+    hashes = {c.variant_hash: c.variant for c in rs.cells}
+    if reg is None:
+        return StudyStatus(stored, list(hashes), False)
+    # variant_infos(model=...) gives this model's sizes only; a model not yet recorded has none
+    with_artifact = {v.content_hash for v in reg.variant_infos(model=rs.weight_hash) if v.disk_bytes is not None}
+    missing = [h for h in hashes if h not in with_artifact]
+    current = False
+    if out_dir is not None and all(stored.get(c.key, 0) >= c.episodes for c in rs.cells) and not missing:
+        state = read_state(out_dir)
+        fmts = list(formats or rs.spec.report_formats)
+        mains = [Path(p) for p in state.get("report_files", [])]
+        if state.get("fingerprint") and mains and all(p.exists() for p in mains):
+            current = state["fingerprint"] == fingerprint(study_inputs(reg, rs), rs, fmts)
+    return StudyStatus(stored, missing, current)
+
+
+# ----------------------------------------------------------------------------------------------------
+# running
+# ----------------------------------------------------------------------------------------------------
+
+
+class StudyProgress(Protocol):
+    """What `run_study` reports to (the CLI renders it with rich; None = silent)."""
+
+    def step(self, name: str, detail: str = "") -> None: ...  # goals, quantize, plan, stats, frontier, report
+    def plan_start(self, cells_total: int, cells_done: int, episodes_total: int, episodes_done: int) -> None: ...
+    def unit_done(self, unit: WorkUnit, result: UnitResult, n_success: int) -> None: ...
+    def note(self, text: str) -> None: ...
+
+
+@dataclass
+class CellTiming:
+    label: str
+    budget: str
+    episodes: int
+    wall_s: float  # in the worker, model loading included
+    worker: str
+
+
+@dataclass
+class StudyOutcome:
+    """What `run_study` did."""
+
+    nothing_to_do: bool = False
+    goals_added: int = 0
+    artifacts_written: list[str] = field(default_factory=list)
+    cells_planned: int = 0
+    episodes_planned: int = 0
+    skipped_busy: list[str] = field(default_factory=list)
+    timings: list[CellTiming] = field(default_factory=list)
+    step_s: dict[str, float] = field(default_factory=dict)
+    report_files: list[Path] = field(default_factory=list)
+    report_main: list[Path] = field(default_factory=list)
+    skipped_pieces: list[tuple[str, str]] = field(default_factory=list)
+    stats_file: Path | None = None
+    frontier_file: Path | None = None
+    notes: list[str] = field(default_factory=list)
+    points: list[Any] = field(default_factory=list)  # FrontierPoints, for the summary
+
+
+def _safe(name: str) -> str:
+    import re  # noqa: PLC0415
+
+    return re.sub(r"[^A-Za-z0-9_.-]+", "_", name)[:60] or "variant"
+
+
+def run_study(
+    reg: Any,
+    rs: ResolvedStudy,
+    out_dir: Path,
+    *,
+    executor: Executor | None = None,
+    progress: StudyProgress | None = None,
+    formats: Sequence[str] | None = None,
+    report_seed: int = 0,
+    n_resamples: int | None = None,
+) -> StudyOutcome:
+    """Run every step of the study that the registry (and out_dir) does not already hold.
+
+    reg: an open, writable Registry (this process is its only writer for the study).
+    out_dir: where stats.json, frontier.json, the report folder and the state file go.
+    Raises Interrupted on Ctrl-C (what finished is committed; rerun to resume).
+    """
+    from mbq.execute import code_version  # noqa: PLC0415
+
+    executor = executor or SerialExecutor()
+    formats = list(formats or rs.spec.report_formats)
+    out_dir = Path(out_dir)
+    outcome = StudyOutcome()
+    status = study_status(reg, rs, out_dir, formats)
+    if status.complete(rs):
+        outcome.nothing_to_do = True
+        outcome.report_main = [Path(p) for p in read_state(out_dir).get("report_main", [])]
+        return outcome
+
+    say = progress.step if progress is not None else (lambda *a, **k: None)
+    t = time.perf_counter()
+
+    # 1. goals, model/variant/budget records, runs and the missing episodes (execute.prepare_plan)
+    say("goals", f"goal set {rs.spec.goal_set!r}: seeds {_ranges(rs.seeds)}, up to {rs.max_episodes} episodes")
+    setups = _prepare(reg, rs, outcome)
+    outcome.step_s["goals"] = time.perf_counter() - t
+
+    # 2. quantize: one packed artifact per configuration and model
+    t = time.perf_counter()
+    missing = status.artifacts_missing
+    say("quantize", f"{len(missing)} packed artifact(s) to write" if missing else "all packed artifacts stored")
+    if missing and setups:
+        _write_artifacts(reg, rs, setups[0].model_id, missing, outcome)
+    outcome.step_s["quantize"] = time.perf_counter() - t
+
+    # 3. plan
+    t = time.perf_counter()
+    say("plan", executor.describe())
+    _plan(reg, rs, setups, executor, progress, outcome, code_version())
+    outcome.step_s["plan"] = time.perf_counter() - t
+
+    # 4-6. stats, frontier, report
+    _analyse(reg, rs, out_dir, formats, outcome, say, report_seed, n_resamples)
+    return outcome
+
+
+def _ranges(xs: Sequence[int]) -> str:
+    xs = sorted(xs)
+    if xs and xs == list(range(xs[0], xs[-1] + 1)) and len(xs) > 2:
+        return f"{xs[0]}-{xs[-1]}"
+    return ", ".join(map(str, xs))
+
+
+def _prepare(reg: Any, rs: ResolvedStudy, outcome: StudyOutcome) -> list[Any]:
+    """One `prepare_plan` per (stage, budget): records, goals, runs, and the tasks not yet stored."""
+    from mbq.execute import prepare_plan  # noqa: PLC0415
+
+    setups = []
+    before = _n_goals(reg, rs.spec.goal_set)
+    for st in rs.spec.stages:
+        for b in st.budgets:
+            setup = prepare_plan(
+                reg, model_ref=rs.model_ref, variants=[rs.variant_refs[v] for v in st.variants], budget=rs.budgets[b],
+                seeds=list(st.seeds), n_episodes=st.episodes, goal_set=rs.spec.goal_set,
+            )
+            # keep what is news (recoveries); "already stored" and alias notes are what `study show` lists
+            outcome.notes += [n for n in setup.notes if n.startswith("run ")]
+            setups.append(setup)
+    outcome.goals_added = _n_goals(reg, rs.spec.goal_set) - before
+    return setups
+
+
+def _n_goals(reg: Any, goal_set: str) -> int:
+    return len(reg.goals(goal_set)) if reg.goal_set(goal_set) is not None else 0
+
+
+def _write_artifacts(reg: Any, rs: ResolvedStudy, model_id: int, missing: Sequence[str], outcome: StudyOutcome) -> None:
+    """Write the packed artifact of each configuration in `missing` (content hashes) and record its bytes."""
+    from mbq.quant import size_report, write_artifact  # noqa: PLC0415
+
+    by_hash = {}
+    for c in rs.cells:
+        by_hash.setdefault(c.variant_hash, (c.variant, rs.variants[c.variant]))
+    for h in missing:
+        display, rv = by_hash[h]
+        folder = reg.artifacts_dir / "variants" / f"{rv.short_hash}-{_safe(rv.name)}"
+        info = write_artifact(rs.model, rv, folder,
+                              extra_meta={"model": rs.model_ref, "model_weight_hash": rs.weight_hash})
+        rep = size_report(rs.model, rv)
+        vid = reg.find_variant(rv.content_hash).id
+        reg.set_variant_size(vid, model_id, size_mib=rep.total_mib, groups={g: rep.mib(g) for g in rep.groups},
+                             disk_bytes=info.disk_bytes, artifact_path=str(folder))
+        outcome.artifacts_written.append(display)
+
+
+def _units(rs: ResolvedStudy, setups: Sequence[Any], threads: int | None = None) -> tuple[list[WorkUnit], dict]:
+    """One WorkUnit per run (cell) with its missing episodes; tasks by (run_id, episode) for committing."""
+    tasks: dict[tuple[int, int], Any] = {}
+    meta: dict[int, tuple[str, Any, Any]] = {}  # run id -> (variant name, resolved, budget)
+    for setup in setups:
+        for vw in setup.work:
+            for t in vw.tasks:
+                tasks.setdefault((t.run_id, t.episode), t)
+                meta.setdefault(t.run_id, (vw.name, vw.resolved, setup.budget))
+    by_run: dict[int, list[Any]] = {}
+    for (rid, _), t in sorted(tasks.items()):
+        by_run.setdefault(rid, []).append(t)
+    units = []
+    for rid, ts in by_run.items():
+        name, rv, budget = meta[rid]
+        units.append(WorkUnit(
+            run_id=rid, label=f"{name}/{budget.name}/{ts[0].seed}", model_path=rs.model_path,
+            weight_hash=rs.weight_hash, variant_json=rv.to_json(), budget=budget.to_dict(),
+            episodes=tuple(EpisodeWork(t.episode, tuple(t.start), tuple(t.goal), t.wall_x, t.door_y, t.noise_seed)
+                           for t in ts),
+            threads=threads,
+        ))
+    return units, tasks
+
+
+def _plan(reg, rs, setups, executor, progress, outcome: StudyOutcome, version: str) -> None:
+    from mbq.execute import GRACE_S, HEARTBEAT_S, commit_episode  # noqa: PLC0415
+
+    units, tasks = _units(rs, setups)
+    stored = stored_counts(reg, rs)
+    cells_done = sum(1 for c in rs.cells if stored.get(c.key, 0) >= c.episodes)
+    eps_done = sum(min(stored.get(c.key, 0), c.episodes) for c in rs.cells)
+    if not units:
+        if progress is not None:
+            progress.note(f"all {len(rs.cells)} cells are stored; nothing to plan")
+        return
+    claimed: set[int] = set()
+    todo: list[WorkUnit] = []
+    try:
+        with _Heartbeat(reg, HEARTBEAT_S) as beat:
+            for u in units:
+                ok, note = reg.claim_run(u.run_id, GRACE_S, code_version=version)
+                if not ok:
+                    outcome.skipped_busy.append(f"{u.label}: {note}")
+                    continue
+                if note:
+                    outcome.notes.append(f"{u.label}: {note}")
+                if reg.close_run_if_complete(u.run_id):
+                    continue
+                claimed.add(u.run_id)
+                beat.add(u.run_id)
+                have = reg.stored_episodes(u.run_id)
+                eps = tuple(e for e in u.episodes if e.episode not in have)
+                todo.append(u if len(eps) == len(u.episodes) else _replace_eps(u, eps))
+            if progress is not None:
+                progress.plan_start(len(rs.cells), cells_done, rs.n_episodes, eps_done)
+            for res in executor.run(todo):
+                n_ok = 0
+                for e, r in zip(res.episodes, res.results):
+                    if commit_episode(reg, tasks[(res.run_id, e)], r):
+                        outcome.episodes_planned += 1
+                    n_ok += bool(r.success)
+                reg.close_run_if_complete(res.run_id, release=True)
+                beat.discard(res.run_id)
+                claimed.discard(res.run_id)
+                outcome.cells_planned += 1
+                unit = next(u for u in todo if u.run_id == res.run_id)
+                b = unit.budget["name"]
+                outcome.timings.append(CellTiming(unit.label, b, len(res.episodes), res.wall_s, res.worker))
+                if progress is not None:
+                    progress.unit_done(unit, res, n_ok)
+    except KeyboardInterrupt:
+        _release(reg, claimed, "pending", None)
+        raise Interrupted(
+            f"interrupted after committing {outcome.episodes_planned} episode(s) in {outcome.cells_planned} cell(s); "
+            f"rerun `mbq study run {rs.spec.name}` to resume with the missing ones"
+        ) from None
+    except BaseException as e:
+        _release(reg, claimed, "failed", f"{type(e).__name__}: {e}")
+        if isinstance(e, MbqError):
+            raise
+        if isinstance(e, Exception):
+            raise MbqError(f"a cell failed while planning ({type(e).__name__}: {e}); the runs it held are marked "
+                           "failed, what finished is committed; rerun to retry") from e
+        raise
+
+
+class _Heartbeat:
+    """Refreshes the heartbeat of the runs this process holds (from a daemon thread), so that another
+    process sees them as taken, and a process that died without closing them is recognised."""
+
+    def __init__(self, reg: Any, every_s: float):
+        import threading  # noqa: PLC0415
+
+        self.reg, self.every_s = reg, every_s
+        self._ids: set[int] = set()
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._loop, name="mbq-study-heartbeat", daemon=True)
+
+    def add(self, run_id: int) -> None:
+        with self._lock:
+            self._ids.add(run_id)
+
+    def discard(self, run_id: int) -> None:
+        with self._lock:
+            self._ids.discard(run_id)
+
+    def _loop(self) -> None:
+        from mbq.errors import RegistryError  # noqa: PLC0415
+
+        while not self._stop.wait(self.every_s):
+            with self._lock:
+                ids = sorted(self._ids)
+            try:
+                self.reg.heartbeat(ids)
+            except RegistryError:
+                pass  # a busy registry delays one beat; the grace period is many beats long
+
+    def __enter__(self) -> "_Heartbeat":
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join(timeout=5)
+
+
+def _replace_eps(u: WorkUnit, eps: tuple[EpisodeWork, ...]) -> WorkUnit:
+    from dataclasses import replace  # noqa: PLC0415
+
+    return replace(u, episodes=eps)
+
+
+def _release(reg: Any, run_ids: Iterable[int], state: str, error: str | None) -> None:
+    from mbq.errors import RegistryError  # noqa: PLC0415
+
+    for rid in sorted(run_ids):
+        try:
+            if not reg.close_run_if_complete(rid):
+                reg.finish_run(rid, state, error=error)
+        except RegistryError:
+            pass  # the next invocation recovers the run
+
+
+def _analyse(reg, rs, out_dir: Path, formats, outcome: StudyOutcome, say, report_seed: int, n_resamples) -> None:
+    from mbq.report.build import build_report  # noqa: PLC0415
+    from mbq.report.data import Missing, ReportData  # noqa: PLC0415
+
+    inputs = study_inputs(reg, rs, seed=report_seed, n_resamples=n_resamples)
+    data = ReportData(inputs)
+    out_dir.mkdir(parents=True, exist_ok=True)
+
+    t = time.perf_counter()
+    say("stats", "paired effects, matchups, difficulty bins, mechanistic correlations")
+    doc: dict[str, Any] = {"study": rs.spec.name, "model_weight_hash": rs.weight_hash, "seed": inputs.seed,
+                           "n_resamples": inputs.n_resamples}
+    for key, get in (
+        ("paired_effects", lambda: data.study.to_dict()),
+        ("declared_comparisons", lambda: [r.to_dict() for r in data.declared]),
+        ("matchups", lambda: [m.to_dict() for m in data.matchup_tables]),
+        ("difficulty_bins", lambda: [b.to_dict() for b in data.bins]),
+        ("mechanistic", lambda: data.mech.to_dict()),
+    ):
+        try:
+            doc[key] = get()
+        except Missing as e:
+            doc[key] = {"missing": e.note}
+    outcome.stats_file = out_dir / "stats.json"
+    outcome.stats_file.write_text(json.dumps(doc, indent=1, sort_keys=True, default=str) + "\n")
+    outcome.step_s["stats"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    say("frontier", "success against size per budget, Pareto flags")
+    try:
+        outcome.points = list(data.points)
+        fdoc: dict[str, Any] = {"points": [p.to_dict() for p in outcome.points]}
+    except Missing as e:
+        fdoc = {"missing": e.note}
+    outcome.frontier_file = out_dir / "frontier.json"
+    outcome.frontier_file.write_text(json.dumps(fdoc, indent=1, sort_keys=True, default=str) + "\n")
+    outcome.step_s["frontier"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    report_dir = rs.spec.report_dir(out_dir)
+    for fmt in formats:
+        say("report", f"{fmt} in {report_dir}")
+        res = build_report(inputs, report_dir, fmt)
+        outcome.report_files += res.files
+        if res.main is not None:
+            outcome.report_main.append(res.main)
+        outcome.skipped_pieces += [s for s in res.skipped if s not in outcome.skipped_pieces]
+    outcome.step_s["report"] = time.perf_counter() - t
+
+    state = {
+        "version": STATE_VERSION,
+        "study": rs.spec.name,
+        "source": rs.spec.source,
+        "fingerprint": fingerprint(inputs, rs, formats),
+        "report_files": [str(p) for p in outcome.report_main],
+        "report_main": [str(p) for p in outcome.report_main],
+        "cells": len(rs.cells),
+        "episodes": len(inputs.episodes),
+        "registry": str(reg.path),
+        "written_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+    }
+    (out_dir / STATE_FILE).write_text(json.dumps(state, indent=1) + "\n")
+
+
+def check_formats(formats: Sequence[str]) -> list[str]:
+    out = []
+    for f in formats:
+        if f not in ("markdown", "latex"):
+            raise ConfigError(f"unknown report format {f!r}; valid: markdown, latex")
+        out.append(f)
+    return out
+
+
+__all__ = [
+    "CellTiming",
+    "ResolvedStudy",
+    "StudyCell",
+    "StudyOutcome",
+    "StudyProgress",
+    "StudyStatus",
+    "check_formats",
+    "fingerprint",
+    "read_state",
+    "resolve_study",
+    "run_study",
+    "stored_counts",
+    "study_inputs",
+    "study_status",
+]
