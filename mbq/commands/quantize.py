@@ -19,8 +19,8 @@ ModelRef = Annotated[
         "--model",
         "-m",
         envvar="MBQ_MODEL",
-        help="'default' (the shipped model), a checkpoint path, or (for variants list/show only) a "
-        "preset name such as 'dinowm', sized on the meta device without weights.",
+        help="'default' (the shipped model) or a checkpoint path; for sizes and --list-layers also a "
+        "preset name such as 'dinowm' (built on the meta device, no weights).",
     ),
 ]
 
@@ -29,7 +29,12 @@ def _load(ref: str, *, allow_preset: bool):
     """Resolve --model to an nn.Module (a preset on the meta device when allowed)."""
     from mbq import model as mbqmodel
 
-    if allow_preset and ref in getattr(mbqmodel, "PRESETS", {}) and not Path(ref).exists():
+    if ref in getattr(mbqmodel, "PRESETS", {}) and not Path(ref).exists():
+        if not allow_preset:
+            raise ConfigError(
+                f"preset {ref!r} has a shape but no weights, so it cannot be quantized; give a checkpoint "
+                f"(or 'default'), or use --list-layers / 'mbq variants show VARIANT --model {ref}' for sizes"
+            )
         return mbqmodel.build_model(ref, device="meta"), f"preset {ref} (meta device)"
     loaded = mbqmodel.load_model(ref)
     net = getattr(loaded, "model", loaded)  # contract: LoadedModel(.model) or the net itself
