@@ -143,3 +143,33 @@ def test_variant_of_another_model_is_refused(model):
         apply_variant(model, rv)
     with pytest.raises(ConfigError, match="another model"):
         size_report(model, rv)
+
+
+def test_a_new_method_plugs_in(tmp_path, model):
+    """A further method registers by name; bit maps select it, storage and loading need no change."""
+    from mbq.quant.methods import METHODS, RTN, register_method
+
+    class HalfRangeRTN(RTN):
+        """RTN with its scale computed from half the row range (a toy 'clipping' method)."""
+
+        name = "test-halfrange"
+
+        def quantize(self, weight, bits, options, *, calib=None):
+            seen.append(calib)
+            return super().quantize(torch.clamp(weight, -0.5 * weight.abs().amax(), 0.5 * weight.abs().amax()),
+                                    bits, options)
+
+    seen: list = []
+    register_method(HalfRangeRTN())
+    try:
+        bm = tmp_path / "m.toml"
+        bm.write_text('default = 4\n[method]\nname = "test-halfrange"\n')
+        rv = resolve_variant(bm, model)
+        assert rv.method == "test-halfrange"
+        assert rv.content_hash != resolve_variant("uniform_int4", model).content_hash
+        write_artifact(model, rv, tmp_path / "a", calib={"encoder.blocks.0.attn.qkv": "stats"})
+        assert "stats" in seen
+        assert same_state(load_artifact(tmp_path / "a", model), apply_variant(model, rv))
+        assert not same_state(apply_variant(model, rv), apply_variant(model, resolve_variant("uniform_int4", model)))
+    finally:
+        METHODS.pop("test-halfrange", None)

@@ -9,6 +9,8 @@ into the planner unchanged. Width 16 rounds a tensor through half precision; `re
 from __future__ import annotations
 
 import copy
+from collections.abc import Mapping
+from typing import Any
 
 import torch
 from torch import nn
@@ -33,8 +35,14 @@ def _check_layers(model: nn.Module, resolved: ResolvedVariant) -> dict[str, nn.L
     return linears
 
 
-def quantize_layers(model: nn.Module, resolved: ResolvedVariant) -> dict[str, QuantizedWeight]:
-    """QuantizedWeight of every integer-width layer of the variant, by module name."""
+def quantize_layers(
+    model: nn.Module, resolved: ResolvedVariant, calib: Mapping[str, Any] | None = None
+) -> dict[str, QuantizedWeight]:
+    """QuantizedWeight of every integer-width layer of the variant, by module name.
+
+    calib: optional per-layer calibration data by module name (e.g. input statistics), handed to the
+    method as `calib=`; RTN ignores it, calibrated methods (GPTQ, AWQ) need it.
+    """
     linears = _check_layers(model, resolved)
     method = get_method(resolved.method)
     out = {}
@@ -43,7 +51,8 @@ def quantize_layers(model: nn.Module, resolved: ResolvedVariant) -> dict[str, Qu
             w = linears[name].weight
             if w.is_meta:
                 raise ConfigError("cannot quantize the weights of a meta-device model; load real weights first")
-            out[name] = method.quantize(w.detach(), bits, resolved.options)
+            extra = None if calib is None else calib.get(name)
+            out[name] = method.quantize(w.detach(), bits, resolved.options, calib=extra)
     return out
 
 
@@ -64,13 +73,16 @@ def float_width(name: str, resolved: ResolvedVariant) -> int:
 
 
 @torch.no_grad()
-def apply_variant(model: nn.Module, resolved: ResolvedVariant) -> nn.Module:
+def apply_variant(
+    model: nn.Module, resolved: ResolvedVariant, *, calib: Mapping[str, Any] | None = None
+) -> nn.Module:
     """A quantized deep copy of `model` under `resolved` (the original is untouched).
 
     model: a real-device nn.Module with the names the variant was resolved against.
+    calib: per-layer calibration data for calibrated methods (see `quantize_layers`).
     Returns the copy in eval mode; its forward is the original's.
     """
-    qweights = quantize_layers(model, resolved)
+    qweights = quantize_layers(model, resolved, calib)
     out = copy.deepcopy(model)
     linears = dict(out.named_modules())
     for name, qw in qweights.items():

@@ -63,14 +63,20 @@ def _to_numpy_u8(t: torch.Tensor) -> np.ndarray:
 
 @torch.no_grad()
 def write_artifact(
-    model: nn.Module, resolved: ResolvedVariant, folder: Path, *, extra_meta: dict[str, Any] | None = None
+    model: nn.Module,
+    resolved: ResolvedVariant,
+    folder: Path,
+    *,
+    extra_meta: dict[str, Any] | None = None,
+    calib: Any = None,
 ) -> ArtifactInfo:
     """Quantize `model` under `resolved` and write the packed artifact into `folder` (created).
 
     model: real-device nn.Module. extra_meta: JSON-able facts to record (e.g. the model's weight hash).
+    calib: per-layer calibration data for calibrated methods (see `quantize_layers`).
     """
     folder = Path(folder)
-    qweights = quantize_layers(model, resolved)
+    qweights = quantize_layers(model, resolved, calib)
     tensors: dict[str, torch.Tensor] = {}
     layers: dict[str, dict[str, Any]] = {}
     for name, qw in qweights.items():
