@@ -10,7 +10,7 @@ import subprocess
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Sequence
 
 from mbq import __version__
 from mbq.errors import ConfigError, MbqError, UnknownNameError
@@ -154,13 +154,13 @@ def render_table(inputs: ReportInputs | ReportData, key: str, fmt: str) -> str:
     return t.to_latex() if fmt == "latex" else t.to_markdown()
 
 
-def save_figure(fig, stem: Path) -> list[Path]:
-    """Write a figure as vector PDF and 300-dpi PNG next to each other; returns both paths."""
+def save_figure(fig, stem: Path, formats: Sequence[str] = ("pdf", "png")) -> list[Path]:
+    """Write a figure as vector PDF and/or 300-dpi PNG next to each other; returns the paths."""
     stem.parent.mkdir(parents=True, exist_ok=True)
     out = []
-    for ext, kw in (("pdf", {}), ("png", {"dpi": 300})):
+    for ext in formats:
         path = stem.with_suffix("." + ext)
-        fig.savefig(path, **kw)
+        fig.savefig(path, **({"dpi": 300} if ext == "png" else {}))
         out.append(path)
     return out
 
@@ -204,7 +204,10 @@ def build_report(
             res.skipped.append((p.key, e.note))
             continue
         if p.kind == "figure":
-            paths = save_figure(obj, out_dir / "figures" / p.key)
+            # the document embeds one format (vector PDF in LaTeX, PNG in Markdown); a piece asked for
+            # alone comes in both
+            kinds = ("pdf", "png") if only else (("pdf",) if fmt == "latex" else ("png",))
+            paths = save_figure(obj, out_dir / "figures" / p.key, kinds)
             size = tuple(obj.get_size_inches())
             plt.close(obj)
             res.files += paths
