@@ -169,3 +169,13 @@ def test_figures_refuse_empty_input():
     for fn in (F.frontier_figure, F.bit_ladder_figure, F.budget_sensitivity_figure, F.allocation_map_figure):
         with pytest.raises(ValueError):
             fn([])
+
+
+def test_figures_draw_into_the_callers_axes(data):
+    import matplotlib.pyplot as plt
+
+    fig, axs = plt.subplots(1, 3)
+    assert F.frontier_figure(data.points, axes=axs[:2]) is fig
+    assert F.forest_figure([r.result for r in data.study.rows], data.families, ax=axs[2]) is fig
+    assert len(points_with(axs[0], "point:")) == N_BA and len(points_with(axs[1], "point:")) == N_BB
+    plt.close(fig)
