@@ -388,8 +388,12 @@ class Progress(Protocol):
     def advance(self, task: EpisodeTask, result: Any) -> None: ...
 
 
-class _Heartbeat:
-    """Refreshes the heartbeat of the runs this process holds, from a daemon thread."""
+class Heartbeat:
+    """Refreshes the heartbeat of the runs this process holds, from a daemon thread.
+
+    Also the list of those runs: `add` after a claim, `discard` once a run is closed, `held()` for
+    `release_runs` when the process stops early. Any planner loop (plan_cells, a study runner) uses it.
+    """
 
     def __init__(self, reg: Registry, every_s: float):
         self.reg, self.every_s = reg, every_s
@@ -417,7 +421,7 @@ class _Heartbeat:
             except RegistryError:
                 pass  # a busy registry delays one beat; the grace period is many beats long
 
-    def __enter__(self) -> "_Heartbeat":
+    def __enter__(self) -> "Heartbeat":
         self._thread.start()
         return self
 
@@ -468,7 +472,7 @@ def plan_cells(
         if progress is not None:
             progress.advance(task, result)
 
-    beat = _Heartbeat(reg, heartbeat_s)  # also the list of runs this process holds
+    beat = Heartbeat(reg, heartbeat_s)  # also the list of runs this process holds
     try:
         with beat:
             for vw in setup.work:
@@ -488,43 +492,61 @@ def plan_cells(
                     reg.close_run_if_complete(rid, release=True)
                     beat.discard(rid)
     except KeyboardInterrupt:
-        _release(reg, beat.held(), "pending", None)
+        release_runs(reg, beat.held(), "pending")
         raise Interrupted(
             f"interrupted after committing {outcome.planned} episode(s); the runs are resumable: "
             "rerun the same command to plan the missing episodes"
         ) from None
     except BaseException as e:
-        _release(reg, beat.held(), "failed", f"{type(e).__name__}: {e}")
+        release_runs(reg, beat.held(), "failed", f"{type(e).__name__}: {e}")
         raise
     return outcome
 
 
-def _claim(
-    reg: Registry, tasks: list[EpisodeTask], grace_s: float, version: str, outcome: PlanOutcome, beat: "_Heartbeat"
-) -> list[EpisodeTask]:
-    """Claim the runs of `tasks` just before planning them; keep the tasks of the runs now held.
+@dataclass(frozen=True)
+class Claim:
+    """The outcome of `claim_for_planning` for one run."""
 
-    A run held by another live process is left to it. Another process may have planned some episodes
-    since `prepare_plan` looked, so what is stored is read again after the claim.
+    held: bool  # this process now holds the run and must plan `missing` episodes of it
+    busy: bool  # another live process holds it (left alone)
+    note: str  # why it was busy, or what was recovered
+    stored: frozenset[int] = frozenset()  # the run's stored episode indexes, read after the claim
+
+
+def claim_for_planning(reg: Registry, run_id: int, grace_s: float, version: str) -> Claim:
+    """Claim a run just before planning it (recovering it from a dead owner if need be).
+
+    A run held by another live process is left to it (busy). Another process may have stored episodes
+    since the caller listed its work, so what is stored is read after the claim; a run found complete
+    is closed as done and not held.
     """
+    ok, note = reg.claim_run(run_id, grace_s, code_version=version)
+    if not ok:
+        return Claim(held=False, busy=True, note=note)
+    if reg.close_run_if_complete(run_id):
+        return Claim(held=False, busy=False, note=note)
+    return Claim(held=True, busy=False, note=note, stored=frozenset(reg.stored_episodes(run_id)))
+
+
+def _claim(
+    reg: Registry, tasks: list[EpisodeTask], grace_s: float, version: str, outcome: PlanOutcome, beat: Heartbeat
+) -> list[EpisodeTask]:
+    """Claim the runs of `tasks`; keep the tasks of the runs now held that are still missing."""
     keep: list[EpisodeTask] = []
     for rid in sorted({t.run_id for t in tasks}):
-        ok, note = reg.claim_run(rid, grace_s, code_version=version)
-        if not ok:
-            outcome.skipped_busy.append(f"run {rid}: {note}")
-            continue
-        if note:
-            outcome.notes.append(f"run {rid}: {note}")
-        if reg.close_run_if_complete(rid):  # finished by someone else meanwhile: closed as done here
-            continue
-        beat.add(rid)
-        stored = reg.stored_episodes(rid)
-        keep += [t for t in tasks if t.run_id == rid and t.episode not in stored]
+        c = claim_for_planning(reg, rid, grace_s, version)
+        if c.busy:
+            outcome.skipped_busy.append(f"run {rid}: {c.note}")
+        elif c.note:
+            outcome.notes.append(f"run {rid}: {c.note}")
+        if c.held:
+            beat.add(rid)
+            keep += [t for t in tasks if t.run_id == rid and t.episode not in c.stored]
     return keep
 
 
-def _release(reg: Registry, run_ids: Iterable[int], state: str, error: str | None) -> None:
-    """Close the runs this process still holds: done if complete, else `state`."""
+def release_runs(reg: Registry, run_ids: Iterable[int], state: str, error: str | None = None) -> None:
+    """Close runs a stopping process still holds: `done` if complete, else `state` (pending or failed)."""
     for rid in sorted(run_ids):
         try:
             if not reg.close_run_if_complete(rid):
@@ -535,11 +557,14 @@ def _release(reg: Registry, run_ids: Iterable[int], state: str, error: str | Non
 
 __all__ = [
     "DEFAULT_GOAL_SET",
+    "Claim",
+    "Heartbeat",
     "EpisodeTask",
     "PlanOutcome",
     "PlanSetup",
     "VariantWork",
     "build_variant_model",
+    "claim_for_planning",
     "code_version",
     "commit_episode",
     "compute_episodes",
@@ -548,5 +573,6 @@ __all__ = [
     "layout_dict",
     "plan_cells",
     "prepare_plan",
+    "release_runs",
     "resolve_model",
 ]

@@ -102,12 +102,12 @@ def test_finish_states(reg_run):
 def test_heartbeat_thread_keeps_held_runs_fresh(reg_run):
     import time
 
-    from mbq.execute import _Heartbeat
+    from mbq.execute import Heartbeat
 
     reg, run = reg_run
     reg.claim_run(run, grace_s=60)
     _set(reg, run, heartbeat=_ago(1000))
-    with _Heartbeat(reg, every_s=0.05) as beat:
+    with Heartbeat(reg, every_s=0.05) as beat:
         beat.add(run)
         deadline = time.monotonic() + 10
         while time.monotonic() < deadline:
