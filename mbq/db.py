@@ -1268,16 +1268,7 @@ class Registry:
                         )
                     )
             if source != "mbq":
-                q = (
-                    select(ExternalEpisodeRow, ExternalSourceRow, VariantRow)
-                    .join(ExternalSourceRow, ExternalSourceRow.id == ExternalEpisodeRow.source_id)
-                    .join(VariantRow, VariantRow.id == ExternalEpisodeRow.variant_id)
-                )
-                if source is not None:
-                    q = q.where(ExternalSourceRow.name == _source_name(source))
-                for ep, src, var in s.exec(q):
-                    if budgets and ep.budget not in budgets or not vmatch(var.id):
-                        continue
+                for ep, src, var in self._external_rows(s, ExternalEpisodeRow, source, budgets, vmatch):
                     out.append(
                         EpisodeRecord(
                             variant=var.name,
@@ -1359,16 +1350,7 @@ class Registry:
                         )
                     )
             if source != "mbq":
-                q = (
-                    select(ExternalRunRow, ExternalSourceRow, VariantRow)
-                    .join(ExternalSourceRow, ExternalSourceRow.id == ExternalRunRow.source_id)
-                    .join(VariantRow, VariantRow.id == ExternalRunRow.variant_id)
-                )
-                if source is not None:
-                    q = q.where(ExternalSourceRow.name == _source_name(source))
-                for run, src, var in s.exec(q):
-                    if budgets and run.budget not in budgets or not vmatch(var.id):
-                        continue
+                for run, src, var in self._external_rows(s, ExternalRunRow, source, budgets, vmatch):
                     out.append(
                         RunRecord(
                             variant=var.name,
@@ -1651,6 +1633,18 @@ class Registry:
                 raise UnknownNameError("variant", n, sorted(r.name for r in rows), "variants stored in the registry")
             wanted.update(hit)
         return lambda vid: vid in wanted
+
+    @staticmethod
+    def _external_rows(s: Session, table, source: str | None, budgets: set[str], vmatch):
+        """(row, source, variant) of an imported table, filtered by source name, budgets and variants."""
+        q = (
+            select(table, ExternalSourceRow, VariantRow)
+            .join(ExternalSourceRow, ExternalSourceRow.id == table.source_id)
+            .join(VariantRow, VariantRow.id == table.variant_id)
+        )
+        if source is not None:
+            q = q.where(ExternalSourceRow.name == _source_name(source))
+        return [(row, src, var) for row, src, var in s.exec(q) if (not budgets or row.budget in budgets) and vmatch(var.id)]
 
     @staticmethod
     def _run_filters(s: Session, q, model: str | None, goal_set: str | None):
