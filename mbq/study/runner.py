@@ -278,8 +278,20 @@ class StudyStatus:
         return self.cells_done(rs) == len(rs.cells) and not self.artifacts_missing and self.report_current
 
 
-def study_status(reg: Any, rs: ResolvedStudy, out_dir: Path | None = None, formats: Sequence[str] | None = None) -> StudyStatus:
-    """Stored episodes per cell, missing artifacts and whether the report in out_dir is current."""
+def study_status(
+    reg: Any,
+    rs: ResolvedStudy,
+    out_dir: Path | None = None,
+    formats: Sequence[str] | None = None,
+    *,
+    report_seed: int | None = None,
+    n_resamples: int | None = None,
+) -> StudyStatus:
+    """Stored episodes per cell, missing artifacts and whether the report in out_dir is current.
+
+    formats, report_seed, n_resamples: the report settings to compare with; None = those the report in
+    out_dir was built with (so `study show` judges the report by its own settings).
+    """
     stored = stored_counts(reg, rs)
     hashes = {c.variant_hash: c.variant for c in rs.cells}
     if reg is None:
@@ -290,10 +302,13 @@ def study_status(reg: Any, rs: ResolvedStudy, out_dir: Path | None = None, forma
     current = False
     if out_dir is not None and all(stored.get(c.key, 0) >= c.episodes for c in rs.cells) and not missing:
         state = read_state(out_dir)
-        fmts = list(formats or rs.spec.report_formats)
-        mains = [Path(p) for p in state.get("report_files", [])]
+        settings = state.get("settings", {})
+        fmts = list(formats or settings.get("formats") or rs.spec.report_formats)
+        seed = settings.get("seed", 0) if report_seed is None else report_seed
+        res = settings.get("n_resamples") if n_resamples is None else n_resamples
+        mains = [Path(p) for p in state.get("report_main", [])]
         if state.get("fingerprint") and mains and all(p.exists() for p in mains):
-            current = state["fingerprint"] == fingerprint(study_inputs(reg, rs), rs, fmts)
+            current = state["fingerprint"] == fingerprint(study_inputs(reg, rs, seed=seed, n_resamples=res), rs, fmts)
     return StudyStatus(stored, missing, current)
 
 
@@ -357,11 +372,13 @@ def run_study(
     formats: Sequence[str] | None = None,
     report_seed: int = 0,
     n_resamples: int | None = None,
+    analyse: bool = True,
 ) -> StudyOutcome:
     """Run every step of the study that the registry (and out_dir) does not already hold.
 
     reg: an open, writable Registry (this process is its only writer for the study).
     out_dir: where stats.json, frontier.json, the report folder and the state file go.
+    analyse=False stops after planning (no stats, frontier or report; `study show` then lists it as done).
     Raises Interrupted on Ctrl-C (what finished is committed; rerun to resume).
     """
     from mbq.execute import code_version  # noqa: PLC0415
@@ -370,7 +387,10 @@ def run_study(
     formats = list(formats or rs.spec.report_formats)
     out_dir = Path(out_dir)
     outcome = StudyOutcome()
-    status = study_status(reg, rs, out_dir, formats)
+    from mbq.stats import DEFAULT_RESAMPLES  # noqa: PLC0415
+
+    n_resamples = DEFAULT_RESAMPLES if n_resamples is None else n_resamples
+    status = study_status(reg, rs, out_dir, formats, report_seed=report_seed, n_resamples=n_resamples)
     if status.complete(rs):
         outcome.nothing_to_do = True
         outcome.report_main = [Path(p) for p in read_state(out_dir).get("report_main", [])]
@@ -399,7 +419,8 @@ def run_study(
     outcome.step_s["plan"] = time.perf_counter() - t
 
     # 4-6. stats, frontier, report
-    _analyse(reg, rs, out_dir, formats, outcome, say, report_seed, n_resamples)
+    if analyse:
+        _analyse(reg, rs, out_dir, formats, outcome, say, report_seed, n_resamples)
     return outcome
 
 
@@ -651,7 +672,7 @@ def _analyse(reg, rs, out_dir: Path, formats, outcome: StudyOutcome, say, report
         "study": rs.spec.name,
         "source": rs.spec.source,
         "fingerprint": fingerprint(inputs, rs, formats),
-        "report_files": [str(p) for p in outcome.report_main],
+        "settings": {"formats": list(formats), "seed": inputs.seed, "n_resamples": inputs.n_resamples},
         "report_main": [str(p) for p in outcome.report_main],
         "cells": len(rs.cells),
         "episodes": len(inputs.episodes),
