@@ -35,6 +35,7 @@ def test_number_formats():
     assert Num(0.01234, kind="p").text() == "0.012"
     assert Num(None).text() == ""
     assert Interval(-0.1, 0.25, 3).text() == "[-0.100, 0.250]"
+    assert [Num(x, kind="size").text() for x in (143.24, 3.456, 0.04312)] == ["143.2", "3.46", "0.043"]
 
 
 def test_table_rejects_ragged_rows():

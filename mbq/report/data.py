@@ -228,8 +228,12 @@ class ReportData:
         except MbqError as e:
             raise Missing(str(e)) from e
         if not any(r.rho is not None for r in res.rows):
-            raise Missing("no run-level divergence signals with spread: `mbq plan` records them per episode; "
-                          "for imported results add `--mech FILE` to `mbq import outcomes`")
+            if not any(r.n_points >= 2 for r in res.rows):
+                raise Missing("no run-level divergence signals: `mbq plan` records them per episode; "
+                              "for imported results add `--mech FILE` to `mbq import outcomes`")
+            raise Missing(f"Spearman rho is undefined: run-level success or every divergence signal is constant "
+                          f"over the {res.n_points} runs; plan variants that differ, e.g. "
+                          "`mbq plan --variant uniform_int3 --variant fp32 --budget bA`")
         return res
 
     @cached_property

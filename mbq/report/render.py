@@ -59,7 +59,10 @@ def markdown_escape(text: str) -> str:
 
 @dataclass(frozen=True)
 class Num:
-    """A number with its display precision. kind: 'f' fixed, 'p' p value, 'i' integer, 'pct' percent."""
+    """A number with its display precision.
+
+    kind: 'f' fixed (`digits` decimals), 'p' p value, 'i' integer, 'pct' percent, 'size' MiB (decimals by magnitude).
+    """
 
     value: float | int | None
     digits: int = 2
@@ -75,6 +78,11 @@ class Num:
             if v < 0.001:
                 return "<0.001"
             return f"{v:.3f}"
+        if self.kind == "size":
+            # MiB: one decimal for real models, more digits for the tiny test models (0.043 MiB)
+            a = abs(v)
+            nd = 1 if a >= 10 else (2 if a >= 1 else (3 if a >= 0.01 else 5))
+            return f"{v:.{nd}f}"
         if self.kind == "pct":
             return f"{100 * v:.{self.digits}f}%"
         s = f"{v:.{self.digits}f}"

@@ -23,7 +23,7 @@ def _budgets(points: Sequence[Any]) -> list[str]:
 
 
 def _mib(x: float | None) -> Num | None:
-    return None if x is None else Num(x, 1)
+    return None if x is None else Num(x, kind="size")
 
 
 def _without_empty(table: Table, column: str) -> Table:
@@ -146,7 +146,7 @@ def size_fairness_table(pairs: Sequence[tuple[FrontierPoint, FrontierPoint, Any]
         s = res.stats if res is not None else None
         rows.append([
             a.budget, a.variant, _mib(a.size_mib), Num(a.success), b.variant, _mib(b.size_mib), Num(b.success),
-            Num(b.size_mib / a.size_mib, 2) if a.size_mib else None,
+            Num(b.size_mib / a.size_mib, 2) if a.size_mib else None,  # a ratio, not a size
             None if s is None else Num(s.delta, 3), None if s is None else Interval(s.ci_low, s.ci_high, 3),
             None if s is None else s.n_units,
         ])
