@@ -440,6 +440,11 @@ def _resize(frames: np.ndarray, r: np.ndarray) -> np.ndarray:
     return np.rint(both.transpose(0, 2, 1)).clip(0, 255).astype(np.uint8)
 
 
+def _check_img_size(img_size: Any) -> None:
+    if isinstance(img_size, bool) or not isinstance(img_size, (int, np.integer)) or not 8 <= img_size <= 512:
+        raise InputError(f"img_size must be an integer in [8, 512], got {img_size!r}")
+
+
 def render_batch(
     states: Any,
     img_size: int = DEFAULT_IMG_SIZE,
@@ -454,8 +459,7 @@ def render_batch(
     Works in chunks of `chunk` frames so memory stays bounded for whole datasets.
     """
     s = _as_points(states, "states").reshape(-1, 2)
-    if isinstance(img_size, bool) or not isinstance(img_size, (int, np.integer)) or not 8 <= img_size <= 512:
-        raise InputError(f"img_size must be an integer in [8, 512], got {img_size!r}")
+    _check_img_size(img_size)
     n = s.shape[0]
     w, d = _layout_arrays(wall_x, door_y, n)
     out = np.empty((n, img_size, img_size, 3), dtype=np.uint8)
@@ -507,8 +511,7 @@ class WallEnv(gym.Env):
     ) -> None:
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise InputError(f"render_mode must be one of {self.metadata['render_modes']} or None, got {render_mode!r}")
-        if isinstance(img_size, bool) or not isinstance(img_size, (int, np.integer)) or not 8 <= img_size <= 512:
-            raise InputError(f"img_size must be an integer in [8, 512], got {img_size!r}")
+        _check_img_size(img_size)
         self.render_mode = render_mode
         self.img_size = int(img_size)
         self.layout = Layout.parse(layout)
