@@ -210,13 +210,16 @@ class LocalExecutor:
             initializer=_init_local_worker, initargs=(self.threads,),
         )
         futures = [pool.submit(run_unit, u) for u in units]
+        finished = False
         try:
             for f in as_completed(futures):
                 yield f.result()
+            finished = True
         finally:
             for f in futures:
                 f.cancel()
-            pool.shutdown(wait=True, cancel_futures=True)
+            # stopping early (Ctrl-C, a failed cell): do not wait here for the cells in flight
+            pool.shutdown(wait=finished, cancel_futures=True)
 
 
 def _import_distributed():

@@ -499,7 +499,7 @@ def _units(rs: ResolvedStudy, setups: Sequence[Any], threads: int | None = None)
 
 
 def _plan(reg, rs, setups, executor, progress, outcome: StudyOutcome, version: str) -> None:
-    from mbq.execute import GRACE_S, HEARTBEAT_S, commit_episode  # noqa: PLC0415
+    from mbq.execute import GRACE_S, HEARTBEAT_S, Heartbeat, claim_for_planning, commit_episode, release_runs  # noqa: PLC0415
 
     units, tasks = _units(rs, setups)
     stored = stored_counts(reg, rs)
@@ -509,23 +509,21 @@ def _plan(reg, rs, setups, executor, progress, outcome: StudyOutcome, version: s
         if progress is not None:
             progress.note(f"all {len(rs.cells)} cells are stored; nothing to plan")
         return
-    claimed: set[int] = set()
     todo: list[WorkUnit] = []
+    beat = Heartbeat(reg, HEARTBEAT_S)  # also the list of runs this process holds
     try:
-        with _Heartbeat(reg, HEARTBEAT_S) as beat:
+        with beat:
+            # claim every run before submitting: the pool works on all of them at once
             for u in units:
-                ok, note = reg.claim_run(u.run_id, GRACE_S, code_version=version)
-                if not ok:
-                    outcome.skipped_busy.append(f"{u.label}: {note}")
+                c = claim_for_planning(reg, u.run_id, GRACE_S, version)
+                if c.busy:
+                    outcome.skipped_busy.append(f"{u.label}: {c.note}")
+                elif c.note:
+                    outcome.notes.append(f"{u.label}: {c.note}")
+                if not c.held:
                     continue
-                if note:
-                    outcome.notes.append(f"{u.label}: {note}")
-                if reg.close_run_if_complete(u.run_id):
-                    continue
-                claimed.add(u.run_id)
                 beat.add(u.run_id)
-                have = reg.stored_episodes(u.run_id)
-                eps = tuple(e for e in u.episodes if e.episode not in have)
+                eps = tuple(e for e in u.episodes if e.episode not in c.stored)
                 todo.append(u if len(eps) == len(u.episodes) else _replace_eps(u, eps))
             if progress is not None:
                 progress.plan_start(len(rs.cells), cells_done, rs.n_episodes, eps_done)
@@ -537,7 +535,6 @@ def _plan(reg, rs, setups, executor, progress, outcome: StudyOutcome, version: s
                     n_ok += bool(r.success)
                 reg.close_run_if_complete(res.run_id, release=True)
                 beat.discard(res.run_id)
-                claimed.discard(res.run_id)
                 outcome.cells_planned += 1
                 unit = next(u for u in todo if u.run_id == res.run_id)
                 b = unit.budget["name"]
@@ -545,13 +542,13 @@ def _plan(reg, rs, setups, executor, progress, outcome: StudyOutcome, version: s
                 if progress is not None:
                     progress.unit_done(unit, res, n_ok)
     except KeyboardInterrupt:
-        _release(reg, claimed, "pending", None)
+        release_runs(reg, beat.held(), "pending")
         raise Interrupted(
             f"interrupted after committing {outcome.episodes_planned} episode(s) in {outcome.cells_planned} cell(s); "
-            f"rerun `mbq study run {rs.spec.name}` to resume with the missing ones"
+            "rerun the same `mbq study run` to resume with the missing ones"
         ) from None
     except BaseException as e:
-        _release(reg, claimed, "failed", f"{type(e).__name__}: {e}")
+        release_runs(reg, beat.held(), "failed", f"{type(e).__name__}: {e}")
         if isinstance(e, MbqError):
             raise
         if isinstance(e, Exception):
@@ -560,62 +557,10 @@ def _plan(reg, rs, setups, executor, progress, outcome: StudyOutcome, version: s
         raise
 
 
-class _Heartbeat:
-    """Refreshes the heartbeat of the runs this process holds (from a daemon thread), so that another
-    process sees them as taken, and a process that died without closing them is recognised."""
-
-    def __init__(self, reg: Any, every_s: float):
-        import threading  # noqa: PLC0415
-
-        self.reg, self.every_s = reg, every_s
-        self._ids: set[int] = set()
-        self._lock = threading.Lock()
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._loop, name="mbq-study-heartbeat", daemon=True)
-
-    def add(self, run_id: int) -> None:
-        with self._lock:
-            self._ids.add(run_id)
-
-    def discard(self, run_id: int) -> None:
-        with self._lock:
-            self._ids.discard(run_id)
-
-    def _loop(self) -> None:
-        from mbq.errors import RegistryError  # noqa: PLC0415
-
-        while not self._stop.wait(self.every_s):
-            with self._lock:
-                ids = sorted(self._ids)
-            try:
-                self.reg.heartbeat(ids)
-            except RegistryError:
-                pass  # a busy registry delays one beat; the grace period is many beats long
-
-    def __enter__(self) -> "_Heartbeat":
-        self._thread.start()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self._stop.set()
-        self._thread.join(timeout=5)
-
-
 def _replace_eps(u: WorkUnit, eps: tuple[EpisodeWork, ...]) -> WorkUnit:
     from dataclasses import replace  # noqa: PLC0415
 
     return replace(u, episodes=eps)
-
-
-def _release(reg: Any, run_ids: Iterable[int], state: str, error: str | None) -> None:
-    from mbq.errors import RegistryError  # noqa: PLC0415
-
-    for rid in sorted(run_ids):
-        try:
-            if not reg.close_run_if_complete(rid):
-                reg.finish_run(rid, state, error=error)
-        except RegistryError:
-            pass  # the next invocation recovers the run
 
 
 def _analyse(reg, rs, out_dir: Path, formats, outcome: StudyOutcome, say, report_seed: int, n_resamples) -> None:
