@@ -177,6 +177,9 @@ def study_run(
         raise ConfigError("--scheduler is for --executor dask")
     if executor is ExecutorKind.dask and workers != 1:
         raise ConfigError("--workers is for --executor local; a Dask cluster brings its own workers")
+    import time
+
+    t0 = time.perf_counter()
     ex = make_executor(executor.value, workers=workers, scheduler=scheduler)
     spec, rs, reg = _resolve(study, db, write=True)
     out_dir = _out(out, spec.name)
@@ -213,6 +216,7 @@ def study_run(
     for key, note in res.skipped_pieces:
         console.print(f"[yellow]report skipped {key}:[/yellow] {note}")
     console.print(f"stats: {res.stats_file}   frontier: {res.frontier_file}")
+    console.print(f"study {spec.name} done in {time.perf_counter() - t0:.0f} s")
     for p in res.report_main:
         console.print(f"[bold]report:[/bold] {p}")
 
