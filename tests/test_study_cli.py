@@ -18,7 +18,8 @@ from mbq.cli import app
 from mbq.db import open_registry
 from mbq.study import load_study
 from mbq.study.executors import SerialExecutor
-from mbq.study.runner import resolve_study, run_study
+from mbq.execute import plan_cells
+from mbq.study.runner import resolve_study, run_study, study_inputs
 from study_tiny import N_CELLS, N_DECLARED, N_EPISODES, TINY_STUDY, make_tiny_study, stored_episodes
 
 runner = CliRunner()
@@ -97,8 +98,17 @@ def test_killed_study_resumes_with_the_missing_cells(tmp_path):
     ref = tmp_path / "ref"
     study = make_tiny_study(ref)
     with open_registry(ref / "mbq.db") as reg:
-        run_study(reg, resolve_study(load_study(study), reg), ref / "out", executor=SerialExecutor(), analyse=False)
-    expected = stored_episodes(ref / "mbq.db")
+        rs = resolve_study(load_study(study), reg)
+        run_study(reg, rs, ref / "out", executor=SerialExecutor(), analyse=False)
+        expected = stored_episodes(ref / "mbq.db")
+        # results outside the study (another variant, a third episode of a study cell) stay out of its report
+        t1 = rs.budgets["t1"]
+        plan_cells(reg, model_ref=rs.model_ref, variants=["uniform_int8", "fp32"], budget=t1, seeds=[1], n_episodes=3)
+        inputs = study_inputs(reg, rs)
+        assert len(reg.episode_records()) == N_EPISODES + 4
+        assert len(inputs.episodes) == N_EPISODES and {r.variant for r in inputs.episodes} == {"fp32", "uniform_int4", "mixed_int4"}
+        assert all(r.episode < 2 for r in inputs.episodes)
+        assert not [r for r in inputs.runs if r.variant == "fp32" and r.budget == "t1" and r.seed == 1]
 
     work = tmp_path / "work"
     study = make_tiny_study(work)
