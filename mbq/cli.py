@@ -6,7 +6,9 @@ and owns the single place where mbq errors become one line on stderr and exit co
 
 from __future__ import annotations
 
+import signal
 import sys
+import threading
 
 import typer
 from typer.core import TyperGroup
@@ -24,6 +26,7 @@ class MbqGroup(TyperGroup):
     """Root command group: translates errors once, for every sub-command."""
 
     def main(self, args=None, prog_name=None, complete_var=None, standalone_mode=True, **extra):
+        previous = _install_sigint_handler()
         try:
             rv = super().main(
                 args=args, prog_name=prog_name, complete_var=complete_var, standalone_mode=False, **extra
@@ -42,9 +45,31 @@ class MbqGroup(TyperGroup):
             if ctx is not None:
                 hint = f" (see '{ctx.command_path} --help')"
             _fail(e.format_message().replace("\n", " ") + hint)
+        finally:
+            if previous is not None:
+                signal.signal(signal.SIGINT, previous)
         if not standalone_mode:
             return rv
         sys.exit(rv if isinstance(rv, int) else 0)
+
+
+def _first_sigint(signum, frame) -> None:
+    # A second Ctrl-C while the first one is being handled (runs released, connections closed) must not
+    # land a second KeyboardInterrupt in the middle of that clean-up, where libraries print tracebacks:
+    # it ends the process at once instead (the signal's default action); the next run recovers its runs.
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+    raise KeyboardInterrupt
+
+
+def _install_sigint_handler():
+    """Route Ctrl-C through `_first_sigint`; returns the handler to restore (None off the main thread)."""
+    if threading.current_thread() is not threading.main_thread():
+        return None
+    previous = signal.getsignal(signal.SIGINT)
+    if previous is not signal.default_int_handler:
+        return None  # someone (a test runner, an embedding program) handles Ctrl-C: leave it to them
+    signal.signal(signal.SIGINT, _first_sigint)
+    return previous
 
 
 def _fail(message: str) -> None:
