@@ -17,6 +17,7 @@ from mbq.quant.variants import (
     parse_bitmap_text,
     resolve_variant,
 )
+from mbq.quant.w8a8 import W8A8Linear  # registers the `w8a8` method
 
 __all__ = [
     "ArtifactInfo",
@@ -31,6 +32,7 @@ __all__ = [
     "QuantizedWeight",
     "ResolvedVariant",
     "SizeReport",
+    "W8A8Linear",
     "apply_variant",
     "dequantize",
     "describe_name",

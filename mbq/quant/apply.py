@@ -96,4 +96,11 @@ def apply_variant(
         seen.add(id(t))
         if float_width(key, resolved) == 16:
             t.data.copy_(_through_half(t.data))
-    return out.eval()
+    return finalize(out, resolved)
+
+
+def finalize(model: nn.Module, resolved: ResolvedVariant) -> nn.Module:
+    """Hand a fake-quantized model to its method's `finalize` hook, if it has one (w8a8 swaps in
+    int8 layers there); the model in eval mode."""
+    hook = getattr(get_method(resolved.method), "finalize", None)
+    return (hook(model, resolved) if hook is not None else model).eval()

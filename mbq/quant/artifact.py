@@ -28,7 +28,7 @@ from safetensors.torch import save as st_save
 from torch import nn
 
 from mbq.errors import ConfigError, IntegrityError, InputError
-from mbq.quant.apply import _check_layers, float_width, quantize_layers
+from mbq.quant.apply import _check_layers, finalize, float_width, quantize_layers
 from mbq.quant.methods import apply_affine, n_groups, qmax_of
 from mbq.quant.pack import pack_codes, unpack_codes, unpack_levels
 from mbq.quant.size import SizeReport, size_report
@@ -214,7 +214,7 @@ def load_artifact(folder: Path, model_template: nn.Module) -> nn.Module:
         sd[key] = w.to(t.dtype)
     model = _structural_copy(model_template)
     model.load_state_dict(sd, strict=True, assign=True)
-    return model.eval()
+    return finalize(model, resolved)
 
 
 def _structural_copy(template: nn.Module) -> nn.Module:

@@ -9,6 +9,8 @@ the original study's `encfp16_0`) are one configuration with one hash, and so ar
 
 Names (the grammar `resolve_variant` accepts; `list_variant_names` lists the study's ones):
 - `fp32`; `fp16` (real half-precision storage of every float tensor);
+- `w8a8`: every encoder and predictor Linear at int8 under the `w8a8` method (int8 activations and
+  int8 matrix products at run time; see mbq.quant.w8a8), a configuration of its own, not uniform_int8;
 - `uniform_intB`, `mixed_intB` (B in 2..8): encoder and predictor at B bits / encoder fp32, predictor B;
 - `eEpP` (E, P in 2..8, or 16/32 for half/full precision): encoder E bits, predictor P bits;
 - `ret{pct}_{tail|head}` (pct in 0..100): predictor INT4, encoder INT4 except round(pct% of blocks)
@@ -255,10 +257,11 @@ class NamedSpec:
     retention_order: str | None = None
     options: Mapping[str, Any] = field(default_factory=dict)
     alias_of: str | None = None  # canonical mbq name when this is a name of the original study
+    method: str = "rtn"
 
 
 _NAME_RE = re.compile(
-    r"^(?P<base>fp32|fp16|uniform_int\d+|mixed_int\d+|e\d+p\d+|ret\d+_(?:tail|head)|encfp16_\d+)"
+    r"^(?P<base>fp32|fp16|w8a8|uniform_int\d+|mixed_int\d+|e\d+p\d+|ret\d+_(?:tail|head)|encfp16_\d+)"
     r"(?P<asym>_asym)?(?:_g(?P<g>\d+))?$",
     re.ASCII,
 )
@@ -272,6 +275,7 @@ def list_variant_names() -> list[str]:
     names += list(STUDY_EP)
     names += [f"ret{p}_{o}" for o in ("tail", "head") for p in RETENTION_PCTS]
     names += [f"encfp16_{p}" for p in RETENTION_PCTS]
+    names += ["w8a8"]  # int8 weights and activations, int8 products (mbq.quant.w8a8)
     return names
 
 
@@ -309,6 +313,10 @@ def parse_variant_name(name: str) -> NamedSpec:
             raise bad(f"{b} bits: widths are 2..8, 16 or 32")
         return b
 
+    if base == "w8a8":
+        if options:
+            raise bad("w8a8 is symmetric per channel by definition, so _asym/_g suffixes do not apply")
+        return NamedSpec(name, 8, 8, method="w8a8")
     if base in ("fp32", "fp16"):
         if options:
             raise bad(f"{base} quantizes nothing, so _asym/_g suffixes do not apply")
@@ -376,7 +384,7 @@ def _resolve_named(spec: NamedSpec, model: nn.Module) -> ResolvedVariant:
     return ResolvedVariant(
         name=spec.name,
         bitmap=bitmap,
-        method="rtn",
+        method=spec.method,
         options=spec.options,
         rest_bits=spec.rest_bits,
         family=family,
@@ -560,6 +568,8 @@ def describe_name(name: str) -> str:
             txt += f" (the original study's name of {s.alias_of})"
         return txt
     txt = f"encoder {_bits_str(s.encoder)}, predictor {_bits_str(s.predictor)}"
+    if s.method == "w8a8":
+        txt += ", activations int8 per token, int8 matrix products (method w8a8)"
     if s.options:
         txt += ", " + ", ".join(f"{k}={v}" for k, v in s.options.items())
     return txt

@@ -1,0 +1,195 @@
+"""`w8a8`: int8 weights, int8 activations, int8 matrix products.
+
+A separately named method (not `rtn`), because it changes what the model computes at run time, not
+only how its weights are stored:
+
+- weights: symmetric round-to-nearest per output channel at 8 bits, exactly `rtn`'s codes
+  (s_w[o] = max|W[o]| / 127, q_w = round(W / s_w)); stored, packed and sized like any 8-bit layer, so
+  artifacts and the paper-size convention need nothing new. At run time each quantized Linear keeps
+  only its int8 weight (no float copy).
+- activations: quantized dynamically per token (per row of the flattened input), symmetric:
+  s_x[m] = max|x[m]| / 127, q_x = round(x * (127 / max|x[m]|)) (ties to even); |q_x| <= 127 by
+  construction, so no clamp is needed. An all-zero row gets s_x = 1e-8 / 127 and codes 0.
+- product: acc = q_x @ q_w^T in exact int32 arithmetic, y = acc * s_x[m] * s_w[o] + bias.
+
+The int32 product runs through `torch._int_mm` (oneDNN / AMX / VNNI kernels on CPU) where it is
+available. Where it is not (older torch, or a CUDA shape it refuses: K or N not a multiple of 8, or
+M <= 16), the fallback computes the same exact integers through a float matmul: every product of two
+int8 codes is at most 127^2 = 16129, so a K-term sum is exact in float32 while K * 16129 < 2^24
+(K <= 1040) and in float64 beyond. The two backends therefore give bit-identical accumulators.
+
+The method registers itself as `w8a8` and supplies `finalize(model, resolved)`, which swaps every
+8-bit Linear of a fake-quantized model (from `apply_variant` or `load_artifact`, whose weights are
+bit-identical) for a `W8A8Linear` holding the int8 codes of that weight. Layers a bit map keeps at
+16/32 bits stay float Linear layers, so "w8a8 for the predictor only" is a bit map with
+`[method] name = "w8a8"` and `"encoder.*" = 32`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+import torch
+from torch import nn
+
+from mbq.errors import ConfigError
+from mbq.quant.methods import RTN, QuantizedWeight, register_method
+
+ACT_EPS = 1e-8
+_EXACT_F32_K = 1040  # 1040 * 127^2 < 2^24: int8 dot products of this length are exact in float32
+
+
+def _probe_int_mm() -> bool:
+    """Whether torch._int_mm works on CPU here (and gives the exact integers)."""
+    fn = getattr(torch, "_int_mm", None)
+    if fn is None:
+        return False
+    try:
+        a = torch.arange(-64, 64, dtype=torch.int8).reshape(32, 4)
+        b = torch.arange(-16, 16, dtype=torch.int8).reshape(4, 8)
+        return bool(torch.equal(fn(a, b), a.to(torch.int32) @ b.to(torch.int32)))
+    except (RuntimeError, NotImplementedError):
+        return False
+
+
+INT_MM_CPU: bool = _probe_int_mm()
+
+
+def int8_matmul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Exact int32 product of int8 matrices: a (M, K) @ b (K, N) -> (M, N) int32.
+
+    torch._int_mm where the device and shapes allow it, else the exact float fallback (module docstring).
+    """
+    m, k = a.shape
+    n = b.shape[1]
+    if a.device.type == "cpu" and INT_MM_CPU:
+        return torch._int_mm(a, b)
+    if a.device.type == "cuda" and m > 16 and k % 8 == 0 and n % 8 == 0:
+        return torch._int_mm(a, b)
+    dt = torch.float32 if k <= _EXACT_F32_K else torch.float64
+    return (a.to(dt) @ b.to(dt)).round_().to(torch.int32)
+
+
+def quantize_activations(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-token symmetric int8: x (M, K) float -> (codes (M, K) int8, scales (M, 1) float32)."""
+    amax = torch.linalg.vector_norm(x, float("inf"), dim=1, keepdim=True).clamp_(min=ACT_EPS)
+    t = x * (127.0 / amax)
+    t.round_()
+    return t.to(torch.int8), amax / 127.0
+
+
+class W8A8Linear(nn.Module):
+    """A Linear that runs in int8: weight codes (O, I) int8 + per-channel scales, dynamic int8 inputs.
+
+    forward(x): x (..., I) float -> (..., O) float of x's dtype.
+    Buffers: `weight_t` (I, O) int8 (the codes, transposed once for the product), `weight_scale` (O,)
+    float32; `bias` (O,) float or None.
+    """
+
+    def __init__(self, codes: torch.Tensor, scales: torch.Tensor, bias: torch.Tensor | None):
+        super().__init__()
+        if codes.dtype != torch.int8 or codes.dim() != 2:
+            raise ConfigError("W8A8Linear needs (O, I) int8 weight codes")
+        self.out_features, self.in_features = codes.shape
+        # (I, O) contiguous: the layout torch._int_mm's CPU kernels take fastest for these widths
+        self.register_buffer("weight_t", codes.t().contiguous())
+        self.register_buffer("weight_scale", scales.reshape(-1).to(torch.float32).contiguous())
+        if bias is not None:
+            self.register_buffer("bias", bias.detach().clone())
+        else:
+            self.bias = None
+
+    @classmethod
+    def from_linear(cls, linear: nn.Linear) -> "W8A8Linear":
+        """Quantize a float Linear's weight (symmetric, per output channel, 8 bits) into a W8A8Linear."""
+        qw = quantize_weight(linear.weight.detach())
+        bias = None if linear.bias is None else linear.bias.detach()
+        return cls(_int8_codes(qw), qw.scales, bias).to(linear.weight.device)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        shape = x.shape
+        x2 = x.reshape(-1, self.in_features)
+        codes, sx = quantize_activations(x2.float())
+        acc = int8_matmul(codes, self.weight_t)
+        y = acc.to(torch.float32)
+        y.mul_(self.weight_scale)
+        y = torch.addcmul(self.bias.float(), y, sx) if self.bias is not None else y.mul_(sx)
+        return y.to(x.dtype).reshape(*shape[:-1], self.out_features)
+
+    def extra_repr(self) -> str:
+        return f"in_features={self.in_features}, out_features={self.out_features}, bias={self.bias is not None}"
+
+
+_RTN = RTN()
+_RTN_OPTIONS = {"group_size": None, "symmetric": True}
+
+
+def quantize_weight(weight: torch.Tensor) -> QuantizedWeight:
+    """w8a8's weight codes: exactly rtn at 8 bits, symmetric, per output channel."""
+    return _RTN.quantize(weight, 8, _RTN_OPTIONS)
+
+
+def _int8_codes(qw: QuantizedWeight) -> torch.Tensor:
+    return (qw.codes.to(torch.int16) - 127).to(torch.int8)
+
+
+class W8A8:
+    """The `w8a8` method: rtn int8 weight codes, plus the int8 execution path (`finalize`)."""
+
+    name = "w8a8"
+
+    def canonical_options(self, options: Mapping[str, Any]) -> dict[str, Any]:
+        opts = dict(options)
+        for k, v in opts.items():
+            if k not in _RTN_OPTIONS or v != _RTN_OPTIONS[k]:
+                raise ConfigError(
+                    "method 'w8a8' takes no options (weights: symmetric, per output channel; activations: "
+                    f"dynamic per token), got {k} = {v!r}"
+                )
+        return dict(_RTN_OPTIONS)
+
+    def quantize(
+        self, weight: torch.Tensor, bits: int, options: Mapping[str, Any], *, calib: Any = None
+    ) -> QuantizedWeight:
+        if bits != 8:
+            raise ConfigError(f"w8a8 quantizes layers to 8 bits only, not {bits}; keep other layers at 16 or 32")
+        self.canonical_options(options)
+        return quantize_weight(weight)
+
+    @torch.no_grad()
+    def finalize(self, model: nn.Module, resolved: Any) -> nn.Module:
+        """Swap the 8-bit Linear layers of `model` (in place) for W8A8Linear; returns the model.
+
+        model: a fake-quantized copy (its 8-bit weights already equal their dequantized codes, so
+        re-quantizing them gives those same codes back).
+        """
+        for name, bits in resolved.bitmap.items():
+            if bits != 8:
+                continue
+            parent_name, _, leaf = name.rpartition(".")
+            parent = model.get_submodule(parent_name) if parent_name else model
+            lin = getattr(parent, leaf)
+            if not isinstance(lin, nn.Linear):
+                raise ConfigError(f"w8a8: {name} is not a Linear layer")
+            setattr(parent, leaf, W8A8Linear.from_linear(lin))
+        return model
+
+
+register_method(W8A8())
+
+
+def count_w8a8_layers(model: nn.Module) -> int:
+    """Number of W8A8Linear modules in a model (0 for a float model)."""
+    return sum(isinstance(m, W8A8Linear) for m in model.modules())
+
+
+__all__ = [
+    "INT_MM_CPU",
+    "W8A8",
+    "W8A8Linear",
+    "count_w8a8_layers",
+    "int8_matmul",
+    "quantize_activations",
+    "quantize_weight",
+]
