@@ -54,8 +54,11 @@ def test_plan_stores_every_episode_and_skips_them_on_rerun(tiny, tmp_path):
     assert sorted(first) == [(v, s, e) for v in ("fp32", "uniform_int4") for s in (1, 2) for e in (0, 1)]
     reg = open_registry(tmp_path / "mbq.db")
     assert {s.run.state for s in reg.run_summaries()} == {"done"}
+    from mbq.model import read_metadata
+
     (model,) = reg.provenance()["models"]
-    assert model["weight_hash"] == reg.provenance()["models"][0]["weight_hash"] and len(model["weight_hash"]) == 64
+    assert model["weight_hash"] == read_metadata(tiny)["weight_hash"] and model["name"] == "tiny-model"
+    assert reg.provenance()["code_versions"][0].startswith("mbq ")
     ep = reg.episode_rows(reg.find_run("fp32/tiny/1").run.id)[0][0]
     assert ep.mpc_iters == 1 and ep.env_steps >= 1 and ep.forward_passes == 16 * 2 and ep.wall_time_s > 0
     assert set(first[("fp32", 1, 0)].signals) == {"div_visual_emb", "div_proprio_emb", "visual_dist", "div_visual_emb_fpenc"}
