@@ -486,7 +486,15 @@ def plan_cells(
                 if progress is not None:
                     progress.variant(vw.name, len(vw.tasks))
                 model = build_variant_model(setup.model, vw.resolved)
-                compute_episodes(model, vw.tasks, setup.budget, reference_model=setup.model, on_done=on_done, max_batch=max_batch)
+                tasks = vw.tasks
+                while tasks:
+                    compute_episodes(model, tasks, setup.budget, reference_model=setup.model, on_done=on_done, max_batch=max_batch)
+                    # Another process may have raised a held run's target (asked for more episodes) and
+                    # left the run to us because we hold it: plan up to that target before letting go.
+                    tasks = [t for rid in sorted({t.run_id for t in tasks}) for t in _missing_tasks(reg, setup.goal_set, rid)]
+                    if tasks and progress is not None:
+                        total += len(tasks)
+                        progress.start(total)
                 del model
                 for rid in sorted({t.run_id for t in vw.tasks}):
                     reg.close_run_if_complete(rid, release=True)
@@ -543,6 +551,32 @@ def _claim(
             beat.add(rid)
             keep += [t for t in tasks if t.run_id == rid and t.episode not in c.stored]
     return keep
+
+
+def _missing_tasks(reg: Registry, goal_set: str, run_id: int) -> list[EpisodeTask]:
+    """Tasks for the episodes of a run not stored yet, up to its current target."""
+    from mbq.plan import episode_noise_seed
+
+    run = reg.run(run_id)
+    stored = reg.stored_episodes(run_id)
+    missing = [e for e in range(run.n_episodes) if e not in stored]
+    if not missing:
+        return []
+    goals = {g.episode: g for g in reg.goals(goal_set, seeds=[run.seed], episodes=run.n_episodes)}
+    tasks = []
+    for e in missing:
+        g = goals.get(e)
+        if g is None:
+            continue  # the goal is made before any run asks for it; without it there is nothing to plan
+        lay = json.loads(g.layout_json)
+        tasks.append(
+            EpisodeTask(
+                run_id=run_id, goal_id=g.id, seed=run.seed, episode=e, start=(g.start_x, g.start_y),
+                goal=(g.goal_x, g.goal_y), wall_x=lay["W"], door_y=lay["D"],
+                noise_seed=episode_noise_seed(goal_set, run.seed, e),
+            )
+        )
+    return tasks
 
 
 def release_runs(reg: Registry, run_ids: Iterable[int], state: str, error: str | None = None) -> None:
