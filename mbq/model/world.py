@@ -23,6 +23,7 @@ from mbq.model.config import ModelConfig
 from mbq.model.decoder import build_decoder
 from mbq.model.embed import ProprioceptiveEmbedding
 from mbq.model.predictor import ViTPredictor
+from mbq.model.rowblocks import block_bounds, map_blocks, rows_per_block
 from mbq.model.vit import DinoViT
 from mbq.plan.protocol import Latent
 
@@ -166,7 +167,24 @@ class WorldModelNet(nn.Module):
         z0's last frame, then the state after each action. Action i is embedded onto frame i (z0's last
         frame for i = 0, else the predicted frame, whose predicted action features are overwritten).
         Earlier frames of z0 (when T0 > 1) carry the embedding of the zero (mean) action.
+
+        On the CPU without autograd, a large batch runs in cache-sized blocks of sequences spread over
+        torch's thread count (mbq.model.rowblocks); every row's result is the same as in one batch.
         """
+        B = actions.shape[0]
+        if actions.device.type != "cpu" or torch.is_grad_enabled():
+            return self._rollout_batch(z0, actions)
+        tokens = z0.visual.shape[2] * self.num_hist
+        blocks = block_bounds(B, rows_per_block(tokens))
+        if len(blocks) == 1:
+            return self._rollout_batch(z0, actions)
+        parts = map_blocks(
+            lambda lo, hi: self._rollout_batch(Latent(z0.visual[lo:hi], z0.proprio[lo:hi]), actions[lo:hi]), blocks
+        )
+        return Latent(torch.cat([p.visual for p in parts]), torch.cat([p.proprio for p in parts]))
+
+    def _rollout_batch(self, z0: Latent, actions: torch.Tensor) -> Latent:
+        """`rollout` of the whole batch at once (any device, autograd allowed)."""
         B, H, _ = actions.shape
         T0, P = z0.visual.shape[1], z0.visual.shape[2]
         Dv, Dp = self.config.visual_dim, self.config.proprio_emb_dim
