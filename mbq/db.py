@@ -599,6 +599,15 @@ class Registry:
                 # A WAL registry in a folder nobody may write to (read-only mount, another user's folder):
                 # SQLite cannot create the shared-memory file, so read it as an immutable file instead.
                 conn.close()
+                wal = Path(f"{self.path}-wal")
+                if wal.exists() and wal.stat().st_size > 0:
+                    # Immutable reads ignore the -wal file: they would silently show an older registry.
+                    raise RegistryError(
+                        f"registry {self.path} has committed changes in {wal.name} that are not yet folded into "
+                        f"the main file, and SQLite cannot read them here (no {self.path.name}-shm and the folder "
+                        "is read-only); run any mbq command on it once where its folder is writable, or copy the "
+                        "-wal and -shm files along with it"
+                    )
                 conn = sqlite3.connect(
                     uri + "&immutable=1", uri=True, timeout=BUSY_TIMEOUT_MS / 1000, check_same_thread=False
                 )
