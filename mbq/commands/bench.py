@@ -1,7 +1,138 @@
-"""`mbq bench` commands (being built)."""
+"""`mbq bench`: measure the planner, the predictor's FLOP rate and what the bits buy at run time."""
+
+from __future__ import annotations
+
+import json
+from enum import Enum
+from typing import Annotated
 
 import typer
+from rich.console import Console
+from rich.table import Table
+
+from mbq.commands.common import ModelOption, err_console
+from mbq.commands.common import console as _console
+
+# The tables are wider than 80 columns; a pipe or a file (where rich assumes 80) gets them whole.
+console = _console if _console.is_terminal else Console(width=160)
+
+
+class Device(str, Enum):
+    cpu = "cpu"
+    cuda = "cuda"
+
+
+def _mib(b: int | None) -> str:
+    return "-" if b is None else f"{b / 2**20:,.1f}"
+
+
+def _ratio(x: float | None, fmt: str = "{:.2f}x") -> str:
+    return "-" if x is None else fmt.format(x)
+
+
+def _machine_lines(m) -> list[str]:
+    dev = "" if m.device == "cpu" else f", device {m.device}"
+    return [f"machine: {m.cpu} ({m.cores} cores, {m.capability}){dev}",
+            f"torch {m.torch}, {m.threads} threads, Python {m.python}"]
+
+
+def _render_cpu(rep) -> None:
+    for line in _machine_lines(rep.machine):
+        console.print(line)
+    console.print(f"model: {rep.model}; {rep.episodes} episodes per run")
+    for n in rep.notes:
+        console.print(f"[yellow]note:[/yellow] {n}")
+
+    t = Table(title="Planner", title_justify="left")
+    for col in ("budget", "episodes/min", "s/episode", "CPU s/episode", "success", "per-episode loop", "batched / loop"):
+        t.add_column(col, justify="right" if col != "budget" else "left")
+    for r in rep.throughput:
+        loop = "-" if r.loop_s is None else f"{r.loop_s:.1f} s" + ("" if r.identical else " (outcomes differ!)")
+        t.add_row(r.budget, f"{r.episodes_per_min:.1f}", f"{r.s_per_episode:.2f}", f"{r.batched_cpu_s / r.episodes:.2f}",
+                  f"{r.success_rate:.2f}", loop, _ratio(r.speedup))
+    console.print(t)
+
+    ro = rep.rollout
+    console.print(
+        f"predictor rollouts ({ro.sequences} sequences x {ro.horizon} steps, one CEM step): "
+        f"{ro.flops / 1e9:.1f} GFLOP (analytic) in {ro.seconds:.3f} s (CPU {ro.cpu_seconds:.3f} s) = "
+        f"{ro.rate / 1e9:.1f} GFLOP/s; fp32 matmul peak {rep.matmul_peak / 1e9:.1f} GFLOP/s; "
+        f"fraction {rep.rollout_fraction:.1%}"
+    )
+
+    if rep.variants:
+        v = Table(title="Variants (each in a fresh process)", title_justify="left")
+        for col in ("variant", "method", "hash", "disk MiB", "load s", "load / fp32", "s/episode", "CPU s/episode",
+                    "peak RSS MiB", "success"):
+            v.add_column(col, justify="left" if col in ("variant", "method", "hash") else "right")
+        for r in rep.variants:
+            v.add_row(r.variant, r.method, r.content_hash[:12], _mib(r.disk_bytes), f"{r.load_s:.4f}",
+                      _ratio(rep.load_ratio(r.variant)), f"{r.plan_s_per_episode:.2f}",
+                      f"{r.plan_cpu_s_per_episode:.2f}", _mib(r.peak_rss_bytes), f"{r.success_rate:.2f}")
+        console.print(v)
+    if rep.w8a8_rollout_ratio is not None:
+        console.print(f"w8a8 vs fp32 (> 1: w8a8 faster): rollouts {rep.w8a8_rollout_ratio:.2f}x, "
+                      f"planning {_ratio(rep.w8a8_plan_ratio())}")
+    if rep.plan_peak_rss_bytes is not None:
+        console.print(f"mbq plan at {rep.throughput[0].budget} (fp32, {rep.episodes} episodes): "
+                      f"peak RSS {_mib(rep.plan_peak_rss_bytes)} MiB")
+    p = rep.projection
+    if p is not None:
+        per = ", ".join(f"{b} {s:.2f} s" for b, s in p.s_per_episode.items())
+        console.print(f"study {p.study!r} projected: {p.runs} distinct runs ({p.declared_runs} declared), "
+                      f"{p.episodes} episodes, {p.seconds / 60:.1f} min at {per} per episode")
+
+
+def _render_gpu(rep) -> None:
+    for line in _machine_lines(rep.machine):
+        console.print(line)
+    console.print(f"model: {rep.model}; budget {rep.budget}; {rep.episodes} episodes")
+    for n in rep.notes:
+        console.print(f"[yellow]note:[/yellow] {n}")
+    t = Table(title="GPU planning", title_justify="left")
+    for col in ("compute", "s/episode", "episodes/min", "success"):
+        t.add_column(col, justify="left" if col == "compute" else "right")
+    for label, r in (("fp32", rep.fp32), ("fp16", rep.fp16)):
+        t.add_row(label, f"{r.s_per_episode:.2f}", f"{r.episodes_per_min:.1f}", f"{r.success_rate:.2f}")
+    console.print(t)
+    console.print(f"fp32 matmul peak {rep.matmul_peak / 1e12:.2f} TFLOP/s (the original: 45 s/episode on an M4)")
+
+
+def bench(
+    model: ModelOption = "default",
+    device: Annotated[Device, typer.Option("--device", help="Where to plan: cpu, or cuda (fp32 and fp16 at bA).")] = Device.cpu,
+    quick: Annotated[bool, typer.Option("--quick", help="Tiny budgets, 2 episodes, 3 variants: checks the code runs.")] = False,
+    as_json: Annotated[bool, typer.Option("--json", help="Print the result record as JSON instead of tables.")] = False,
+    episodes: Annotated[int | None, typer.Option("--episodes", "-n", min=1, max=1000, help="Episodes per run [default: 10; 2 with --quick].")] = None,
+    threads: Annotated[int, typer.Option("--threads", min=0, max=1024, help="torch threads (0: leave torch's default).")] = 0,
+) -> None:
+    """Measure planner throughput, batching, the rollout FLOP rate, and per variant load time, planning
+    time, peak memory and disk size (see the README's performance section)."""
+    import torch
+
+    from mbq.bench import check_device, run_bench, run_gpu_bench
+
+    check_device(device.value)
+    if threads:
+        torch.set_num_threads(threads)
+    status = err_console.status("benchmarking")
+
+    def say(msg: str) -> None:
+        status.update(msg)
+
+    with status:
+        if device is Device.cuda:
+            rep = run_gpu_bench(model, quick=quick, episodes=episodes, progress=say)
+        else:
+            rep = run_bench(model, quick=quick, episodes=episodes, progress=say)
+    if as_json:
+        typer.echo(json.dumps(rep.to_dict(), indent=1, sort_keys=True))
+    elif device is Device.cuda:
+        _render_gpu(rep)
+    else:
+        _render_cpu(rep)
 
 
 def register(app: typer.Typer) -> None:
     """Add this module's commands to the root app."""
+    app.command("bench")(bench)

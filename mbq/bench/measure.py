@@ -1,0 +1,182 @@
+"""In-process measurements: matmul peak, rollout FLOP rate, planner throughput, the w8a8 ratio.
+
+Every figure is a best-of-`repeat` wall time (the machine may be shared; the best run is the one
+least disturbed), with the process CPU time of that run alongside where it tells something. Nothing
+here asserts a speed.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass
+from typing import Callable, Sequence
+
+import numpy as np
+import torch
+
+from mbq.bench.flops import matmul_flops, rollout_flops
+from mbq.env import render_batch
+from mbq.plan import Budget, EpisodeSpec, plan_episodes
+from mbq.plan.bench import bench_specs
+from mbq.plan.mpc import _encode_blocked, _model_device
+from mbq.plan.protocol import Latent
+
+
+def sync(device: torch.device | str) -> None:
+    """Wait for queued GPU work, so wall times cover it."""
+    if torch.device(device).type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def best_time(fn: Callable[[], object], repeat: int, device: torch.device | str = "cpu") -> tuple[float, float]:
+    """(best wall seconds, CPU seconds of that run) over `repeat` calls of fn, after one untimed call."""
+    fn()
+    sync(device)
+    best, best_cpu = math.inf, math.nan
+    for _ in range(max(1, repeat)):
+        t, c = time.perf_counter(), time.process_time()
+        fn()
+        sync(device)
+        w = time.perf_counter() - t
+        if w < best:
+            best, best_cpu = w, time.process_time() - c
+    return best, best_cpu
+
+
+def matmul_peak(device: str = "cpu", n: int = 2048, repeat: int = 3) -> float:
+    """fp32 FLOP/s of an n x n x n matrix product on `device` (best of `repeat`)."""
+    g = torch.Generator().manual_seed(0)
+    a = torch.randn((n, n), generator=g).to(device)
+    b = torch.randn((n, n), generator=g).to(device)
+    wall, _ = best_time(lambda: torch.mm(a, b), repeat, device)
+    return matmul_flops(n) / wall
+
+
+def planner_inputs(model, budget: Budget, episodes: int, seed: int = 0) -> tuple[Latent, torch.Tensor]:
+    """One CEM step's rollout inputs: z0 (episodes * samples sequences, T = 1) and normalised actions
+    (episodes * samples, goal_H, A), encoded from the benchmark episodes' start observations."""
+    device = _model_device(model)
+    specs = bench_specs(episodes)
+    starts = np.stack([s.start for s in specs])
+    with torch.inference_mode():
+        z = _encode_blocked(model, render_batch(starts, int(model.img_size), 32, 30), starts, device)
+    z0 = Latent(z.visual, z.proprio).expand_batch(budget.samples)
+    width = int(model.frameskip) * int(model.action_dim)
+    g = torch.Generator().manual_seed(seed)
+    acts = torch.randn((episodes * budget.samples, budget.goal_H, width), generator=g)
+    return z0, acts.to(device=device, dtype=z.visual.dtype)
+
+
+@dataclass(frozen=True)
+class RolloutRate:
+    """One CEM step's predictor rollouts: `sequences` x `horizon` steps.
+
+    flops: analytic (mbq.bench.flops); seconds / cpu_seconds: best wall time and its CPU time.
+    """
+
+    sequences: int
+    horizon: int
+    flops: int
+    seconds: float
+    cpu_seconds: float
+
+    @property
+    def rate(self) -> float:
+        """FLOP/s."""
+        return self.flops / self.seconds
+
+    def to_dict(self) -> dict:
+        return {**asdict(self), "rate": self.rate}
+
+
+def rollout_rate(model, budget: Budget, episodes: int, repeat: int = 2) -> RolloutRate:
+    """Time `model.rollout` in the planner's layout (episodes * samples sequences of goal_H actions)."""
+    z0, acts = planner_inputs(model, budget, episodes)
+    device = _model_device(model)
+    with torch.inference_mode():
+        wall, cpu = best_time(lambda: model.rollout(z0, acts), repeat, device)
+    cfg = model.config
+    return RolloutRate(int(acts.shape[0]), budget.goal_H, rollout_flops(cfg, acts.shape[0], budget.goal_H), wall, cpu)
+
+
+def rollout_ratio(models: Sequence, budget: Budget, episodes: int, repeat: int = 3) -> list[float]:
+    """Best rollout wall time of each model on the same inputs, timed in interleaved rounds
+    (so drift on a shared machine hits every model alike). Returns seconds per model."""
+    z0, acts = planner_inputs(models[0], budget, episodes)
+    device = _model_device(models[0])
+    best = [math.inf] * len(models)
+    with torch.inference_mode():
+        for m in models:
+            m.rollout(z0, acts)  # warm-up (kernel selection, caches)
+        for _ in range(max(1, repeat)):
+            for i, m in enumerate(models):
+                w, _ = _once(m, z0, acts, device)
+                best[i] = min(best[i], w)
+    return best
+
+
+def _once(m, z0: Latent, acts: torch.Tensor, device) -> tuple[float, float]:
+    t, c = time.perf_counter(), time.process_time()
+    m.rollout(z0, acts)
+    sync(device)
+    return time.perf_counter() - t, time.process_time() - c
+
+
+@dataclass(frozen=True)
+class Throughput:
+    """Planning `episodes` benchmark episodes under one budget.
+
+    batched_s / batched_cpu_s: one batched plan_episodes call; loop_s: one call per episode in sequence
+    (None when not measured); identical: the two gave bit-identical outcomes (wall times aside).
+    """
+
+    budget: str
+    episodes: int
+    batched_s: float
+    batched_cpu_s: float
+    success_rate: float
+    loop_s: float | None = None
+    identical: bool | None = None
+
+    @property
+    def episodes_per_min(self) -> float:
+        return 60.0 * self.episodes / self.batched_s
+
+    @property
+    def s_per_episode(self) -> float:
+        return self.batched_s / self.episodes
+
+    @property
+    def speedup(self) -> float | None:
+        """Per-episode loop time / batched time."""
+        return None if self.loop_s is None else self.loop_s / self.batched_s
+
+    def to_dict(self) -> dict:
+        return {**asdict(self), "episodes_per_min": self.episodes_per_min, "s_per_episode": self.s_per_episode,
+                "speedup": self.speedup}
+
+
+def _outcome(r) -> tuple:
+    d = r.to_dict()
+    d.pop("wall_time_s")
+    sig = tuple(sorted((k, None if v != v else v) for k, v in d.pop("signals").items()))
+    return tuple(sorted((k, tuple(v) if isinstance(v, list) else v) for k, v in d.items())) + sig
+
+
+def throughput(model, budget: Budget, specs: Sequence[EpisodeSpec], *, loop: bool = False) -> Throughput:
+    """Plan `specs` in one batched call (and, if loop, once more one episode per call) and time both."""
+    specs = list(specs)
+    device = _model_device(model)
+    t, c = time.perf_counter(), time.process_time()
+    batched = plan_episodes(model, specs, budget)
+    sync(device)
+    wall, cpu = time.perf_counter() - t, time.process_time() - c
+    loop_s = identical = None
+    if loop:
+        t = time.perf_counter()
+        looped = [plan_episodes(model, [s], budget)[0] for s in specs]
+        sync(device)
+        loop_s = time.perf_counter() - t
+        identical = all(_outcome(a) == _outcome(b) for a, b in zip(batched, looped))
+    return Throughput(budget.name, len(specs), wall, cpu, float(np.mean([r.success for r in batched])), loop_s, identical)

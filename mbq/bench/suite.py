@@ -1,0 +1,388 @@
+"""`run_bench`: the whole benchmark of `mbq bench`, as one result record.
+
+What it measures (all in one process, except the per-variant rows, each of which runs in a fresh
+child process so its peak memory is its own; see mbq.bench.child):
+
+1. planner throughput at bA and bB: one batched `plan_episodes` call over `episodes` episodes;
+2. at bA, the same episodes once more with one call per episode (the per-episode loop): the ratio,
+   and whether both gave bit-identical outcomes;
+3. one CEM step's predictor rollouts (episodes x samples sequences of goal_H steps): FLOPs counted
+   analytically (mbq.bench.flops) over the best wall time, against the fp32 2048^3 matmul peak
+   measured in this process at the same thread count;
+4. per variant: bytes on disk of its packed artifact, `load_artifact` time (best of 3, with its ratio
+   to the fp32 artifact), planning time per episode at bA, the child's peak resident memory;
+5. w8a8 against fp32: the rollout time ratio (same inputs, interleaved rounds) and the planning-time ratio;
+6. the peak resident memory of a real `mbq plan` at bA (fp32, 10 episodes), in a child process;
+7. the projected wall time of the `paper` study: its distinct cells (two names of one configuration
+   run once) x episodes x the measured fp32 seconds per episode of the cell's budget. Fake-quantized
+   rtn variants compute exactly what fp32 computes, so fp32's time per episode stands for them.
+
+`quick=True` shrinks everything (tiny budgets, 2 episodes, three variants, a 256^3 matmul) for tests;
+its figures say nothing about speed.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import tempfile
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import torch
+
+from mbq.bench.machine import MachineInfo, machine_info
+from mbq.bench.measure import RolloutRate, Throughput, matmul_peak, rollout_rate, rollout_ratio, throughput
+from mbq.errors import ConfigError, InputError, MbqError
+from mbq.plan import Budget, get_budget
+from mbq.plan.bench import bench_specs
+
+FULL_VARIANTS = ("fp32", "fp16", "uniform_int8", "uniform_int4", "w8a8")
+QUICK_VARIANTS = ("fp32", "uniform_int4", "w8a8")
+QUICK_BUDGETS = {
+    "bA": Budget("bA_quick", goal_H=2, opt_steps=1, max_iter=1, samples=32, topk=4),
+    "bB": Budget("bB_quick", goal_H=3, opt_steps=1, max_iter=2, samples=32, topk=4),
+}
+CHILD_TIMEOUT_S = 3600
+
+
+@dataclass(frozen=True)
+class VariantRow:
+    """One variant's packed artifact and its planning, measured in a child process."""
+
+    variant: str
+    content_hash: str
+    method: str
+    disk_bytes: int
+    load_s: float
+    plan_s_per_episode: float
+    plan_cpu_s_per_episode: float
+    peak_rss_bytes: int
+    success_rate: float
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class StudyProjection:
+    """Projected wall time of a study from measured seconds per episode per budget."""
+
+    study: str
+    runs: int  # distinct (configuration, budget, seed) cells
+    declared_runs: int
+    episodes: int
+    seconds: float
+    s_per_episode: dict[str, float]
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class BenchReport:
+    """Everything `mbq bench` prints. Times in seconds, sizes in bytes, rates in FLOP/s."""
+
+    machine: MachineInfo
+    model: str
+    quick: bool
+    episodes: int
+    throughput: list[Throughput]
+    matmul_peak: float
+    rollout: RolloutRate
+    variants: list[VariantRow] = field(default_factory=list)
+    w8a8_rollout_ratio: float | None = None  # fp32 rollout time / w8a8 rollout time (> 1: w8a8 faster)
+    plan_peak_rss_bytes: int | None = None  # a real `mbq plan` at bA (fp32)
+    projection: StudyProjection | None = None
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def rollout_fraction(self) -> float:
+        return self.rollout.rate / self.matmul_peak
+
+    def variant(self, name: str) -> VariantRow | None:
+        return next((v for v in self.variants if v.variant == name), None)
+
+    def w8a8_plan_ratio(self) -> float | None:
+        """fp32 planning time per episode / w8a8's (> 1: w8a8 faster)."""
+        a, b = self.variant("fp32"), self.variant("w8a8")
+        return None if a is None or b is None else a.plan_s_per_episode / b.plan_s_per_episode
+
+    def load_ratio(self, name: str) -> float | None:
+        """load time of `name`'s artifact / the fp32 artifact's (<= 1: no slower)."""
+        a, b = self.variant("fp32"), self.variant(name)
+        return None if a is None or b is None else b.load_s / a.load_s
+
+    def to_dict(self) -> dict:
+        return {
+            "machine": self.machine.to_dict(),
+            "model": self.model,
+            "quick": self.quick,
+            "episodes": self.episodes,
+            "throughput": [t.to_dict() for t in self.throughput],
+            "matmul_peak": self.matmul_peak,
+            "rollout": self.rollout.to_dict(),
+            "rollout_fraction": self.rollout_fraction,
+            "variants": [
+                {**v.to_dict(), "load_ratio_vs_fp32": self.load_ratio(v.variant)} for v in self.variants
+            ],
+            "w8a8_rollout_ratio": self.w8a8_rollout_ratio,
+            "w8a8_plan_ratio": self.w8a8_plan_ratio(),
+            "plan_peak_rss_bytes": self.plan_peak_rss_bytes,
+            "projection": None if self.projection is None else self.projection.to_dict(),
+            "notes": list(self.notes),
+        }
+
+
+def check_device(device: str) -> torch.device:
+    """torch.device for 'cpu' or 'cuda[:i]'; ConfigError when CUDA is asked for but not available."""
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError):
+        raise ConfigError(f"unknown device {device!r}; valid: cpu, cuda") from None
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        why = "this torch build has no CUDA support" if torch.version.cuda is None else "no CUDA device is visible"
+        raise ConfigError(f"--device cuda: CUDA is not available ({why}, torch {torch.__version__}); use --device cpu")
+    if dev.type not in ("cpu", "cuda"):
+        raise ConfigError(f"unknown device {device!r}; valid: cpu, cuda")
+    return dev
+
+
+def resolve_bench_model(ref: str, folder: Path):
+    """(model on CPU in eval mode, checkpoint folder children can load, description).
+
+    ref: 'default', a checkpoint path, or a preset name (random weights, seed 0). When 'default' is
+    not installed yet, a random wall-small stands in and the description says so.
+    """
+    from mbq.model import PRESETS, build_model, load_model, save_checkpoint
+
+    note = ""
+    if ref in PRESETS and not Path(ref).exists():
+        model, desc = build_model(ref, seed=0), f"preset {ref} (random weights)"
+    else:
+        try:
+            model = load_model(ref)
+            desc = f"{ref} (weights {str(model.info.get('weight_hash', '?'))[:12]})"
+        except MbqError as e:
+            if ref != "default":
+                raise
+            model = build_model("wall-small", seed=0)
+            desc = "wall-small, random weights"
+            note = f"the default model is not installed ({e}); a random wall-small stands in (same speed)"
+    model = model.eval()
+    ckpt = save_checkpoint(model, folder / "model")
+    return model, ckpt, desc, note
+
+
+def _run_child(request: dict, folder: Path, tag: str) -> dict:
+    req_path, out_path = folder / f"{tag}.request.json", folder / f"{tag}.result.json"
+    req_path.write_text(json.dumps(request))
+    env = dict(os.environ)
+    env.setdefault("OMP_NUM_THREADS", str(request.get("threads", torch.get_num_threads())))
+    proc = subprocess.run(
+        [sys.executable, "-m", "mbq.bench.child", str(req_path), str(out_path)],
+        capture_output=True, text=True, env=env, timeout=CHILD_TIMEOUT_S, check=False,
+    )
+    if proc.returncode != 0 or not out_path.exists():
+        tail = (proc.stderr or proc.stdout or "").strip().splitlines()[-3:]
+        raise InputError(f"benchmark child {tag} failed (exit {proc.returncode}): {' | '.join(tail)}")
+    return json.loads(out_path.read_text())
+
+
+def variant_rows(
+    model, ckpt: Path, names: tuple[str, ...], budget: Budget, episodes: int, folder: Path, *,
+    device: str = "cpu", on_row: Callable[[VariantRow], None] | None = None,
+) -> list[VariantRow]:
+    """Write each variant's packed artifact, then load and plan with it in a fresh child process."""
+    from mbq.quant import resolve_variant, write_artifact
+
+    rows = []
+    for name in names:
+        rv = resolve_variant(name, model)
+        info = write_artifact(model, rv, folder / f"artifact-{name}")
+        res = _run_child(
+            {"mode": "variant", "model": str(ckpt), "artifact": str(info.folder), "budget": budget.to_dict(),
+             "episodes": episodes, "threads": torch.get_num_threads(), "device": device},
+            folder, f"variant-{name}",
+        )
+        row = VariantRow(
+            variant=name, content_hash=rv.content_hash, method=rv.method, disk_bytes=info.disk_bytes,
+            load_s=res["load_s"], plan_s_per_episode=res["plan_s"] / res["episodes"],
+            plan_cpu_s_per_episode=res["plan_cpu_s"] / res["episodes"], peak_rss_bytes=res["peak_rss_bytes"],
+            success_rate=res["success_rate"],
+        )
+        rows.append(row)
+        if on_row is not None:
+            on_row(row)
+    return rows
+
+
+def plan_peak_rss(ckpt: Path, budget: Budget, episodes: int, folder: Path) -> int:
+    """Peak resident bytes of `mbq plan --variant fp32` under `budget` (episodes of one seed), in a child."""
+    budgets = folder / "budgets.toml"
+    s = budget.settings()
+    lines = [f"[budgets.{budget.name}]"] + [
+        f"{k} = {str(v).lower() if isinstance(v, bool) else v}" for k, v in s.items()
+    ]
+    budgets.write_text("\n".join(lines) + "\n")
+    args = ["plan", "--model", str(ckpt), "--variant", "fp32", "--budget", budget.name, "--seed", "1",
+            "--episodes", str(episodes), "--db", str(folder / "rss.db")]
+    if budget.name not in ("bA", "bB", "bB_light", "dinowm"):
+        args += ["--budgets", str(budgets)]
+    res = _run_child({"mode": "cli", "args": args, "threads": torch.get_num_threads()}, folder, "plan-rss")
+    if res["exit_code"] != 0:
+        raise InputError(f"mbq plan (for its memory) exited with {res['exit_code']}")
+    return int(res["peak_rss_bytes"])
+
+
+def project_study(study: str, model, s_per_episode: dict[str, float]) -> StudyProjection:
+    """Projected wall time of a study: its distinct cells x episodes x seconds per episode of the
+    cell's budget (s_per_episode maps budget names to measured seconds)."""
+    from mbq.quant import resolve_variant
+    from mbq.study.spec import load_study
+
+    spec = load_study(study)
+    declared = spec.cells()
+    hashes: dict[str, str] = {}
+    seen: set[tuple[str, str, int]] = set()
+    seconds, episodes = 0.0, 0
+    for c in declared:
+        if c.variant not in hashes:
+            hashes[c.variant] = resolve_variant(c.variant, model).content_hash
+        key = (hashes[c.variant], c.budget, c.seed)
+        if key in seen:
+            continue
+        seen.add(key)
+        if c.budget not in s_per_episode:
+            raise ConfigError(f"study {study!r} uses budget {c.budget!r}, which the benchmark did not time")
+        seconds += c.episodes * s_per_episode[c.budget]
+        episodes += c.episodes
+    return StudyProjection(spec.name, len(seen), len(declared), episodes, seconds, dict(s_per_episode))
+
+
+def run_bench(
+    model_ref: str = "default",
+    *,
+    device: str = "cpu",
+    quick: bool = False,
+    episodes: int | None = None,
+    variants: tuple[str, ...] | None = None,
+    study: str = "paper",
+    progress: Callable[[str], None] | None = None,
+) -> BenchReport:
+    """Run the benchmark (see the module docstring) and return its record.
+
+    device 'cuda' runs the GPU comparison instead (`run_gpu_bench`). Raises ConfigError for an
+    unavailable device.
+    """
+    dev = check_device(device)
+    if dev.type == "cuda":
+        raise ConfigError("use run_gpu_bench for --device cuda")
+    say = progress or (lambda msg: None)
+    n = episodes or (2 if quick else 10)
+    names = variants or (QUICK_VARIANTS if quick else FULL_VARIANTS)
+    budgets = {k: (QUICK_BUDGETS[k] if quick else get_budget(k)) for k in ("bA", "bB")}
+    notes: list[str] = []
+    with tempfile.TemporaryDirectory(prefix="mbq-bench-") as tmp:
+        folder = Path(tmp)
+        model, ckpt, desc, note = resolve_bench_model(model_ref, folder)
+        if note:
+            notes.append(note)
+        specs = bench_specs(n)
+        say("warming up")
+        throughput(model, budgets["bA"], specs[:1])
+        say(f"planner at {budgets['bA'].name}: batched, then the per-episode loop")
+        t_a = throughput(model, budgets["bA"], specs, loop=True)
+        say(f"planner at {budgets['bB'].name}")
+        t_b = throughput(model, budgets["bB"], specs)
+        say("matmul peak and rollout FLOP rate")
+        peak_n = 256 if quick else 2048
+        peak = max(matmul_peak("cpu", peak_n), 1e-9)
+        roll = rollout_rate(model, budgets["bA"], n, repeat=1 if quick else 2)
+        peak = max(peak, matmul_peak("cpu", peak_n))  # best of before and after: drift on a shared machine
+        rows: list[VariantRow] = []
+        ratio = None
+        if names:
+            say("variants (one child process each)")
+            rows = variant_rows(model, ckpt, tuple(names), budgets["bA"], n, folder,
+                                on_row=lambda r: say(f"  {r.variant}: {r.plan_s_per_episode:.2f} s/episode"))
+            if "w8a8" in names:
+                from mbq.quant import apply_variant, resolve_variant
+
+                w8 = apply_variant(model, resolve_variant("w8a8", model))
+                t_fp, t_w8 = rollout_ratio([model, w8], budgets["bA"], n, repeat=1 if quick else 3)
+                ratio = t_fp / t_w8
+        say("mbq plan peak memory")
+        rss = plan_peak_rss(ckpt, budgets["bA"], n, folder)
+        s_ep = {"bA": t_a.s_per_episode, "bB": t_b.s_per_episode}
+        proj = project_study(study, model, s_ep)
+        if quick:
+            notes.append("--quick: tiny budgets and 2 episodes; the figures show the code runs, not its speed")
+    return BenchReport(
+        machine=machine_info("cpu"), model=desc, quick=quick, episodes=n, throughput=[t_a, t_b], matmul_peak=peak,
+        rollout=roll, variants=rows, w8a8_rollout_ratio=ratio, plan_peak_rss_bytes=rss, projection=proj, notes=notes,
+    )
+
+
+@dataclass(frozen=True)
+class GpuReport:
+    """`mbq bench --device cuda`: seconds per episode at bA for fp32 and fp16 compute on one GPU."""
+
+    machine: MachineInfo
+    model: str
+    budget: str
+    episodes: int
+    fp32: Throughput
+    fp16: Throughput
+    matmul_peak: float
+    notes: list[str] = field(default_factory=list)
+
+    def to_dict(self) -> dict:
+        return {"machine": self.machine.to_dict(), "model": self.model, "budget": self.budget,
+                "episodes": self.episodes, "fp32": self.fp32.to_dict(), "fp16": self.fp16.to_dict(),
+                "matmul_peak": self.matmul_peak, "notes": list(self.notes)}
+
+
+def run_gpu_bench(
+    model_ref: str = "dinowm", *, device: str = "cuda", quick: bool = False, episodes: int | None = None,
+    progress: Callable[[str], None] | None = None,
+) -> GpuReport:
+    """Plan `episodes` (10) benchmark episodes at bA on the GPU with fp32 and with fp16 compute
+    (the model cast to half precision), each after a one-episode warm-up."""
+    dev = check_device(device)
+    say = progress or (lambda msg: None)
+    n = episodes or (2 if quick else 10)
+    budget = QUICK_BUDGETS["bA"] if quick else get_budget("bA")
+    with tempfile.TemporaryDirectory(prefix="mbq-bench-") as tmp:
+        model, _, desc, note = resolve_bench_model(model_ref, Path(tmp))
+    specs = bench_specs(n)
+    model = model.to(dev)
+    out = {}
+    for label, m in (("fp32", model), ("fp16", None)):
+        if m is None:
+            m = model.half()
+        say(f"{label}: warm-up, then {n} episodes at {budget.name}")
+        throughput(m, budget, specs[:1])
+        out[label] = throughput(m, budget, specs)
+    peak = matmul_peak(str(dev), 256 if quick else 4096)
+    return GpuReport(machine_info(str(dev)), desc, budget.name, n, out["fp32"], out["fp16"], peak,
+                     [note] if note else [])
+
+
+__all__ = [
+    "BenchReport",
+    "GpuReport",
+    "StudyProjection",
+    "VariantRow",
+    "check_device",
+    "plan_peak_rss",
+    "project_study",
+    "resolve_bench_model",
+    "run_bench",
+    "run_gpu_bench",
+    "variant_rows",
+]
+

@@ -1,0 +1,94 @@
+"""`mbq bench` and mbq.bench: the quick benchmark end to end, the analytic FLOP formula, the study
+projection, and the CUDA error path. No timed assertions: speed is printed, not tested."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+from torch.nn.attention import SDPBackend, sdpa_kernel
+from torch.utils.flop_counter import FlopCounterMode
+from typer.testing import CliRunner
+
+from mbq.bench import machine_info, project_study, rollout_flops
+from mbq.bench.suite import check_device
+from mbq.cli import app
+from mbq.errors import ConfigError
+from mbq.model import ModelConfig, build_model
+from mbq.plan.protocol import Latent
+
+runner = CliRunner()
+
+
+@pytest.mark.parametrize("num_hist,horizon", [(1, 3), (3, 4)])
+def test_analytic_rollout_flops_equal_torchs_count(num_hist, horizon):
+    cfg = ModelConfig.from_dict({**build_model("tiny", device="meta").config.to_dict(), "num_hist": num_hist})
+    m = build_model(cfg).eval()
+    g = torch.Generator().manual_seed(0)
+    z0 = Latent(torch.randn(40, 1, cfg.num_patches, cfg.visual_dim, generator=g),
+                torch.randn(40, 1, cfg.proprio_emb_dim, generator=g))
+    acts = torch.randn(40, horizon, cfg.model_action_dim, generator=g)
+    counter = FlopCounterMode(display=False)
+    # the math backend spells attention out as matrix products, which the counter sees
+    with torch.inference_mode(), sdpa_kernel(SDPBackend.MATH), counter:
+        m.rollout(z0, acts)
+    assert counter.get_total_flops() == rollout_flops(cfg, 40, horizon)
+
+
+def test_paper_projection_counts_each_configuration_once():
+    m = build_model("wall-small", device="meta")
+    p = project_study("paper", m, {"bA": 1.0, "bB": 2.0})
+    # 13 x 3 frontier + 8 x 2 budget check + 5 x 2 retention, of which ret0/ret100_tail repeat
+    # uniform_int4/mixed_int4 at bA for seeds 1 and 2
+    assert (p.declared_runs, p.runs, p.episodes) == (65, 61, 610)
+    assert p.seconds == pytest.approx((39 + 6) * 10 * 1.0 + 16 * 10 * 2.0)
+    with pytest.raises(ConfigError):
+        project_study("paper", m, {"bA": 1.0})
+
+
+def test_machine_info_names_the_machine():
+    info = machine_info()
+    assert info.cores >= 1 and info.threads == torch.get_num_threads() and info.torch == torch.__version__
+    assert info.cpu and info.device == "cpu"
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="checks the error without CUDA")
+def test_cuda_without_cuda_is_one_clear_error():
+    with pytest.raises(ConfigError, match="CUDA is not available"):
+        check_device("cuda")
+    res = runner.invoke(app, ["bench", "--device", "cuda", "--model", "tiny", "--quick"])
+    assert res.exit_code == 1
+    assert "CUDA is not available" in res.output and "Traceback" not in res.output
+    assert runner.invoke(app, ["bench", "--device", "tpu"]).exit_code != 0
+
+
+def test_quick_bench_end_to_end_json():
+    res = runner.invoke(app, ["bench", "--model", "tiny", "--quick", "--json"])
+    assert res.exit_code == 0, res.output
+    d = json.loads(res.stdout)
+    assert d["quick"] and d["machine"]["threads"] == 1 and d["episodes"] == 2
+    a, b = d["throughput"]
+    assert a["budget"] == "bA_quick" and b["budget"] == "bB_quick"
+    assert a["identical"] is True and a["loop_s"] > 0 and a["speedup"] > 0
+    assert d["rollout"]["flops"] > 0 and 0 < d["rollout_fraction"] and d["matmul_peak"] > 0
+    rows = {r["variant"]: r for r in d["variants"]}
+    assert set(rows) == {"fp32", "uniform_int4", "w8a8"}
+    assert rows["w8a8"]["method"] == "w8a8" and len({r["content_hash"] for r in rows.values()}) == 3
+    assert rows["uniform_int4"]["disk_bytes"] < rows["fp32"]["disk_bytes"]
+    assert rows["fp32"]["load_ratio_vs_fp32"] == 1.0
+    for r in rows.values():
+        assert r["peak_rss_bytes"] > 50 * 2**20 and r["load_s"] > 0 and r["plan_s_per_episode"] > 0
+    assert d["w8a8_rollout_ratio"] > 0 and d["w8a8_plan_ratio"] > 0
+    assert d["plan_peak_rss_bytes"] > 50 * 2**20
+    assert d["projection"]["study"] == "paper" and d["projection"]["seconds"] > 0
+
+
+def test_quick_bench_prints_the_tables():
+    res = runner.invoke(app, ["bench", "--model", "tiny", "--quick", "--episodes", "1"])
+    assert res.exit_code == 0, res.output
+    out = res.stdout
+    for key in ("machine:", "torch ", "threads", "episodes/min", "batched / loop", "matmul peak", "fraction",
+                "peak RSS MiB", "load / fp32", "w8a8 vs fp32", "mbq plan at bA_quick", "study 'paper' projected"):
+        assert key in out, key
+    assert "w8a8" in out and "uniform_int4" in out
