@@ -97,7 +97,8 @@ def rollout_flop_rate(model: WorldModel, budget: Budget, episodes: int, repeat: 
     """(FLOPs of one planner-shaped rollout call, best seconds) for episodes x samples sequences.
 
     The call is exactly what one CEM step does: (episodes * samples) sequences of goal_H actions.
-    FLOPs are counted by torch.utils.flop_counter (matrix products and attention).
+    FLOPs are counted by torch.utils.flop_counter (matrix products and attention; elementwise work
+    such as layer norms and GELU is not counted, so the rate is that of the FLOP-heavy part).
     """
     from torch.utils.flop_counter import FlopCounterMode
 
@@ -110,10 +111,19 @@ def rollout_flop_rate(model: WorldModel, budget: Budget, episodes: int, repeat: 
         z0 = Latent(z.visual, z.proprio).expand_batch(budget.samples)
         width = int(model.frameskip) * int(model.action_dim)
         acts = torch.randn((episodes * budget.samples, budget.goal_H, width), generator=g).to(device=device, dtype=z.visual.dtype)
+        # FLOPs are linear in the batch (every op is per sequence), so count a small batch and scale.
+        # Counted with one torch thread: the counter only sees ops on its own thread, and a model may
+        # spread a large batch over worker threads (mbq.model.rowblocks).
+        n0 = min(32, acts.shape[0])
         counter = FlopCounterMode(display=False)
-        with counter:
-            model.rollout(z0, acts)
-        flops = float(counter.get_total_flops())
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)
+        try:
+            with counter:
+                model.rollout(Latent(z0.visual[:n0], z0.proprio[:n0]), acts[:n0])
+        finally:
+            torch.set_num_threads(threads)
+        flops = float(counter.get_total_flops()) * acts.shape[0] / n0
         best = math.inf
         for _ in range(repeat):
             t = time.perf_counter()
