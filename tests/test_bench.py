@@ -92,3 +92,13 @@ def test_quick_bench_prints_the_tables():
                 "peak RSS MiB", "load / fp32", "w8a8 vs fp32", "mbq plan at bA_quick", "study 'paper' projected"):
         assert key in out, key
     assert "w8a8" in out and "uniform_int4" in out
+
+
+def test_gpu_comparison_code_path_runs_on_the_cpu():
+    # the --device cuda flow (fp32, then the model cast to half precision), on the device we have
+    from mbq.bench import run_gpu_bench
+
+    rep = run_gpu_bench("tiny", device="cpu", quick=True, episodes=1)
+    assert rep.fp32.episodes == rep.fp16.episodes == 1 and rep.budget == "bA_quick"
+    assert rep.fp32.batched_s > 0 and rep.fp16.batched_s > 0 and rep.matmul_peak > 0
+    assert set(rep.to_dict()) >= {"fp32", "fp16", "machine", "model"}

@@ -151,8 +151,9 @@ def check_device(device: str) -> torch.device:
     return dev
 
 
-def resolve_bench_model(ref: str, folder: Path):
-    """(model on CPU in eval mode, checkpoint folder children can load, description).
+def resolve_bench_model(ref: str, folder: Path | None):
+    """(model on CPU in eval mode, checkpoint folder children can load (None without a folder),
+    description, note).
 
     ref: 'default', a checkpoint path, or a preset name (random weights, seed 0). When 'default' is
     not installed yet, a random wall-small stands in and the description says so.
@@ -173,7 +174,7 @@ def resolve_bench_model(ref: str, folder: Path):
             desc = "wall-small, random weights"
             note = f"the default model is not installed ({e}); a random wall-small stands in (same speed)"
     model = model.eval()
-    ckpt = save_checkpoint(model, folder / "model")
+    ckpt = None if folder is None else save_checkpoint(model, folder / "model")
     return model, ckpt, desc, note
 
 
@@ -356,8 +357,7 @@ def run_gpu_bench(
     say = progress or (lambda msg: None)
     n = episodes or (2 if quick else 10)
     budget = QUICK_BUDGETS["bA"] if quick else get_budget("bA")
-    with tempfile.TemporaryDirectory(prefix="mbq-bench-") as tmp:
-        model, _, desc, note = resolve_bench_model(model_ref, Path(tmp))
+    model, _, desc, note = resolve_bench_model(model_ref, None)
     specs = bench_specs(n)
     model = model.to(dev)
     out = {}

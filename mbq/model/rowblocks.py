@@ -1,4 +1,4 @@
-"""Row-blocked, thread-parallel evaluation of row-independent work on the CPU (the planner's rollouts).
+"""Row-blocked evaluation of row-independent work (the planner's rollouts), thread-parallel on the CPU.
 
 Why: a CEM step rolls out episodes x samples sequences (3000 for 10 episodes at 300 samples) through
 a narrow predictor (68 wide for wall-small). Pushed through as one batch, every layer's activations
@@ -34,6 +34,9 @@ T = TypeVar("T")
 
 BLOCK_TOKENS = 2048  # tokens per block: one block's activations fit a core's L2 cache
 MIN_BLOCK_ROWS = 32  # never cut a batch into blocks smaller than this (see the module docstring)
+# On a GPU blocks only bound memory: 3000 sequences of the full-size model (196 tokens, MLP 2048)
+# would need about 5 GB per MLP activation; blocks of 2^18 tokens need about 2 GB.
+GPU_BLOCK_TOKENS = 2**18
 
 _pool: ThreadPoolExecutor | None = None
 _pool_key: tuple[int, int] | None = None
@@ -55,10 +58,10 @@ def block_bounds(n: int, rows_per_block: int) -> list[tuple[int, int]]:
     return out
 
 
-def rows_per_block(tokens_per_row: int) -> int:
-    """Rows (sequences) per block for rows of `tokens_per_row` tokens: about BLOCK_TOKENS tokens,
-    at least MIN_BLOCK_ROWS rows."""
-    return max(MIN_BLOCK_ROWS, BLOCK_TOKENS // max(1, tokens_per_row))
+def rows_per_block(tokens_per_row: int, cpu: bool = True) -> int:
+    """Rows (sequences) per block for rows of `tokens_per_row` tokens: about BLOCK_TOKENS tokens on
+    the CPU (GPU_BLOCK_TOKENS on a GPU), at least MIN_BLOCK_ROWS rows."""
+    return max(MIN_BLOCK_ROWS, (BLOCK_TOKENS if cpu else GPU_BLOCK_TOKENS) // max(1, tokens_per_row))
 
 
 def _get_pool(workers: int) -> ThreadPoolExecutor:

@@ -168,17 +168,20 @@ class WorldModelNet(nn.Module):
         frame for i = 0, else the predicted frame, whose predicted action features are overwritten).
         Earlier frames of z0 (when T0 > 1) carry the embedding of the zero (mean) action.
 
-        On the CPU without autograd, a large batch runs in cache-sized blocks of sequences spread over
-        torch's thread count (mbq.model.rowblocks); every row's result is the same as in one batch.
+        Without autograd, a large batch runs in blocks of sequences (mbq.model.rowblocks): on the CPU
+        cache-sized ones spread over torch's thread count, on a GPU ones that bound the memory of the
+        full-size model's activations; every row's result is the same as in one batch.
         """
         B = actions.shape[0]
-        if actions.device.type != "cpu" or torch.is_grad_enabled():
+        if torch.is_grad_enabled():
             return self._rollout_batch(z0, actions)
         tokens = z0.visual.shape[2] * self.num_hist
-        blocks = block_bounds(B, rows_per_block(tokens))
+        on_cpu = actions.device.type == "cpu"
+        blocks = block_bounds(B, rows_per_block(tokens, on_cpu))
         if len(blocks) == 1:
             return self._rollout_batch(z0, actions)
-        parts = map_blocks(
+        run = map_blocks if on_cpu else (lambda fn, bounds: [fn(lo, hi) for lo, hi in bounds])
+        parts = run(
             lambda lo, hi: self._rollout_batch(Latent(z0.visual[lo:hi], z0.proprio[lo:hi]), actions[lo:hi]), blocks
         )
         return Latent(torch.cat([p.visual for p in parts]), torch.cat([p.proprio for p in parts]))
