@@ -165,6 +165,18 @@ class EpisodeTask:
     door_y: int
     noise_seed: int
 
+    @classmethod
+    def of(cls, run_id: int, goal_set: str, g: GoalRow) -> "EpisodeTask":
+        """The task of a stored goal within a run; its CEM noise is keyed by (goal set, seed, episode)."""
+        from mbq.plan import episode_noise_seed
+
+        lay = json.loads(g.layout_json)
+        return cls(
+            run_id=run_id, goal_id=g.id, seed=g.seed, episode=g.episode, start=(g.start_x, g.start_y),
+            goal=(g.goal_x, g.goal_y), wall_x=lay["W"], door_y=lay["D"],
+            noise_seed=episode_noise_seed(goal_set, g.seed, g.episode),
+        )
+
     def spec(self):
         from mbq.plan import EpisodeSpec
 
@@ -242,7 +254,6 @@ def prepare_plan(
     Everything that can be wrong with the request (unknown model or variant, bad bit-map file) is found
     before the registry is written to.
     """
-    from mbq.plan import episode_noise_seed
     from mbq.quant import aliases_of, resolve_variant, size_report
 
     if not variants:
@@ -310,16 +321,7 @@ def prepare_plan(
                 continue
             if len(todo) < n_episodes:
                 notes.append(f"{cell}: {n_episodes - len(todo)} episodes already stored, {len(todo)} to plan")
-            for e in todo:
-                g: GoalRow = goals[(seed, e)]
-                lay = json.loads(g.layout_json)
-                vw.tasks.append(
-                    EpisodeTask(
-                        run_id=rid, goal_id=g.id, seed=seed, episode=e, start=(g.start_x, g.start_y),
-                        goal=(g.goal_x, g.goal_y), wall_x=lay["W"], door_y=lay["D"],
-                        noise_seed=episode_noise_seed(goal_set, seed, e),
-                    )
-                )
+            vw.tasks += [EpisodeTask.of(rid, goal_set, goals[(seed, e)]) for e in todo]
     return PlanSetup(
         model=model, model_id=model_id, model_name=model_name, budget=budget, budget_id=budget_id,
         goal_set=goal_set, seeds=seeds, n_episodes=n_episodes, work=work, run_ids=run_ids, notes=notes,
@@ -555,28 +557,14 @@ def _claim(
 
 def _missing_tasks(reg: Registry, goal_set: str, run_id: int) -> list[EpisodeTask]:
     """Tasks for the episodes of a run not stored yet, up to its current target."""
-    from mbq.plan import episode_noise_seed
-
     run = reg.run(run_id)
     stored = reg.stored_episodes(run_id)
     missing = [e for e in range(run.n_episodes) if e not in stored]
     if not missing:
         return []
     goals = {g.episode: g for g in reg.goals(goal_set, seeds=[run.seed], episodes=run.n_episodes)}
-    tasks = []
-    for e in missing:
-        g = goals.get(e)
-        if g is None:
-            continue  # the goal is made before any run asks for it; without it there is nothing to plan
-        lay = json.loads(g.layout_json)
-        tasks.append(
-            EpisodeTask(
-                run_id=run_id, goal_id=g.id, seed=run.seed, episode=e, start=(g.start_x, g.start_y),
-                goal=(g.goal_x, g.goal_y), wall_x=lay["W"], door_y=lay["D"],
-                noise_seed=episode_noise_seed(goal_set, run.seed, e),
-            )
-        )
-    return tasks
+    # the goal is made before any run asks for it; without it there is nothing to plan
+    return [EpisodeTask.of(run_id, goal_set, goals[e]) for e in missing if e in goals]
 
 
 def release_runs(reg: Registry, run_ids: Iterable[int], state: str, error: str | None = None) -> None:
