@@ -492,6 +492,15 @@ def _translate(e: BaseException, path: Path) -> RegistryError:
     orig = getattr(e, "orig", e)
     msg = str(orig)
     low = msg.lower()
+    code = getattr(orig, "sqlite_errorname", "")
+    if code.startswith("SQLITE_IOERR_SHM"):
+        # WAL keeps its index in a shared memory map of the -shm file; "disk I/O error" would send the
+        # user to check a healthy disk.
+        return RegistryError(
+            f"registry {path}: SQLite cannot use WAL journaling in this folder ({code}: the filesystem refuses "
+            "shared memory maps of the -shm file, as network shares and some FUSE filesystems do); put the "
+            "registry on a local disk (--db / MBQ_DB)"
+        )
     if "readonly" in low or "read-only" in low:
         return RegistryError(
             f"registry {path} is read-only ({msg}); read-only commands such as `mbq runs list` still work, "

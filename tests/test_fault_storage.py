@@ -3,18 +3,22 @@ left with its changes in the -wal file on read-only media, write commands on a r
 filesystem on which SQLite's WAL cannot work. Each gives one clear line and leaves the registry readable.
 
 Mounts need root and a private mount namespace (`unshare -m`); where the machine does not allow them the
-tests skip with that reason. tests/test_db_schema.py already covers `mbq goals` on a full tmpfs and
+tests skip with that reason. The filesystem without shared memory maps is a small FUSE server in plain
+Python (tests/fuse_passthrough.py) that opens every file with direct I/O. tests/test_db_schema.py already covers `mbq goals` on a full tmpfs and
 `mbq runs list` / `mbq goals` on a read-only bind mount.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import textwrap
+from pathlib import Path
 
 import pytest
 
@@ -24,6 +28,7 @@ from fault_common import (
     assert_consistent,
     can_mount,
     error_lines,
+    logical_digest,
     n_episodes,
     outcomes,
     plan_cmd,
@@ -205,3 +210,65 @@ def test_write_commands_on_a_read_only_registry_are_one_line_and_change_nothing(
     assert res["stats"]["rc"] == 0 and "state done" in res["stats"]["out"]
     assert outcomes(db) == before
     assert query(db, "SELECT COUNT(*) FROM runs") == [(1,)]
+
+
+FUSE_HELPER = Path(__file__).with_name("fuse_passthrough.py")
+
+
+def _can_fuse() -> bool:
+    if not can_mount() or not os.path.exists("/dev/fuse"):
+        return False
+    with tempfile.TemporaryDirectory() as d:
+        os.makedirs(f"{d}/b")
+        os.makedirs(f"{d}/m")
+        r = subprocess.run(["unshare", "-m", sys.executable, str(FUSE_HELPER), f"{d}/b", f"{d}/m", "--", "true"],
+                           capture_output=True, text=True, timeout=60)
+    return r.returncode == 0
+
+
+_FUSE_RUNS = r"""
+import json, subprocess, sys
+out = {}
+for name, args in json.loads(sys.argv[1]).items():
+    r = subprocess.run([sys.executable, "-m", "mbq", *args], capture_output=True, text=True, timeout=300)
+    out[name] = {"rc": r.returncode, "out": r.stdout, "err": r.stderr}
+print(json.dumps(out))
+"""
+
+
+@pytest.mark.skipif(not _can_fuse(), reason="needs /dev/fuse and mount namespaces to mount the no-mmap FUSE filesystem")
+def test_a_folder_where_wal_cannot_work_is_named_and_the_registry_stays_readable(tmp_path):
+    """On a filesystem that refuses shared memory maps (FUSE with direct I/O here; network shares behave
+    alike) SQLite accepts `journal_mode=WAL` and then fails on the -shm file. A new registry is refused with
+    the reason, an existing one still reads, and no write command changes it."""
+    env = tiny_env(tmp_path)
+    backing, mnt = tmp_path / "backing", tmp_path / "mnt"
+    backing.mkdir()
+    mnt.mkdir()
+    r = run(plan_cmd(backing / "old.db", ["fp32"], [1], 2), env)  # made on a local disk
+    assert r.returncode == 0, r.stdout + r.stderr
+    before = logical_digest(backing / "old.db")
+    cmds = {
+        "new": ["goals", "--seeds", "1", "--episodes", "2", "--db", str(mnt / "new.db")],
+        "list": ["runs", "list", "--db", str(mnt / "old.db")],
+        "show": ["goals", "show", "--db", str(mnt / "old.db")],
+        "plan": plan_cmd(mnt / "old.db", ["fp32", "uniform_int4"], [1], 3)[len(MBQ):],
+        "goals": ["goals", "--seeds", "2", "--db", str(mnt / "old.db")],
+    }
+    r = subprocess.run(
+        ["unshare", "-m", sys.executable, str(FUSE_HELPER), str(backing), str(mnt), "--", sys.executable, "-c", _FUSE_RUNS,
+         json.dumps(cmds)],
+        env=env, capture_output=True, text=True, timeout=400,
+    )
+    assert r.returncode == 0, r.stdout + r.stderr
+    wrapper = json.loads(r.stdout.strip().splitlines()[-1])
+    assert wrapper["rc"] == 0, wrapper
+    res = json.loads(wrapper["stdout"].strip().splitlines()[-1])
+    for name in ("new", "plan", "goals"):
+        _one_clear_line(res[name], "cannot use WAL", "local disk")
+    assert res["list"]["rc"] == 0 and "fp32" in res["list"]["out"], res["list"]
+    assert res["show"]["rc"] == 0 and "seed 1: 2 episodes" in res["show"]["out"], res["show"]
+    assert logical_digest(backing / "old.db") == before
+    # back on a local disk the registry works as before
+    r = run(plan_cmd(backing / "old.db", ["fp32"], [1], 3), env)
+    assert r.returncode == 0 and "1 episodes planned now" in r.stdout, r.stdout + r.stderr
