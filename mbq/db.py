@@ -493,9 +493,9 @@ def _translate(e: BaseException, path: Path) -> RegistryError:
     msg = str(orig)
     low = msg.lower()
     code = getattr(orig, "sqlite_errorname", "")
-    if code.startswith("SQLITE_IOERR_SHM"):
+    if code == "SQLITE_IOERR_SHMMAP":
         # WAL keeps its index in a shared memory map of the -shm file; "disk I/O error" would send the
-        # user to check a healthy disk.
+        # user to check a healthy disk. (A full disk fails earlier, growing the file: SQLITE_IOERR_SHMSIZE.)
         return RegistryError(
             f"registry {path}: SQLite cannot use WAL journaling in this folder ({code}: the filesystem refuses "
             "shared memory maps of the -shm file, as network shares and some FUSE filesystems do); put the "
