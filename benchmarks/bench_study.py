@@ -15,6 +15,7 @@ only; nothing is asserted.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import platform
 import re
@@ -42,7 +43,7 @@ def measure(study: str, workers: int) -> tuple[float, float | None, str]:
         return wall, float(m.group(1)) if m else None, "\n".join(r.stdout.strip().splitlines()[-3:])
 
 
-def project(study: str, per_budget: int, seed: int = 0) -> tuple[float, dict[str, tuple[int, float]]]:
+def project(study: str, per_budget: int, seed: int = 0, model: str | None = None) -> tuple[float, dict[str, tuple[int, float]]]:
     """Projected planning seconds of STUDY (serial): sampled cells per budget -> s/episode x episodes.
 
     Returns (seconds, {budget: (distinct episodes, measured s/episode)}).
@@ -57,7 +58,10 @@ def project(study: str, per_budget: int, seed: int = 0) -> tuple[float, dict[str
     rng = np.random.default_rng(seed)
     with tempfile.TemporaryDirectory(prefix=f"mbq-proj-{study}-") as d:
         with open_registry(Path(d) / "mbq.db") as reg:
-            rs = resolve_study(load_study(study), reg)
+            spec = load_study(study)
+            if model is not None:  # the same study on another checkpoint
+                spec = dataclasses.replace(spec, model=str(Path(model).resolve()))
+            rs = resolve_study(spec, reg)
             units, _ = _units(rs, _prepare(reg, rs, StudyOutcome()))
             out: dict[str, tuple[int, float]] = {}
             total = 0.0
@@ -85,6 +89,7 @@ def main() -> None:
     ap.add_argument("--project", default="paper", help="study to project from sampled cells ('' = none)")
     ap.add_argument("--sample", type=int, default=2, help="sampled cells per budget for the projection")
     ap.add_argument("--skip-demo", action="store_true")
+    ap.add_argument("--model", default=None, help="project on this checkpoint instead of the study's model")
     args = ap.parse_args()
 
     import torch
@@ -104,7 +109,7 @@ def main() -> None:
             print(f"  of which planning {plan_s:.0f} s, the rest (start-up, goals, quantization, stats, report) "
                   f"{demo_overhead:.0f} s")
     if args.project:
-        secs, per = project(args.project, args.sample)
+        secs, per = project(args.project, args.sample, model=args.model)
         for b, (n, s) in per.items():
             print(f"{args.project}: budget {b}: {n} distinct episodes x {s:.2f} s/episode (measured on "
                   f"{args.sample} sampled cells)")

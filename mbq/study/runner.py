@@ -382,13 +382,12 @@ def run_study(
     Raises Interrupted on Ctrl-C (what finished is committed; rerun to resume).
     """
     from mbq.execute import code_version  # noqa: PLC0415
+    from mbq.stats import DEFAULT_RESAMPLES  # noqa: PLC0415
 
     executor = executor or SerialExecutor()
     formats = list(formats or rs.spec.report_formats)
     out_dir = Path(out_dir)
     outcome = StudyOutcome()
-    from mbq.stats import DEFAULT_RESAMPLES  # noqa: PLC0415
-
     n_resamples = DEFAULT_RESAMPLES if n_resamples is None else n_resamples
     status = study_status(reg, rs, out_dir, formats, report_seed=report_seed, n_resamples=n_resamples)
     if status.complete(rs):
