@@ -77,7 +77,7 @@ def train(
         result = train_world_model(cfg, trajectories, config=tc, seed=seed, progress=progress)
     folder = save_checkpoint(
         result.model, out, seed=seed, dataset_hash=result.dataset_hash, metrics=result.metrics,
-        extra={"name": cfg.name, "train_command": _command(preset, data, out, seed, epochs)},
+        extra={"name": cfg.name, "train_command": _command(preset, data, out, seed, epochs, threads)},
     )
     _print_rollout(result.metrics.get("rollout", {}))
     m = result.metrics
@@ -89,8 +89,10 @@ def train(
     console.print(f"training took {result.wall_time_s:.0f} s ({time.perf_counter() - t0:.0f} s with data)")
 
 
-def _command(preset: str, data: Path | None, out: Path, seed: int, epochs: float | None) -> str:
+def _command(preset: str, data: Path | None, out: Path, seed: int, epochs: float | None, threads: int | None) -> str:
     parts = ["mbq train", f"--preset {preset}", f"--seed {seed}", f"--out {out}"]
+    if threads is not None:
+        parts.append(f"--threads {threads}")
     if data is not None:
         parts.append(f"--data {data}")
     if epochs is not None:

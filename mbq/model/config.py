@@ -181,13 +181,13 @@ def _sub(cls, d: dict[str, Any], **extra):
 
 
 # The CPU default. Encoder: 12 blocks (so 25/50/75 % retention keeps 3/6/9 blocks) of width 48.
-# Predictor: width 48 + 10 + 10 = 68, depth 6, 4 heads of 16, MLP 2x; its Linear weights are within
-# 2x of the encoder's (DINO-WM: 21.2 M vs 19.9 M). The predictor is the planner's hot path
-# (300 samples x 10 episodes x horizon), so it is kept lean; see the report for the timing.
+# Predictor: width 48 + 10 + 10 = 68, depth 6, 4 heads of 16, MLP 4x; encoder and predictor hold
+# nearly equal Linear weight counts (331,776 vs 326,400; DINO-WM: 21.2 M vs 19.9 M). The predictor is
+# the planner's hot path (300 samples x 10 episodes x horizon), so it is kept this lean.
 WALL_SMALL = ModelConfig(
     name="wall-small",
     encoder=EncoderConfig(img_size=32, patch_size=8, dim=48, depth=12, heads=3, mlp_ratio=4.0),
-    predictor=PredictorConfig(depth=6, heads=4, dim_head=16, mlp_dim=136, dropout=0.0),
+    predictor=PredictorConfig(depth=6, heads=4, dim_head=16, mlp_dim=272, dropout=0.0),
     decoder=DecoderConfig(kind="conv", channels=64),
 )
 

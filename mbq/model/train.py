@@ -4,7 +4,9 @@ Three phases, as DINO-WM with its frozen DINOv2 encoder:
 
 1. Encoder pretraining, self-supervised, on single Wall frames: **masked patch reconstruction**
    (half of the patches replaced by DINOv2's ``mask_token``; a linear head, discarded afterwards,
-   reconstructs the pixels of every patch from its output token). Why this objective: DINOv2 itself
+   reconstructs the pixels of every patch from its output token; pixels that differ from the mean
+   training frame weigh more, since the dot covers a few pixels of a static picture). Why this
+   objective: DINOv2 itself
    trains a masked-token objective (iBOT) through the same ``mask_token``, so the parameter is used
    for what it exists for; on Wall frames the only thing that varies is the dot, so reconstructing
    masked patches forces every token to carry where the dot is (not only the token whose patch holds
@@ -16,6 +18,8 @@ Three phases, as DINO-WM with its frozen DINOv2 encoder:
    visual and proprio features (action features excluded, targets detached), frameskip model steps,
    AdamW, with a short warm-up and cosine decay (DINO-WM uses a constant rate over 100 epochs; a
    decaying rate gets more out of the few epochs a CPU affords).
+   Option (off by default, not DINO-WM's): ``rollout_steps`` k > 1 applies the same loss along a
+   k-step open-loop rollout (predicted frames fed back with the next action's embedding).
 3. At the same time the decoder trains on the detached visual latents (reconstruction MSE).
 
 Trajectories are split into training and validation by trajectory; the normalisation statistics come
@@ -53,9 +57,9 @@ Progress = Callable[[str, int, int, dict[str, float]], None]
 class DataSpec:
     """How to generate the training data if none is given (mbq.env.data.generate_dataset)."""
 
-    episodes: int = 2000
+    episodes: int = 3000
     length: int = 40  # env steps (actions) per trajectory
-    door_share: float = 0.3
+    door_share: float = 0.4
     seed: int = 0
 
 
@@ -66,13 +70,15 @@ class TrainConfig:
 
     data: DataSpec = field(default_factory=DataSpec)
     val_frac: float = 0.1
-    enc_epochs: float = 3.0
+    enc_epochs: float = 2.0
     enc_batch: int = 256
     enc_lr: float = 1e-3
     mask_ratio: float = 0.5
+    dot_weight: float = 20.0  # extra loss weight of pixels that differ from the mean frame
+    rollout_steps: int = 1  # 1 = DINO-WM's one-step loss; k > 1 adds the loss along a k-step rollout
     pred_epochs: float = 8.0
     pred_batch: int = 256
-    pred_lr: float = 5e-4
+    pred_lr: float = 1e-3
     dec_lr: float = 1e-3
     dec_batch: int = 64
     weight_decay: float = 0.01
@@ -223,10 +229,19 @@ def _pretrain_encoder(
     steps_per_epoch = max(1, M // tc.enc_batch)
     total = max(1, int(round(tc.enc_epochs * steps_per_epoch)))
 
+    # The dot is the only thing that varies between Wall frames but covers a few pixels of 32 x 32:
+    # pixels are weighted by 1 + dot_weight * |frame - mean frame|, so the loss is not spent on the
+    # static walls and background alone (the weights come from the frames, no labels).
+    with torch.no_grad():
+        sub = frames[torch.randperm(M, generator=gen)[:4096]]
+        background = model.preprocess(sub).mean(0, keepdim=True)
+
     def loss_on(imgs: torch.Tensor, masks: torch.Tensor) -> torch.Tensor:
         x = model.preprocess(imgs)
         pred = head(enc(x, masks))
-        return F.mse_loss(pred, _patchify(x, p))
+        w = 1.0 + tc.dot_weight * (x - background).abs().mean(1, keepdim=True).expand_as(x)
+        err = (pred - _patchify(x, p)).square() * _patchify(w, p)
+        return err.mean()
 
     def random_masks(n: int) -> torch.Tensor:
         order = torch.rand(n, P, generator=gen).argsort(dim=1)
@@ -303,11 +318,33 @@ def _window(model: WorldModelNet, c: _Cached, i: torch.Tensor, t: torch.Tensor, 
     return src, tgt, vis
 
 
+def _rollout_loss(model: WorldModelNet, c: _Cached, i: torch.Tensor, t: torch.Tensor, k: int, D_keep: int):
+    """DINO-WM's loss summed over a k-step open-loop rollout (num_hist 1): each predicted frame, its
+    action features overwritten by the next action's embedding, is the next input, as in `rollout`."""
+    ti = t[:, None] + torch.arange(k + 1) * c.fs
+    vis = c.visual[i[:, None], ti]  # (B, k+1, P, Dv)
+    pe = model.proprio_encoder(c.proprio[i[:, None], ti])
+    ae = model.action_encoder(c.actions[i[:, None], ti[:, :k]])
+    P = vis.shape[2]
+    tgt = torch.cat([vis[:, 1:], pe[:, 1:, None].expand(-1, -1, P, -1)], dim=-1).detach()
+    x = model.tokens(vis[:, :1], pe[:, :1], ae[:, :1])[:, 0]
+    losses = []
+    for j in range(k):
+        y = model.predictor(x)
+        losses.append(F.mse_loss(y[..., :D_keep], tgt[:, j]))
+        if j + 1 < k:
+            x = torch.cat([y[..., :D_keep], ae[:, j + 1, None].expand(-1, P, -1)], dim=-1)
+    return torch.stack(losses).mean(), vis
+
+
 def _train_predictor(
     model: WorldModelNet, train: _Cached, val: _Cached, tc: TrainConfig, gen: torch.Generator, progress: Progress
 ) -> dict[str, float]:
     h = model.num_hist
-    span = h * train.fs
+    k = tc.rollout_steps
+    if k > 1 and h != 1:
+        raise ConfigError("rollout_steps > 1 needs num_hist 1")
+    span = max(h, k) * train.fs
     if train.L < span:
         raise InputError(f"trajectories of {train.L} steps are too short for num_hist {h} x frameskip {train.fs}")
     starts = train.L - span + 1
@@ -336,9 +373,11 @@ def _train_predictor(
         lr = _lr_at(step, total, tc.pred_lr, tc.warmup_frac)
         for g in opt.param_groups:
             g["lr"] = lr
-        src, tgt, vis = _window(model, train, b[:, 0], b[:, 1], h)
-        pred = model.predict(src)
-        loss = F.mse_loss(pred[..., :D_keep], tgt)
+        if k > 1:
+            loss, vis = _rollout_loss(model, train, b[:, 0], b[:, 1], k, D_keep)
+        else:
+            src, tgt, vis = _window(model, train, b[:, 0], b[:, 1], h)
+            loss = F.mse_loss(model.predict(src)[..., :D_keep], tgt)
         curve.add(step, float(loss.detach()))
         opt.zero_grad(set_to_none=True)
         loss.backward()
