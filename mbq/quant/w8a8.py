@@ -30,11 +30,12 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import Any
 
+import numpy as np
 import torch
 from torch import nn
 
 from mbq.errors import ConfigError
-from mbq.quant.methods import RTN, QuantizedWeight, register_method
+from mbq.quant.methods import RTN, SCALE_EPS, QuantizedWeight, register_method
 
 ACT_EPS = 1e-8
 _EXACT_F32_K = 1040  # 1040 * 127^2 < 2^24: int8 dot products of this length are exact in float32
@@ -95,18 +96,26 @@ class W8A8Linear(nn.Module):
         self.out_features, self.in_features = codes.shape
         # (I, O) contiguous: the layout torch._int_mm's CPU kernels take fastest for these widths
         self.register_buffer("weight_t", codes.t().contiguous())
-        self.register_buffer("weight_scale", scales.reshape(-1).to(torch.float32).contiguous())
+        self.register_buffer("weight_scale", scales.reshape(-1).to(torch.float32))
         if bias is not None:
-            self.register_buffer("bias", bias.detach().clone())
+            self.register_buffer("bias", bias.detach())
         else:
             self.bias = None
 
     @classmethod
     def from_linear(cls, linear: nn.Linear) -> "W8A8Linear":
-        """Quantize a float Linear's weight (symmetric, per output channel, 8 bits) into a W8A8Linear."""
-        qw = quantize_weight(linear.weight.detach())
+        """Quantize a float Linear's weight (symmetric, per output channel, 8 bits) into a W8A8Linear.
+
+        The same float32 arithmetic as rtn (max|W| / 127, then round half to even), in numpy: a model
+        has dozens of small layers, and per-op torch dispatch made loading several times slower than
+        loading fp32 weights.
+        """
+        w = linear.weight.detach().to("cpu", torch.float32).numpy()
+        scale = np.maximum(np.abs(w).max(axis=1), np.float32(SCALE_EPS)) / np.float32(127)
+        codes = np.rint(w / scale[:, None]).clip(-127, 127).astype(np.int8)
         bias = None if linear.bias is None else linear.bias.detach()
-        return cls(_int8_codes(qw), qw.scales, bias).to(linear.weight.device)
+        out = cls(torch.from_numpy(codes), torch.from_numpy(scale), bias)
+        return out if linear.weight.device.type == "cpu" else out.to(linear.weight.device)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         shape = x.shape
