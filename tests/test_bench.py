@@ -72,6 +72,7 @@ def test_quick_bench_end_to_end_json():
     assert a["budget"] == "bA_quick" and b["budget"] == "bB_quick"
     assert a["identical"] is True and a["loop_s"] > 0 and a["speedup"] > 0
     assert d["rollout"]["flops"] > 0 and 0 < d["rollout_fraction"] and d["matmul_peak"] > 0
+    assert d["rollout_cpu_fraction"] > 0 and d["matmul_peak_cpu"] > 0
     rows = {r["variant"]: r for r in d["variants"]}
     assert set(rows) == {"fp32", "uniform_int4", "w8a8"}
     assert rows["w8a8"]["method"] == "w8a8" and len({r["content_hash"] for r in rows.values()}) == 3

@@ -10,7 +10,7 @@
 
 from mbq.bench.flops import matmul_flops, predictor_forward_flops, rollout_flops
 from mbq.bench.machine import MachineInfo, machine_info
-from mbq.bench.measure import RolloutRate, Throughput, matmul_peak, rollout_rate, rollout_ratio, throughput
+from mbq.bench.measure import RolloutRate, Throughput, matmul_peak, matmul_rates, rollout_rate, rollout_ratio, throughput
 from mbq.bench.suite import (
     BenchReport,
     GpuReport,
@@ -34,6 +34,7 @@ __all__ = [
     "machine_info",
     "matmul_flops",
     "matmul_peak",
+    "matmul_rates",
     "predictor_forward_flops",
     "project_study",
     "rollout_flops",

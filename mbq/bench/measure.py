@@ -46,11 +46,20 @@ def best_time(fn: Callable[[], object], repeat: int, device: torch.device | str 
 
 def matmul_peak(device: str = "cpu", n: int = 2048, repeat: int = 3) -> float:
     """fp32 FLOP/s of an n x n x n matrix product on `device` (best of `repeat`)."""
+    return matmul_rates(device, n, repeat)[0]
+
+
+def matmul_rates(device: str = "cpu", n: int = 2048, repeat: int = 3) -> tuple[float, float]:
+    """(FLOP per wall second, FLOP per process CPU second) of the best of `repeat` fp32 n^3 products.
+
+    The CPU-second rate is what time-slicing by other processes does not change: on a shared
+    machine it is the fairer yardstick for a rollout's CPU-second rate.
+    """
     g = torch.Generator().manual_seed(0)
     a = torch.randn((n, n), generator=g).to(device)
     b = torch.randn((n, n), generator=g).to(device)
-    wall, _ = best_time(lambda: torch.mm(a, b), repeat, device)
-    return matmul_flops(n) / wall
+    wall, cpu = best_time(lambda: torch.mm(a, b), repeat, device)
+    return matmul_flops(n) / wall, matmul_flops(n) / max(cpu, 1e-9)
 
 
 def planner_inputs(model, budget: Budget, episodes: int, seed: int = 0) -> tuple[Latent, torch.Tensor]:
@@ -83,11 +92,16 @@ class RolloutRate:
 
     @property
     def rate(self) -> float:
-        """FLOP/s."""
+        """FLOP per wall second."""
         return self.flops / self.seconds
 
+    @property
+    def cpu_rate(self) -> float:
+        """FLOP per process CPU second."""
+        return self.flops / max(self.cpu_seconds, 1e-9)
+
     def to_dict(self) -> dict:
-        return {**asdict(self), "rate": self.rate}
+        return {**asdict(self), "rate": self.rate, "cpu_rate": self.cpu_rate}
 
 
 def rollout_rate(model, budget: Budget, episodes: int, repeat: int = 2) -> RolloutRate:

@@ -24,6 +24,7 @@ its figures say nothing about speed.
 from __future__ import annotations
 
 import json
+import math
 import os
 import subprocess
 import sys
@@ -35,7 +36,7 @@ from typing import Callable
 import torch
 
 from mbq.bench.machine import MachineInfo, machine_info
-from mbq.bench.measure import RolloutRate, Throughput, matmul_peak, rollout_rate, rollout_ratio, throughput
+from mbq.bench.measure import RolloutRate, Throughput, matmul_peak, matmul_rates, rollout_rate, rollout_ratio, throughput
 from mbq.errors import ConfigError, InputError, MbqError
 from mbq.plan import Budget, get_budget
 from mbq.plan.bench import bench_specs
@@ -93,6 +94,7 @@ class BenchReport:
     throughput: list[Throughput]
     matmul_peak: float
     rollout: RolloutRate
+    matmul_peak_cpu: float = math.nan  # FLOP per process CPU second of the same products
     variants: list[VariantRow] = field(default_factory=list)
     w8a8_rollout_ratio: float | None = None  # fp32 rollout time / w8a8 rollout time (> 1: w8a8 faster)
     plan_peak_rss_bytes: int | None = None  # a real `mbq plan` at bA (fp32)
@@ -101,7 +103,13 @@ class BenchReport:
 
     @property
     def rollout_fraction(self) -> float:
+        """Rollout FLOP/s over the matmul peak, both per wall second."""
         return self.rollout.rate / self.matmul_peak
+
+    @property
+    def rollout_cpu_fraction(self) -> float:
+        """The same per process CPU second (unchanged by other processes taking turns on the cores)."""
+        return self.rollout.cpu_rate / self.matmul_peak_cpu
 
     def variant(self, name: str) -> VariantRow | None:
         return next((v for v in self.variants if v.variant == name), None)
@@ -126,6 +134,8 @@ class BenchReport:
             "matmul_peak": self.matmul_peak,
             "rollout": self.rollout.to_dict(),
             "rollout_fraction": self.rollout_fraction,
+            "matmul_peak_cpu": self.matmul_peak_cpu,
+            "rollout_cpu_fraction": self.rollout_cpu_fraction,
             "variants": [
                 {**v.to_dict(), "load_ratio_vs_fp32": self.load_ratio(v.variant)} for v in self.variants
             ],
@@ -301,9 +311,10 @@ def run_bench(
         t_b = throughput(model, budgets["bB"], specs)
         say("matmul peak and rollout FLOP rate")
         peak_n = 256 if quick else 2048
-        peak = max(matmul_peak("cpu", peak_n), 1e-9)
+        peak, peak_cpu = matmul_rates("cpu", peak_n)
         roll = rollout_rate(model, budgets["bA"], n, repeat=1 if quick else 2)
-        peak = max(peak, matmul_peak("cpu", peak_n))  # best of before and after: drift on a shared machine
+        p2, c2 = matmul_rates("cpu", peak_n)  # best of before and after: drift on a shared machine
+        peak, peak_cpu = max(peak, p2), max(peak_cpu, c2)
         rows: list[VariantRow] = []
         ratio = None
         if names:
@@ -324,7 +335,7 @@ def run_bench(
             notes.append("--quick: tiny budgets and 2 episodes; the figures show the code runs, not its speed")
     return BenchReport(
         machine=machine_info("cpu"), model=desc, quick=quick, episodes=n, throughput=[t_a, t_b], matmul_peak=peak,
-        rollout=roll, variants=rows, w8a8_rollout_ratio=ratio, plan_peak_rss_bytes=rss, projection=proj, notes=notes,
+        matmul_peak_cpu=peak_cpu, rollout=roll, variants=rows, w8a8_rollout_ratio=ratio, plan_peak_rss_bytes=rss, projection=proj, notes=notes,
     )
 
 

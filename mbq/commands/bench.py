@@ -57,7 +57,8 @@ def _render_cpu(rep) -> None:
         f"predictor rollouts ({ro.sequences} sequences x {ro.horizon} steps, one CEM step): "
         f"{ro.flops / 1e9:.1f} GFLOP (analytic) in {ro.seconds:.3f} s (CPU {ro.cpu_seconds:.3f} s) = "
         f"{ro.rate / 1e9:.1f} GFLOP/s; fp32 matmul peak {rep.matmul_peak / 1e9:.1f} GFLOP/s; "
-        f"fraction {rep.rollout_fraction:.1%}"
+        f"fraction {rep.rollout_fraction:.1%}; per CPU second {ro.cpu_rate / 1e9:.1f} vs "
+        f"{rep.matmul_peak_cpu / 1e9:.1f} GFLOP = {rep.rollout_cpu_fraction:.1%}"
     )
 
     if rep.variants:
