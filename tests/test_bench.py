@@ -103,3 +103,13 @@ def test_gpu_comparison_code_path_runs_on_the_cpu():
     assert rep.fp32.episodes == rep.fp16.episodes == 1 and rep.budget == "bA_quick"
     assert rep.fp32.batched_s > 0 and rep.fp16.batched_s > 0 and rep.matmul_peak > 0
     assert set(rep.to_dict()) >= {"fp32", "fp16", "machine", "model"}
+
+
+def test_bench_core_stays_free_of_front_end_modules():
+    import subprocess
+    import sys
+
+    code = ("import sys, mbq.bench, mbq.quant.w8a8, mbq.model.rowblocks; "
+            "print([m for m in ('typer', 'rich', 'sqlmodel', 'mbq.db', 'matplotlib') if m in sys.modules])")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]"

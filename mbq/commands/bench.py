@@ -10,7 +10,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from mbq.commands.common import ModelOption, err_console
+from mbq.commands.common import err_console
 from mbq.commands.common import console as _console
 
 # The tables are wider than 80 columns; a pipe or a file (where rich assumes 80) gets them whole.
@@ -100,11 +100,11 @@ def _render_gpu(rep) -> None:
 
 
 def bench(
-    model: ModelOption = "default",
+    model: Annotated[str, typer.Option("--model", "-m", envvar="MBQ_MODEL", help="'default', a checkpoint path, or a preset name (tiny, wall-small, dinowm: random weights).")] = "default",
     device: Annotated[Device, typer.Option("--device", help="Where to plan: cpu, or cuda (fp32 and fp16 at bA).")] = Device.cpu,
     quick: Annotated[bool, typer.Option("--quick", help="Tiny budgets, 2 episodes, 3 variants: checks the code runs.")] = False,
     as_json: Annotated[bool, typer.Option("--json", help="Print the result record as JSON instead of tables.")] = False,
-    episodes: Annotated[int | None, typer.Option("--episodes", "-n", min=1, max=1000, help="Episodes per run [default: 10; 2 with --quick].")] = None,
+    episodes: Annotated[int | None, typer.Option("--episodes", "-n", min=1, max=1000, help="Episodes per run (default 10; 2 with --quick).")] = None,
     threads: Annotated[int, typer.Option("--threads", min=0, max=1024, help="torch threads (0: leave torch's default).")] = 0,
 ) -> None:
     """Measure planner throughput, batching, the rollout FLOP rate, and per variant load time, planning
