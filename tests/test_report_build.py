@@ -173,3 +173,11 @@ def test_frontier_command(full_db, tmp_path):
     assert "★" in r.output
     for name in ("frontier.pdf", "frontier.png", "frontier-table.tex", "frontier-table.md"):
         assert (tmp_path / "fr" / name).stat().st_size > 0
+
+
+def test_piece_catalog_matches_the_built_pieces():
+    from mbq.report.build import PIECES
+    from mbq.report.catalog import FIGURES, TABLES
+
+    assert sorted(TABLES) == sorted(p.key for p in PIECES if p.kind == "table")
+    assert sorted(FIGURES) == sorted(p.key for p in PIECES if p.kind == "figure")

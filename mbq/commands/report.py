@@ -81,11 +81,9 @@ def _pick_source(present: list[str], wanted: str | None) -> str:
 
 
 def _piece_help() -> str:
-    from mbq.report.build import PIECES
+    from mbq.report.catalog import FIGURES, TABLES  # light: keeps matplotlib out of CLI start-up
 
-    tables = ", ".join(p.key for p in PIECES if p.kind == "table")
-    figs = ", ".join(p.key for p in PIECES if p.kind == "figure")
-    return f"Build one piece only. Tables: {tables}. Figures: {figs}."
+    return f"Build one piece only. Tables: {', '.join(TABLES)}. Figures: {', '.join(FIGURES)}."
 
 
 def report(

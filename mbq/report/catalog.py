@@ -1,0 +1,8 @@
+"""The names of the report's pieces, importable without matplotlib (for the CLI's help text).
+
+`mbq.report.build.PIECES` defines what each piece is; a test keeps the two in step.
+"""
+
+TABLES = ("core-outcomes", "frontier-table", "paired-effects", "size-fairness", "matchups", "difficulty-bins")
+FIGURES = ("frontier", "bit-ladder", "budget-sensitivity", "allocation-map", "retention", "forest", "difficulty",
+           "mechanistic")
