@@ -9,6 +9,7 @@ from __future__ import annotations
 import signal
 import sys
 import threading
+import time
 
 import typer
 from typer.core import TyperGroup
@@ -53,22 +54,29 @@ class MbqGroup(TyperGroup):
         sys.exit(rv if isinstance(rv, int) else 0)
 
 
-def _first_sigint(signum, frame) -> None:
-    # A second Ctrl-C while the first one is being handled (runs released, connections closed) must not
-    # land a second KeyboardInterrupt in the middle of that clean-up, where libraries print tracebacks:
-    # it ends the process at once instead (the signal's default action); the next run recovers its runs.
-    signal.signal(signal.SIGINT, signal.SIG_DFL)
-    raise KeyboardInterrupt
+_REPEAT_S = 2.0  # a Ctrl-C this soon after the last one is taken as the same request
+_last_sigint = [float("-inf")]
+
+
+def _on_sigint(signum, frame) -> None:
+    # Ctrl-C pressed twice lands a second KeyboardInterrupt in the middle of the clean-up of the first
+    # (runs released, connections closed), where libraries print tracebacks: one Ctrl-C is one request.
+    # A later one raises again, for when the first was lost (CPython can swallow an exception raised
+    # while copy.deepcopy is inside object.__reduce_ex__).
+    now = time.monotonic()
+    if now - _last_sigint[0] >= _REPEAT_S:
+        _last_sigint[0] = now
+        raise KeyboardInterrupt
 
 
 def _install_sigint_handler():
-    """Route Ctrl-C through `_first_sigint`; returns the handler to restore (None off the main thread)."""
+    """Route Ctrl-C through `_on_sigint`; returns the handler to restore (None off the main thread)."""
     if threading.current_thread() is not threading.main_thread():
         return None
     previous = signal.getsignal(signal.SIGINT)
     if previous is not signal.default_int_handler:
         return None  # someone (a test runner, an embedding program) handles Ctrl-C: leave it to them
-    signal.signal(signal.SIGINT, _first_sigint)
+    signal.signal(signal.SIGINT, _on_sigint)
     return previous
 
 

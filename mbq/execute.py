@@ -31,6 +31,8 @@ from __future__ import annotations
 
 import copy
 import json
+import os
+import socket
 import subprocess
 import threading
 from dataclasses import dataclass, field
@@ -502,13 +504,15 @@ def plan_cells(
                     reg.close_run_if_complete(rid, release=True)
                     beat.discard(rid)
     except KeyboardInterrupt:
-        release_runs(reg, beat.held(), "pending")
+        # All the cells' runs, not only the heartbeat's list: a Ctrl-C can land between a claim and
+        # its `beat.add`; release_runs closes only the runs this process really holds.
+        release_runs(reg, outcome.run_ids, "pending")
         raise Interrupted(
             f"interrupted after committing {outcome.planned} episode(s); the runs are resumable: "
             "rerun the same command to plan the missing episodes"
         ) from None
     except BaseException as e:
-        release_runs(reg, beat.held(), "failed", f"{type(e).__name__}: {e}")
+        release_runs(reg, outcome.run_ids, "failed", f"{type(e).__name__}: {e}")
         raise
     return outcome
 
@@ -568,12 +572,20 @@ def _missing_tasks(reg: Registry, goal_set: str, run_id: int) -> list[EpisodeTas
 
 
 def release_runs(reg: Registry, run_ids: Iterable[int], state: str, error: str | None = None) -> None:
-    """Close runs a stopping process still holds: `done` if complete, else `state` (pending or failed)."""
+    """Close runs a stopping process still holds: `done` if complete, else `state` (pending or failed).
+
+    Runs among `run_ids` that this process does not hold (never claimed, closed already, or held by
+    another process) are left as they are.
+    """
+    me = (os.getpid(), socket.gethostname())
     for rid in sorted(run_ids):
         try:
+            run = reg.run(rid)
+            if run.state != "running" or (run.pid, run.host) != me:
+                continue
             if not reg.close_run_if_complete(rid):
                 reg.finish_run(rid, state, error=error)
-        except RegistryError:
+        except (RegistryError, UnknownNameError):
             pass  # the recovery on the next invocation puts it right
 
 
