@@ -83,6 +83,7 @@ def test_quick_bench_end_to_end_json():
     assert d["w8a8_rollout_ratio"] > 0 and d["w8a8_plan_ratio"] > 0
     assert d["plan_peak_rss_bytes"] > 50 * 2**20
     assert d["projection"]["study"] == "paper" and d["projection"]["seconds"] > 0
+    assert d["projection"]["cpu_seconds"] > 0 and d["projection"]["idle_seconds"] > 0
 
 
 def test_quick_bench_prints_the_tables():

@@ -78,9 +78,16 @@ class StudyProjection:
     episodes: int
     seconds: float
     s_per_episode: dict[str, float]
+    cpu_seconds: float | None = None  # the same sum over process CPU seconds per episode
+    cores: int | None = None
+
+    @property
+    def idle_seconds(self) -> float | None:
+        """cpu_seconds / cores: the wall time if the cores were ours alone and the threads scaled."""
+        return None if self.cpu_seconds is None or not self.cores else self.cpu_seconds / self.cores
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        return {**asdict(self), "idle_seconds": self.idle_seconds}
 
 
 @dataclass(frozen=True)
@@ -251,9 +258,13 @@ def plan_peak_rss(ckpt: Path, budget: Budget, episodes: int, folder: Path) -> in
     return int(res["peak_rss_bytes"])
 
 
-def project_study(study: str, model, s_per_episode: dict[str, float]) -> StudyProjection:
+def project_study(
+    study: str, model, s_per_episode: dict[str, float], cpu_s_per_episode: dict[str, float] | None = None,
+    cores: int | None = None,
+) -> StudyProjection:
     """Projected wall time of a study: its distinct cells x episodes x seconds per episode of the
-    cell's budget (s_per_episode maps budget names to measured seconds)."""
+    cell's budget (s_per_episode maps budget names to measured seconds); the same over CPU seconds
+    when cpu_s_per_episode is given."""
     from mbq.quant import resolve_variant
     from mbq.study.spec import load_study
 
@@ -261,7 +272,7 @@ def project_study(study: str, model, s_per_episode: dict[str, float]) -> StudyPr
     declared = spec.cells()
     hashes: dict[str, str] = {}
     seen: set[tuple[str, str, int]] = set()
-    seconds, episodes = 0.0, 0
+    seconds, cpu, episodes = 0.0, 0.0, 0
     for c in declared:
         if c.variant not in hashes:
             hashes[c.variant] = resolve_variant(c.variant, model).content_hash
@@ -272,8 +283,11 @@ def project_study(study: str, model, s_per_episode: dict[str, float]) -> StudyPr
         if c.budget not in s_per_episode:
             raise ConfigError(f"study {study!r} uses budget {c.budget!r}, which the benchmark did not time")
         seconds += c.episodes * s_per_episode[c.budget]
+        if cpu_s_per_episode is not None:
+            cpu += c.episodes * cpu_s_per_episode[c.budget]
         episodes += c.episodes
-    return StudyProjection(spec.name, len(seen), len(declared), episodes, seconds, dict(s_per_episode))
+    return StudyProjection(spec.name, len(seen), len(declared), episodes, seconds, dict(s_per_episode),
+                           None if cpu_s_per_episode is None else cpu, cores)
 
 
 def run_bench(
@@ -332,7 +346,9 @@ def run_bench(
         say("mbq plan peak memory")
         rss = plan_peak_rss(ckpt, budgets["bA"], n, folder)
         s_ep = {"bA": t_a.s_per_episode, "bB": t_b.s_per_episode}
-        proj = project_study(study, model, s_ep)
+        cpu_ep = {"bA": t_a.batched_cpu_s / t_a.episodes, "bB": t_b.batched_cpu_s / t_b.episodes}
+        cores = min(torch.get_num_threads(), machine_info("cpu").cores)
+        proj = project_study(study, model, s_ep, cpu_ep, cores)
         if quick:
             notes.append("--quick: tiny budgets and 2 episodes; the figures show the code runs, not its speed")
     return BenchReport(

@@ -82,6 +82,9 @@ def _render_cpu(rep) -> None:
         per = ", ".join(f"{b} {s:.2f} s" for b, s in p.s_per_episode.items())
         console.print(f"study {p.study!r} projected: {p.runs} distinct runs ({p.declared_runs} declared), "
                       f"{p.episodes} episodes, {p.seconds / 60:.1f} min at {per} per episode")
+        if p.idle_seconds is not None:
+            console.print(f"  from CPU time: {p.cpu_seconds / 60:.1f} CPU min = {p.idle_seconds / 60:.1f} min "
+                          f"on {p.cores} cores of our own (if the threads scale)")
 
 
 def _render_gpu(rep) -> None:
