@@ -16,6 +16,9 @@ Every block is then computed the same way whatever the thread count, and a row's
 depend on which block or thread it ran in (the kernels are row-independent for blocks of at least
 MIN_BLOCK_ROWS rows, the same assumption the planner's batch-invariance rests on).
 
+Calls too small to share (one block: the planner's encodings of 32 observations, its open-loop
+divergence rollouts) run single-threaded in the caller's thread (`single_threaded`), for the same reason.
+
 The intra-op thread count is process-wide in torch, so it is set to 1 while the pool runs and restored
 afterwards; two Python threads of one process rolling out at the same time would see each other's
 setting (their results stay the same, only their speed changes).
@@ -26,7 +29,8 @@ from __future__ import annotations
 import os
 import threading
 from concurrent.futures import ThreadPoolExecutor
-from typing import Callable, TypeVar
+from contextlib import contextmanager
+from typing import Callable, Iterator, TypeVar
 
 import torch
 
@@ -62,6 +66,26 @@ def rows_per_block(tokens_per_row: int, cpu: bool = True) -> int:
     """Rows (sequences) per block for rows of `tokens_per_row` tokens: about BLOCK_TOKENS tokens on
     the CPU (GPU_BLOCK_TOKENS on a GPU), at least MIN_BLOCK_ROWS rows."""
     return max(MIN_BLOCK_ROWS, (BLOCK_TOKENS if cpu else GPU_BLOCK_TOKENS) // max(1, tokens_per_row))
+
+
+def is_small(tokens: int) -> bool:
+    """Whether a CPU call over `tokens` tokens is too small to share among threads: at most two
+    blocks' worth, so each operation takes microseconds and a barrier would cost more than it saves."""
+    return tokens <= 2 * BLOCK_TOKENS
+
+
+@contextmanager
+def single_threaded() -> Iterator[None]:
+    """Run the enclosed torch calls with one intra-op thread; the count is restored afterwards."""
+    n = torch.get_num_threads()
+    if n <= 1:
+        yield
+        return
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(n)
 
 
 def _get_pool(workers: int) -> ThreadPoolExecutor:

@@ -12,6 +12,7 @@ A = frameskip * action_dim (10 for Wall).
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -23,7 +24,7 @@ from mbq.model.config import ModelConfig
 from mbq.model.decoder import build_decoder
 from mbq.model.embed import ProprioceptiveEmbedding
 from mbq.model.predictor import ViTPredictor
-from mbq.model.rowblocks import block_bounds, map_blocks, rows_per_block
+from mbq.model.rowblocks import block_bounds, is_small, map_blocks, rows_per_block, single_threaded
 from mbq.model.vit import DinoViT
 from mbq.plan.protocol import Latent
 
@@ -143,8 +144,12 @@ class WorldModelNet(nn.Module):
         """images (B, H, W, 3) uint8 at img_size, proprio (B, 2) raw -> Latent with T = 1."""
         if proprio.ndim != 2 or proprio.shape[0] != images.shape[0]:
             raise InputError(f"proprio must be (B, {self.config.proprio_dim}), got {tuple(proprio.shape)}")
-        vis = self.encode_visual(images)
-        prop = self.encode_proprio(proprio[:, None])
+        small = images.device.type == "cpu" and not torch.is_grad_enabled() and is_small(
+            images.shape[0] * (self.config.num_patches + 1)
+        )
+        with single_threaded() if small else contextlib.nullcontext():
+            vis = self.encode_visual(images)
+            prop = self.encode_proprio(proprio[:, None])
         return Latent(vis[:, None], prop)
 
     # ----- prediction ---------------------------------------------------------------------------------
@@ -179,6 +184,9 @@ class WorldModelNet(nn.Module):
         on_cpu = actions.device.type == "cpu"
         blocks = block_bounds(B, rows_per_block(tokens, on_cpu))
         if len(blocks) == 1:
+            if on_cpu and is_small(B * tokens):
+                with single_threaded():
+                    return self._rollout_batch(z0, actions)
             return self._rollout_batch(z0, actions)
         run = map_blocks if on_cpu else (lambda fn, bounds: [fn(lo, hi) for lo, hi in bounds])
         parts = run(
