@@ -61,3 +61,24 @@ def test_rollout_with_grad_stays_one_differentiable_batch(monkeypatch):
     out = m.rollout(z0, a)
     out.visual.sum().backward()
     assert m.predictor.transformer.layers[0][0].to_qkv.weight.grad is not None
+
+
+def test_small_calls_run_single_threaded_and_restore_the_count(monkeypatch):
+    m = build_model("tiny", seed=3).eval()
+    seen = []
+    orig = m.encode_visual
+    monkeypatch.setattr(m, "encode_visual", lambda im: seen.append(torch.get_num_threads()) or orig(im))
+    g = torch.Generator().manual_seed(1)
+    imgs = torch.randint(0, 256, (8, 16, 16, 3), dtype=torch.uint8, generator=g)
+    prop = torch.rand(8, 2, generator=g) * 50 + 7
+    torch.set_num_threads(2)
+    try:
+        with torch.inference_mode():
+            z2 = m.encode(imgs, prop)
+        after = torch.get_num_threads()
+    finally:
+        torch.set_num_threads(1)
+    with torch.inference_mode():
+        z1 = m.encode(imgs, prop)
+    assert seen == [1, 1] and after == 2
+    assert torch.equal(z1.visual, z2.visual) and torch.equal(z1.proprio, z2.proprio)
