@@ -541,13 +541,15 @@ def _plan(reg, rs, setups, executor, progress, outcome: StudyOutcome, version: s
                 if progress is not None:
                     progress.unit_done(unit, res, n_ok)
     except KeyboardInterrupt:
-        release_runs(reg, beat.held(), "pending")
+        # every unit's run, not only the heartbeat's list: a Ctrl-C can land between a claim and its
+        # `beat.add`; release_runs closes only the runs this process really holds
+        release_runs(reg, [u.run_id for u in units], "pending")
         raise Interrupted(
             f"interrupted after committing {outcome.episodes_planned} episode(s) in {outcome.cells_planned} cell(s); "
             "rerun the same `mbq study run` to resume with the missing ones"
         ) from None
     except BaseException as e:
-        release_runs(reg, beat.held(), "failed", f"{type(e).__name__}: {e}")
+        release_runs(reg, [u.run_id for u in units], "failed", f"{type(e).__name__}: {e}")
         if isinstance(e, MbqError):
             raise
         if isinstance(e, Exception):
