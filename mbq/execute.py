@@ -548,14 +548,18 @@ def _claim(
     """Claim the runs of `tasks`; keep the tasks of the runs now held that are still missing."""
     keep: list[EpisodeTask] = []
     for rid in sorted({t.run_id for t in tasks}):
+        # Listed before the claim, so a Ctrl-C right after it still releases the run (release_runs
+        # and the heartbeat only touch runs this process really holds).
+        beat.add(rid)
         c = claim_for_planning(reg, rid, grace_s, version)
         if c.busy:
             outcome.skipped_busy.append(f"run {rid}: {c.note}")
         elif c.note:
             outcome.notes.append(f"run {rid}: {c.note}")
         if c.held:
-            beat.add(rid)
             keep += [t for t in tasks if t.run_id == rid and t.episode not in c.stored]
+        else:
+            beat.discard(rid)
     return keep
 
 
