@@ -114,8 +114,9 @@ def test_killed_study_resumes_with_the_missing_cells(tmp_path):
     study = make_tiny_study(work)
     db = work / "mbq.db"
     env = {**os.environ, "MBQ_DB": str(db)}
-    proc = subprocess.Popen([sys.executable, "-m", "mbq", "study", "run", str(study)], cwd=work, env=env,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    # two local workers (explicit, whatever this machine's core count)
+    proc = subprocess.Popen([sys.executable, "-m", "mbq", "study", "run", str(study), "--workers", "2"], cwd=work,
+                            env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     try:
         deadline = time.monotonic() + 120
         n = 0
@@ -129,8 +130,15 @@ def test_killed_study_resumes_with_the_missing_cells(tmp_path):
                     break
             time.sleep(0.05)
         assert proc.poll() is None, f"the study finished before it could be killed: {proc.stderr.read()!r}"
+        workers = _children(proc.pid)
+        assert workers, "the study runs its cells in worker processes"
         proc.send_signal(signal.SIGKILL)
         proc.wait(timeout=30)
+        # the workers of a parent killed outright notice and exit (no orphans waiting forever)
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and any(Path(f"/proc/{p}").exists() for p in workers):
+            time.sleep(0.2)
+        assert not [p for p in workers if Path(f"/proc/{p}").exists()]
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -148,13 +156,26 @@ def test_killed_study_resumes_with_the_missing_cells(tmp_path):
         assert {s.run.state for s in reg.run_summaries()} == {"done"}
 
 
+def _children(pid: int) -> list[int]:
+    """Process ids whose parent is `pid` (Linux /proc)."""
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            out.append(int(stat.parent.name))
+    return out
+
+
 def test_errors_are_one_line(tmp_path):
     r = runner.invoke(app, ["study", "run", "no-such-study"])
     assert r.exit_code == 1 and "unknown study 'no-such-study'" in r.output and "paper" in r.output
     study = make_tiny_study(tmp_path)
     r = runner.invoke(app, ["study", "run", str(study), "--scheduler", "tcp://127.0.0.1:8786"])
     assert r.exit_code == 1 and "--scheduler is for --executor dask" in r.output
-    r = runner.invoke(app, ["study", "run", str(study), "--executor", "dask", "--workers", "2"])
+    r = runner.invoke(app, ["study", "run", str(study), "--executor", "dask", "--workers", "1"])
     assert r.exit_code == 1 and "--workers is for --executor local" in r.output
     bad = tmp_path / "bad.toml"
     bad.write_text(TINY_STUDY.replace('"fp32", "uniform_int4", "mixed_int4"]', '"fp32", "uniform_int5x"]'))

@@ -7,7 +7,7 @@ import pytest
 from mbq.db import open_registry
 from mbq.errors import ConfigError
 from mbq.study import load_study
-from mbq.study.executors import DaskExecutor, LocalExecutor, SerialExecutor, make_executor
+from mbq.study.executors import DaskExecutor, LocalExecutor, SerialExecutor, default_workers, make_executor
 from mbq.study.runner import resolve_study, run_study
 from study_tiny import N_CELLS, N_EPISODES, make_tiny_study, stored_episodes
 
@@ -49,7 +49,9 @@ def test_serial_two_workers_and_dask_store_identical_episodes(tmp_path):
 def test_make_executor_choices_and_errors(monkeypatch):
     assert isinstance(make_executor("local", workers=1), SerialExecutor)
     ex = make_executor("local", workers=3)
-    assert isinstance(ex, LocalExecutor) and ex.n_workers == 3 and ex.threads >= 1
+    assert isinstance(ex, LocalExecutor) and ex.n_workers == 3 and ex.threads == 1
+    auto = make_executor("local")  # one single-threaded worker per core
+    assert (auto.n_workers, auto.name) == (default_workers(), "local" if default_workers() > 1 else "serial")
     with pytest.raises(ConfigError, match="unknown executor"):
         make_executor("slurm")
     with pytest.raises(ConfigError, match="--scheduler"):

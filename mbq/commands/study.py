@@ -110,7 +110,8 @@ def study_show(study: StudyArg, out: OutOpt = None, db: DbOption = DEFAULT_DB) -
     elif status.cells_done(rs) == len(rs.cells):
         console.print(f"all episodes stored; `mbq study run {study}` writes the missing artifacts and the report")
     else:
-        console.print(f"run it with `mbq study run {study}` (add --workers N to plan cells in parallel)")
+        console.print(f"run it with `mbq study run {study}` (cells are planned in parallel, one worker process "
+                      "per CPU core; --workers N to choose)")
 
 
 class _RichStudyProgress:
@@ -153,7 +154,11 @@ class _RichStudyProgress:
 @study_app.command("run")
 def study_run(
     study: StudyArg,
-    workers: Annotated[int, typer.Option("--workers", "-w", min=1, max=512, help="Local worker processes (1 = this process).")] = 1,
+    workers: Annotated[
+        Optional[int],
+        typer.Option("--workers", "-w", min=1, max=512, show_default=False,
+                     help="Local worker processes, one torch thread each (1 = plan in this process). [default: one per CPU core]"),
+    ] = None,
     executor: Annotated[ExecutorKind, typer.Option("--executor", help="local: this machine; dask: a dask.distributed cluster.")] = ExecutorKind.local,
     scheduler: Annotated[
         Optional[str],
@@ -175,7 +180,7 @@ def study_run(
 
     if executor is ExecutorKind.local and scheduler:
         raise ConfigError("--scheduler is for --executor dask")
-    if executor is ExecutorKind.dask and workers != 1:
+    if executor is ExecutorKind.dask and workers is not None:
         raise ConfigError("--workers is for --executor local; a Dask cluster brings its own workers")
     import time
 

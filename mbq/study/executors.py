@@ -149,10 +149,22 @@ def run_unit(unit: WorkUnit) -> UnitResult:
     )
 
 
-def _init_local_worker(threads: int) -> None:
+def _init_local_worker(threads: int, parent_pid: int) -> None:
+    import threading  # noqa: PLC0415
+
     import torch  # noqa: PLC0415
 
     torch.set_num_threads(threads)
+
+    # A parent killed outright (SIGKILL, the OOM killer) cannot shut the pool down; without this watch
+    # its idle workers would wait on the task queue forever.
+    def watch_parent() -> None:
+        while True:
+            time.sleep(1.0)
+            if os.getppid() != parent_pid:
+                os._exit(0)
+
+    threading.Thread(target=watch_parent, name="mbq-parent-watch", daemon=True).start()
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -207,7 +219,7 @@ class LocalExecutor:
             return
         pool = ProcessPoolExecutor(
             max_workers=min(self.n_workers, len(units)), mp_context=mp.get_context("spawn"),
-            initializer=_init_local_worker, initargs=(self.threads,),
+            initializer=_init_local_worker, initargs=(self.threads, os.getpid()),
         )
         futures = [pool.submit(run_unit, u) for u in units]
         finished = False
@@ -287,10 +299,24 @@ def _with_threads(u: WorkUnit, threads: int) -> WorkUnit:
     return replace(u, threads=threads)
 
 
-def make_executor(kind: str = "local", *, workers: int = 1, scheduler: str | None = None) -> Executor:
-    """The executor for `mbq study run`: 'local' (serial when workers == 1) or 'dask'."""
+def default_workers() -> int:
+    """Local workers when none are asked for: one per CPU core this process may use.
+
+    One single-threaded process per core plans faster than one process with a thread per core (the
+    model's small matrix products scale poorly over threads, worst on a busy machine), and the outcome
+    is the same either way.
+    """
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not on Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def make_executor(kind: str = "local", *, workers: int | None = None, scheduler: str | None = None) -> Executor:
+    """The executor for `mbq study run`: 'local' (serial when workers == 1; None = one per core) or 'dask'."""
     if kind == "local":
-        return SerialExecutor() if workers <= 1 else LocalExecutor(workers)
+        workers = default_workers() if workers is None else workers
+        return SerialExecutor() if workers <= 1 else LocalExecutor(workers, threads=1)
     if kind == "dask":
         _import_distributed()
         return DaskExecutor(scheduler or "")
@@ -306,6 +332,7 @@ __all__ = [
     "SerialExecutor",
     "UnitResult",
     "WorkUnit",
+    "default_workers",
     "make_executor",
     "run_unit",
 ]
