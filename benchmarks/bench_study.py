@@ -7,8 +7,9 @@
 A measured study runs exactly what a user runs, `mbq study run NAME` in a fresh folder with a fresh
 registry, and the time printed is that command's wall time (start-up, goals, quantization, planning,
 statistics and report). The projection plans a few sampled cells of each budget of the study (serially,
-in this process, from a fresh registry), takes the mean seconds per episode per budget and multiplies by
-the study's distinct episodes per budget, then adds the demo's measured non-planning time. Figures
+in this process with one torch thread, as one worker process plans, from a fresh registry), takes the mean
+seconds per episode per budget, multiplies by the study's distinct episodes per budget, divides by the
+number of worker processes, then adds the demo's measured non-planning time. Figures
 only; nothing is asserted.
 """
 
@@ -33,7 +34,7 @@ def measure(study: str, workers: int) -> tuple[float, float | None, str]:
     """Run `mbq study run STUDY` in a fresh folder; returns (wall s, planning s as printed, its last lines)."""
     with tempfile.TemporaryDirectory(prefix=f"mbq-bench-{study}-") as d:
         env = {**os.environ, "MBQ_DB": str(Path(d) / "mbq.db"), "COLUMNS": "120"}
-        cmd = [*MBQ, "study", "run", study] + (["--workers", str(workers)] if workers > 1 else [])
+        cmd = [*MBQ, "study", "run", study] + (["--workers", str(workers)] if workers else [])
         t = time.perf_counter()
         r = subprocess.run(cmd, cwd=d, env=env, capture_output=True, text=True)
         wall = time.perf_counter() - t
@@ -55,6 +56,9 @@ def project(study: str, per_budget: int, seed: int = 0, model: str | None = None
     from mbq.study.executors import run_unit
     from mbq.study.runner import _prepare, _units, resolve_study, StudyOutcome
 
+    import torch
+
+    torch.set_num_threads(1)  # as one worker process of `mbq study run` plans
     rng = np.random.default_rng(seed)
     with tempfile.TemporaryDirectory(prefix=f"mbq-proj-{study}-") as d:
         with open_registry(Path(d) / "mbq.db") as reg:
@@ -84,7 +88,7 @@ def project(study: str, per_budget: int, seed: int = 0, model: str | None = None
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--workers", type=int, default=1, help="local worker processes for measured runs")
+    ap.add_argument("--workers", type=int, default=0, help="local worker processes (0 = mbq's default, one per core)")
     ap.add_argument("--measure", action="append", default=[], help="also measure this study (repeatable)")
     ap.add_argument("--project", default="paper", help="study to project from sampled cells ('' = none)")
     ap.add_argument("--sample", type=int, default=2, help="sampled cells per budget for the projection")
@@ -101,7 +105,7 @@ def main() -> None:
     measured = ([] if args.skip_demo else ["demo"]) + [s for s in args.measure if s != "demo" or args.skip_demo]
     for study in measured:
         wall, plan_s, tail = measure(study, args.workers)
-        print(f"{study}: `mbq study run {study}`{f' --workers {args.workers}' if args.workers > 1 else ''} "
+        print(f"{study}: `mbq study run {study}`{f' --workers {args.workers}' if args.workers else ''} "
               f"took {wall:.1f} s ({wall / 60:.1f} min) wall time")
         print("  " + tail.replace("\n", "\n  "))
         if study == "demo" and plan_s is not None:
@@ -113,10 +117,14 @@ def main() -> None:
         for b, (n, s) in per.items():
             print(f"{args.project}: budget {b}: {n} distinct episodes x {s:.2f} s/episode (measured on "
                   f"{args.sample} sampled cells)")
-        total = secs + demo_overhead
-        print(f"{args.project}: projected {total:.0f} s ({total / 3600:.2f} h) serially on this machine"
-              + (f" (planning {secs:.0f} s + {demo_overhead:.0f} s start-up, quantization and report as measured "
-                 "for the demo)" if demo_overhead else ""))
+        from mbq.study.executors import default_workers
+
+        n = args.workers if args.workers > 1 else default_workers()
+        for k in sorted({1, n}):
+            total = secs / k + demo_overhead
+            print(f"{args.project}: projected {total:.0f} s ({total / 3600:.2f} h) with {k} worker process(es) on "
+                  f"this machine (planning {secs / k:.0f} s, split evenly" + (f", + {demo_overhead:.0f} s start-up, "
+                  "quantization and report as measured for the demo)" if demo_overhead else ")"))
     print(f"load average at end: {', '.join(f'{x:.1f}' for x in os.getloadavg())}")
 
 
