@@ -53,7 +53,8 @@ def project(study: str, per_budget: int, seed: int = 0, model: str | None = None
 
     from mbq.db import open_registry
     from mbq.study import load_study
-    from mbq.study.executors import run_unit
+    from mbq.quant import ResolvedVariant
+    from mbq.study.executors import _base_model, _variant_model, run_unit
     from mbq.study.runner import _prepare, _units, resolve_study, StudyOutcome
 
     import torch
@@ -75,7 +76,9 @@ def project(study: str, per_budget: int, seed: int = 0, model: str | None = None
                 pick = rng.choice(len(mine), size=min(per_budget, len(mine)), replace=False)
                 secs = eps = 0
                 for i in sorted(pick):
-                    run_unit(mine[i])  # warm the model caches so that loading is not counted per cell
+                    u = mine[i]
+                    # load and quantize first, so the time is planning only (a worker does that once per variant)
+                    _variant_model(u, _base_model(u.model_path, u.weight_hash), ResolvedVariant.from_json(u.variant_json))
                     t = time.perf_counter()
                     res = run_unit(mine[i])
                     secs += time.perf_counter() - t
