@@ -11,14 +11,14 @@ from typer.testing import CliRunner
 from mbq.cli import app
 from mbq.errors import InputError
 from mbq.model import load_model
-from mbq.model.train import TRAIN_PRESETS, Trajectories, train_world_model, training_trajectories
+from mbq.model.train import TRAIN_PRESETS, Trajectories, generate_data, train_world_model
 
 pytestmark = pytest.mark.slow
 
 
 @pytest.fixture(scope="module")
 def tiny_data() -> Trajectories:
-    return training_trajectories(TRAIN_PRESETS["tiny"].data, img_size=16)
+    return Trajectories.from_wall_dataset(generate_data(TRAIN_PRESETS["tiny"].data, img_size=16))
 
 
 def test_tiny_trains_end_to_end_and_its_losses_go_down(tiny_data):

@@ -43,9 +43,7 @@ def train(
     import torch
 
     from mbq.model import get_preset, save_checkpoint
-    from mbq.model.train import (
-        TRAIN_PRESETS, TrainConfig, generate_data, train_world_model, training_trajectories,
-    )
+    from mbq.model.train import TRAIN_PRESETS, TrainConfig, Trajectories, generate_data, train_world_model
 
     cfg = get_preset(preset)
     tc = TRAIN_PRESETS.get(cfg.name, TrainConfig())
@@ -75,7 +73,7 @@ def train(
             ds = generate_data(tc.data, cfg.img_size, progress)
             if data is not None:
                 save_dataset(ds, data)
-        trajectories = training_trajectories(tc.data, cfg.img_size, base=ds)
+        trajectories = Trajectories.from_wall_dataset(ds)
         result = train_world_model(cfg, trajectories, config=tc, seed=seed, progress=progress)
     folder = save_checkpoint(
         result.model, out, seed=seed, dataset_hash=result.dataset_hash, metrics=result.metrics,

@@ -61,7 +61,6 @@ class DataSpec:
     length: int = 40  # env steps (actions) per trajectory
     door_share: float = 0.4
     seed: int = 0
-    near_door: int = 1500  # extra random walks started near the door (see near_door_trajectories)
 
 
 @dataclass(frozen=True)
@@ -71,13 +70,13 @@ class TrainConfig:
 
     data: DataSpec = field(default_factory=DataSpec)
     val_frac: float = 0.1
-    enc_epochs: float = 1.5
+    enc_epochs: float = 2.0
     enc_batch: int = 256
     enc_lr: float = 1e-3
     mask_ratio: float = 0.5
     dot_weight: float = 20.0  # extra loss weight of pixels that differ from the mean frame
     rollout_steps: int = 1  # 1 = DINO-WM's one-step loss; k > 1 adds the loss along a k-step rollout
-    pred_epochs: float = 7.0
+    pred_epochs: float = 8.0
     pred_batch: int = 256
     pred_lr: float = 1e-3
     dec_lr: float = 1e-3
@@ -100,7 +99,7 @@ class TrainConfig:
 
 TRAIN_PRESETS: dict[str, TrainConfig] = {
     "tiny": TrainConfig(
-        data=DataSpec(episodes=48, length=15, door_share=0.3, seed=0, near_door=8),
+        data=DataSpec(episodes=48, length=15, door_share=0.3, seed=0),
         val_frac=0.2, enc_epochs=2, enc_batch=64, pred_epochs=4, pred_batch=64, pred_lr=2e-3, eval_steps=2,
     ),
     "wall-small": TrainConfig(),
@@ -146,14 +145,6 @@ class Trajectories:
     def length(self) -> int:
         return self.actions.shape[1]
 
-    def concat(self, other: "Trajectories") -> "Trajectories":
-        """Both sets of trajectories (equal lengths and image sizes); the hash covers both hashes."""
-        h = hashlib.sha256(f"{self.content_hash}+{other.content_hash}".encode()).hexdigest()
-        return Trajectories(
-            torch.cat([self.images, other.images]), torch.cat([self.proprio, other.proprio]),
-            torch.cat([self.actions, other.actions]), content_hash=h,
-        )
-
     def subset(self, idx: torch.Tensor) -> "Trajectories":
         return Trajectories(self.images[idx], self.proprio[idx], self.actions[idx], content_hash="subset")
 
@@ -178,46 +169,6 @@ def generate_data(spec: DataSpec, img_size: int, progress: Progress | None = Non
         episodes=spec.episodes, length=spec.length, seed=spec.seed, img_size=img_size, door_share=spec.door_share,
         progress=lambda stage, done, total: report("data", done, total, {}),
     )
-
-
-def near_door_trajectories(spec: DataSpec, img_size: int) -> Trajectories:
-    """spec.near_door random walks of the original recipe, replayed from starts near the door.
-
-    Random walks from uniform starts rarely meet the wall just above or below the door, so a model
-    trained on them alone learns the door's edges loosely and lets plans slip through the wall there.
-    These walks (mbq.env.data's recipe, seed spec.seed + 1, no steered door episodes) start within
-    12 px of a wall face and 14 px of the door's centre row, mirrored in x where needed so that they
-    head towards the wall, and are replayed through mbq.env's own dynamics and renderer.
-    """
-    import numpy as np
-
-    from mbq.env import DEFAULT_LAYOUT, render_batch, rollout_batch
-    from mbq.env.data import generate_dataset
-
-    n, lay = spec.near_door, DEFAULT_LAYOUT
-    walks = generate_dataset(episodes=n, length=spec.length, seed=spec.seed + 1, img_size=img_size, door_share=0.0)
-    rng = np.random.default_rng([spec.seed, 1])
-    left = rng.random(n) < 0.5
-    gap = rng.uniform(0.5, 12.0, n)
-    x = np.where(left, lay.wall_x_min - gap, lay.wall_x_max + gap)
-    y = rng.uniform(lay.door_y - 14.0, lay.door_y + 14.0, n)
-    actions = walks.actions.astype(np.float64).copy()
-    away = np.sign(actions[..., 0].sum(1)) != np.where(left, 1.0, -1.0)
-    actions[away, :, 0] *= -1.0
-    states = rollout_batch(np.stack([x, y], axis=-1), actions, lay.wall_x, lay.door_y)
-    images = render_batch(states.reshape(-1, 2), img_size, lay.wall_x, lay.door_y)
-    return Trajectories(
-        torch.from_numpy(images.reshape(n, spec.length + 1, img_size, img_size, 3)),
-        torch.from_numpy(states.astype(np.float32)),
-        torch.from_numpy(actions.astype(np.float32)),
-    )
-
-
-def training_trajectories(spec: DataSpec, img_size: int, base: Any = None, progress: Progress | None = None) -> Trajectories:
-    """The training set of `spec`: `base` (a WallDataset; generated to spec when None) plus the
-    spec.near_door walks of `near_door_trajectories`."""
-    data = Trajectories.from_wall_dataset(base if base is not None else generate_data(spec, img_size, progress))
-    return data.concat(near_door_trajectories(spec, img_size)) if spec.near_door else data
 
 
 def normalization_from(data: Trajectories) -> Normalization:
@@ -567,8 +518,6 @@ __all__ = [
     "TrainResult",
     "Trajectories",
     "generate_data",
-    "near_door_trajectories",
-    "training_trajectories",
     "normalization_from",
     "rollout_error",
     "train_world_model",
