@@ -230,7 +230,15 @@ class LocalExecutor:
         finally:
             for f in futures:
                 f.cancel()
-            # stopping early (Ctrl-C, a failed cell): do not wait here for the cells in flight
+            if not finished:
+                # stopping early (Ctrl-C, a failed cell): the cells in flight are abandoned (their runs are
+                # released by the caller), so their workers are stopped rather than waited for
+                stop = getattr(pool, "terminate_workers", None)  # Python >= 3.14
+                if stop is not None:
+                    stop()
+                else:
+                    for proc in list((getattr(pool, "_processes", None) or {}).values()):
+                        proc.terminate()
             pool.shutdown(wait=finished, cancel_futures=True)
 
 
