@@ -121,7 +121,9 @@ def test_sigint_during_a_burst_of_commits(tmp_path, signals):
     first Ctrl-C is being handled): every stored episode is whole, none twice, and the rerun fills the rest."""
     env = tiny_env(tmp_path)
     db = tmp_path / "r.db"
-    args = plan_cmd(db, ["fp32"], [1, 2], 4)
+    # Six seeds: after the first run's burst there is still work left, so on a fast machine the sweep
+    # cannot finish (and restore the default SIGINT handler) before the Ctrl-C lands.
+    args = plan_cmd(db, ["fp32"], [1, 2, 3, 4, 5, 6], 4)
     rc, out, err = _interrupt(db, env, args, lambda: n_episodes(db) >= 1, signals=signals, gap_s=0.02)
     # a second Ctrl-C while the first is being handled is the same request: still one clean line
     _check_one_line(rc, err)
@@ -132,6 +134,6 @@ def test_sigint_during_a_burst_of_commits(tmp_path, signals):
 
     r = run(args, env)
     assert r.returncode == 0, r.stdout + r.stderr
-    assert f"{8 - stored} episodes planned now" in r.stdout
-    assert n_episodes(db) == 8
+    assert f"{24 - stored} episodes planned now" in r.stdout
+    assert n_episodes(db) == 24
     assert_consistent(db)
