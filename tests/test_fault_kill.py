@@ -35,7 +35,7 @@ TOTAL = len(VARIANTS) * len(SEEDS) * EPISODES  # 18; commits come in bursts of 6
 
 def _kill_when(db, env, cond, what):
     """Start the sweep, SIGKILL it the moment `cond()` holds; returns the episodes stored after the kill."""
-    p = start(plan_cmd(db, VARIANTS, SEEDS, EPISODES), env)
+    p = start(plan_cmd(db, VARIANTS, SEEDS, EPISODES, budget="slow"), env)
     try:
         hit = wait_until(cond, p, timeout=240, poll=0.005)
         assert hit and p.poll() is None, f"the sweep ended before the kill point ({what}): {p.communicate()}"
@@ -50,7 +50,7 @@ def _kill_when(db, env, cond, what):
 def test_sigkill_at_several_points_then_rerun_equals_an_uninterrupted_run(tmp_path):
     env = tiny_env(tmp_path)
     ref_db, db = tmp_path / "reference.db", tmp_path / "killed.db"
-    r = run(plan_cmd(ref_db, VARIANTS, SEEDS, EPISODES), env)
+    r = run(plan_cmd(ref_db, VARIANTS, SEEDS, EPISODES, budget="slow"), env)
     assert r.returncode == 0, r.stdout + r.stderr
     reference = outcomes(ref_db)
     assert len(reference) == TOTAL
@@ -58,7 +58,7 @@ def test_sigkill_at_several_points_then_rerun_equals_an_uninterrupted_run(tmp_pa
     stored = [_kill_when(db, env, lambda: db.exists(), "registry file created")]
     # While planning: this process holds a run and has committed nothing yet.
     stored.append(
-        _kill_when(db, env, lambda: query(db, "SELECT COUNT(*) FROM runs WHERE state = 'running' AND pid IS NOT NULL") == [(1,)]
+        _kill_when(db, env, lambda: (query(db, "SELECT COUNT(*) FROM runs WHERE state = 'running' AND pid IS NOT NULL") or [(0,)])[0][0] >= 1
                    and n_episodes(db) == 0, "planning")
     )
     assert stored[-1] == 0
@@ -72,7 +72,7 @@ def test_sigkill_at_several_points_then_rerun_equals_an_uninterrupted_run(tmp_pa
 
     # The killed process left its run `running`; the rerun recovers it and plans exactly what is missing.
     assert query(db, "SELECT COUNT(*) FROM runs WHERE state = 'running'") != [(0,)]
-    r = run(plan_cmd(db, VARIANTS, SEEDS, EPISODES), env)
+    r = run(plan_cmd(db, VARIANTS, SEEDS, EPISODES, budget="slow"), env)
     assert r.returncode == 0, r.stdout + r.stderr
     assert "recovered" in r.stdout
     assert f"{TOTAL - stored[-1]} episodes planned now" in r.stdout, r.stdout
@@ -87,6 +87,6 @@ def test_sigkill_at_several_points_then_rerun_equals_an_uninterrupted_run(tmp_pa
     assert max(a for (a,) in query(db, "SELECT attempt FROM runs")) >= 2
 
     # A rerun after completion does nothing.
-    r = run(plan_cmd(db, VARIANTS, SEEDS, EPISODES), env)
+    r = run(plan_cmd(db, VARIANTS, SEEDS, EPISODES, budget="slow"), env)
     assert r.returncode == 0 and "0 episodes planned now" in r.stdout
     assert outcomes(db) == reference
