@@ -19,14 +19,18 @@ try:  # typer >= 0.20 vendors click; older releases use the real one
 except ImportError:  # pragma: no cover
     from click import exceptions as _cexc
 
-from mbq import __version__
+from mbq import __version__, interrupt
 from mbq.errors import MbqError
 
 
 class MbqGroup(TyperGroup):
     """Root command group: translates errors once, for every sub-command."""
 
-    def main(self, args=None, prog_name=None, complete_var=None, standalone_mode=True, **extra):
+    def main(self, args=None, prog_name=None, complete_var=None, standalone_mode=True, keep_sigint=False, **extra):
+        # keep_sigint: the console entry point leaves mbq's handler in place until the process is gone,
+        # so a second Ctrl-C during interpreter shutdown is still the same request, not a traceback.
+        interrupt.clear()
+        _last_sigint[0] = float("-inf")
         previous = _install_sigint_handler()
         try:
             rv = super().main(
@@ -47,7 +51,7 @@ class MbqGroup(TyperGroup):
                 hint = f" (see '{ctx.command_path} --help')"
             _fail(e.format_message().replace("\n", " ") + hint)
         finally:
-            if previous is not None:
+            if previous is not None and not keep_sigint:
                 signal.signal(signal.SIGINT, previous)
         if not standalone_mode:
             return rv
@@ -63,6 +67,8 @@ def _on_sigint(signum, frame) -> None:
     # (runs released, connections closed), where libraries print tracebacks: one Ctrl-C is one request.
     # A later one raises again, for when the first was lost (CPython can swallow an exception raised
     # while copy.deepcopy is inside object.__reduce_ex__).
+    # The request is also latched (`mbq.interrupt`), so planner loops honour it at their next safe point.
+    interrupt.request()
     now = time.monotonic()
     if now - _last_sigint[0] >= _REPEAT_S:
         _last_sigint[0] = now
@@ -123,7 +129,7 @@ _register_commands()
 
 def main() -> None:
     """Console entry point."""
-    app()
+    app(keep_sigint=True)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -42,7 +42,7 @@ from typing import Any, Callable, Iterable, Protocol, Sequence
 
 import numpy as np
 
-from mbq import __version__
+from mbq import __version__, interrupt
 from mbq.db import DuplicateError, GoalRow, Registry
 from mbq.errors import InputError, Interrupted, RegistryError, UnknownNameError
 
@@ -475,6 +475,7 @@ def plan_cells(
             outcome.planned += 1
         if progress is not None:
             progress.advance(task, result)
+        interrupt.check()  # a Ctrl-C that an earlier step swallowed stops here, after the commit
 
     beat = Heartbeat(reg, heartbeat_s)  # also the list of runs this process holds
     try:
@@ -490,6 +491,7 @@ def plan_cells(
                 if progress is not None:
                     progress.variant(vw.name, len(vw.tasks))
                 model = build_variant_model(setup.model, vw.resolved)
+                interrupt.check()  # deepcopy can swallow a KeyboardInterrupt; the latch still has it
                 tasks = vw.tasks
                 while tasks:
                     compute_episodes(model, tasks, setup.budget, reference_model=setup.model, on_done=on_done, max_batch=max_batch)

@@ -10,7 +10,6 @@ after a first Ctrl-C.
 from __future__ import annotations
 
 import signal
-import subprocess
 import time
 
 import pytest
@@ -46,13 +45,9 @@ def _interrupt(db, env, args, cond, signals=1, gap_s=0.0, freeze=False):
             p.send_signal(signal.SIGINT)
         if freeze:
             p.send_signal(signal.SIGCONT)
-        try:
-            out, err = p.communicate(timeout=5)
-        except subprocess.TimeoutExpired:
-            # Still planning: the Ctrl-C was lost (CPython can swallow an exception raised inside
-            # copy.deepcopy's object.__reduce_ex__); press it again, as a user would.
-            p.send_signal(signal.SIGINT)
-            out, err = p.communicate(timeout=120)
+        # One press is enough: a KeyboardInterrupt that CPython swallows (inside copy.deepcopy's
+        # object.__reduce_ex__, say) is still latched and honoured at the planner's next safe point.
+        out, err = p.communicate(timeout=120)
     finally:
         if p.poll() is None:
             p.kill()

@@ -156,6 +156,31 @@ def test_ctrl_c_commits_finished_episodes_and_leaves_the_run_resumable(tiny, tmp
     assert open_registry(tmp_path / "mbq.db").run_summaries()[0].run.state == "done"
 
 
+class _SwallowedCtrlC(_StopAfter):
+    """A Ctrl-C whose KeyboardInterrupt CPython swallowed: only the latch knows it was pressed."""
+
+    def advance(self, task, result):
+        from mbq import interrupt
+
+        self.n -= 1
+        if self.n == 0:
+            interrupt.request()
+
+
+def test_a_swallowed_ctrl_c_still_stops_after_the_next_commit(tiny, tmp_path):
+    from mbq import interrupt
+
+    reg = open_registry(tmp_path / "mbq.db")
+    try:
+        with pytest.raises(Interrupted, match="after committing 1 episode"):
+            plan_cells(reg, model_ref=str(tiny), variants=["fp32"], budget=TINY, seeds=[1], n_episodes=3,
+                       progress=_SwallowedCtrlC(1), max_batch=1)
+    finally:
+        interrupt.clear()
+    (run,) = reg.run_summaries()
+    assert run.run.state == "pending" and run.n_done == 1 and run.run.pid is None
+
+
 def test_ctrl_c_from_the_cli_is_one_line_and_exit_1(tiny, tmp_path, monkeypatch):
     from mbq.commands import plan as plan_cmd
 

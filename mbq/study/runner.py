@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable, Protocol, Sequence
 
+from mbq import interrupt
 from mbq.errors import ConfigError, IntegrityError, Interrupted, MbqError, UnknownNameError
 from mbq.study.executors import EpisodeWork, Executor, SerialExecutor, UnitResult, WorkUnit
 from mbq.study.spec import StudySpec
@@ -540,6 +541,7 @@ def _plan(reg, rs, setups, executor, progress, outcome: StudyOutcome, version: s
                 outcome.timings.append(CellTiming(unit.label, b, len(res.episodes), res.wall_s, res.worker))
                 if progress is not None:
                     progress.unit_done(unit, res, n_ok)
+                interrupt.check()  # a Ctrl-C that an earlier step swallowed stops here, after the commit
     except KeyboardInterrupt:
         # every unit's run, not only the heartbeat's list: a Ctrl-C can land between a claim and its
         # `beat.add`; release_runs closes only the runs this process really holds
