@@ -79,3 +79,23 @@ def test_core_does_not_import_the_front_end():
     code = "import sys, mbq.quant; bad = [m for m in ('typer', 'rich', 'sqlmodel', 'matplotlib', 'mbq.db') if m in sys.modules]; print(bad)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "[]"
+
+
+def test_quantize_finds_a_registry_model_by_name_and_writes_beside_the_registry(tiny_ckpt, tmp_path):
+    from mbq.db import open_registry
+
+    db = tmp_path / "study" / "sweep.db"
+    db.parent.mkdir()
+    with open_registry(db) as reg:
+        reg.upsert_model("mywm", "h" * 64, path=str(tiny_ckpt))
+    r = runner.invoke(app, ["quantize", "uniform_int3", "--model", "mywm", "--db", str(db)])
+    assert r.exit_code == 0, r.output
+    (folder,) = (tmp_path / "study" / "sweep-artifacts" / "variants").iterdir()
+    assert folder.name.endswith("-uniform_int3") and (folder / "weights.safetensors").exists()
+    assert not (tmp_path / "mbq-artifacts").exists()
+    r = runner.invoke(app, ["variants", "show", "mixed_int4", "--model", "mywm", "--db", str(db)])
+    assert r.exit_code == 0 and "sizes on mywm" in r.stdout
+
+    r = runner.invoke(app, ["quantize", "uniform_int3", "--model", "nosuch", "--db", str(db)])
+    assert r.exit_code == 1 and len(r.stderr.strip().splitlines()) == 1
+    assert r.stderr.startswith("error: unknown model 'nosuch'; valid: default, mywm"), r.stderr

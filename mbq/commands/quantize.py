@@ -10,8 +10,8 @@ import typer
 from rich import box
 from rich.table import Table
 
-from mbq.commands.common import console
-from mbq.errors import ConfigError
+from mbq.commands.common import DEFAULT_DB, DbOption, console
+from mbq.errors import ConfigError, UnknownNameError
 
 ModelRef = Annotated[
     str,
@@ -19,26 +19,42 @@ ModelRef = Annotated[
         "--model",
         "-m",
         envvar="MBQ_MODEL",
-        help="'default' (the shipped model) or a checkpoint path; for sizes and --list-layers also a "
-        "preset name such as 'dinowm' (built on the meta device, no weights).",
+        help="'default' (the shipped model), a model name in the registry, or a checkpoint path; for sizes "
+        "and --list-layers also a preset name such as 'dinowm' (built on the meta device, no weights).",
     ),
 ]
 
 
-def _load(ref: str, *, allow_preset: bool):
-    """Resolve --model to an nn.Module (a preset on the meta device when allowed)."""
+def _registry_models(db: Path) -> dict[str, str]:
+    """Model name -> checkpoint path recorded in the registry at `db` (read-only; {} when there is none)."""
+    from mbq.db import open_registry
+
+    if not db.exists():
+        return {}
+    with open_registry(db, readonly=True) as reg:
+        return reg.model_paths()
+
+
+def _load(ref: str, *, allow_preset: bool, db: Path = DEFAULT_DB):
+    """Resolve --model to an nn.Module: 'default', a checkpoint path, a name recorded in the registry,
+    or (when allowed) a preset on the meta device."""
     from mbq import model as mbqmodel
 
-    if ref in getattr(mbqmodel, "PRESETS", {}) and not Path(ref).exists():
+    presets = getattr(mbqmodel, "PRESETS", {})
+    if ref == "default" or Path(ref).exists():
+        return mbqmodel.load_model(ref), ref
+    if ref in presets:
         if not allow_preset:
             raise ConfigError(
                 f"preset {ref!r} has a shape but no weights, so it cannot be quantized; give a checkpoint "
                 f"(or 'default'), or use --list-layers / 'mbq variants show VARIANT --model {ref}' for sizes"
             )
         return mbqmodel.build_model(ref, device="meta"), f"preset {ref} (meta device)"
-    loaded = mbqmodel.load_model(ref)
-    net = getattr(loaded, "model", loaded)  # contract: LoadedModel(.model) or the net itself
-    return net, ref
+    known = _registry_models(db)
+    if ref in known:
+        return mbqmodel.load_model(known[ref]), ref
+    valid = ["default", *sorted(known), *(sorted(presets) if allow_preset else [])]
+    raise UnknownNameError("model", ref, valid, f"or a checkpoint folder / model.json; registry {db}")
 
 
 def _check_name(variant: str) -> None:
@@ -87,18 +103,20 @@ def quantize(
     out: Annotated[
         Path | None,
         typer.Option("--out", "-o", file_okay=False,
-                     help="Artifact folder (default ./mbq-artifacts/variants/<short hash>-<name>/)."),
+                     help="Artifact folder (default: <registry stem>-artifacts/variants/<short hash>-<name>/ "
+                          "beside the --db registry, e.g. mbq-artifacts/ for mbq.db)."),
     ] = None,
     list_layers: Annotated[
         bool, typer.Option("--list-layers", help="Print every Linear layer with group, shape and bits; write nothing.")
     ] = False,
+    db: DbOption = DEFAULT_DB,
 ) -> None:
     """Quantize the model under VARIANT and write the packed artifact (safetensors + JSON)."""
     from mbq.quant import resolve_variant, size_report, write_artifact
     from mbq.quant.groups import all_linears, group_of
 
     _check_name(variant)
-    net, label = _load(model, allow_preset=list_layers)
+    net, label = _load(model, allow_preset=list_layers, db=db)
     rv = resolve_variant(variant, net)
     if list_layers:
         t = Table(title=f"{rv.name} [{rv.short_hash}] on {label}")
@@ -110,7 +128,7 @@ def quantize(
             t.add_row(name, group_of(name), f"{mod.out_features} x {mod.in_features}", shown)
         console.print(t)
         return
-    folder = out or Path("mbq-artifacts") / "variants" / f"{rv.short_hash}-{_safe(rv.name)}"
+    folder = out or db.parent / f"{db.stem}-artifacts" / "variants" / f"{rv.short_hash}-{_safe(rv.name)}"
     meta = {"model": label, "model_weight_hash": getattr(net, "weight_hash", None) or
             (getattr(net, "info", None) or {}).get("weight_hash")}
     with console.status(f"quantizing {rv.name} ..."):
@@ -125,11 +143,11 @@ variants_app = typer.Typer(help="Named quantization variants and bit maps.", no_
 
 
 @variants_app.command("list")
-def variants_list(model: ModelRef = "default") -> None:
+def variants_list(model: ModelRef = "default", db: DbOption = DEFAULT_DB) -> None:
     """Every named variant with its content hash and sizes for the model."""
     from mbq.quant import list_variant_names, resolve_variant, size_report
 
-    net, label = _load(model, allow_preset=True)
+    net, label = _load(model, allow_preset=True, db=db)
     t = Table(title=f"variants on {label} (MiB: the study's size convention)", box=box.SIMPLE_HEAD, pad_edge=False)
     t.add_column("name", no_wrap=True)
     t.add_column("hash", no_wrap=True)
@@ -154,13 +172,14 @@ def variants_list(model: ModelRef = "default") -> None:
 def variants_show(
     variant: Annotated[str, typer.Argument(help="Variant name or a .toml/.json bit map.")],
     model: ModelRef = "default",
+    db: DbOption = DEFAULT_DB,
 ) -> None:
     """What a variant means, its identity, bits per group and sizes."""
     from mbq.quant import aliases_of, describe_name, resolve_variant, size_report
     from mbq.quant.variants import FP16_NOTE
 
     _check_name(variant)
-    net, label = _load(model, allow_preset=True)
+    net, label = _load(model, allow_preset=True, db=db)
     rv = resolve_variant(variant, net)
     try:
         desc = describe_name(rv.name) if rv.source == "named" else f"bit map from {rv.source}"
