@@ -1271,36 +1271,10 @@ class Registry:
                 for ep, run, var, bud in rows:
                     if budgets and bud.name not in budgets or not vmatch(var.id):
                         continue
-                    out.append(
-                        EpisodeRecord(
-                            variant=var.name,
-                            variant_hash=var.content_hash,
-                            budget=bud.name,
-                            seed=run.seed,
-                            episode=ep.episode,
-                            success=bool(ep.success),
-                            init_dist=ep.init_dist,
-                            final_dist=ep.final_dist,
-                            signals=sig.get(ep.id, {}),
-                            source="mbq",
-                        )
-                    )
+                    out.append(_episode_record(ep, var, bud.name, run.seed, sig.get(ep.id, {}), "mbq"))
             if source != "mbq":
                 for ep, src, var in self._external_rows(s, ExternalEpisodeRow, source, budgets, vmatch):
-                    out.append(
-                        EpisodeRecord(
-                            variant=var.name,
-                            variant_hash=var.content_hash,
-                            budget=ep.budget,
-                            seed=ep.seed,
-                            episode=ep.episode,
-                            success=bool(ep.success),
-                            init_dist=ep.init_dist,
-                            final_dist=ep.final_dist,
-                            signals=json.loads(ep.signals_json),
-                            source=f"import:{src.name}",
-                        )
-                    )
+                    out.append(_episode_record(ep, var, ep.budget, ep.seed, json.loads(ep.signals_json), f"import:{src.name}"))
         out.sort(key=lambda r: (r.source, r.budget, r.variant, r.seed, r.episode))
         return out
 
@@ -1725,6 +1699,14 @@ class ImportSummary:
 
 def _source_name(source: str) -> str:
     return source[len("import:") :] if source.startswith("import:") else source
+
+
+def _episode_record(ep: Any, var: VariantRow, budget: str, seed: int, signals: dict[str, float], source: str) -> EpisodeRecord:
+    """An EpisodeRecord from a stored episode row (mbq's own or an imported one) and its variant."""
+    return EpisodeRecord(
+        variant=var.name, variant_hash=var.content_hash, budget=budget, seed=seed, episode=ep.episode,
+        success=bool(ep.success), init_dist=ep.init_dist, final_dist=ep.final_dist, signals=signals, source=source,
+    )
 
 
 def _as_set(x: str | Sequence[str] | None) -> set[str]:
