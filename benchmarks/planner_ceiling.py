@@ -1,0 +1,73 @@
+"""The planner's ceiling: success with the Wall's true dynamics in place of the world model.
+
+    .venv/bin/python benchmarks/planner_ceiling.py [--model default] [--budget dinowm --budget bA ...]
+                                                   [--seeds 3] [--episodes 50] [--with-model]
+
+Plans the paired episodes `mbq plan` would plan (the starts and goals of `mbq goals`, keyed by
+(seed, episode); CEM noise keyed by goal set 'wall', seed and episode) with
+`mbq.plan.oracle.TrueDynamicsModel`: the same CEM/MPC, budget, noise and action normalisation as
+the model, but predictions from the environment itself. Episodes it fails are the planner's (its
+last-frame cost is the Euclidean distance, so a plan pressed against the wall beats the detour
+through the door); with --with-model the model is planned on the same episodes and the table shows
+both and where they differ. Figures only; nothing is asserted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+import torch
+
+from mbq.execute import draw_goals
+from mbq.model import load_model
+from mbq.plan import EpisodeSpec, episode_noise_seed, get_budget, plan_episodes
+from mbq.plan.oracle import TrueDynamicsModel
+
+
+def _specs(seed: int, episodes: int) -> list[EpisodeSpec]:
+    return [
+        EpisodeSpec(
+            start=np.array([g["start_x"], g["start_y"]]), goal=np.array([g["goal_x"], g["goal_y"]]),
+            wall_x=g["layout"]["W"], door_y=g["layout"]["D"], noise_seed=episode_noise_seed("wall", seed, g["episode"]),
+        )
+        for g in draw_goals([seed], range(episodes))
+    ]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--model", default="default", help="model whose action normalisation CEM samples in")
+    ap.add_argument("--budget", action="append", help="budget name (repeatable; default dinowm, bA, bB)")
+    ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--episodes", type=int, default=50)
+    ap.add_argument("--with-model", action="store_true", help="also plan the model itself (slow)")
+    args = ap.parse_args()
+    model = load_model(args.model)
+    oracle = TrueDynamicsModel(model)
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; model {args.model} "
+          f"({model.info.get('weight_hash', '?')[:12]}); {args.episodes} episodes per seed")
+    print(f"{'budget':8} {'seed':>4} {'true dynamics':>14} {'model':>7}  episodes only one solves")
+    for name in args.budget or ["dinowm", "bA", "bB"]:
+        budget = get_budget(name)
+        totals = []
+        for seed in range(1, args.seeds + 1):
+            specs = _specs(seed, args.episodes)
+            t = time.perf_counter()
+            best = [r.success for r in plan_episodes(oracle, specs, budget)]
+            line = f"{name:8} {seed:>4} {np.mean(best):>14.2f}"
+            if args.with_model:
+                mine = [r.success for r in plan_episodes(model, specs, budget)]
+                diff = [f"{e}:{'model' if m else 'true'}" for e, (b, m) in enumerate(zip(best, mine)) if b != m]
+                line += f" {np.mean(mine):>7.2f}  {' '.join(diff) or '-'}"
+                totals.append((np.mean(best), np.mean(mine)))
+            else:
+                totals.append((np.mean(best), float("nan")))
+            print(line + f"  ({time.perf_counter() - t:.1f} s)", flush=True)
+        b, m = np.mean(totals, axis=0)
+        print(f"{name:8} {'all':>4} {b:>14.2f} " + (f"{m:>7.2f}" if args.with_model else f"{'-':>7}"))
+
+
+if __name__ == "__main__":
+    main()
