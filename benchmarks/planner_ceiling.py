@@ -1,4 +1,5 @@
-"""The planner's ceiling: success with the Wall's true dynamics in place of the world model.
+"""The planner's ceiling and floor: success with the Wall's true dynamics in place of the world
+model, and with random actions.
 
     .venv/bin/python benchmarks/planner_ceiling.py [--model default] [--budget dinowm --budget bA ...]
                                                    [--seeds 3] [--episodes 50] [--with-model]
@@ -8,8 +9,10 @@ Plans the paired episodes `mbq plan` would plan (the starts and goals of `mbq go
 `mbq.plan.oracle.TrueDynamicsModel`: the same CEM/MPC, budget, noise and action normalisation as
 the model, but predictions from the environment itself. Episodes it fails are the planner's (its
 last-frame cost is the Euclidean distance, so a plan pressed against the wall beats the detour
-through the door); with --with-model the model is planned on the same episodes and the table shows
-both and where they differ. Figures only; nothing is asserted.
+through the door). The random-policy floor (`random_policy_episodes`: max_iter x goal_H random model
+actions, same latching) is printed beside it. With --with-model the model is planned on the same
+episodes and the table shows it and the episodes that only one of model and true dynamics solves.
+Figures only; nothing is asserted.
 """
 
 from __future__ import annotations
@@ -22,7 +25,7 @@ import torch
 
 from mbq.execute import draw_goals
 from mbq.model import load_model
-from mbq.plan import EpisodeSpec, episode_noise_seed, get_budget, plan_episodes
+from mbq.plan import EpisodeSpec, episode_noise_seed, get_budget, plan_episodes, random_policy_episodes
 from mbq.plan.oracle import TrueDynamicsModel
 
 
@@ -48,25 +51,26 @@ def main() -> None:
     oracle = TrueDynamicsModel(model)
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; model {args.model} "
           f"({model.info.get('weight_hash', '?')[:12]}); {args.episodes} episodes per seed")
-    print(f"{'budget':8} {'seed':>4} {'true dynamics':>14} {'model':>7}  episodes only one solves")
+    print(f"{'budget':8} {'seed':>4} {'random':>7} {'true dynamics':>14} {'model':>7}  episodes only one solves")
     for name in args.budget or ["dinowm", "bA", "bB"]:
         budget = get_budget(name)
         totals = []
         for seed in range(1, args.seeds + 1):
             specs = _specs(seed, args.episodes)
             t = time.perf_counter()
+            floor = np.mean([r.success for r in random_policy_episodes(model, specs, budget)])
             best = [r.success for r in plan_episodes(oracle, specs, budget)]
-            line = f"{name:8} {seed:>4} {np.mean(best):>14.2f}"
+            line = f"{name:8} {seed:>4} {floor:>7.2f} {np.mean(best):>14.2f}"
             if args.with_model:
                 mine = [r.success for r in plan_episodes(model, specs, budget)]
                 diff = [f"{e}:{'model' if m else 'true'}" for e, (b, m) in enumerate(zip(best, mine)) if b != m]
                 line += f" {np.mean(mine):>7.2f}  {' '.join(diff) or '-'}"
-                totals.append((np.mean(best), np.mean(mine)))
+                totals.append((floor, np.mean(best), np.mean(mine)))
             else:
-                totals.append((np.mean(best), float("nan")))
+                totals.append((floor, np.mean(best), float("nan")))
             print(line + f"  ({time.perf_counter() - t:.1f} s)", flush=True)
-        b, m = np.mean(totals, axis=0)
-        print(f"{name:8} {'all':>4} {b:>14.2f} " + (f"{m:>7.2f}" if args.with_model else f"{'-':>7}"))
+        f, b, m = np.mean(totals, axis=0)
+        print(f"{name:8} {'all':>4} {f:>7.2f} {b:>14.2f} " + (f"{m:>7.2f}" if args.with_model else f"{'-':>7}"))
 
 
 if __name__ == "__main__":

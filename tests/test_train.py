@@ -11,14 +11,14 @@ from typer.testing import CliRunner
 from mbq.cli import app
 from mbq.errors import InputError
 from mbq.model import load_model
-from mbq.model.train import TRAIN_PRESETS, Trajectories, generate_data, train_world_model
+from mbq.model.train import TRAIN_PRESETS, Trajectories, train_world_model, training_trajectories
 
 pytestmark = pytest.mark.slow
 
 
 @pytest.fixture(scope="module")
 def tiny_data() -> Trajectories:
-    return Trajectories.from_wall_dataset(generate_data(TRAIN_PRESETS["tiny"].data, img_size=16))
+    return training_trajectories(TRAIN_PRESETS["tiny"].data, img_size=16)
 
 
 def test_tiny_trains_end_to_end_and_its_losses_go_down(tiny_data):
@@ -27,6 +27,9 @@ def test_tiny_trains_end_to_end_and_its_losses_go_down(tiny_data):
     enc, pred = m["encoder_loss_curve"], m["predictor_loss_curve"]
     assert enc[-1] < 0.8 * enc[0]
     assert pred[-1] < 0.8 * pred[0]
+    # the second pass (loss along 2-step rollouts) ran from the one-step model and was measured
+    assert m["tune_predictor_steps"] > 0 and all(v == v for v in m["tune_predictor_loss_curve"])
+    assert m["tune_predictor_val_loss"] == m["tune_predictor_val_loss"]
     assert m["n_train"] + m["n_val"] == tiny_data.images.shape[0]
     roll = m["rollout"]
     assert len(roll["pos_err_px"]) == TRAIN_PRESETS["tiny"].eval_steps

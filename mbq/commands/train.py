@@ -18,6 +18,7 @@ _PHASES = {
     "encoder": "encoder (masked patches)",
     "encode": "encoding frames",
     "predictor": "predictor + decoder",
+    "tune": "predictor on multi-step rollouts",
     "eval": "held-out rollout",
 }
 
@@ -43,7 +44,9 @@ def train(
     import torch
 
     from mbq.model import get_preset, save_checkpoint
-    from mbq.model.train import TRAIN_PRESETS, TrainConfig, Trajectories, generate_data, train_world_model
+    from mbq.model.train import (
+        TRAIN_PRESETS, TrainConfig, generate_data, train_world_model, training_trajectories,
+    )
 
     cfg = get_preset(preset)
     tc = TRAIN_PRESETS.get(cfg.name, TrainConfig())
@@ -73,7 +76,7 @@ def train(
             ds = generate_data(tc.data, cfg.img_size, progress)
             if data is not None:
                 save_dataset(ds, data)
-        trajectories = Trajectories.from_wall_dataset(ds)
+        trajectories = training_trajectories(tc.data, cfg.img_size, base=ds)
         result = train_world_model(cfg, trajectories, config=tc, seed=seed, progress=progress)
     folder = save_checkpoint(
         result.model, out, seed=seed, dataset_hash=result.dataset_hash, metrics=result.metrics,

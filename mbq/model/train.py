@@ -20,6 +20,11 @@ Three phases, as DINO-WM with its frozen DINOv2 encoder:
    decaying rate gets more out of the few epochs a CPU affords).
    Option (off by default, not DINO-WM's): ``rollout_steps`` k > 1 applies the same loss along a
    k-step open-loop rollout (predicted frames fed back with the next action's embedding).
+   Then, for wall-small (``tune_epochs`` > 0; not DINO-WM's either), a short second pass at a lower
+   rate applies that loss along ``tune_steps``-step rollouts, starting from the one-step model: the
+   planner rolls 5 to 12 steps open loop, and this cut the held-out position error after six steps by
+   about a quarter and made the default model's plans as good as the true dynamics' at budget dinowm
+   (benchmarks/planner_ceiling.py), where the one-step model fell short by two episodes in fifty.
 3. At the same time the decoder trains on the detached visual latents (reconstruction MSE).
 
 Trajectories are split into training and validation by trajectory; the normalisation statistics come
@@ -37,7 +42,7 @@ from __future__ import annotations
 import hashlib
 import math
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any, Callable
 
 import torch
@@ -49,7 +54,7 @@ from mbq.model.checkpoint import build_model
 from mbq.model.config import ModelConfig, get_preset
 from mbq.model.world import Normalization, WorldModelNet
 
-# progress(phase, done, total, metrics): phase in {"data", "encoder", "encode", "predictor", "eval"}.
+# progress(phase, done, total, metrics): phase in {"data", "encoder", "encode", "predictor", "tune", "eval"}.
 Progress = Callable[[str, int, int, dict[str, float]], None]
 
 
@@ -61,6 +66,7 @@ class DataSpec:
     length: int = 40  # env steps (actions) per trajectory
     door_share: float = 0.4
     seed: int = 0
+    near_door: int = 1500  # extra random walks started near the door (see near_door_trajectories)
 
 
 @dataclass(frozen=True)
@@ -83,13 +89,18 @@ class TrainConfig:
     dec_batch: int = 64
     weight_decay: float = 0.01
     warmup_frac: float = 0.05
+    tune_epochs: float = 0.0  # a second predictor pass with the loss along tune_steps-step rollouts (0 = none)
+    tune_steps: int = 3
+    tune_lr: float = 3e-4
     eval_steps: int = 6  # model steps of the held-out open-loop rollout
 
     def __post_init__(self) -> None:
         if not 0.0 < self.val_frac < 0.5:
             raise ConfigError("val_frac must be in (0, 0.5)")
-        if self.enc_epochs < 0 or self.pred_epochs <= 0:
+        if self.enc_epochs < 0 or self.pred_epochs <= 0 or self.tune_epochs < 0:
             raise ConfigError("epochs must be positive")
+        if self.tune_epochs > 0 and self.tune_steps < 2:
+            raise ConfigError("tune_steps must be at least 2 (the first pass already trains one step)")
         if not 0.0 < self.mask_ratio < 1.0:
             raise ConfigError("mask_ratio must be in (0, 1)")
 
@@ -99,10 +110,11 @@ class TrainConfig:
 
 TRAIN_PRESETS: dict[str, TrainConfig] = {
     "tiny": TrainConfig(
-        data=DataSpec(episodes=48, length=15, door_share=0.3, seed=0),
+        data=DataSpec(episodes=48, length=15, door_share=0.3, seed=0, near_door=8),
         val_frac=0.2, enc_epochs=2, enc_batch=64, pred_epochs=4, pred_batch=64, pred_lr=2e-3, eval_steps=2,
+        tune_epochs=1, tune_steps=2,
     ),
-    "wall-small": TrainConfig(),
+    "wall-small": TrainConfig(enc_epochs=1.0, pred_epochs=6.0, tune_epochs=0.6),
     "dinowm": TrainConfig(pred_batch=32, enc_epochs=0),
 }
 
@@ -145,6 +157,14 @@ class Trajectories:
     def length(self) -> int:
         return self.actions.shape[1]
 
+    def concat(self, other: "Trajectories") -> "Trajectories":
+        """Both sets of trajectories (equal lengths and image sizes); the hash covers both hashes."""
+        h = hashlib.sha256(f"{self.content_hash}+{other.content_hash}".encode()).hexdigest()
+        return Trajectories(
+            torch.cat([self.images, other.images]), torch.cat([self.proprio, other.proprio]),
+            torch.cat([self.actions, other.actions]), content_hash=h,
+        )
+
     def subset(self, idx: torch.Tensor) -> "Trajectories":
         return Trajectories(self.images[idx], self.proprio[idx], self.actions[idx], content_hash="subset")
 
@@ -169,6 +189,46 @@ def generate_data(spec: DataSpec, img_size: int, progress: Progress | None = Non
         episodes=spec.episodes, length=spec.length, seed=spec.seed, img_size=img_size, door_share=spec.door_share,
         progress=lambda stage, done, total: report("data", done, total, {}),
     )
+
+
+def near_door_trajectories(spec: DataSpec, img_size: int) -> Trajectories:
+    """spec.near_door random walks of the original recipe, replayed from starts near the door.
+
+    Random walks from uniform starts rarely meet the wall just above or below the door, so a model
+    trained on them alone learns the door's edges loosely and lets plans slip through the wall there.
+    These walks (mbq.env.data's recipe, seed spec.seed + 1, no steered door episodes) start within
+    12 px of a wall face and 14 px of the door's centre row, mirrored in x where needed so that they
+    head towards the wall, and are replayed through mbq.env's own dynamics and renderer.
+    """
+    import numpy as np
+
+    from mbq.env import DEFAULT_LAYOUT, render_batch, rollout_batch
+    from mbq.env.data import generate_dataset
+
+    n, lay = spec.near_door, DEFAULT_LAYOUT
+    walks = generate_dataset(episodes=n, length=spec.length, seed=spec.seed + 1, img_size=img_size, door_share=0.0)
+    rng = np.random.default_rng([spec.seed, 1])
+    left = rng.random(n) < 0.5
+    gap = rng.uniform(0.5, 12.0, n)
+    x = np.where(left, lay.wall_x_min - gap, lay.wall_x_max + gap)
+    y = rng.uniform(lay.door_y - 14.0, lay.door_y + 14.0, n)
+    actions = walks.actions.astype(np.float64).copy()
+    away = np.sign(actions[..., 0].sum(1)) != np.where(left, 1.0, -1.0)
+    actions[away, :, 0] *= -1.0
+    states = rollout_batch(np.stack([x, y], axis=-1), actions, lay.wall_x, lay.door_y)
+    images = render_batch(states.reshape(-1, 2), img_size, lay.wall_x, lay.door_y)
+    return Trajectories(
+        torch.from_numpy(images.reshape(n, spec.length + 1, img_size, img_size, 3)),
+        torch.from_numpy(states.astype(np.float32)),
+        torch.from_numpy(actions.astype(np.float32)),
+    )
+
+
+def training_trajectories(spec: DataSpec, img_size: int, base: Any = None, progress: Progress | None = None) -> Trajectories:
+    """The training set of `spec`: `base` (a WallDataset; generated to spec when None) plus the
+    spec.near_door walks of `near_door_trajectories`."""
+    data = Trajectories.from_wall_dataset(base if base is not None else generate_data(spec, img_size, progress))
+    return data.concat(near_door_trajectories(spec, img_size)) if spec.near_door else data
 
 
 def normalization_from(data: Trajectories) -> Normalization:
@@ -338,7 +398,8 @@ def _rollout_loss(model: WorldModelNet, c: _Cached, i: torch.Tensor, t: torch.Te
 
 
 def _train_predictor(
-    model: WorldModelNet, train: _Cached, val: _Cached, tc: TrainConfig, gen: torch.Generator, progress: Progress
+    model: WorldModelNet, train: _Cached, val: _Cached, tc: TrainConfig, gen: torch.Generator, progress: Progress,
+    phase: str = "predictor",
 ) -> dict[str, float]:
     h = model.num_hist
     k = tc.rollout_steps
@@ -394,7 +455,7 @@ def _train_predictor(
             dec_opt.step()
         step += 1
         if step % 10 == 0 or step == total:
-            progress("predictor", step, total, {"loss": float(loss.detach()), "dec": float(dec_loss.detach())})
+            progress(phase, step, total, {"loss": float(loss.detach()), "dec": float(dec_loss.detach())})
     model.predictor.eval()
     return {
         "predictor_train_loss": float(loss.detach()),
@@ -500,6 +561,9 @@ def train_world_model(
     train_c = _Cached(model, train_d, _encode_all(model, train_d.images, progress))
     val_c = _Cached(model, val_d, _encode_all(model, val_d.images, progress))
     metrics.update(_train_predictor(model, train_c, val_c, tc, gen, progress))
+    if tc.tune_epochs > 0:
+        tune = replace(tc, pred_epochs=tc.tune_epochs, pred_lr=tc.tune_lr, rollout_steps=tc.tune_steps, warmup_frac=0.02)
+        metrics.update({f"tune_{k}": v for k, v in _train_predictor(model, train_c, val_c, tune, gen, progress, "tune").items()})
     for p in model.parameters():
         p.requires_grad_(True)
     model.eval()
@@ -518,6 +582,8 @@ __all__ = [
     "TrainResult",
     "Trajectories",
     "generate_data",
+    "near_door_trajectories",
+    "training_trajectories",
     "normalization_from",
     "rollout_error",
     "train_world_model",
