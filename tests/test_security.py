@@ -214,7 +214,7 @@ def test_a_bit_map_name_cannot_steer_where_the_artifact_goes(tmp_path, name):
         return {p for p in tmp_path.rglob("*") if not p.is_relative_to(arts)} | set(Path("/tmp").glob("mbq-escaped*"))
 
     before = outside()
-    r = runner.invoke(app, ["quantize", "map.toml", "-m", str(ckpt)])
+    r = runner.invoke(app, ["quantize", "map.toml", "-m", str(ckpt), "--db", str(work / "mbq.db")])
     assert r.exit_code == 0, r.output
     written = [p for p in (work / "mbq-artifacts").rglob("*") if p.is_file()]
     assert written, "no artifact written"
