@@ -22,9 +22,10 @@ Three phases, as DINO-WM with its frozen DINOv2 encoder:
    k-step open-loop rollout (predicted frames fed back with the next action's embedding).
    Then, for wall-small (``tune_epochs`` > 0; not DINO-WM's either), a short second pass at a lower
    rate applies that loss along ``tune_steps``-step rollouts, starting from the one-step model: the
-   planner rolls 5 to 12 steps open loop, and this cut the held-out position error after six steps by
-   about a quarter and made the default model's plans as good as the true dynamics' at budget dinowm
-   (benchmarks/planner_ceiling.py), where the one-step model fell short by two episodes in fifty.
+   planner rolls 5 to 12 steps open loop, and this pass cuts the held-out position error after six
+   steps by about a quarter. In a probe on the previous default model (already trained further on
+   the near-door walks), 0.6 epoch of it lifted dinowm success on the 50 episodes of seed 1 from
+   0.86 to 0.90; benchmarks/planner_ceiling.py compares the result with the true dynamics.
 3. At the same time the decoder trains on the detached visual latents (reconstruction MSE).
 
 Trajectories are split into training and validation by trajectory; the normalisation statistics come
