@@ -716,16 +716,16 @@ class Registry:
             # A read session commits too: it wrote nothing, and rollback would expire the loaded rows.
             s.commit()
         except sa_exc.IntegrityError as e:
-            s.rollback()
+            _rollback(s)
             msg = str(e.orig)
             if "UNIQUE" in msg or "PRIMARY KEY" in msg:
                 raise DuplicateError(f"already stored in registry {self.path}: {msg}") from e
             raise RegistryError(f"registry {self.path} refused the write: {msg}") from e
         except (sa_exc.DBAPIError, sqlite3.Error) as e:
-            s.rollback()
+            _rollback(s)
             raise _translate(e, self.path) from e
         except BaseException:
-            s.rollback()
+            _rollback(s)
             raise
         finally:
             s.close()
@@ -1699,6 +1699,19 @@ class ImportSummary:
 
 def _source_name(source: str) -> str:
     return source[len("import:") :] if source.startswith("import:") else source
+
+
+def _rollback(s: Session) -> None:
+    """Roll `s` back, unless its transaction has already ended.
+
+    A Ctrl-C can land inside `Session.commit` after the database committed (the session is then in
+    the `committed` state, where rollback is refused): the KeyboardInterrupt, not sqlalchemy's
+    complaint about the state, is what the caller must see.
+    """
+    try:
+        s.rollback()
+    except sa_exc.InvalidRequestError:
+        pass
 
 
 def _episode_record(ep: Any, var: VariantRow, budget: str, seed: int, signals: dict[str, float], source: str) -> EpisodeRecord:

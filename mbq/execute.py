@@ -471,8 +471,9 @@ def plan_cells(
         progress.start(total)
 
     def on_done(task: EpisodeTask, result: Any) -> None:
-        if commit_episode(reg, task, result):
-            outcome.planned += 1
+        with interrupt.deferred():  # a Ctrl-C waits until the episode is stored and counted
+            if commit_episode(reg, task, result):
+                outcome.planned += 1
         if progress is not None:
             progress.advance(task, result)
         interrupt.check()  # a Ctrl-C that an earlier step swallowed stops here, after the commit

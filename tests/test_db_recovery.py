@@ -117,3 +117,26 @@ def test_heartbeat_thread_keeps_held_runs_fresh(reg_run):
             time.sleep(0.05)
     assert age < 10
     assert reg.recover_stale_runs(grace_s=60) == []
+
+
+def test_a_ctrl_c_inside_commit_after_the_database_committed_is_still_a_ctrl_c(reg_run):
+    """KeyboardInterrupt raised in Session.commit once the database has committed (the session is in
+    the `committed` state, where sqlalchemy refuses a rollback): the interrupt reaches the caller, not
+    an InvalidRequestError, and the write is kept."""
+    from sqlmodel import Session
+
+    reg, run_id = reg_run
+    fired = []
+
+    def interrupt(session):
+        if not fired:
+            fired.append(True)
+            raise KeyboardInterrupt
+
+    sa.event.listen(Session, "after_commit", interrupt)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            _set(reg, run_id, error="written before the interrupt")
+    finally:
+        sa.event.remove(Session, "after_commit", interrupt)
+    assert fired and reg.run(run_id).error == "written before the interrupt"

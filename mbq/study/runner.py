@@ -530,8 +530,9 @@ def _plan(reg, rs, setups, executor, progress, outcome: StudyOutcome, version: s
             for res in executor.run(todo):
                 n_ok = 0
                 for e, r in zip(res.episodes, res.results):
-                    if commit_episode(reg, tasks[(res.run_id, e)], r):
-                        outcome.episodes_planned += 1
+                    with interrupt.deferred():  # a Ctrl-C waits until the episode is stored and counted
+                        if commit_episode(reg, tasks[(res.run_id, e)], r):
+                            outcome.episodes_planned += 1
                     n_ok += bool(r.success)
                 reg.close_run_if_complete(res.run_id, release=True)
                 beat.discard(res.run_id)
