@@ -69,12 +69,13 @@ def _on_sigint(signum, frame) -> None:
     # while copy.deepcopy is inside object.__reduce_ex__).
     # The request is also latched (`mbq.interrupt`), so planner loops honour it at their next safe point.
     interrupt.request()
+    now = time.monotonic()
+    if now - _last_sigint[0] < _REPEAT_S:
+        return
+    _last_sigint[0] = now
     if interrupt.deferring():
         return  # inside a commit: raised as soon as the commit is done (mbq.interrupt.deferred)
-    now = time.monotonic()
-    if now - _last_sigint[0] >= _REPEAT_S:
-        _last_sigint[0] = now
-        raise KeyboardInterrupt
+    raise KeyboardInterrupt
 
 
 def _install_sigint_handler():

@@ -43,6 +43,7 @@ def test_inside_a_deferred_section_the_press_waits_for_its_end():
                 pass
             done.append("committed")
     assert done == ["committed"]
+    _on_sigint(signal.SIGINT, None)  # pressed again while the deferred one is handled: the same request
 
 
 def test_nothing_is_raised_without_a_request():
