@@ -192,3 +192,14 @@ def test_errors_are_one_line(tmp_path):
 def test_shipped_studies_parse(name):
     spec = load_study(name)
     assert spec.name == name and spec.cells()
+
+
+def test_a_folder_named_like_a_shipped_study_does_not_hide_it(tmp_path, monkeypatch):
+    """`mbq study run paper` from a directory holding a folder `paper/` (say, an earlier run's output)."""
+    (tmp_path / "paper").mkdir()
+    monkeypatch.chdir(tmp_path)
+    assert load_study("paper").name == "paper"
+    r = runner.invoke(app, ["study", "show", "paper"])
+    assert r.exit_code == 0, r.output
+    (tmp_path / "mine").write_text(TINY_STUDY)  # a file without a suffix is still read as a file
+    assert load_study("mine").cells()

@@ -125,7 +125,9 @@ def list_shipped_studies() -> list[str]:
 def load_study(ref: str | Path) -> StudySpec:
     """Load a study by shipped name (`demo`, `paper`, `strict`) or by path to a TOML file."""
     path = Path(ref)
-    if not path.suffix and not path.exists():
+    # A bare name is a shipped study unless a file of that name exists (a folder called `paper` in the
+    # working directory, such as a study's own output, must not hide the shipped `paper`).
+    if not path.suffix and not path.is_file():
         shipped = SHIPPED_DIR / f"{ref}.toml"
         if not shipped.exists():
             raise UnknownNameError("study", str(ref), list_shipped_studies(), "or give a path to a .toml file")
