@@ -9,7 +9,6 @@ from __future__ import annotations
 import signal
 import sys
 import threading
-import time
 
 import typer
 from typer.core import TyperGroup
@@ -30,7 +29,6 @@ class MbqGroup(TyperGroup):
         # keep_sigint: the console entry point leaves mbq's handler in place until the process is gone,
         # so a second Ctrl-C during interpreter shutdown is still the same request, not a traceback.
         interrupt.clear()
-        _last_sigint[0] = float("-inf")
         previous = _install_sigint_handler()
         try:
             rv = super().main(
@@ -58,34 +56,14 @@ class MbqGroup(TyperGroup):
         sys.exit(rv if isinstance(rv, int) else 0)
 
 
-_REPEAT_S = 2.0  # a Ctrl-C this soon after the last one is taken as the same request
-_last_sigint = [float("-inf")]
-
-
-def _on_sigint(signum, frame) -> None:
-    # Ctrl-C pressed twice lands a second KeyboardInterrupt in the middle of the clean-up of the first
-    # (runs released, connections closed), where libraries print tracebacks: one Ctrl-C is one request.
-    # A later one raises again, for when the first was lost (CPython can swallow an exception raised
-    # while copy.deepcopy is inside object.__reduce_ex__).
-    # The request is also latched (`mbq.interrupt`), so planner loops honour it at their next safe point.
-    interrupt.request()
-    now = time.monotonic()
-    if now - _last_sigint[0] < _REPEAT_S:
-        return
-    _last_sigint[0] = now
-    if interrupt.deferring():
-        return  # inside a commit: raised as soon as the commit is done (mbq.interrupt.deferred)
-    raise KeyboardInterrupt
-
-
 def _install_sigint_handler():
-    """Route Ctrl-C through `_on_sigint`; returns the handler to restore (None off the main thread)."""
+    """Route Ctrl-C through `mbq.interrupt.on_sigint`; returns the handler to restore (None off the main thread)."""
     if threading.current_thread() is not threading.main_thread():
         return None
     previous = signal.getsignal(signal.SIGINT)
     if previous is not signal.default_int_handler:
         return None  # someone (a test runner, an embedding program) handles Ctrl-C: leave it to them
-    signal.signal(signal.SIGINT, _on_sigint)
+    signal.signal(signal.SIGINT, interrupt.on_sigint)
     return previous
 
 

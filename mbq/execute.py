@@ -507,8 +507,7 @@ def plan_cells(
                     reg.close_run_if_complete(rid, release=True)
                     beat.discard(rid)
     except KeyboardInterrupt:
-        # All the cells' runs, not only the heartbeat's list: a Ctrl-C can land between a claim and
-        # its `beat.add`; release_runs closes only the runs this process really holds.
+        # All the cells' runs: release_runs closes only the runs this process really holds.
         release_runs(reg, outcome.run_ids, "pending")
         raise Interrupted(
             f"interrupted after committing {outcome.planned} episode(s); the runs are resumable: "

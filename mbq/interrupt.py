@@ -7,14 +7,34 @@ a model is built, after an episode is committed): a request that was swallowed i
 
 `deferred()` marks a section a Ctrl-C must not cut (committing an episode and counting it): inside
 it the handler only latches the request, and leaving the section raises it.
+
+`on_sigint` is that handler (the CLI installs it): one Ctrl-C is one request, so a second press
+within REPEAT_S seconds does not land a second KeyboardInterrupt in the middle of the first one's
+clean-up (runs released, connections closed), where libraries print tracebacks; a later press raises
+again.
 """
 
 from __future__ import annotations
 
 import contextlib
+import time
 from typing import Iterator
 
-_state = {"requested": False, "depth": 0}
+REPEAT_S = 2.0  # a Ctrl-C this soon after the last one is taken as the same request
+_state = {"requested": False, "depth": 0, "last_press": float("-inf")}
+
+
+def on_sigint(signum, frame) -> None:
+    """The SIGINT handler: latch the request; raise KeyboardInterrupt unless it repeats a press of
+    the last REPEAT_S seconds or a `deferred()` section is running (which raises it when it ends)."""
+    request()
+    now = time.monotonic()
+    if now - _state["last_press"] < REPEAT_S:
+        return
+    _state["last_press"] = now
+    if deferring():
+        return
+    raise KeyboardInterrupt
 
 
 def request() -> None:
@@ -27,9 +47,10 @@ def requested() -> bool:
 
 
 def clear() -> None:
-    """Forget any earlier request (each CLI invocation starts afresh)."""
+    """Forget any earlier request and press (each CLI invocation starts afresh)."""
     _state["requested"] = False
     _state["depth"] = 0
+    _state["last_press"] = float("-inf")
 
 
 def deferring() -> bool:

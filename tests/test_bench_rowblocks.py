@@ -71,14 +71,16 @@ def test_small_calls_run_single_threaded_and_restore_the_count(monkeypatch):
     g = torch.Generator().manual_seed(1)
     imgs = torch.randint(0, 256, (8, 16, 16, 3), dtype=torch.uint8, generator=g)
     prop = torch.rand(8, 2, generator=g) * 50 + 7
+    before = torch.get_num_threads()
     torch.set_num_threads(2)
     try:
         with torch.inference_mode():
             z2 = m.encode(imgs, prop)
         after = torch.get_num_threads()
-    finally:
         torch.set_num_threads(1)
-    with torch.inference_mode():
-        z1 = m.encode(imgs, prop)
+        with torch.inference_mode():
+            z1 = m.encode(imgs, prop)
+    finally:
+        torch.set_num_threads(before)  # leave this worker's other tests the thread count they had
     assert seen == [1, 1] and after == 2
     assert torch.equal(z1.visual, z2.visual) and torch.equal(z1.proprio, z2.proprio)

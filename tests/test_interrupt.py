@@ -1,4 +1,4 @@
-"""The Ctrl-C latch (mbq.interrupt) and mbq's SIGINT handler, in this process."""
+"""The Ctrl-C latch and mbq's SIGINT handler (mbq.interrupt), in this process."""
 
 from __future__ import annotations
 
@@ -7,16 +7,14 @@ import signal
 import pytest
 
 from mbq import interrupt
-from mbq.cli import _last_sigint, _on_sigint
+from mbq.interrupt import on_sigint as _on_sigint
 
 
 @pytest.fixture(autouse=True)
 def _fresh():
     interrupt.clear()
-    _last_sigint[0] = float("-inf")
     yield
     interrupt.clear()
-    _last_sigint[0] = float("-inf")
 
 
 def test_the_handler_raises_and_latches():

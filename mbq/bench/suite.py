@@ -182,10 +182,8 @@ def resolve_bench_model(ref: str, folder: Path | None):
         model, desc = build_model(ref, seed=0), f"preset {ref} (random weights)"
     else:
         try:
-            loaded = load_model(ref)
-            model = getattr(loaded, "model", loaded)  # the contract's LoadedModel, or the net itself
-            info = getattr(model, "info", None) or {}
-            desc = f"{ref} (weights {str(info.get('weight_hash', '?'))[:12]})"
+            model = load_model(ref)
+            desc = f"{ref} (weights {str(model.info.get('weight_hash', '?'))[:12]})"
         except MbqError as e:
             if ref != "default":
                 raise

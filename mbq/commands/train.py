@@ -32,7 +32,7 @@ def train(
     out: Annotated[Optional[Path], typer.Option("--out", "-o", file_okay=False, help="Checkpoint folder to write.")] = None,
     seed: Annotated[int, typer.Option("--seed", min=0, help="Seed of initialisation, split, batches and masks.")] = 0,
     epochs: Annotated[
-        Optional[float], typer.Option("--epochs", min=0.01, help="Predictor epochs (default: the preset's).")
+        Optional[float], typer.Option("--epochs", min=0.01, help="Predictor epochs of the one-step pass (default: the preset's; a preset's multi-step pass follows).")
     ] = None,
     threads: Annotated[
         Optional[int], typer.Option("--threads", min=1, help="torch CPU threads (default: torch's choice).")

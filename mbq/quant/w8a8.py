@@ -140,10 +140,6 @@ def quantize_weight(weight: torch.Tensor) -> QuantizedWeight:
     return _RTN.quantize(weight, 8, _RTN_OPTIONS)
 
 
-def _int8_codes(qw: QuantizedWeight) -> torch.Tensor:
-    return (qw.codes.to(torch.int16) - 127).to(torch.int8)
-
-
 class W8A8:
     """The `w8a8` method: rtn int8 weight codes, plus the int8 execution path (`finalize`)."""
 
