@@ -3,7 +3,8 @@
 pos_embedding, transformer.layers.{i}.0.{norm, to_qkv, to_out.0}, transformer.layers.{i}.1.net.{0,1,4},
 transformer.norm. Differences from the original that do not change the function: the frame-block-causal
 mask is a non-persistent buffer (the original pins a plain tensor to CUDA), attention runs through
-scaled_dot_product_attention, and a single frame skips the mask altogether (it would allow everything).
+scaled_dot_product_attention, a single frame skips the mask altogether (it would allow everything), and
+in CPU inference the MLP's Linear + GELU run as one fused call (mbq.model.fused).
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from mbq.model.config import PredictorConfig
+from mbq.model.fused import linear_act
 
 
 def frame_causal_mask(num_patches: int, num_frames: int) -> torch.Tensor:
@@ -47,7 +49,9 @@ class FeedForward(nn.Module):
         )
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.net(x)
+        # self.net's order, with Linear + GELU fused where mbq.model.fused allows (same function)
+        norm, fc1, act, drop1, fc2, drop2 = self.net
+        return drop2(fc2(drop1(linear_act(norm(x), fc1, act))))
 
 
 class Transformer(nn.Module):

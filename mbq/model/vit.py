@@ -2,7 +2,8 @@
 
 A real DINOv2 ViT-S/14 state dict (patch_embed.proj, cls_token, pos_embed 1 x 1370 x 384, mask_token,
 blocks.{i}.{norm1, attn.qkv, attn.proj, ls1.gamma, norm2, mlp.fc1, mlp.fc2, ls2.gamma}, norm) loads
-into the ``dinowm`` preset's encoder unchanged. Attention uses torch's scaled_dot_product_attention.
+into the ``dinowm`` preset's encoder unchanged. Attention uses torch's scaled_dot_product_attention; in
+CPU inference the MLP's fc1 + GELU run as one fused call (mbq.model.fused).
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from mbq.model.config import EncoderConfig
+from mbq.model.fused import linear_act
 
 
 class PatchEmbed(nn.Module):
@@ -45,7 +47,7 @@ class Mlp(nn.Module):
         self.fc2 = nn.Linear(hidden, dim)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.fc2(self.act(self.fc1(x)))
+        return self.fc2(linear_act(x, self.fc1, self.act))  # fused on the CPU where allowed
 
 
 class LayerScale(nn.Module):
