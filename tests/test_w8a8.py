@@ -117,6 +117,29 @@ def test_apply_and_artifact_run_int8_layers_bit_identically(tmp_path):
     assert ((a.visual - f.visual).norm() / f.visual.norm()).item() < 0.05
 
 
+def test_artifact_builds_int8_layers_from_the_stored_codes(tmp_path, monkeypatch):
+    m = build_model("tiny", seed=3).eval()
+    rv = resolve_variant("w8a8", m)
+    folder = write_artifact(m, rv, tmp_path / "a").folder
+    import mbq.quant.artifact as art
+
+    dequantized = []
+    real = art._load_weight
+    monkeypatch.setattr(art, "_load_weight", lambda *a: dequantized.append(a[1]) or real(*a))
+    monkeypatch.setattr(W8A8Linear, "from_linear", classmethod(lambda cls, lin: pytest.fail("re-quantized a float weight")))
+    loaded = load_artifact(folder, m)
+    assert dequantized == []  # every 8-bit layer came straight from its codes
+    q = apply_variant(m, rv)  # re-quantizes nothing either: it hands its codes to finalize
+    template = {id(mod) for mod in m.modules()}
+    for (name, a), (_, b) in zip(q.named_modules(), loaded.named_modules()):
+        assert type(a) is type(b), name
+        if isinstance(a, W8A8Linear):
+            assert id(b) not in template
+            assert torch.equal(a.weight_t, b.weight_t) and torch.equal(a.weight_scale, b.weight_scale)
+            assert (a.bias is None) == (b.bias is None) and (a.bias is None or torch.equal(a.bias, b.bias))
+    assert count_w8a8_layers(m) == 0  # the template is untouched
+
+
 def test_predictor_only_w8a8_from_a_bit_map(tmp_path):
     m = build_model("tiny", seed=0).eval()
     f = tmp_path / "pred.toml"

@@ -96,11 +96,13 @@ def apply_variant(
         seen.add(id(t))
         if float_width(key, resolved) == 16:
             t.data.copy_(_through_half(t.data))
-    return finalize(out, resolved)
+    return finalize(out, resolved, qweights)
 
 
-def finalize(model: nn.Module, resolved: ResolvedVariant) -> nn.Module:
+def finalize(
+    model: nn.Module, resolved: ResolvedVariant, qweights: Mapping[str, QuantizedWeight] | None = None
+) -> nn.Module:
     """Hand a fake-quantized model to its method's `finalize` hook, if it has one (w8a8 swaps in
-    int8 layers there); the model in eval mode."""
+    int8 layers there, from `qweights` where given); the model in eval mode."""
     hook = getattr(get_method(resolved.method), "finalize", None)
-    return (hook(model, resolved) if hook is not None else model).eval()
+    return (hook(model, resolved, qweights) if hook is not None else model).eval()

@@ -29,7 +29,7 @@ from torch import nn
 
 from mbq.errors import ConfigError, IntegrityError, InputError
 from mbq.quant.apply import _check_layers, finalize, float_width, quantize_layers
-from mbq.quant.methods import apply_affine, n_groups, qmax_of
+from mbq.quant.methods import QuantizedWeight, apply_affine, get_method, n_groups, qmax_of
 from mbq.quant.pack import pack_codes, unpack_codes, unpack_levels
 from mbq.quant.size import SizeReport, size_report
 from mbq.quant.variants import ResolvedVariant
@@ -149,8 +149,8 @@ def read_artifact_json(folder: Path) -> dict[str, Any]:
     return doc
 
 
-def _load_weight(stored: dict[str, torch.Tensor], name: str, spec: dict[str, Any]) -> torch.Tensor:
-    """Dequantized (O, I) float32 weight of one packed layer (same arithmetic as `dequantize`)."""
+def _stored_codes(stored: dict[str, torch.Tensor], name: str, spec: dict[str, Any]):
+    """(packed codes, scales (O, G), zero points (O, G) or None) of one packed layer, checked."""
     key = f"{name}.weight"
     o, i = (int(x) for x in spec["shape"])
     bits, gs, sym = int(spec["bits"]), spec["group_size"], bool(spec["symmetric"])
@@ -164,9 +164,46 @@ def _load_weight(stored: dict[str, torch.Tensor], name: str, spec: dict[str, Any
         raise IntegrityError(f"artifact lacks the tensor {e.args[0]!r}") from None
     if tuple(scales.shape) != (o, ng) or scales.dtype != torch.float32:
         raise IntegrityError(f"artifact scales of {name} have shape {tuple(scales.shape)}, dtype {scales.dtype}")
-    offset = float(qmax_of(bits)) if sym else 0.0
+    return packed, scales, zeros
+
+
+def _load_weight(stored: dict[str, torch.Tensor], name: str, spec: dict[str, Any]) -> torch.Tensor:
+    """Dequantized (O, I) float32 weight of one packed layer (same arithmetic as `dequantize`)."""
+    packed, scales, zeros = _stored_codes(stored, name, spec)
+    o, i = (int(x) for x in spec["shape"])
+    bits = int(spec["bits"])
+    offset = float(qmax_of(bits)) if zeros is None else 0.0
     levels = torch.from_numpy(unpack_levels(packed.numpy(), bits, o * i, offset).reshape(o, i))
-    return apply_affine(levels, scales, zeros, gs)
+    return apply_affine(levels, scales, zeros, spec["group_size"])
+
+
+def _load_quantized(stored: dict[str, torch.Tensor], name: str, spec: dict[str, Any]) -> QuantizedWeight:
+    """One packed layer as the QuantizedWeight it was written from (codes unpacked, not dequantized)."""
+    packed, scales, zeros = _stored_codes(stored, name, spec)
+    o, i = (int(x) for x in spec["shape"])
+    bits = int(spec["bits"])
+    codes = torch.from_numpy(unpack_codes(packed.numpy(), bits, o * i).reshape(o, i))
+    return QuantizedWeight(codes, scales, zeros, bits, spec["group_size"])
+
+
+def _state_tensor(stored: dict[str, torch.Tensor], key: str, t: torch.Tensor, aliases: dict[str, str],
+                  layers: dict[str, dict[str, Any]]) -> torch.Tensor:
+    """The model's state-dict entry `key` (template tensor t) from the artifact, at t's dtype."""
+    if t.is_meta:
+        raise ConfigError("load_artifact needs a template model on a real device, not meta")
+    src = aliases.get(key, key)
+    mod = src.removesuffix(".weight")
+    if src.endswith(".weight") and mod in layers:
+        w = _load_weight(stored, mod, layers[mod])
+    elif src in stored:
+        w = stored[src]
+    else:
+        raise IntegrityError(f"artifact lacks the tensor {src!r} the model needs")
+    if tuple(w.shape) != tuple(t.shape):
+        raise IntegrityError(f"artifact tensor {key!r} has shape {tuple(w.shape)}, model expects {tuple(t.shape)}")
+    if w.dtype == torch.float16 and t.dtype == torch.float32:
+        w = torch.from_numpy(w.numpy().astype(np.float32))  # exact; numpy for the reason in apply_affine
+    return w.to(t.dtype)
 
 
 @torch.no_grad()
@@ -174,7 +211,9 @@ def load_artifact(folder: Path, model_template: nn.Module) -> nn.Module:
     """Load a packed artifact into a copy of `model_template` (same architecture, real device).
 
     Returns the dequantized model in eval mode; its weights are bit-identical to
-    `apply_variant(model, variant)` of the model the artifact was written from.
+    `apply_variant(model, variant)` of the model the artifact was written from. A method with its
+    own run-time layers (w8a8's `build_layer`) gets them built straight from the stored codes, so
+    those layers are neither copied from the template nor dequantized.
     Raises IntegrityError if the weights file does not match its recorded sha256.
     """
     folder = Path(folder)
@@ -195,33 +234,48 @@ def load_artifact(folder: Path, model_template: nn.Module) -> nn.Module:
     layers: dict[str, dict[str, Any]] = doc["layers"]
     aliases: dict[str, str] = doc.get("aliases", {})
     template_sd = model_template.state_dict()
+    runtime = _runtime_layers(resolved, stored, layers, aliases, template_sd)
     sd: dict[str, torch.Tensor] = {}
     for key, t in template_sd.items():
-        if t.is_meta:
-            raise ConfigError("load_artifact needs a template model on a real device, not meta")
-        src = aliases.get(key, key)
-        mod = src.removesuffix(".weight")
-        if src.endswith(".weight") and mod in layers:
-            w = _load_weight(stored, mod, layers[mod])
-        elif src in stored:
-            w = stored[src]
-        else:
-            raise IntegrityError(f"artifact lacks the tensor {src!r} the model needs")
-        if tuple(w.shape) != tuple(t.shape):
-            raise IntegrityError(f"artifact tensor {key!r} has shape {tuple(w.shape)}, model expects {tuple(t.shape)}")
-        if w.dtype == torch.float16 and t.dtype == torch.float32:
-            w = torch.from_numpy(w.numpy().astype(np.float32))  # exact; numpy for the reason in apply_affine
-        sd[key] = w.to(t.dtype)
-    model = _structural_copy(model_template)
+        if key.rpartition(".")[0] not in runtime:
+            sd[key] = _state_tensor(stored, key, t, aliases, layers)
+    for mod, layer in runtime.items():
+        sd.update({f"{mod}.{k}": v for k, v in layer.state_dict().items()})
+    modules = dict(model_template.named_modules())
+    model = _structural_copy(model_template, {id(modules[m]): layer for m, layer in runtime.items()})
     model.load_state_dict(sd, strict=True, assign=True)
     return finalize(model, resolved)
 
 
-def _structural_copy(template: nn.Module) -> nn.Module:
+def _runtime_layers(resolved: ResolvedVariant, stored: dict[str, torch.Tensor], layers: dict[str, dict[str, Any]],
+                    aliases: dict[str, str], template_sd: dict[str, torch.Tensor]) -> dict[str, nn.Module]:
+    """{layer name: run-time module} built by the method's `build_layer` hook from the stored codes.
+
+    Only for layers whose weight and bias no other state-dict name shares (a shared tensor must stay
+    one tensor, so such layers take the ordinary path and the method's finalize).
+    """
+    build = getattr(get_method(resolved.method), "build_layer", None)
+    if build is None:
+        return {}
+    shared = set(aliases) | set(aliases.values())
+    out: dict[str, nn.Module] = {}
+    for mod, spec in layers.items():
+        wkey, bkey = f"{mod}.weight", f"{mod}.bias"
+        if wkey in shared or bkey in shared or wkey not in template_sd:
+            continue
+        bias = _state_tensor(stored, bkey, template_sd[bkey], aliases, layers) if bkey in template_sd else None
+        layer = build(_load_quantized(stored, mod, spec), bias)
+        if layer is not None:
+            out[mod] = layer.to(template_sd[wkey].device)
+    return out
+
+
+def _structural_copy(template: nn.Module, replace: dict[int, nn.Module] | None = None) -> nn.Module:
     """A deep copy of `template` whose state-dict tensors are meta placeholders (to be assigned), so
     the template's weights are never copied only to be overwritten. Other attributes (e.g.
-    non-persistent buffers such as attention masks) are copied as usual."""
-    memo: dict[int, Any] = {}
+    non-persistent buffers such as attention masks) are copied as usual. `replace` maps id(submodule
+    of template) to the module the copy gets in its place (not copied)."""
+    memo: dict[int, Any] = dict(replace or {})
     for t in template.state_dict(keep_vars=True).values():
         if id(t) in memo:
             continue

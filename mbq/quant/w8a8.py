@@ -117,6 +117,18 @@ class W8A8Linear(nn.Module):
         out = cls(torch.from_numpy(codes), torch.from_numpy(scale), bias)
         return out if linear.weight.device.type == "cpu" else out.to(linear.weight.device)
 
+    @classmethod
+    def from_quantized(cls, qw: QuantizedWeight, bias: torch.Tensor | None) -> "W8A8Linear":
+        """A W8A8Linear straight from 8-bit symmetric per-channel codes (w8a8's own `quantize_weight`
+        form, stored codes c in [0, 254] with zero point 127): the int8 codes are c - 127, the scales
+        are the stored ones. Gives the layer `from_linear` gives for the dequantized weight, without
+        re-quantizing it (the artifact loader's fast path)."""
+        if qw.bits != 8 or not qw.symmetric or qw.group_size is not None:
+            raise ConfigError("W8A8Linear needs 8-bit symmetric per-channel codes")
+        codes = (qw.codes.cpu().numpy().astype(np.int16) - 127).astype(np.int8)
+        out = cls(torch.from_numpy(codes), qw.scales.reshape(-1), bias)
+        return out if qw.codes.device.type == "cpu" else out.to(qw.codes.device)
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         shape = x.shape
         x2 = x.reshape(-1, self.in_features)
@@ -163,12 +175,23 @@ class W8A8:
         self.canonical_options(options)
         return quantize_weight(weight)
 
+    def build_layer(self, qw: QuantizedWeight, bias: torch.Tensor | None) -> nn.Module | None:
+        """The run-time module of one packed layer, built from its codes (or None to leave the layer a
+        dequantized float Linear): used by `load_artifact`, so loading never round-trips through floats."""
+        if qw.bits != 8 or not qw.symmetric or qw.group_size is not None:
+            return None
+        return W8A8Linear.from_quantized(qw, None if bias is None else bias.detach())
+
     @torch.no_grad()
-    def finalize(self, model: nn.Module, resolved: Any) -> nn.Module:
+    def finalize(
+        self, model: nn.Module, resolved: Any, qweights: Mapping[str, QuantizedWeight] | None = None
+    ) -> nn.Module:
         """Swap the 8-bit Linear layers of `model` (in place) for W8A8Linear; returns the model.
 
-        model: a fake-quantized copy (its 8-bit weights already equal their dequantized codes, so
-        re-quantizing them gives those same codes back).
+        model: a fake-quantized copy. qweights: the layers' codes where the caller has them
+        (`apply_variant`); other layers are re-quantized from their weights, which already equal
+        their dequantized codes, so that gives the same codes and scales back. Layers that are
+        W8A8Linear already (built by the artifact loader) are left as they are.
         """
         for name, bits in resolved.bitmap.items():
             if bits != 8:
@@ -176,9 +199,15 @@ class W8A8:
             parent_name, _, leaf = name.rpartition(".")
             parent = model.get_submodule(parent_name) if parent_name else model
             lin = getattr(parent, leaf)
+            if isinstance(lin, W8A8Linear):
+                continue
             if not isinstance(lin, nn.Linear):
                 raise ConfigError(f"w8a8: {name} is not a Linear layer")
-            setattr(parent, leaf, W8A8Linear.from_linear(lin))
+            if qweights is not None and name in qweights:
+                layer = W8A8Linear.from_quantized(qweights[name], None if lin.bias is None else lin.bias.detach())
+            else:
+                layer = W8A8Linear.from_linear(lin)
+            setattr(parent, leaf, layer)
         return model
 
 
