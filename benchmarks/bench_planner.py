@@ -23,7 +23,8 @@ import torch
 
 from mbq.errors import MbqError
 from mbq.plan import get_budget, load_budgets
-from mbq.plan.bench import bench_planner, bench_specs, matmul_peak, rollout_flop_rate
+from mbq.bench.measure import matmul_rates, rollout_rate
+from mbq.plan.bench import bench_planner, bench_specs
 
 
 def _model(ref: str):
@@ -70,12 +71,12 @@ def main() -> None:
               f"outcomes bit-identical: {r.identical}")
     if not args.no_flops:
         t = time.perf_counter()
-        peak = matmul_peak()
-        flops, secs = rollout_flop_rate(model, budget, args.episodes)
-        rate = flops / secs
-        print(f"predictor rollout ({args.episodes} x {budget.samples} sequences x {budget.goal_H} steps): "
-              f"{flops / 1e9:.1f} GFLOP in {secs:.3f} s = {rate / 1e9:.1f} GFLOP/s; "
-              f"fp32 matmul peak {peak / 1e9:.1f} GFLOP/s; fraction {rate / peak:.1%} "
+        peak = matmul_rates()[0]
+        ro = rollout_rate(model, budget, args.episodes)
+        peak = max(peak, matmul_rates()[0])  # best of before and after: drift on a shared machine
+        print(f"predictor rollout ({ro.sequences} sequences x {ro.horizon} steps): "
+              f"{ro.flops / 1e9:.1f} GFLOP in {ro.seconds:.3f} s = {ro.rate / 1e9:.1f} GFLOP/s; "
+              f"fp32 matmul peak {peak / 1e9:.1f} GFLOP/s; fraction {ro.rate / peak:.1%} "
               f"(measured in {time.perf_counter() - t:.1f} s)")
 
 

@@ -16,6 +16,7 @@ from mbq.bench.suite import check_device
 from mbq.cli import app
 from mbq.errors import ConfigError
 from mbq.model import ModelConfig, build_model
+from mbq.model.fused import flop_formulas
 from mbq.plan.protocol import Latent
 
 runner = CliRunner()
@@ -29,7 +30,7 @@ def test_analytic_rollout_flops_equal_torchs_count(num_hist, horizon):
     z0 = Latent(torch.randn(40, 1, cfg.num_patches, cfg.visual_dim, generator=g),
                 torch.randn(40, 1, cfg.proprio_emb_dim, generator=g))
     acts = torch.randn(40, horizon, cfg.model_action_dim, generator=g)
-    counter = FlopCounterMode(display=False)
+    counter = FlopCounterMode(display=False, custom_mapping=flop_formulas())  # + the fused MLP op
     # the math backend spells attention out as matrix products, which the counter sees
     with torch.inference_mode(), sdpa_kernel(SDPBackend.MATH), counter:
         m.rollout(z0, acts)
@@ -73,6 +74,9 @@ def test_quick_bench_end_to_end_json():
     assert a["identical"] is True and a["loop_s"] > 0 and a["speedup"] > 0
     assert d["rollout"]["flops"] > 0 and 0 < d["rollout_fraction"] and d["matmul_peak"] > 0
     assert d["rollout_cpu_fraction"] > 0 and d["matmul_peak_cpu"] > 0
+    one = d["rollout_one"]
+    assert one["sequences"] * 2 == d["rollout"]["sequences"] and one["flops"] * 2 == d["rollout"]["flops"]
+    assert d["rollout_batching_gain"] == pytest.approx(d["rollout"]["rate"] / one["rate"])
     rows = {r["variant"]: r for r in d["variants"]}
     assert set(rows) == {"fp32", "uniform_int4", "w8a8"}
     assert rows["w8a8"]["method"] == "w8a8" and len({r["content_hash"] for r in rows.values()}) == 3
@@ -91,7 +95,7 @@ def test_quick_bench_prints_the_tables():
     assert res.exit_code == 0, res.output
     out = res.stdout
     for key in ("machine:", "torch ", "threads", "episodes/min", "batched / loop", "matmul peak", "fraction",
-                "peak RSS MiB", "load / fp32", "w8a8 vs fp32", "mbq plan at bA_quick", "study 'paper' projected"):
+                "peak RSS MiB", "load / fp32", "in one episode's layout", "w8a8 vs fp32", "mbq plan at bA_quick", "study 'paper' projected"):
         assert key in out, key
     assert "w8a8" in out and "uniform_int4" in out
 

@@ -8,7 +8,8 @@ child process so its peak memory is its own; see mbq.bench.child):
    and whether both gave bit-identical outcomes;
 3. one CEM step's predictor rollouts (episodes x samples sequences of goal_H steps): FLOPs counted
    analytically (mbq.bench.flops) over the best wall time, against the fp32 2048^3 matmul peak
-   measured in this process at the same thread count;
+   measured in this process at the same thread count; and the same for one episode's rollouts (the
+   per-episode loop's layout), whose ratio bounds what batching episodes can gain;
 4. per variant: bytes on disk of its packed artifact, `load_artifact` time (best of 3, with its ratio
    to the fp32 artifact), planning time per episode at bA, the child's peak resident memory;
 5. w8a8 against fp32: the rollout time ratio (same inputs, interleaved rounds) and the planning-time ratio;
@@ -107,6 +108,14 @@ class BenchReport:
     plan_peak_rss_bytes: int | None = None  # a real `mbq plan` at bA (fp32)
     projection: StudyProjection | None = None
     notes: list[str] = field(default_factory=list)
+    # the same rollouts in one episode's layout (samples sequences): what the per-episode loop runs
+    rollout_one: RolloutRate | None = None
+
+    @property
+    def rollout_batching_gain(self) -> float | None:
+        """Rollout FLOP rate with all episodes batched / with one episode: the most that batching
+        episodes can speed up the planner's model work (the rest is call overhead)."""
+        return None if self.rollout_one is None else self.rollout.rate / self.rollout_one.rate
 
     @property
     def rollout_fraction(self) -> float:
@@ -143,6 +152,8 @@ class BenchReport:
             "rollout_fraction": self.rollout_fraction,
             "matmul_peak_cpu": self.matmul_peak_cpu,
             "rollout_cpu_fraction": self.rollout_cpu_fraction,
+            "rollout_one": None if self.rollout_one is None else self.rollout_one.to_dict(),
+            "rollout_batching_gain": self.rollout_batching_gain,
             "variants": [
                 {**v.to_dict(), "load_ratio_vs_fp32": self.load_ratio(v.variant)} for v in self.variants
             ],
@@ -327,6 +338,7 @@ def run_bench(
         peak_n = 256 if quick else 2048
         peak, peak_cpu = matmul_rates("cpu", peak_n)
         roll = rollout_rate(model, budgets["bA"], n, repeat=1 if quick else 2)
+        roll_one = rollout_rate(model, budgets["bA"], 1, repeat=1 if quick else 3)
         p2, c2 = matmul_rates("cpu", peak_n)  # best of before and after: drift on a shared machine
         peak, peak_cpu = max(peak, p2), max(peak_cpu, c2)
         rows: list[VariantRow] = []
@@ -351,7 +363,7 @@ def run_bench(
             notes.append("--quick: tiny budgets and 2 episodes; the figures show the code runs, not its speed")
     return BenchReport(
         machine=machine_info("cpu"), model=desc, quick=quick, episodes=n, throughput=[t_a, t_b], matmul_peak=peak,
-        matmul_peak_cpu=peak_cpu, rollout=roll, variants=rows, w8a8_rollout_ratio=ratio, plan_peak_rss_bytes=rss, projection=proj, notes=notes,
+        matmul_peak_cpu=peak_cpu, rollout=roll, rollout_one=roll_one, variants=rows, w8a8_rollout_ratio=ratio, plan_peak_rss_bytes=rss, projection=proj, notes=notes,
     )
 
 

@@ -60,6 +60,13 @@ def _render_cpu(rep) -> None:
         f"fraction {rep.rollout_fraction:.1%}; per CPU second {ro.cpu_rate / 1e9:.1f} vs "
         f"{rep.matmul_peak_cpu / 1e9:.1f} GFLOP = {rep.rollout_cpu_fraction:.1%}"
     )
+    one = rep.rollout_one
+    if one is not None:
+        console.print(
+            f"  in one episode's layout ({one.sequences} sequences, as the per-episode loop runs them): "
+            f"{one.rate / 1e9:.1f} GFLOP/s = {one.rate / rep.matmul_peak:.1%} of the peak; batching "
+            f"{ro.sequences // max(one.sequences, 1)} episodes raises the rollout rate {rep.rollout_batching_gain:.2f}x"
+        )
 
     if rep.variants:
         v = Table(title="Variants (each in a fresh process)", title_justify="left")

@@ -16,6 +16,7 @@ would. Its rows never depend on how many rows share a call (from two rows up; th
 have hundreds), which the planner's batch-invariance relies on.
 
 `FUSED_LINEAR_GELU` says whether the op exists and works here; it is probed once at import.
+`flop_formulas()` teaches torch's FlopCounterMode the fused op's FLOPs (it knows only aten's).
 """
 
 from __future__ import annotations
@@ -67,3 +68,17 @@ def linear_act(x: torch.Tensor, linear: nn.Module, act: nn.Module) -> torch.Tens
     flat = x.reshape(-1, x.shape[-1])
     out = torch.ops.mkldnn._linear_pointwise(flat, linear.weight, linear.bias, "gelu", [], "none")
     return out.reshape(*x.shape[:-1], out.shape[-1])
+
+
+def flop_formulas() -> dict:
+    """FlopCounterMode(custom_mapping=...) entries for the fused op: 2 M K N, like aten's linear."""
+    if not FUSED_LINEAR_GELU:
+        return {}
+
+    def linear_pointwise(x_shape, w_shape, *args, out_shape=None, **kwargs) -> int:
+        m = 1
+        for d in x_shape[:-1]:
+            m *= d
+        return 2 * m * x_shape[-1] * w_shape[0]
+
+    return {torch.ops.mkldnn._linear_pointwise: linear_pointwise}  # keyed by the overload packet
