@@ -35,7 +35,7 @@ def main() -> None:
     ap.add_argument("--preset", default="dinowm")
     ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0 = leave the default)")
-    ap.add_argument("--variants", default="uniform_int4,uniform_int3,mixed_int6,uniform_int4_asym_g128")
+    ap.add_argument("--variants", default="uniform_int8,uniform_int4,uniform_int3,mixed_int6,uniform_int4_asym_g128,w8a8")
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)

@@ -2,8 +2,10 @@
 
     python -m mbq.bench.child REQUEST.json RESULT.json
 
-REQUEST is {"mode": "variant", ...} (load a packed artifact and plan with it) or
-{"mode": "cli", "args": [...]} (run one mbq command in-process, e.g. `plan`). RESULT gets the
+REQUEST is {"mode": "variant", ...} (load a packed artifact and plan with it), {"mode": "loads", ...}
+(time `load_artifact` of several artifacts in interleaved rounds, so every variant's load time is
+measured under the same conditions and their ratios mean something) or {"mode": "cli", "args": [...]}
+(run one mbq command in-process, e.g. `plan`). RESULT gets the
 figures plus the process's peak resident memory: ru_maxrss of RUSAGE_SELF (KiB on Linux) and
 VmHWM from /proc/self/status where it exists.
 """
@@ -69,6 +71,27 @@ def _variant(req: dict) -> dict:
     }
 
 
+def _loads(req: dict) -> dict:
+    import torch
+
+    from mbq.model import load_model
+    from mbq.quant import load_artifact
+
+    torch.set_num_threads(int(req["threads"]))
+    template = load_model(req["model"])
+    folders = {name: Path(f) for name, f in req["artifacts"].items()}
+    for f in folders.values():
+        load_artifact(f, template)  # untimed: file cache, first-call costs
+    best = {name: float("inf") for name in folders}
+    for _ in range(int(req.get("rounds", 7))):
+        for name, f in folders.items():
+            t = time.perf_counter()
+            model = load_artifact(f, template)
+            best[name] = min(best[name], time.perf_counter() - t)
+            del model
+    return {"load_s": best}
+
+
 def _cli(req: dict) -> dict:
     from mbq.cli import main as cli_main
 
@@ -85,7 +108,7 @@ def _cli(req: dict) -> dict:
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     req = json.loads(Path(argv[0]).read_text())
-    out = _variant(req) if req["mode"] == "variant" else _cli(req)
+    out = {"variant": _variant, "loads": _loads, "cli": _cli}[req["mode"]](req)
     out["peak_rss_bytes"] = peak_rss_bytes()
     Path(argv[1]).write_text(json.dumps(out))
     return 0

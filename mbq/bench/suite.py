@@ -10,8 +10,9 @@ child process so its peak memory is its own; see mbq.bench.child):
    analytically (mbq.bench.flops) over the best wall time, against the fp32 2048^3 matmul peak
    measured in this process at the same thread count; and the same for one episode's rollouts (the
    per-episode loop's layout), whose ratio bounds what batching episodes can gain;
-4. per variant: bytes on disk of its packed artifact, `load_artifact` time (best of 3, with its ratio
-   to the fp32 artifact), planning time per episode at bA, the child's peak resident memory;
+4. per variant: bytes on disk of its packed artifact, `load_artifact` time (best of LOAD_ROUNDS
+   interleaved rounds over all variants in one child process, with its ratio to the fp32 artifact),
+   planning time per episode at bA and the peak resident memory of a child of its own;
 5. w8a8 against fp32: the rollout time ratio (same inputs, interleaved rounds) and the planning-time ratio;
 6. the peak resident memory of a real `mbq plan` at bA (fp32, 10 episodes), in a child process;
 7. the projected wall time of the `paper` study: its distinct cells (two names of one configuration
@@ -49,6 +50,7 @@ QUICK_BUDGETS = {
     "bB": Budget("bB_quick", goal_H=3, opt_steps=1, max_iter=2, samples=32, topk=4),
 }
 CHILD_TIMEOUT_S = 3600
+LOAD_ROUNDS = 7  # interleaved rounds of artifact loads (best of each)
 
 
 @dataclass(frozen=True)
@@ -225,21 +227,30 @@ def variant_rows(
     model, ckpt: Path, names: tuple[str, ...], budget: Budget, episodes: int, folder: Path, *,
     device: str = "cpu", on_row: Callable[[VariantRow], None] | None = None,
 ) -> list[VariantRow]:
-    """Write each variant's packed artifact, then load and plan with it in a fresh child process."""
+    """Write each variant's packed artifact; time all their loads in one child process (interleaved
+    rounds, best of each), then load and plan with each in a fresh child process of its own."""
     from mbq.quant import resolve_variant, write_artifact
 
-    rows = []
+    written = {}
     for name in names:
         rv = resolve_variant(name, model)
-        info = write_artifact(model, rv, folder / f"artifact-{name}")
+        written[name] = (rv, write_artifact(model, rv, folder / f"artifact-{name}"))
+    threads = torch.get_num_threads()
+    loads = _run_child(
+        {"mode": "loads", "model": str(ckpt), "artifacts": {n: str(i.folder) for n, (_, i) in written.items()},
+         "threads": threads, "rounds": LOAD_ROUNDS},
+        folder, "loads",
+    )["load_s"]
+    rows = []
+    for name, (rv, info) in written.items():
         res = _run_child(
             {"mode": "variant", "model": str(ckpt), "artifact": str(info.folder), "budget": budget.to_dict(),
-             "episodes": episodes, "threads": torch.get_num_threads(), "device": device},
+             "episodes": episodes, "threads": threads, "device": device, "load_repeat": 1},
             folder, f"variant-{name}",
         )
         row = VariantRow(
             variant=name, content_hash=rv.content_hash, method=rv.method, disk_bytes=info.disk_bytes,
-            load_s=res["load_s"], plan_s_per_episode=res["plan_s"] / res["episodes"],
+            load_s=loads[name], plan_s_per_episode=res["plan_s"] / res["episodes"],
             plan_cpu_s_per_episode=res["plan_cpu_s"] / res["episodes"], peak_rss_bytes=res["peak_rss_bytes"],
             success_rate=res["success_rate"],
         )
@@ -337,7 +348,7 @@ def run_bench(
         say("matmul peak and rollout FLOP rate")
         peak_n = 256 if quick else 2048
         peak, peak_cpu = matmul_rates("cpu", peak_n)
-        roll = rollout_rate(model, budgets["bA"], n, repeat=1 if quick else 2)
+        roll = rollout_rate(model, budgets["bA"], n, repeat=1 if quick else 3)
         roll_one = rollout_rate(model, budgets["bA"], 1, repeat=1 if quick else 3)
         p2, c2 = matmul_rates("cpu", peak_n)  # best of before and after: drift on a shared machine
         peak, peak_cpu = max(peak, p2), max(peak_cpu, c2)
