@@ -266,7 +266,8 @@ def _runtime_layers(resolved: ResolvedVariant, stored: dict[str, torch.Tensor], 
         bias = _state_tensor(stored, bkey, template_sd[bkey], aliases, layers) if bkey in template_sd else None
         layer = build(_load_quantized(stored, mod, spec), bias)
         if layer is not None:
-            out[mod] = layer.to(template_sd[wkey].device)
+            device = template_sd[wkey].device
+            out[mod] = layer if device.type == "cpu" else layer.to(device)  # built on the CPU
     return out
 
 
