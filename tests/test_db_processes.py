@@ -59,6 +59,14 @@ def _n_episodes(db):
         return 0
 
 
+def _n_running(db) -> int:
+    try:
+        with sqlite3.connect(f"file:{db}?mode=ro", uri=True, timeout=5) as c:
+            return c.execute("SELECT COUNT(*) FROM runs WHERE state = 'running'").fetchone()[0]
+    except sqlite3.Error:
+        return 0
+
+
 def test_concurrent_plans_store_every_episode_once(tmp_path, env):
     db = tmp_path / "shared.db"
     procs = [subprocess.Popen(_cmd(db), env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True) for _ in range(3)]
@@ -81,15 +89,19 @@ def test_sigkill_mid_sweep_then_rerun_equals_an_uninterrupted_run(tmp_path, env)
 
     p = subprocess.Popen(_cmd(db), env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.monotonic() + 180
-    while _n_episodes(db) < 4 and p.poll() is None and time.monotonic() < deadline:
-        time.sleep(0.05)
+    # kill it inside a run (one in state 'running'), after at least two runs' episodes are stored
+    while not (_n_episodes(db) >= 4 and _n_running(db)) and p.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.02)
     assert p.poll() is None, "the sweep finished before it could be killed"
     p.send_signal(signal.SIGKILL)
     p.wait()
     partial = _n_episodes(db)
     assert 4 <= partial < len(reference)
+    # the sweep may have finished that run between the poll and the kill: then nothing is left to recover
+    left_running = _n_running(db)
 
     r = subprocess.run(_cmd(db), env=env, capture_output=True, text=True, timeout=240)
     assert r.returncode == 0, r.stdout + r.stderr
-    assert "recovered" in r.stdout and f"{len(reference) - partial} episodes planned now" in r.stdout
+    assert f"{len(reference) - partial} episodes planned now" in r.stdout
+    assert ("recovered" in r.stdout) == bool(left_running), r.stdout
     assert _outcomes(db) == reference
