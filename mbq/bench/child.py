@@ -5,9 +5,9 @@
 REQUEST is {"mode": "variant", ...} (load a packed artifact and plan with it), {"mode": "loads", ...}
 (time `load_artifact` of several artifacts in interleaved rounds, so every variant's load time is
 measured under the same conditions and their ratios mean something) or {"mode": "cli", "args": [...]}
-(run one mbq command in-process, e.g. `plan`). RESULT gets the
-figures plus the process's peak resident memory: ru_maxrss of RUSAGE_SELF (KiB on Linux) and
-VmHWM from /proc/self/status where it exists.
+(run one mbq command in-process, e.g. `plan`). RESULT gets the figures plus the process's peak
+resident memory: ru_maxrss of RUSAGE_SELF (KiB on Linux) and VmHWM from /proc/self/status where it
+exists.
 """
 
 from __future__ import annotations

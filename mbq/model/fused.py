@@ -1,11 +1,11 @@
 """Linear + exact GELU as one oneDNN call on the CPU (inference only).
 
 Why: in the planner's rollouts the predictor's MLP is a (tokens x 68) @ (68 x 272) product followed by
-an exact GELU over its (tokens x 272) output; the GELU is a separate pass over memory that costs about
-half as much as the product itself (profile in the README's performance notes). oneDNN, which torch's
-CPU build ships, can apply the GELU inside the product's epilogue (`torch.ops.mkldnn._linear_pointwise`,
-the kernel torch's own compiler emits for this pattern), so the activation is computed while the
-output tile is still in registers.
+an exact GELU over its (tokens x 272) output. Run as two calls, the GELU is a separate pass over that
+output: 9 % of a rollout's CPU time in a profile of one 2048-token block, against 40 % for all the
+Linear layers together. oneDNN, which torch's CPU build ships, can apply the GELU as a post-op of the
+product (`torch.ops.mkldnn._linear_pointwise`, a private op of torch's CPU build), while the output
+is still in cache; the rollouts ran about 6 % faster (README, measured figures).
 
 The fused call is used only where it computes the same function: CPU, float32, no autograd, a plain
 nn.Linear, an nn.GELU with approximate='none'. Everything else (training, GPUs, other dtypes, the

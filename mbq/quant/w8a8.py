@@ -180,7 +180,7 @@ class W8A8:
         dequantized float Linear): used by `load_artifact`, so loading never round-trips through floats."""
         if qw.bits != 8 or not qw.symmetric or qw.group_size is not None:
             return None
-        return W8A8Linear.from_quantized(qw, None if bias is None else bias.detach())
+        return W8A8Linear.from_quantized(qw, bias)
 
     @torch.no_grad()
     def finalize(
@@ -189,9 +189,10 @@ class W8A8:
         """Swap the 8-bit Linear layers of `model` (in place) for W8A8Linear; returns the model.
 
         model: a fake-quantized copy. qweights: the layers' codes where the caller has them
-        (`apply_variant`); other layers are re-quantized from their weights, which already equal
-        their dequantized codes, so that gives the same codes and scales back. Layers that are
-        W8A8Linear already (built by the artifact loader) are left as they are.
+        (`apply_variant` always does); other layers are re-quantized from their weights, which
+        already equal their dequantized codes, so that gives the same codes back (and scales equal
+        up to the rounding of max|W| / 127). Layers that are W8A8Linear already (built by the
+        artifact loader) are left as they are.
         """
         for name, bits in resolved.bitmap.items():
             if bits != 8:
@@ -204,7 +205,7 @@ class W8A8:
             if not isinstance(lin, nn.Linear):
                 raise ConfigError(f"w8a8: {name} is not a Linear layer")
             if qweights is not None and name in qweights:
-                layer = W8A8Linear.from_quantized(qweights[name], None if lin.bias is None else lin.bias.detach())
+                layer = W8A8Linear.from_quantized(qweights[name], lin.bias)
             else:
                 layer = W8A8Linear.from_linear(lin)
             setattr(parent, leaf, layer)
