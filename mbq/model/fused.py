@@ -2,7 +2,7 @@
 
 Why: in the planner's rollouts the predictor's MLP is a (tokens x 68) @ (68 x 272) product followed by
 an exact GELU over its (tokens x 272) output. Run as two calls, the GELU is a separate pass over that
-output: 9 % of a rollout's CPU time in a profile of one 2048-token block, against 40 % for all the
+output: 9 % of a rollout's CPU time in a profile of one 2048-token block, against 52 % for all the
 Linear layers together. oneDNN, which torch's CPU build ships, can apply the GELU as a post-op of the
 product (`torch.ops.mkldnn._linear_pointwise`, a private op of torch's CPU build), while the output
 is still in cache; the rollouts ran about 6 % faster (README, measured figures).
