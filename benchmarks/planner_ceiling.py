@@ -23,20 +23,10 @@ import time
 import numpy as np
 import torch
 
-from mbq.execute import draw_goals
 from mbq.model import load_model
-from mbq.plan import EpisodeSpec, episode_noise_seed, get_budget, plan_episodes, random_policy_episodes
+from mbq.plan import get_budget, plan_episodes, random_policy_episodes
+from mbq.plan.bench import bench_specs
 from mbq.plan.oracle import TrueDynamicsModel
-
-
-def _specs(seed: int, episodes: int) -> list[EpisodeSpec]:
-    return [
-        EpisodeSpec(
-            start=np.array([g["start_x"], g["start_y"]]), goal=np.array([g["goal_x"], g["goal_y"]]),
-            wall_x=g["layout"]["W"], door_y=g["layout"]["D"], noise_seed=episode_noise_seed("wall", seed, g["episode"]),
-        )
-        for g in draw_goals([seed], range(episodes))
-    ]
 
 
 def main() -> None:
@@ -56,7 +46,7 @@ def main() -> None:
         budget = get_budget(name)
         totals = []
         for seed in range(1, args.seeds + 1):
-            specs = _specs(seed, args.episodes)
+            specs = bench_specs(args.episodes, seed=seed, goal_set="wall")  # as `mbq goals` + `mbq plan`
             t = time.perf_counter()
             floor = np.mean([r.success for r in random_policy_episodes(model, specs, budget)])
             best = [r.success for r in plan_episodes(oracle, specs, budget)]

@@ -20,7 +20,7 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from mbq.env import sample_start_goal
+from mbq.env import DEFAULT_LAYOUT, sample_start_goal
 from mbq.plan.budgets import Budget
 from mbq.plan.mpc import EpisodeResult, EpisodeSpec, episode_noise_seed, plan_episodes
 from mbq.plan.protocol import WorldModel
@@ -58,7 +58,8 @@ def bench_specs(n: int, seed: int = 1, goal_set: str = "bench") -> list[EpisodeS
     out = []
     for e in range(n):
         start, goal = sample_start_goal(np.random.default_rng([seed, e]), None)
-        out.append(EpisodeSpec(start, goal, 32, 30, episode_noise_seed(goal_set, seed, e)))
+        out.append(EpisodeSpec(start, goal, DEFAULT_LAYOUT.wall_x, DEFAULT_LAYOUT.door_y,
+                               episode_noise_seed(goal_set, seed, e)))
     return out
 
 
