@@ -1,4 +1,5 @@
-"""`mbq train` and `mbq models show`: train a world model; show a checkpoint's configuration and sizes."""
+"""`mbq train`, `mbq models show` and `mbq models inspect`: train a world model; show a checkpoint's
+configuration and sizes; measure what its encoder blocks and its groups' bits do."""
 
 from __future__ import annotations
 
@@ -167,6 +168,58 @@ def show(
         wall = (info.get("metrics") or {}).get("wall_time_s")
         if wall is not None:
             console.print(f"training took {wall:.0f} s")
+
+
+@models_app.command("inspect")
+def inspect(
+    ref: Annotated[str, typer.Argument(help="'default' (the shipped model) or a checkpoint folder or model.json.")] = "default",
+    as_json: Annotated[bool, typer.Option("--json", help="Print the measurements as JSON.")] = False,
+    figure: Annotated[
+        Optional[Path], typer.Option("--figure", dir_okay=False, help="Also write the error-vs-bits figure here (.png or .pdf).")
+    ] = None,
+    episodes: Annotated[int, typer.Option("--episodes", min=2, max=4096, help="Task trajectories measured (seeded random walks in the task's layout).")] = 64,
+    steps: Annotated[int, typer.Option("--steps", min=1, max=20, help="Model steps of the k-step prediction.")] = 5,
+) -> None:
+    """Measure what the encoder's blocks and each group's bits do on the task's frames.
+
+    Prints the share of the encoder's output its blocks make (against the patch + position
+    embedding) and, per group quantized alone with the study's RTN at 8/6/4/3/2 bits, the relative
+    error of the visual latents and of the predictor's 1-step and k-step predictions.
+    """
+    from mbq.model import load_model
+    from mbq.model.inspect import inspect_model, task_trajectories
+
+    model = load_model(ref)
+    if figure is not None and figure.suffix.lower() not in (".png", ".pdf"):
+        from mbq.errors import InputError
+
+        raise InputError(f"--figure must end in .png or .pdf, not {figure.name!r}")
+    images, proprio, actions = task_trajectories(model.config.img_size, episodes, steps, model.frameskip)
+    r = inspect_model(model, images, proprio, actions)
+    if figure is not None:
+        from mbq.report.inspect_figure import inspect_figure
+
+        figure.parent.mkdir(parents=True, exist_ok=True)
+        inspect_figure([r], [ref]).savefig(figure, dpi=200)
+    if as_json:
+        typer.echo(json.dumps({"model": ref, **r.to_dict(), "episodes": episodes}, indent=2))
+        return
+    b = r.block_share
+    console.print(f"[bold]{ref}[/bold]  ({r.name}, weights {r.weight_hash[:12]}); {episodes} task trajectories, {b.frames} frames")
+    console.print(
+        f"encoder blocks' share of its output: {b.share:.3f}  (mean |blocks| {b.blocks_norm:.3f} vs "
+        f"|embedding| {b.embed_norm:.3f} per token); skipping the blocks moves the output by {100 * b.displacement:.1f} %"
+    )
+    t = Table(title="relative latent error under RTN (per output channel, symmetric), one group quantized")
+    t.add_column("bits", justify="right")
+    for c in ("encoder: latents", f"encoder: {r.k}-step pred.", "predictor: 1-step", f"predictor: {r.k}-step"):
+        t.add_column(c, justify="right")
+    for bits in r.bits:
+        t.add_row(str(bits), *(f"{100 * getattr(r, k)[bits]:.3f} %" for k in
+                               ("encoder_latent", "encoder_rollout", "predictor_1step", "predictor_kstep")))
+    console.print(t)
+    if figure is not None:
+        console.print(f"wrote {figure}")
 
 
 def register(app: typer.Typer) -> None:

@@ -53,6 +53,8 @@ from torch import nn
 from mbq.errors import ConfigError, InputError
 from mbq.model.checkpoint import build_model
 from mbq.model.config import ModelConfig, get_preset
+from mbq.model.corpus import CorpusSpec, generic_corpus
+from mbq.model.pretrain import DinoSpec, DinoTrainer
 from mbq.model.world import Normalization, WorldModelNet
 
 # progress(phase, done, total, metrics): phase in {"data", "encoder", "encode", "predictor", "tune", "eval"}.
@@ -70,6 +72,9 @@ class DataSpec:
     near_door: int = 1500  # extra random walks started near the door (see near_door_trajectories)
 
 
+ENC_OBJECTIVES = ("masked_pixels", "dino")
+
+
 @dataclass(frozen=True)
 class TrainConfig:
     """Training hyper-parameters. Epochs count passes over the training frames (encoder) or over
@@ -77,6 +82,12 @@ class TrainConfig:
 
     data: DataSpec = field(default_factory=DataSpec)
     val_frac: float = 0.1
+    # "masked_pixels": masked patch reconstruction on the training frames (the previous default);
+    # "dino": self-distillation (DINO + iBOT, mbq.model.pretrain) on the generic corpus
+    enc_objective: str = "masked_pixels"
+    corpus: CorpusSpec = field(default_factory=CorpusSpec)
+    dino: DinoSpec = field(default_factory=DinoSpec)
+    enc_weight_decay: float = 0.04
     enc_epochs: float = 2.0
     enc_batch: int = 256
     enc_lr: float = 1e-3
@@ -104,6 +115,8 @@ class TrainConfig:
             raise ConfigError("tune_steps must be at least 2 (the first pass already trains one step)")
         if not 0.0 < self.mask_ratio < 1.0:
             raise ConfigError("mask_ratio must be in (0, 1)")
+        if self.enc_objective not in ENC_OBJECTIVES:
+            raise ConfigError(f"enc_objective must be one of {', '.join(ENC_OBJECTIVES)}, not {self.enc_objective!r}")
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -337,6 +350,62 @@ def _pretrain_encoder(
     }
 
 
+def _pretrain_dino(
+    model: WorldModelNet, task_frames: torch.Tensor, tc: TrainConfig, gen: torch.Generator, progress: Progress,
+) -> dict[str, Any]:
+    """Self-distillation (DINO + iBOT) on the generic corpus; the EMA teacher's encoder is kept.
+
+    task_frames (M, H, W, 3) uint8 (held-out frames of the task) only measure the block share at
+    the end; the corpus holds no trajectory of the training data.
+    """
+    from mbq.model.inspect import block_share
+
+    enc = model.encoder
+    corpus = torch.from_numpy(generic_corpus(tc.corpus, model.config.img_size))
+    n_val = min(512, len(corpus) // 10)
+    val, train = corpus[:n_val], corpus[n_val:]
+    M = len(train)
+    steps_per_epoch = max(1, M // tc.enc_batch)
+    total = max(1, int(round(tc.enc_epochs * steps_per_epoch)))
+    trainer = DinoTrainer(enc, tc.dino, total, gen, lr=tc.enc_lr, weight_decay=tc.enc_weight_decay,
+                          warmup_frac=max(tc.warmup_frac, 0.1))
+    curve, ent = _Curve(total), _Curve(total)
+    step, perm, pos = 0, torch.randperm(M, generator=gen), 0
+    out: dict[str, float] = {}
+    while step < total:
+        if pos + tc.enc_batch > M:
+            perm, pos = torch.randperm(M, generator=gen), 0
+        idx = perm[pos : pos + tc.enc_batch]
+        pos += tc.enc_batch
+        out = trainer.step(model.preprocess(train[idx]))
+        curve.add(step, out["loss"])
+        ent.add(step, out["teacher_entropy"])
+        step += 1
+        if step % 10 == 0 or step == total:
+            progress("encoder", step, total, {"loss": out["loss"], "H": out["teacher_entropy"]})
+    # the teacher is the encoder kept, as DINOv2 releases its teacher
+    enc.load_state_dict(trainer.teacher_encoder.state_dict())
+    enc.eval()
+    vgen = torch.Generator().manual_seed(1234)
+    saved, trainer.gen = trainer.gen, vgen
+    with torch.no_grad():
+        v = trainer.losses(model.preprocess(val), train=False) if n_val else {}
+    trainer.gen = saved
+    share = block_share(enc, model.preprocess(task_frames)) if len(task_frames) else None
+    return {
+        "encoder_train_loss": out.get("loss", float("nan")),
+        "encoder_val_loss": float(v["loss"]) if v else float("nan"),
+        "encoder_val_dino": float(v["dino"]) if v else float("nan"),
+        "encoder_val_ibot": float(v["ibot"]) if v else float("nan"),
+        "encoder_steps": total,
+        "encoder_loss_curve": curve.means(),
+        "encoder_teacher_entropy_curve": ent.means(),
+        "encoder_block_share": None if share is None else round(share.share, 5),
+        "encoder_displacement": None if share is None else round(share.displacement, 5),
+        "corpus_size": len(corpus),
+    }
+
+
 @torch.no_grad()
 def _encode_all(model: WorldModelNet, images: torch.Tensor, progress: Progress, batch: int = 512) -> torch.Tensor:
     """(N, T, H, W, 3) uint8 -> (N, T, P, Dv) frozen-encoder features."""
@@ -556,7 +625,10 @@ def train_world_model(
     if tc.enc_epochs > 0:
         frames = train_d.images.reshape(-1, *data.images.shape[2:])
         val_frames = val_d.images[:, :: max(1, data.length // 4)].reshape(-1, *data.images.shape[2:])
-        metrics.update(_pretrain_encoder(model, frames, val_frames, tc, gen, progress))
+        if tc.enc_objective == "dino":
+            metrics.update(_pretrain_dino(model, val_frames, tc, gen, progress))
+        else:
+            metrics.update(_pretrain_encoder(model, frames, val_frames, tc, gen, progress))
     for p in model.encoder.parameters():
         p.requires_grad_(False)
     train_c = _Cached(model, train_d, _encode_all(model, train_d.images, progress))

@@ -124,6 +124,10 @@ class DinoViT(nn.Module):
 
     def forward(self, x: torch.Tensor, masks: torch.Tensor | None = None) -> torch.Tensor:
         """x: (B, 3, H, W); masks: optional (B, P) bool, True = replace that patch by mask_token."""
+        return self.tokens(x, masks)[:, 1:]
+
+    def tokens(self, x: torch.Tensor, masks: torch.Tensor | None = None) -> torch.Tensor:
+        """(B, 1 + P, dim): the CLS token, then the patch tokens, after the final norm (as `forward`)."""
         B, _, H, W = x.shape
         tok = self.patch_embed(x)
         if masks is not None:
@@ -132,4 +136,4 @@ class DinoViT(nn.Module):
         tok = tok + self.pos_embedding(H // self.patch_size, W // self.patch_size)
         for blk in self.blocks:
             tok = blk(tok)
-        return self.norm(tok)[:, 1:]
+        return self.norm(tok)
