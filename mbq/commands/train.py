@@ -16,7 +16,7 @@ from mbq.commands.common import console
 
 _PHASES = {
     "data": "generating data",
-    "encoder": "encoder (masked patches)",
+    "encoder": "encoder (self-supervised)",
     "encode": "encoding frames",
     "predictor": "predictor + decoder",
     "tune": "predictor on multi-step rollouts",
@@ -25,7 +25,7 @@ _PHASES = {
 
 
 def train(
-    preset: Annotated[str, typer.Option("--preset", "-p", help="Model preset: tiny, wall-small (default), dinowm.")] = "wall-small",
+    preset: Annotated[str, typer.Option("--preset", "-p", help="Model preset: tiny, wall-dino (the shipped default's), wall-small (the previous default's), dinowm.")] = "wall-dino",
     data: Annotated[
         Optional[Path],
         typer.Option("--data", dir_okay=False, help="Dataset file ('mbq data wall'); generated and written here if missing."),

@@ -1,9 +1,12 @@
 """World-model configurations: frozen dataclasses, checked on construction, round-tripping to JSON.
 
-Three presets (see PRESETS):
+Four presets (see PRESETS):
 
 - ``tiny``: for tests; builds and trains end to end in seconds.
-- ``wall-small``: the CPU default that mbq ships trained (mbq/assets/default).
+- ``wall-dino``: the CPU default that mbq ships trained (mbq/assets/default): wall-small's shape,
+  its encoder pretrained by self-distillation on a generic corpus.
+- ``wall-small``: the previous default (encoder pretrained by masked-pixel reconstruction on the
+  task's frames), kept so that its recipe stays reproducible.
 - ``dinowm``: the full DINO-WM Wall shape (DINOv2 ViT-S/14 at 196 px, predictor width 404, depth 6,
   16 x 64 heads, MLP 2048, num_hist 1, the VQ-VAE-shaped decoder). Build it on the meta device to count
   or size it without allocating memory.
@@ -191,6 +194,18 @@ WALL_SMALL = ModelConfig(
     decoder=DecoderConfig(kind="conv", channels=64),
 )
 
+# The shipped default (issue 16): wall-small's shape (so planning costs the same), with an encoder
+# pretrained by self-distillation on a generic corpus (mbq.model.pretrain). LayerScale starts at 1.0,
+# not DINOv2's 1e-5: DINOv2 trains for hundreds of thousands of steps, this encoder for a few hundred
+# on a CPU, and blocks that start at 1e-5 of the residual stream stay a small part of the encoder's
+# output over so short a run (the masked-pixel default's did: 6 % of its output).
+WALL_DINO = ModelConfig(
+    name="wall-dino",
+    encoder=EncoderConfig(img_size=32, patch_size=8, dim=48, depth=12, heads=3, mlp_ratio=4.0, layerscale_init=1.0),
+    predictor=PredictorConfig(depth=6, heads=4, dim_head=16, mlp_dim=272, dropout=0.0),
+    decoder=DecoderConfig(kind="conv", channels=64),
+)
+
 TINY = ModelConfig(
     name="tiny",
     encoder=EncoderConfig(img_size=16, patch_size=8, dim=16, depth=2, heads=2, mlp_ratio=2.0),
@@ -209,7 +224,7 @@ DINOWM = ModelConfig(
     decoder=DecoderConfig(kind="vqvae", channels=384, res_blocks=4, res_channels=128, n_embed=2048),
 )
 
-PRESETS: dict[str, ModelConfig] = {c.name: c for c in (TINY, WALL_SMALL, DINOWM)}
+PRESETS: dict[str, ModelConfig] = {c.name: c for c in (TINY, WALL_DINO, WALL_SMALL, DINOWM)}
 
 
 def get_preset(name: str) -> ModelConfig:
