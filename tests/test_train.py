@@ -10,7 +10,7 @@ from typer.testing import CliRunner
 
 from mbq.cli import app
 from mbq.errors import InputError
-from mbq.model import load_model
+from mbq.model import build_model, load_model
 from mbq.model.train import TRAIN_PRESETS, Trajectories, train_world_model, training_trajectories
 
 pytestmark = pytest.mark.slow
@@ -79,3 +79,27 @@ def test_bad_training_input_is_one_clear_error(tiny_data, tmp_path):
     res = CliRunner().invoke(app, ["train", "--preset", "nope"])
     assert res.exit_code == 1
     assert "tiny" in res.output and "wall-small" in res.output
+
+
+def test_dino_pretraining_runs_in_the_pipeline_deterministically_and_records_the_block_share(tiny_data):
+    from mbq.model.corpus import CorpusSpec
+    from mbq.model.pretrain import DinoSpec
+
+    tc = dataclasses.replace(
+        TRAIN_PRESETS["tiny"], enc_objective="dino", corpus=CorpusSpec(size=160, seed=1),
+        dino=DinoSpec(prototypes=32, head_hidden=16, head_bottleneck=8, n_local=2), enc_batch=32,
+        enc_epochs=1, pred_epochs=0.5, tune_epochs=0,
+    )
+    a = train_world_model("tiny", tiny_data, config=tc, seed=2)
+    b = train_world_model("tiny", tiny_data, config=tc, seed=2)
+    sa, sb = a.model.state_dict(), b.model.state_dict()
+    assert all(torch.equal(sa[k], sb[k]) for k in sa)
+    m = a.metrics
+    assert m["encoder_steps"] == (160 - 16) // 32 and len(m["encoder_loss_curve"]) == m["encoder_steps"]
+    assert 0 < m["encoder_block_share"] < 1 and m["corpus_size"] == 160
+    assert m["train_config"]["enc_objective"] == "dino" and m["train_config"]["corpus"]["size"] == 160
+    # the encoder kept is the EMA teacher, not the initial one
+    init = build_model("tiny", seed=2).encoder.state_dict()
+    assert any(not torch.equal(init[k], v) for k, v in a.model.encoder.state_dict().items())
+    with pytest.raises(Exception, match="enc_objective"):
+        dataclasses.replace(tc, enc_objective="mae")
