@@ -10,15 +10,51 @@ import pytest
 from mbq.errors import ConfigError, UnknownNameError
 from mbq.plan import BUILTIN_BUDGETS, Budget, get_budget, load_budgets, parse_budgets
 
+PINNED_BA = "d050a6a6860f9454f550780ba2e0290be4bec664e1372ed8524db599784df323"
+
 
 def test_builtins_match_the_protocol():
     want = {"bA": (9, 2, 2), "bB": (12, 3, 3), "bB_light": (12, 2, 2), "dinowm": (5, 10, 10)}
-    assert set(BUILTIN_BUDGETS) == set(want)
+    rules = {"": ("iteration_end", "batch"), "_nooracle": ("iteration_end", "none"), "_anystep": ("any_step", "episode")}
+    assert set(BUILTIN_BUDGETS) == {n + s for n in want for s in rules}
     for name, (h, opt, it) in want.items():
-        b = get_budget(name)
-        assert (b.name, b.goal_H, b.opt_steps, b.max_iter) == (name, h, opt, it)
-        assert (b.samples, b.topk, b.var_scale, b.alpha, b.oracle_stop, b.frameskip) == (300, 30, 1.0, 1.0, True, 5)
-    assert len({b.content_hash for b in BUILTIN_BUDGETS.values()}) == 4
+        for suffix, (sa, orc) in rules.items():
+            b = get_budget(name + suffix)
+            assert (b.name, b.goal_H, b.opt_steps, b.max_iter) == (name + suffix, h, opt, it)
+            assert (b.samples, b.topk, b.var_scale, b.alpha, b.frameskip) == (300, 30, 1.0, 1.0, 5)
+            assert (b.success_at, b.oracle_stop, b.rules) == (sa, orc, f"{sa}/{orc}")
+    assert len({b.content_hash for b in BUILTIN_BUDGETS.values()}) == 12
+
+
+def test_user_budgets_default_to_iteration_end_without_oracle():
+    b = Budget("u", goal_H=1, opt_steps=1, max_iter=1)
+    assert (b.success_at, b.oracle_stop) == ("iteration_end", "none")
+
+
+def test_hash_version_2_is_pinned_and_later_fields_at_their_default_leave_it_alone(monkeypatch):
+    import mbq.plan.budgets as budgets
+
+    b = get_budget("bA")
+    # pinned: changing the hash payload would silently split every stored budget from its runs
+    assert b.content_hash == PINNED_BA
+    before = {n: x.content_hash for n, x in BUILTIN_BUDGETS.items()}
+    # a setting added later, held at its default, is left out of the payload
+    monkeypatch.setattr(budgets, "_ADDED_LATER", {"future_knob": 0})
+    assert budgets.settings_hash({**b.settings(), "future_knob": 0}) == before["bA"]
+    assert budgets.settings_hash({**b.settings(), "future_knob": 1}) != before["bA"]
+
+
+def test_legacy_settings_map_the_old_bool_to_any_step():
+    from mbq.plan import legacy_settings, rules_of
+
+    old = {"goal_H": 9, "opt_steps": 2, "max_iter": 2, "samples": 300, "topk": 30, "var_scale": 1.0, "alpha": 1.0,
+           "oracle_stop": True, "frameskip": 5}
+    new = legacy_settings(old)
+    assert (new["success_at"], new["oracle_stop"]) == ("any_step", "episode")
+    assert Budget("x", **new).content_hash == get_budget("bA_anystep").content_hash
+    assert rules_of({**old, "oracle_stop": False}) == "any_step/none"
+    assert legacy_settings(get_budget("bA").settings()) == get_budget("bA").settings()
+    assert rules_of(get_budget("bA").settings()) == "iteration_end/batch"
 
 
 def test_content_hash_ignores_the_name_and_int_vs_float():
@@ -26,7 +62,8 @@ def test_content_hash_ignores_the_name_and_int_vs_float():
     b = Budget("two", goal_H=3, opt_steps=2, max_iter=1, var_scale=1.0)
     assert a.content_hash == b.content_hash and len(a.content_hash) == 64
     assert Budget("one", goal_H=3, opt_steps=2, max_iter=2).content_hash != a.content_hash
-    assert Budget("one", goal_H=3, opt_steps=2, max_iter=1, oracle_stop=False).content_hash != a.content_hash
+    assert Budget("one", goal_H=3, opt_steps=2, max_iter=1, oracle_stop="batch").content_hash != a.content_hash
+    assert Budget("one", goal_H=3, opt_steps=2, max_iter=1, success_at="any_step").content_hash != a.content_hash
 
 
 @pytest.mark.parametrize(
@@ -40,7 +77,10 @@ def test_content_hash_ignores_the_name_and_int_vs_float():
         (dict(var_scale=0.0), "var_scale must be > 0"),
         (dict(alpha=-1.0), "alpha must be >= 0"),
         (dict(alpha=float("nan")), "alpha must be finite"),
-        (dict(oracle_stop=1), "oracle_stop must be true or false"),
+        (dict(oracle_stop=1), "oracle_stop must be one of none, batch, episode"),
+        (dict(oracle_stop=True), "the old `true` meant"),
+        (dict(oracle_stop="all"), "oracle_stop must be one of"),
+        (dict(success_at="end"), "success_at must be one of iteration_end, any_step"),
     ],
 )
 def test_invalid_budgets_raise_config_error(kw, msg):
@@ -59,12 +99,12 @@ def test_load_budgets_from_toml(tmp_path):
     p = tmp_path / "b.toml"
     p.write_text(
         "[budgets.tiny]\ngoal_H = 2\nopt_steps = 1\nmax_iter = 1\nsamples = 16\ntopk = 4\n\n"
-        "[budgets.noisy]\ngoal_H = 3\nopt_steps = 2\nmax_iter = 2\nvar_scale = 2\noracle_stop = false\n"
+        "[budgets.noisy]\ngoal_H = 3\nopt_steps = 2\nmax_iter = 2\nvar_scale = 2\noracle_stop = \"episode\"\n"
     )
     got = load_budgets(p)
     assert list(got) == ["tiny", "noisy"]
     assert got["tiny"] == Budget("tiny", goal_H=2, opt_steps=1, max_iter=1, samples=16, topk=4)
-    assert got["noisy"].var_scale == 2.0 and got["noisy"].oracle_stop is False
+    assert got["noisy"].var_scale == 2.0 and got["noisy"].oracle_stop == "episode"
     assert get_budget("tiny", extra=got) is got["tiny"]
     # top-level tables work too
     assert parse_budgets("[t]\ngoal_H = 1\nopt_steps = 1\nmax_iter = 1\n")["t"].goal_H == 1
@@ -102,16 +142,18 @@ def test_unreadable_file(tmp_path):
 def test_unknown_budget_lists_valid_names():
     with pytest.raises(UnknownNameError) as ei:
         get_budget("bC", extra={"mine": Budget("mine", goal_H=1, opt_steps=1, max_iter=1)})
-    assert ei.value.valid == ["bA", "bB", "bB_light", "dinowm", "mine"]
-    assert "bA, bB, bB_light, dinowm, mine" in str(ei.value)
+    assert ei.value.valid == [*BUILTIN_BUDGETS, "mine"] and ei.value.valid[:4] == ["bA", "bB", "bB_light", "dinowm"]
+    assert "bA, bB, bB_light, dinowm, bA_nooracle" in str(ei.value) and "_anystep, mine" in str(ei.value)
 
 
 def test_user_budget_may_not_redefine_a_builtin():
     fake = {"bA": Budget("bA", goal_H=1, opt_steps=1, max_iter=1)}
     with pytest.raises(ConfigError, match="redefines the built-in"):
         get_budget("bA", extra=fake)
-    same = {"bA": Budget("bA", goal_H=9, opt_steps=2, max_iter=2)}
+    same = {"bA": Budget("bA", goal_H=9, opt_steps=2, max_iter=2, oracle_stop="batch")}
     assert get_budget("bA", extra=same) == BUILTIN_BUDGETS["bA"]
+    with pytest.raises(ConfigError, match="redefines the built-in"):  # the same numbers under other rules
+        get_budget("bA", extra={"bA": Budget("bA", goal_H=9, opt_steps=2, max_iter=2)})
 
 
 def test_core_import_stays_lean_and_hash_is_stable_across_processes():

@@ -52,8 +52,9 @@ def _check_compositions(model, specs, budget):
     return full
 
 
-def test_toy_model_is_invariant_to_batch_composition():
-    b = Budget("t", goal_H=3, opt_steps=3, max_iter=2, samples=40, topk=6)
+@pytest.mark.parametrize("rules", [("iteration_end", "none"), ("iteration_end", "episode"), ("any_step", "episode")])
+def test_toy_model_is_invariant_to_batch_composition(rules):
+    b = Budget("t", goal_H=3, opt_steps=3, max_iter=2, samples=40, topk=6, success_at=rules[0], oracle_stop=rules[1])
     full = _check_compositions(LinearToyModel(), _specs(5), b)
     # episodes differ from one another (the check is not vacuous)
     assert len({json.dumps(k, sort_keys=True) for k in full}) == 5
@@ -63,8 +64,21 @@ def test_tiny_world_model_is_invariant_to_batch_composition():
     from mbq.model import build_model
 
     model = build_model("tiny", seed=3)
-    b = Budget("t", goal_H=2, opt_steps=2, max_iter=2, samples=24, topk=4)
+    b = Budget("t", goal_H=2, opt_steps=2, max_iter=2, samples=24, topk=4, oracle_stop="episode")
     _check_compositions(model, _specs(5), b)
+
+
+def test_batch_oracle_outcome_depends_on_its_batch_only():
+    """oracle_stop = "batch": an episode's outcome is a function of its batch (label), nothing else."""
+    b = Budget("t", goal_H=3, opt_steps=3, max_iter=2, samples=40, topk=6, oracle_stop="batch")
+    model = LinearToyModel()
+    run, others = _specs(4), _specs(3, goal_set="other", seed=7)
+    alone = [_key(r) for r in plan_episodes(model, run, b)]
+    # the same batch planned in one call with another batch, in another order
+    mixed = plan_episodes(model, [others[0], run[3], run[1], others[1], run[0], others[2], run[2]], b,
+                          batches=["o", "r", "r", "o", "r", "o", "r"])
+    assert [_key(mixed[i]) for i in (4, 2, 6, 1)] == alone
+    assert [_key(r) for r in plan_episodes(model, run[::-1], b)][::-1] == alone
 
 
 def test_outcome_is_identical_in_another_process():
@@ -85,7 +99,7 @@ print(json.dumps([_key(r) for r in plan_episodes(LinearToyModel(), _specs(3)[::-
 
 
 def test_different_noise_seeds_give_different_plans():
-    b = Budget("t", goal_H=3, opt_steps=2, max_iter=1, samples=16, topk=4, oracle_stop=False)
+    b = Budget("t", goal_H=3, opt_steps=2, max_iter=1, samples=16, topk=4, oracle_stop="none")
     s = _specs(1)[0]
     other = EpisodeSpec(s.start, s.goal, s.wall_x, s.door_y, s.noise_seed + 1)
     a, c = plan_episodes(LinearToyModel(), [s, other], b)

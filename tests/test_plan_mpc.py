@@ -33,7 +33,7 @@ def test_success_latches_mid_plan_and_the_episode_holds_still():
         _spec((10, 10), (10, 36)),  # y = 32 after step 11: iteration 3
         _spec((10, 10), (25, 55)),  # never: y reaches 40, x stays 10
     ]
-    b = Budget("t", goal_H=1, opt_steps=1, max_iter=3, samples=8, topk=2, oracle_stop=False)
+    b = Budget("t", goal_H=1, opt_steps=1, max_iter=3, samples=8, topk=2, success_at="any_step")
     done = []
     res = plan_episodes(model, specs, b, on_episode_done=lambda i, r: done.append(i))
     assert done == [0, 1, 2]  # each reported as soon as it finished
@@ -59,7 +59,7 @@ def test_success_latches_mid_plan_and_the_episode_holds_still():
 def test_success_counts_at_any_step_even_if_the_plan_would_leave():
     model = _scripted((1.0, 0.0))  # +2 px in x per step; a 10-step plan overshoots a goal 8 px away
     spec = _spec((10, 20), (18, 20))
-    b = Budget("t", goal_H=2, opt_steps=1, max_iter=2, samples=8, topk=2, oracle_stop=False)
+    b = Budget("t", goal_H=2, opt_steps=1, max_iter=2, samples=8, topk=2, success_at="any_step")
     (r,) = plan_episodes(model, [spec], b)
     assert r.success and r.success_step == 2 and r.env_steps == 2 and r.mpc_iters == 1
     assert r.final_state == pytest.approx((14.0, 20.0), abs=1e-4)
@@ -73,11 +73,11 @@ def test_success_counts_at_any_step_even_if_the_plan_would_leave():
 def test_planning_reaches_goals_with_the_exact_toy_and_the_oracle_cuts_work():
     model = LinearToyModel()
     specs = [_spec((10, 10), (24, 30), 1), _spec((20, 50), (12, 22), 2), _spec((8, 40), (26, 12), 3)]
-    b = Budget("t", goal_H=3, opt_steps=4, max_iter=3, samples=64, topk=8)
+    b = Budget("t", goal_H=3, opt_steps=4, max_iter=3, samples=64, topk=8, oracle_stop="episode")
     res = plan_episodes(model, specs, b)
     assert all(r.success for r in res)
     assert all(r.final_dist < 4.5 for r in res)
-    no_oracle = plan_episodes(model, specs, Budget("u", goal_H=3, opt_steps=4, max_iter=3, samples=64, topk=8, oracle_stop=False))
+    no_oracle = plan_episodes(model, specs, Budget("u", goal_H=3, opt_steps=4, max_iter=3, samples=64, topk=8, oracle_stop="none"))
     assert sum(r.cem_steps for r in res) < sum(r.cem_steps for r in no_oracle)
 
 
@@ -130,7 +130,10 @@ def test_random_policy_floor_latches_like_the_planner():
 
     model = _scripted((0.0, 1.0))
     specs = [_spec((10, 10), (10, 16)), _spec((10, 10), (10, 36)), _spec((10, 10), (25, 55))]
-    b = Budget("t", goal_H=1, opt_steps=1, max_iter=3, samples=8, topk=2)
+    b = Budget("t", goal_H=1, opt_steps=1, max_iter=3, samples=8, topk=2, success_at="any_step")
+    # judged at iteration ends (every 5 steps: y = 20, 30, 40) instead: 16 at y = 20, 36 at y = 40
+    ends = random_policy_episodes(model, specs, Budget("t", goal_H=1, opt_steps=1, max_iter=3, samples=8, topk=2))
+    assert [(r.success, r.success_step, r.env_steps) for r in ends] == [(True, 5, 5), (True, 15, 15), (False, None, 15)]
     r0, r1, r2 = random_policy_episodes(model, specs, b)
     assert (r0.success, r0.env_steps, r0.mpc_iters) == (True, 1, 1)
     assert (r1.success, r1.env_steps, r1.mpc_iters) == (True, 11, 3)
@@ -168,6 +171,18 @@ def test_batched_execution_matches_a_step_by_step_loop():
         assert step_at[i] == (hit if hit is not None else t)
         np.testing.assert_array_equal(final[i], s)
     assert 0 < ok.sum() < n  # both kinds occur
+    # judged every 5 steps only: success exactly where a multiple-of-5 step is within the radius
+    ok5, step5, final5 = _simulate(starts, raw, goals, np.full(n, 32), np.full(n, 30), 5)
+    for i in range(n):
+        s, hit = starts[i].copy(), None
+        for k in range(t):
+            s = step_batch(s[None], raw[i, k][None], 32, 30)[0]
+            if (k + 1) % 5 == 0 and np.linalg.norm(s - goals[i]) < 4.5:
+                hit = k + 1
+                break
+        assert (ok5[i], step5[i]) == (hit is not None, hit if hit is not None else t)
+        np.testing.assert_array_equal(final5[i], s)
+    assert ok5.sum() < ok.sum()  # some states passed through the radius between two tests
 
 
 def test_training_mode_is_restored_and_reference_shape_is_checked():

@@ -12,8 +12,10 @@ from mbq.plan.budgets import (
     budget_names,
     budgets_from_tables,
     get_budget,
+    legacy_settings,
     load_budgets,
     parse_budgets,
+    rules_of,
 )
 from mbq.plan.cem import CEMResult, cem_plan, last_frame_cost
 from mbq.plan.mpc import (
@@ -43,8 +45,10 @@ __all__ = [
     "episode_noise_seed",
     "get_budget",
     "last_frame_cost",
+    "legacy_settings",
     "load_budgets",
     "parse_budgets",
     "plan_episodes",
     "random_policy_episodes",
+    "rules_of",
 ]

@@ -12,13 +12,29 @@ defaults (`dinowm`). Users add budgets in TOML, in the same form a study file us
     topk = 4              # optional, default 30
     var_scale = 1.0       # optional, default 1.0 (initial CEM std in the normalised action space)
     alpha = 1.0           # optional, default 1.0 (weight of the proprio term in the objective)
-    oracle_stop = true    # optional, default true (the original's ground-truth early stop)
+    success_at = "iteration_end"  # optional: "iteration_end" (default, the original's) or "any_step"
+    oracle_stop = "none"  # optional: "none" (default), "batch" (the original's) or "episode"
     frameskip = 5         # optional, default 5 (must equal the model's frameskip)
 
 A file without a `[budgets]` table may also list the budgets as top-level tables (`[tiny]`).
 
 A budget's identity is its `content_hash`, computed from the settings only, never from the name, so
-two names of the same settings are recognisably the same budget.
+two names of the same settings are recognisably the same budget. A setting added after hash version 2
+is listed in `_ADDED_LATER` with its default and left out of the hash while it holds that default, so
+adding a setting never changes the hash of an existing budget.
+
+The two judging rules (both part of the identity; reference: dino-wm.md section 3):
+- `success_at`: "iteration_end" judges success on the state at the end of each MPC iteration (after
+  goal_H * frameskip executed env steps), as the original does; "any_step" (mbq before version 2 of the
+  budget hash) latches success at the first executed env step within the success radius, so a dot that
+  passes through the goal and leaves counts.
+- `oracle_stop`: the early stop that runs CEM's current mean plans in the TRUE environment after every
+  optimisation step. "none": never (the planner then uses no privileged information); "batch": the
+  original's rule, CEM stops once every episode of the batch it plans together succeeds (in mbq the
+  batch is one run: a (seed, episode range) cell, so it is fixed by the study; an episode's outcome
+  then depends on the other episodes of its run); "episode": each episode stops once its own mean
+  plan succeeds. A registry made before these settings existed stored `oracle_stop = true/false`
+  meaning ("any_step", "episode" / "none"): see `legacy_settings`.
 """
 
 from __future__ import annotations
@@ -38,7 +54,11 @@ _INT_FIELDS = ("goal_H", "opt_steps", "max_iter", "samples", "topk", "frameskip"
 _FLOAT_FIELDS = ("var_scale", "alpha")
 # Upper bounds catch typos (a horizon of 9000) before they turn into hours of planning.
 _LIMITS = {"goal_H": 1000, "opt_steps": 10_000, "max_iter": 10_000, "samples": 1_000_000, "topk": 1_000_000, "frameskip": 100}
-_HASH_VERSION = 1
+_HASH_VERSION = 2
+SUCCESS_AT = ("iteration_end", "any_step")
+ORACLE_STOP = ("none", "batch", "episode")
+# Settings added after hash version 2, with the default under which they are left out of the hash.
+_ADDED_LATER: dict[str, Any] = {}
 
 
 @dataclass(frozen=True)
@@ -54,8 +74,10 @@ class Budget:
         topk: number of elites; must be >= 2 so that their std is defined, and <= samples.
         var_scale: initial CEM std in the normalised action space (the mean starts at 0).
         alpha: weight of the proprio-embedding MSE in the last-frame objective.
-        oracle_stop: the original's ground-truth early stop (run the current mean plan in the real
-            environment after each CEM step and stop optimising an episode once it succeeds).
+        success_at: where success is judged: "iteration_end" (the state after each MPC iteration's
+            goal_H * frameskip env steps) or "any_step" (the first env step within the radius).
+        oracle_stop: ground-truth early stop of CEM: "none", "batch" (stop once every episode of the
+            planned batch succeeds in the real environment) or "episode" (each episode on its own).
         frameskip: env steps per model action; must match the world model.
     """
 
@@ -67,7 +89,8 @@ class Budget:
     topk: int = 30
     var_scale: float = 1.0
     alpha: float = 1.0
-    oracle_stop: bool = True
+    success_at: str = "iteration_end"
+    oracle_stop: str = "none"
     frameskip: int = 5
 
     def __post_init__(self) -> None:
@@ -92,8 +115,15 @@ class Budget:
             raise ConfigError(f"{where}: var_scale must be > 0 (got {self.var_scale})")
         if self.alpha < 0:
             raise ConfigError(f"{where}: alpha must be >= 0 (got {self.alpha})")
-        if not isinstance(self.oracle_stop, bool):
-            raise ConfigError(f"{where}: oracle_stop must be true or false (got {self.oracle_stop!r})")
+        if isinstance(self.oracle_stop, bool):
+            raise ConfigError(
+                f"{where}: oracle_stop must be one of {', '.join(ORACLE_STOP)} (got {self.oracle_stop!r}; "
+                "the old `true` meant \"episode\" with success_at = \"any_step\", `false` meant \"none\")"
+            )
+        if self.oracle_stop not in ORACLE_STOP:
+            raise ConfigError(f"{where}: oracle_stop must be one of {', '.join(ORACLE_STOP)} (got {self.oracle_stop!r})")
+        if self.success_at not in SUCCESS_AT:
+            raise ConfigError(f"{where}: success_at must be one of {', '.join(SUCCESS_AT)} (got {self.success_at!r})")
         if self.topk < 2:
             raise ConfigError(f"{where}: topk must be >= 2 so the elites' std is defined (got {self.topk})")
         if self.topk > self.samples:
@@ -107,9 +137,16 @@ class Budget:
 
     @property
     def content_hash(self) -> str:
-        """sha256 hex of the settings (name excluded), stable across processes and versions of Python."""
-        payload = json.dumps({"v": _HASH_VERSION, **self.settings()}, sort_keys=True, separators=(",", ":"))
-        return hashlib.sha256(payload.encode()).hexdigest()
+        """sha256 hex of the settings (name excluded), stable across processes and versions of Python.
+
+        Settings in `_ADDED_LATER` are left out while they hold their default value.
+        """
+        return settings_hash(self.settings())
+
+    @property
+    def rules(self) -> str:
+        """The judging rules as one label, e.g. "iteration_end/batch" (success_at/oracle_stop)."""
+        return f"{self.success_at}/{self.oracle_stop}"
 
     @property
     def env_steps_per_iter(self) -> int:
@@ -142,20 +179,53 @@ class Budget:
             raise ConfigError(f"{where}: {_strip_prefix(str(e))}") from None
 
 
+def settings_hash(settings: Mapping[str, Any]) -> str:
+    """The content hash of a budget's settings (name excluded); see `Budget.content_hash`."""
+    d = {k: v for k, v in settings.items() if not (k in _ADDED_LATER and v == _ADDED_LATER[k])}
+    payload = json.dumps({"v": _HASH_VERSION, **d}, sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(payload.encode()).hexdigest()
+
+
+def legacy_settings(settings: Mapping[str, Any]) -> dict[str, Any]:
+    """Settings stored before success_at existed (`oracle_stop` a bool), in today's terms.
+
+    Such budgets latched success at any env step; `oracle_stop = true` stopped each episode on its own:
+    true -> (any_step, episode), false -> (any_step, none). Settings already in today's form are
+    returned unchanged.
+    """
+    d = dict(settings)
+    if isinstance(d.get("oracle_stop", True), bool) and "success_at" not in d:
+        d["oracle_stop"] = "episode" if d.get("oracle_stop", True) else "none"
+        d["success_at"] = "any_step"
+    return d
+
+
+def rules_of(settings: Mapping[str, Any]) -> str:
+    """The "success_at/oracle_stop" label of stored budget settings (legacy ones translated)."""
+    d = legacy_settings(settings)
+    return f"{d.get('success_at', 'iteration_end')}/{d.get('oracle_stop', 'none')}"
+
+
 def _strip_prefix(msg: str) -> str:
     return msg.split(": ", 1)[1] if msg.startswith("budget ") and ": " in msg else msg
 
 
+_SHIPPED = (
+    ("bA", dict(goal_H=9, opt_steps=2, max_iter=2)),
+    ("bB", dict(goal_H=12, opt_steps=3, max_iter=3)),
+    # The strict replication's lighter bB.
+    ("bB_light", dict(goal_H=12, opt_steps=2, max_iter=2)),
+    # DINO-WM's own Wall defaults (horizon 5, 10 CEM steps), with max_iter capped at 10.
+    ("dinowm", dict(goal_H=5, opt_steps=10, max_iter=10)),
+)
+# Each shipped budget in three rule sets: the original's (success at iteration end, batch oracle
+# stop) under the plain name; `_nooracle`: iteration end, no ground truth inside the planner;
+# `_anystep`: mbq's rules before hash version 2 (success at any env step, per-episode oracle stop).
+RULE_SUFFIXES = {"": ("iteration_end", "batch"), "_nooracle": ("iteration_end", "none"), "_anystep": ("any_step", "episode")}
 BUILTIN_BUDGETS: dict[str, Budget] = {
-    b.name: b
-    for b in (
-        Budget("bA", goal_H=9, opt_steps=2, max_iter=2),
-        Budget("bB", goal_H=12, opt_steps=3, max_iter=3),
-        # The strict replication's lighter bB.
-        Budget("bB_light", goal_H=12, opt_steps=2, max_iter=2),
-        # DINO-WM's own Wall defaults (horizon 5, 10 CEM steps), with max_iter capped at 10.
-        Budget("dinowm", goal_H=5, opt_steps=10, max_iter=10),
-    )
+    name + suffix: Budget(name + suffix, **kw, success_at=sa, oracle_stop=os_)
+    for suffix, (sa, os_) in RULE_SUFFIXES.items()
+    for name, kw in _SHIPPED
 }
 
 

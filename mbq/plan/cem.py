@@ -12,11 +12,12 @@ The algorithm is DINO-WM's (reference: dino-wm.md section 3):
 - the `topk` cheapest candidates are the elites; mean, std <- the elites' mean and (unbiased) std;
 - `opt_steps` iterations; the final mean is the plan.
 
-Oracle early stop, per episode (a deliberate difference from the original): the original runs the
-current mean plan of every episode in the real environment after each step and stops CEM once EVERY
-episode of the batch has succeeded. That makes an episode's plan depend on which other episodes share
-its batch. Here each episode stops optimising as soon as ITS OWN mean plan succeeds, so its outcome is
-a function of its own start, goal and noise seed only.
+Oracle early stop (only when the caller passes an `oracle`; the budget's `oracle_stop` decides):
+after every optimisation step but the last, the current mean plans are run in the real environment.
+With `groups` (the original's rule, oracle_stop = "batch"), the episodes of a group stop together once
+EVERY episode of the group that is being optimised has succeeded; without (oracle_stop = "episode"),
+each episode stops as soon as ITS OWN mean plan succeeds. Under the group rule an episode's plan
+depends on the other episodes of its group, so a caller must hand a group's episodes to one call.
 """
 
 from __future__ import annotations
@@ -112,6 +113,7 @@ def cem_plan(
     *,
     action_dim: int,
     oracle: Oracle | None = None,
+    groups: Sequence[int] | np.ndarray | None = None,
     init_mean: torch.Tensor | None = None,
 ) -> CEMResult:
     """Optimise goal_H-step plans for E episodes together.
@@ -122,7 +124,9 @@ def cem_plan(
     action_dim: A, the normalised model action width (frameskip * raw action dim).
     oracle: called after every optimisation step but the last with the current mean plans of the
         episodes still optimising; episodes it reports as successful stop optimising (their mean is
-        kept). Pass None for no early stop.
+        kept). Pass None for no early stop: the real environment is then never consulted.
+    groups: optional (E,) group labels: an episode stops only once every still-optimising episode of
+        its group is reported successful (the original's all-of-the-batch rule); None = per episode.
     init_mean: optional (E, H, A) warm start (default zeros).
     Returns a CEMResult; actions has shape (E, goal_H, A).
     """
@@ -137,6 +141,9 @@ def cem_plan(
     steps_run = np.zeros(e, dtype=np.int64)
     stopped = np.zeros(e, dtype=bool)
     final_cost = np.full(e, np.nan)
+    grp = None if groups is None else np.asarray(groups)
+    if grp is not None and grp.shape != (e,):
+        raise ValueError(f"cem_plan: {e} episodes but {grp.shape} group labels")
     for step in range(budget.opt_steps):
         idx = np.flatnonzero(active)
         if idx.size == 0:
@@ -154,6 +161,10 @@ def cem_plan(
         final_cost[idx] = best.values[:, 0].double().cpu().numpy()
         if oracle is not None and step < budget.opt_steps - 1:
             ok = np.asarray(oracle(mean[it], idx), dtype=bool)
+            if grp is not None:
+                g = grp[idx]
+                failed = set(g[~ok].tolist())
+                ok = np.array([x not in failed for x in g.tolist()], dtype=bool)
             stopped[idx[ok]] = True
             active[idx[ok]] = False
     return CEMResult(actions=mean, steps_run=steps_run, oracle_stopped=stopped, final_cost=final_cost)

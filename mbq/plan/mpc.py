@@ -9,20 +9,30 @@ the episode is finished (so a caller can commit it).
 MPC (reference: dino-wm.md section 3), per iteration:
 1. encode the current observation, plan goal_H model actions with a fresh CEM (mean 0);
 2. execute ALL of them (goal_H * frameskip env steps through step_batch);
-3. success latches at the env step where the distance to the goal first drops below 4.5 pixels;
-   from that step on the episode holds still (zero action) and stays successful;
-4. replan from the reached state; stop at max_iter iterations (or when every episode succeeded).
+3. judge success by the budget's `success_at`: "iteration_end" (the original's rule) on the state
+   reached at the end of the iteration; "any_step" at the first env step within 4.5 pixels of the
+   goal, from which step on the episode holds still (zero action);
+4. a succeeded episode is held still from then on; the others replan from the reached state; stop at
+   max_iter iterations (or when every episode succeeded).
+The outcome's measurements (final distance, divergence signals) are taken on the state where success
+was judged (and held), or on the last state for an episode that never succeeded.
+
+The true environment is consulted inside CEM only when the budget's `oracle_stop` asks for it
+(mbq.plan.cem): "batch" stops CEM once every episode of the batch being planned succeeds (the
+original's rule; the batch is the `batches` label given to `plan_episodes`, by default the whole call,
+and only its episodes still being planned take part), "episode" stops each episode on its own; an
+oracle judges a mean plan by the same `success_at` rule as execution.
 
 Deliberate differences from the original, documented here and in the README:
-- the oracle early stop (when the budget enables it) is per episode, not per batch (see mbq.plan.cem);
-  the oracle judges a mean plan by the same rule as execution (success at any of its env steps);
-- success is latched at the env step where it happened, not only at the end of an MPC iteration;
 - a succeeded episode is not planned again (the original keeps planning every episode of the batch
-  until max_iter and discards the plans of succeeded ones; the outcome is the same, the work is not).
+  until max_iter and discards the plans of succeeded ones; the outcome is the same, the work is not;
+  under oracle_stop = "batch" an episode that succeeded in an earlier iteration therefore no longer
+  takes part in the all-of-the-batch test).
 
 Determinism: each episode draws its CEM noise from its own torch.Generator seeded with
 `EpisodeSpec.noise_seed` (see `episode_noise_seed`), so its outcome does not depend on the other
-episodes of the batch, their order, or the process. The batched model calls rely on the model's row
+episodes of the batch, their order, or the process (under oracle_stop = "batch" it depends on the
+other episodes of its `batches` group by design, and on nothing else). The batched model calls rely on the model's row
 results not depending on the batch size: CEM rollouts have a large batch (episodes x samples, padded
 to at least MIN_BATCH sequences), and the small calls (encoding observations, the open-loop divergence
 rollouts) are made in fixed-size blocks of `_BLOCK` rows, padded, because CPU kernels switch to other
@@ -38,7 +48,7 @@ import hashlib
 import math
 import time
 from dataclasses import dataclass, field
-from typing import Callable, Sequence
+from typing import Callable, Hashable, Sequence
 
 import numpy as np
 import torch
@@ -108,12 +118,14 @@ class EpisodeSpec:
 class EpisodeResult:
     """The outcome of one planned episode, with diagnostics; the caller decides what to store.
 
-    success: True if the state came within SUCCESS_RADIUS of the goal at any executed env step.
-    final_dist: Euclidean distance (pixels) from the final state to the goal.
+    success: True if the state was within SUCCESS_RADIUS of the goal where the budget's success_at
+        judges it (at an MPC iteration's end, or at any executed env step).
+    final_dist: Euclidean distance (pixels) from the final state (where success was judged) to the goal.
     init_dist: start-goal distance (pixels).
     mpc_iters: MPC iterations planned for this episode (it stops at success).
     env_steps: env steps executed until the episode finished (success step, or all of them).
-    success_step: the env step (1-based) at which success latched; None if it never did.
+    success_step: the env step (1-based) at which success was judged (an iteration's last step under
+        success_at = "iteration_end"); None if it never succeeded.
     wall_time_s: this episode's share of the batched call's wall time: every phase's time is split
         evenly among the episodes it served, so the shares of a batch add up to its wall time.
     forward_passes: predictor forward passes spent on this episode, counted per candidate and
@@ -253,12 +265,15 @@ def plan_episodes(
     *,
     reference_model: WorldModel | None = None,
     on_episode_done: Callable[[int, EpisodeResult], None] | None = None,
+    batches: Sequence[Hashable] | None = None,
 ) -> list[EpisodeResult]:
     """Plan every episode in `specs` with batched CEM + MPC under `budget`.
 
     model: a WorldModel (frameskip must equal budget.frameskip).
     specs: E episodes (start, goal, layout, noise seed); planned together.
     reference_model: optional full-precision model whose encoder measures div_visual_emb_fpenc.
+    batches: optional E labels: the oracle batches of budget.oracle_stop = "batch" (episodes with one
+        label stop CEM together); None = all of `specs` form one batch. Ignored by the other modes.
     on_episode_done(index, result): called once per episode, as soon as it is finished (index into specs).
     Returns E EpisodeResults in the order of `specs`.
     """
@@ -267,6 +282,12 @@ def plan_episodes(
         return []
     if budget.frameskip != int(model.frameskip):
         raise ConfigError(f"budget {budget.name!r} has frameskip {budget.frameskip} but the model uses {model.frameskip}")
+    if batches is not None and len(batches) != len(specs):
+        raise ValueError(f"plan_episodes: {len(specs)} episodes but {len(batches)} batch labels")
+    groups = np.zeros(len(specs), dtype=np.int64)
+    if batches is not None:
+        ids: dict = {}
+        groups = np.array([ids.setdefault(x, len(ids)) for x in batches], dtype=np.int64)
     # Planning is inference: dropout off. Modules left in training mode are switched to eval for the
     # call and restored afterwards, so the caller's object is unchanged.
     modes = [(m, m.training) for m in (model, reference_model) if isinstance(m, torch.nn.Module)]
@@ -274,7 +295,7 @@ def plan_episodes(
         for m, _ in modes:
             m.eval()
         with torch.inference_mode():
-            run = _MPCRun(model, specs, budget, reference_model, on_episode_done)
+            run = _MPCRun(model, specs, budget, reference_model, on_episode_done, groups)
             run.run()
     finally:
         for m, was_training in modes:
@@ -285,8 +306,9 @@ def plan_episodes(
 class _MPCRun:
     """The state of one batched MPC call (arrays over the E episodes)."""
 
-    def __init__(self, model, specs, budget, reference_model, on_episode_done):
+    def __init__(self, model, specs, budget, reference_model, on_episode_done, groups):
         t_start = time.perf_counter()
+        self.groups = groups
         self.model, self.budget, self.reference_model, self.callback = model, budget, reference_model, on_episode_done
         self.device = _model_device(model)
         self.e = e = len(specs)
@@ -317,16 +339,20 @@ class _MPCRun:
         self.wall_time += (time.perf_counter() - t_start) / e
 
     def _oracle_for(self, rows: np.ndarray):
+        every = self._judge_every
+
         def oracle(plans: torch.Tensor, idx: np.ndarray) -> np.ndarray:
             ep = rows[idx]
             raw = self.amap.to_raw(self.model, plans)
-            return _simulate(self.state[ep], raw, self.goals[ep], self.wall_x[ep], self.door_y[ep])[0]
+            return _simulate(self.state[ep], raw, self.goals[ep], self.wall_x[ep], self.door_y[ep], every)[0]
 
         return oracle
 
     def run(self) -> None:
         b, model = self.budget, self.model
         h, fs, ad = b.goal_H, self.amap.fs, self.amap.ad
+        # env steps between two success tests: every step, or once at the iteration's end
+        self._judge_every = 1 if b.success_at == "any_step" else h * fs
         already = np.flatnonzero(self.succeeded)  # started inside the goal radius: nothing to plan
         if already.size:
             self._finish(already)
@@ -347,11 +373,14 @@ class _MPCRun:
                 [self.gens[i] for i in act],
                 b,
                 action_dim=self.amap.width,
-                oracle=self._oracle_for(act) if b.oracle_stop else None,
+                oracle=None if b.oracle_stop == "none" else self._oracle_for(act),
+                groups=self.groups[act] if b.oracle_stop == "batch" else None,
             )
             self.cem_steps[act] += out.steps_run
             raw = self.amap.to_raw(model, out.actions)  # (Ea, H*fs, 2)
-            ok, step_at, new_state = _simulate(self.state[act], raw, self.goals[act], self.wall_x[act], self.door_y[act])
+            ok, step_at, new_state = _simulate(
+                self.state[act], raw, self.goals[act], self.wall_x[act], self.door_y[act], self._judge_every
+            )
             n_exec = np.where(ok, step_at, h * fs)  # env steps really executed this iteration
             # Steps after success executed the zero action: record them as normalize(0).
             held = torch.arange(h * fs, device=self.device)[None, :] >= torch.from_numpy(n_exec).to(self.device)[:, None]
@@ -421,11 +450,15 @@ class _MPCRun:
                 self.callback(int(i), r)
 
 
-def _simulate(state: np.ndarray, raw: np.ndarray, goals: np.ndarray, wall_x: np.ndarray, door_y: np.ndarray):
-    """Execute raw action sequences in the real environment with success latching.
+def _simulate(
+    state: np.ndarray, raw: np.ndarray, goals: np.ndarray, wall_x: np.ndarray, door_y: np.ndarray, judge_every: int = 1
+):
+    """Execute raw action sequences in the real environment, testing success every `judge_every` steps.
 
-    state: (N, 2); raw: (N, T, 2); goals: (N, 2); wall_x, door_y: (N,). Each episode steps until its
-    distance to the goal drops below SUCCESS_RADIUS, then holds still. Returns (success (N,) bool,
+    state: (N, 2); raw: (N, T, 2); goals: (N, 2); wall_x, door_y: (N,). Success is tested after env
+    steps judge_every, 2*judge_every, ... (1 = every step, "any_step"; goal_H*frameskip = at each MPC
+    iteration's end) and on no other step: a state that passes within SUCCESS_RADIUS between two tests
+    does not count. From a successful test on, the episode holds still. Returns (success (N,) bool,
     1-based step of success (N,) int (T where none), final states (N, 2)).
     """
     n, t_total = raw.shape[0], raw.shape[1]
@@ -437,6 +470,8 @@ def _simulate(state: np.ndarray, raw: np.ndarray, goals: np.ndarray, wall_x: np.
         if live.size == 0:
             break
         s[live] = step_batch(s[live], raw[live, t], wall_x[live], door_y[live])
+        if (t + 1) % judge_every:
+            continue
         hit = np.linalg.norm(s[live] - goals[live], axis=1) < SUCCESS_RADIUS
         ok[live[hit]] = True
         step_at[live[hit]] = t + 1
@@ -448,7 +483,7 @@ def random_policy_episodes(model: WorldModel, specs: Sequence[EpisodeSpec], budg
 
     Each episode executes max_iter * goal_H model actions drawn from N(0, var_scale^2) in the
     normalised action space (from its own generator seeded with noise_seed), denormalised with the
-    model's statistics, with the same success latching and holding as `plan_episodes`. No world-model
+    model's statistics, with the same success rule (budget.success_at) and holding as `plan_episodes`. No world-model
     forward pass is made (forward_passes = 0, the divergence signals are NaN; visual_dist is measured).
     Returns one EpisodeResult per spec, in order.
     """
@@ -471,7 +506,7 @@ def random_policy_episodes(model: WorldModel, specs: Sequence[EpisodeSpec], budg
     goals = np.stack([s.goal for s in specs])
     wx = np.array([s.wall_x for s in specs], dtype=np.int64)
     dy = np.array([s.door_y for s in specs], dtype=np.int64)
-    ok, step_at, final = _simulate(starts, raw, goals, wx, dy)
+    ok, step_at, final = _simulate(starts, raw, goals, wx, dy, 1 if budget.success_at == "any_step" else per_iter)
     img = int(model.img_size)
     vis = np.abs(
         render_batch(final, img, wx, dy).astype(np.float64) - render_batch(goals, img, wx, dy).astype(np.float64)
