@@ -45,7 +45,7 @@ from sqlmodel import Field, Session, SQLModel, select
 
 from mbq import __version__
 from mbq.errors import RegistryError, UnknownNameError
-from mbq.records import SIGNALS, EpisodeRecord, RunRecord, VariantInfo
+from mbq.records import SIGNALS, EpisodeRecord, RunRecord, VariantInfo, budget_rules
 
 RUN_STATES = ("pending", "running", "done", "failed")
 BUSY_TIMEOUT_MS = 30_000
@@ -152,6 +152,7 @@ class BudgetRow(SQLModel, table=True):
     content_hash: str = Field(unique=True)
     fields_json: str = "{}"
     created_at: str = Field(default_factory=utcnow)
+    renamed_from: str | None = None  # the name before migration budget_rules (which named its rules)
 
 
 class RunRow(SQLModel, table=True):
@@ -428,10 +429,53 @@ CREATE TABLE external_episodes (
 );
 """
 
-# (version, name, SQL script). Version i is reached by applying migrations 1..i in order.
-MIGRATIONS: tuple[tuple[int, str, str], ...] = (
+_M3_BUDGET_RULES_SQL = """
+ALTER TABLE budgets ADD COLUMN renamed_from TEXT
+"""
+
+
+def _m3_budget_rules(conn: sqlite3.Connection) -> None:
+    """Name the judging rules of every budget stored before budgets had them (frozen; never edit).
+
+    Before this migration a budget's `oracle_stop` was a bool and success was latched at any env
+    step: true meant ("any_step", "episode"), false ("any_step", "none"). Such a budget is renamed
+    `<name>_anystep` (oracle true) or `<name>_anystep_nooracle` (false), its old name kept in
+    `renamed_from`, its settings written in today's form, and its content hash recomputed with the
+    budget hash of version 2 (so a stored bA becomes exactly the shipped `bA_anystep`, and new runs
+    under that name continue its runs). Its runs and episodes stay attached to it.
+    """
+    for conn_sql in _split_sql(_M3_BUDGET_RULES_SQL):
+        conn.execute(conn_sql)
+    rows = conn.execute("SELECT id, name, fields_json FROM budgets ORDER BY id").fetchall()
+    taken = {name for _, name, _ in rows}
+    for bid, name, fields_json in rows:
+        try:
+            fields = json.loads(fields_json or "{}")
+        except ValueError:
+            fields = {}
+        if not isinstance(fields, dict) or "success_at" in fields:
+            continue
+        oracle = fields.get("oracle_stop", True)  # the old default
+        fields["oracle_stop"] = "episode" if oracle else "none"
+        fields["success_at"] = "any_step"
+        base = f"{name}_anystep" if oracle else f"{name}_anystep_nooracle"
+        new, k = base, 2
+        while new in taken:
+            new, k = f"{base}{k}", k + 1
+        taken.add(new)
+        payload = json.dumps({"v": 2, **fields}, sort_keys=True, separators=(",", ":"))
+        conn.execute(
+            "UPDATE budgets SET name = ?, content_hash = ?, fields_json = ?, renamed_from = ? WHERE id = ?",
+            (new, hashlib.sha256(payload.encode()).hexdigest(), _json(fields), name, bid),
+        )
+
+
+# (version, name, SQL script or a function of the raw connection). Version i is reached by applying
+# migrations 1..i in order, all pending ones in one transaction.
+MIGRATIONS: tuple[tuple[int, str, Any], ...] = (
     (1, "initial", _M1_INITIAL),
     (2, "run_signals_and_external_sources", _M2_RUN_SIGNALS_AND_EXTERNAL),
+    (3, "budget_rules", _m3_budget_rules),
 )
 SCHEMA_VERSION = MIGRATIONS[-1][0]
 
@@ -461,8 +505,11 @@ def _apply_migrations(conn: sqlite3.Connection, upto: int = SCHEMA_VERSION) -> l
         applied = []
         for version, name, script in MIGRATIONS:
             if current < version <= upto:
-                for stmt in _split_sql(script):
-                    conn.execute(stmt)
+                if callable(script):
+                    script(conn)
+                else:
+                    for stmt in _split_sql(script):
+                        conn.execute(stmt)
                 conn.execute(
                     "INSERT INTO schema_version (version, name, applied_at) VALUES (?, ?, ?)",
                     (version, name, utcnow()),
@@ -959,6 +1006,19 @@ class Registry:
                 s.add(row)
             return row.id
 
+    def run_of_cell(self, model_id: int, variant_id: int, budget_id: int, goal_set_id: int, seed: int) -> RunRow | None:
+        """The run of this cell, or None (read only)."""
+        with self.read() as s:
+            return s.exec(
+                select(RunRow).where(
+                    RunRow.model_id == model_id,
+                    RunRow.variant_id == variant_id,
+                    RunRow.budget_id == budget_id,
+                    RunRow.goal_set_id == goal_set_id,
+                    RunRow.seed == seed,
+                )
+            ).first()
+
     def run(self, run_id: int) -> RunRow:
         with self.read() as s:
             row = s.get(RunRow, run_id)
@@ -1192,6 +1252,8 @@ class Registry:
                     n_success=int(succ or 0),
                     mean_final_dist=fd,
                     mean_wall_time_s=wt,
+                    budget_rules=budget_rules(json.loads(bud.fields_json or "{}")),
+                    budget_renamed_from=bud.renamed_from,
                 )
             )
         return out
@@ -1271,7 +1333,8 @@ class Registry:
                 for ep, run, var, bud in rows:
                     if budgets and bud.name not in budgets or not vmatch(var.id):
                         continue
-                    out.append(_episode_record(ep, var, bud.name, run.seed, sig.get(ep.id, {}), "mbq"))
+                    out.append(_episode_record(ep, var, bud.name, run.seed, sig.get(ep.id, {}), "mbq",
+                                               budget_rules(json.loads(bud.fields_json or "{}"))))
             if source != "mbq":
                 for ep, src, var in self._external_rows(s, ExternalEpisodeRow, source, budgets, vmatch):
                     out.append(_episode_record(ep, var, ep.budget, ep.seed, json.loads(ep.signals_json), f"import:{src.name}"))
@@ -1570,7 +1633,9 @@ class Registry:
                 {"name": m.name, "weight_hash": m.weight_hash, "path": m.path}
                 for m in s.exec(select(ModelRow).order_by(ModelRow.id))
             ]
-            budgets = {b.name: json.loads(b.fields_json) for b in s.exec(select(BudgetRow).order_by(BudgetRow.name))}
+            budget_rows = list(s.exec(select(BudgetRow).order_by(BudgetRow.name)))
+            budgets = {b.name: json.loads(b.fields_json) for b in budget_rows}
+            renamed = {b.name: b.renamed_from for b in budget_rows if b.renamed_from}
             goal_sets = []
             for gs in s.exec(select(GoalSetRow).order_by(GoalSetRow.name)):
                 seeds = sorted(set(s.exec(select(GoalRow.seed).where(GoalRow.goal_set_id == gs.id))))
@@ -1602,6 +1667,7 @@ class Registry:
             "models": models,
             "code_versions": code_versions,
             "budgets": budgets,
+            "budget_renames": renamed,  # name -> name before migration budget_rules
             "goal_sets": goal_sets,
             "runs": n_runs,
             "runs_done": n_done,
@@ -1673,6 +1739,8 @@ class RunSummary:
     mean_final_dist: float | None
     mean_wall_time_s: float | None
     aliases: tuple[str, ...] = ()
+    budget_rules: str = ""  # "success_at/oracle_stop" of its budget
+    budget_renamed_from: str | None = None  # the budget's name before migration budget_rules
 
     @property
     def ref(self) -> str:
@@ -1714,11 +1782,14 @@ def _rollback(s: Session) -> None:
         pass
 
 
-def _episode_record(ep: Any, var: VariantRow, budget: str, seed: int, signals: dict[str, float], source: str) -> EpisodeRecord:
+def _episode_record(
+    ep: Any, var: VariantRow, budget: str, seed: int, signals: dict[str, float], source: str, rules: str | None = None
+) -> EpisodeRecord:
     """An EpisodeRecord from a stored episode row (mbq's own or an imported one) and its variant."""
     return EpisodeRecord(
         variant=var.name, variant_hash=var.content_hash, budget=budget, seed=seed, episode=ep.episode,
         success=bool(ep.success), init_dist=ep.init_dist, final_dist=ep.final_dist, signals=signals, source=source,
+        rules=rules,
     )
 
 

@@ -312,22 +312,60 @@ def prepare_plan(
         by_hash[rv.content_hash] = vw
         work.append(vw)
         for seed in seeds:
+            cell = f"{vw.name}/{budget.name}/{seed}"
+            if budget.oracle_stop == "batch":
+                _check_batch_target(reg, (model_id, vid, budget_id, gs_row.id, seed), n_episodes, cell)
             rid = reg.get_or_create_run(model_id, vid, budget_id, gs_row.id, seed, n_episodes)
             run_ids[(vid, seed)] = rid
             stored = reg.stored_episodes(rid)
             todo = [e for e in range(n_episodes) if e not in stored]
-            cell = f"{vw.name}/{budget.name}/{seed}"
             if not todo:
                 notes.append(f"{cell}: all {n_episodes} episodes already stored, skipped")
                 reg.close_run_if_complete(rid)
                 continue
             if len(todo) < n_episodes:
                 notes.append(f"{cell}: {n_episodes - len(todo)} episodes already stored, {len(todo)} to plan")
-            vw.tasks += [EpisodeTask.of(rid, goal_set, goals[(seed, e)]) for e in todo]
+            # oracle_stop = "batch": the run's episodes are one oracle batch, so a resumed run plans
+            # all of them again (same outcomes) and stores only the missing ones
+            plan = range(n_episodes) if budget.oracle_stop == "batch" else todo
+            vw.tasks += [EpisodeTask.of(rid, goal_set, goals[(seed, e)]) for e in plan]
     return PlanSetup(
         model=model, model_id=model_id, model_name=model_name, budget=budget, budget_id=budget_id,
         goal_set=goal_set, seeds=seeds, n_episodes=n_episodes, work=work, run_ids=run_ids, notes=notes,
     )
+
+
+def _check_batch_target(reg: Registry, key: tuple[int, int, int, int, int], n_episodes: int, cell: str) -> None:
+    """Under oracle_stop = "batch" a run's episodes 0..n-1 are one batch: its n cannot change once stored."""
+    run = reg.run_of_cell(*key)
+    if run is None or run.n_episodes == n_episodes or not reg.stored_episodes(run.id):
+        return
+    raise InputError(
+        f"{cell}: its budget plans a run's episodes as one oracle batch (oracle_stop = \"batch\"), and the run "
+        f"holds episodes planned in a batch of {run.n_episodes}; asking for {n_episodes} would judge them in "
+        f"another batch. Ask for {run.n_episodes} episodes, use another goal set, or a budget without the batch "
+        "oracle (e.g. the _nooracle version)"
+    )
+
+
+def batch_chunks(tasks: Sequence[EpisodeTask], budget: Any, max_batch: int = MAX_BATCH) -> list[list[EpisodeTask]]:
+    """Split tasks into planner calls of at most max_batch episodes (a run over max_batch: one call).
+
+    Under oracle_stop = "batch" a run's tasks (its oracle batch) are never split across calls; the
+    other modes split anywhere, since their outcomes do not depend on the batch.
+    """
+    if budget.oracle_stop != "batch":
+        return [list(tasks[i : i + max_batch]) for i in range(0, len(tasks), max_batch)]
+    by_run: dict[int, list[EpisodeTask]] = {}
+    for t in tasks:
+        by_run.setdefault(t.run_id, []).append(t)
+    chunks: list[list[EpisodeTask]] = []
+    for run_tasks in by_run.values():
+        if chunks and len(chunks[-1]) + len(run_tasks) <= max_batch:
+            chunks[-1] += run_tasks
+        else:
+            chunks.append(list(run_tasks))
+    return chunks
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -351,15 +389,21 @@ def compute_episodes(
     on_done: Callable[[EpisodeTask, Any], None] | None = None,
     max_batch: int = MAX_BATCH,
 ) -> list[Any]:
-    """Plan `tasks` (pure: no registry); on_done(task, EpisodeResult) as each episode finishes."""
+    """Plan `tasks` (pure: no registry); on_done(task, EpisodeResult) as each episode finishes.
+
+    Each run's tasks are its own oracle batch (they matter under oracle_stop = "batch" only); returns
+    the results in the order of `tasks`.
+    """
     from mbq.plan import plan_episodes
 
-    results = []
-    for start in range(0, len(tasks), max_batch):
-        chunk = list(tasks[start : start + max_batch])
+    results: dict[int, Any] = {}
+    index = {id(t): i for i, t in enumerate(tasks)}
+    for chunk in batch_chunks(tasks, budget, max_batch):
         cb = None if on_done is None else (lambda i, r, chunk=chunk: on_done(chunk[i], r))
-        results += plan_episodes(model, [t.spec() for t in chunk], budget, reference_model=reference_model, on_episode_done=cb)
-    return results
+        out = plan_episodes(model, [t.spec() for t in chunk], budget, reference_model=reference_model,
+                            on_episode_done=cb, batches=[t.run_id for t in chunk])
+        results.update({index[id(t)]: r for t, r in zip(chunk, out)})
+    return [results[i] for i in range(len(tasks))]
 
 
 def commit_episode(reg: Registry, task: EpisodeTask, result: Any) -> bool:
@@ -483,7 +527,7 @@ def plan_cells(
         with beat:
             for vw in setup.work:
                 before = len(vw.tasks)
-                vw.tasks = _claim(reg, vw.tasks, grace_s, version, outcome, beat)
+                vw.tasks = _claim(reg, vw.tasks, grace_s, version, outcome, beat, setup.budget.oracle_stop == "batch")
                 if len(vw.tasks) != before and progress is not None:
                     total -= before - len(vw.tasks)
                     progress.start(total)
@@ -498,7 +542,8 @@ def plan_cells(
                     compute_episodes(model, tasks, setup.budget, reference_model=setup.model, on_done=on_done, max_batch=max_batch)
                     # Another process may have raised a held run's target (asked for more episodes) and
                     # left the run to us because we hold it: plan up to that target before letting go.
-                    tasks = [t for rid in sorted({t.run_id for t in tasks}) for t in _missing_tasks(reg, setup.goal_set, rid)]
+                    tasks = [t for rid in sorted({t.run_id for t in tasks})
+                             for t in _missing_tasks(reg, setup.goal_set, rid, setup.budget.oracle_stop == "batch")]
                     if tasks and progress is not None:
                         total += len(tasks)
                         progress.start(total)
@@ -545,7 +590,8 @@ def claim_for_planning(reg: Registry, run_id: int, grace_s: float, version: str)
 
 
 def _claim(
-    reg: Registry, tasks: list[EpisodeTask], grace_s: float, version: str, outcome: PlanOutcome, beat: Heartbeat
+    reg: Registry, tasks: list[EpisodeTask], grace_s: float, version: str, outcome: PlanOutcome, beat: Heartbeat,
+    batch: bool = False,
 ) -> list[EpisodeTask]:
     """Claim the runs of `tasks`; keep the tasks of the runs now held that are still missing."""
     keep: list[EpisodeTask] = []
@@ -559,19 +605,24 @@ def _claim(
         elif c.note:
             outcome.notes.append(f"run {rid}: {c.note}")
         if c.held:
-            keep += [t for t in tasks if t.run_id == rid and t.episode not in c.stored]
+            mine = [t for t in tasks if t.run_id == rid]
+            missing = [t for t in mine if t.episode not in c.stored]
+            # a batch-oracle run is planned whole (its batch) as long as anything is missing
+            keep += mine if missing and batch else missing
         else:
             beat.discard(rid)
     return keep
 
 
-def _missing_tasks(reg: Registry, goal_set: str, run_id: int) -> list[EpisodeTask]:
-    """Tasks for the episodes of a run not stored yet, up to its current target."""
+def _missing_tasks(reg: Registry, goal_set: str, run_id: int, batch: bool = False) -> list[EpisodeTask]:
+    """Tasks for the episodes of a run not stored yet, up to its current target (batch: all, if any is missing)."""
     run = reg.run(run_id)
     stored = reg.stored_episodes(run_id)
     missing = [e for e in range(run.n_episodes) if e not in stored]
     if not missing:
         return []
+    if batch:
+        missing = list(range(run.n_episodes))
     goals = {g.episode: g for g in reg.goals(goal_set, seeds=[run.seed], episodes=run.n_episodes)}
     # the goal is made before any run asks for it; without it there is nothing to plan
     return [EpisodeTask.of(run_id, goal_set, goals[e]) for e in missing if e in goals]
@@ -606,6 +657,7 @@ __all__ = [
     "build_variant_model",
     "claim_for_planning",
     "code_version",
+    "batch_chunks",
     "commit_episode",
     "compute_episodes",
     "draw_goals",

@@ -20,6 +20,26 @@ SIGNALS = (
 )
 
 
+def legacy_budget_settings(settings: dict) -> dict:
+    """Budget settings stored before `success_at` existed (`oracle_stop` a bool), in today's terms.
+
+    Such budgets latched success at any env step; `oracle_stop = true` stopped each episode's CEM on
+    its own: true -> (any_step, episode), false -> (any_step, none). Settings already in today's form
+    are returned unchanged (as a copy).
+    """
+    d = dict(settings)
+    if isinstance(d.get("oracle_stop", True), bool) and "success_at" not in d:
+        d["oracle_stop"] = "episode" if d.get("oracle_stop", True) else "none"
+        d["success_at"] = "any_step"
+    return d
+
+
+def budget_rules(settings: dict) -> str:
+    """The judging rules of stored budget settings as "success_at/oracle_stop" (legacy ones translated)."""
+    d = legacy_budget_settings(settings)
+    return f"{d.get('success_at', 'iteration_end')}/{d.get('oracle_stop', 'none')}"
+
+
 @dataclass(frozen=True)
 class VariantInfo:
     """What the statistics and report need to know about a variant."""
@@ -50,6 +70,7 @@ class EpisodeRecord:
     final_dist: float | None = None
     signals: dict[str, float] = field(default_factory=dict)
     source: str = "mbq"  # "mbq" or "import:<file name>"
+    rules: str | None = None  # the budget's "success_at/oracle_stop" (None: not recorded, e.g. imported)
 
 
 @dataclass(frozen=True)

@@ -61,10 +61,12 @@ def test_checked_in_v1_registry_is_migrated_and_keeps_its_rows(tmp_path):
     reg = open_registry(path)
     assert reg.schema_version() == SCHEMA_VERSION
     eps = reg.episode_records()
-    assert [(e.variant, e.budget, e.seed, e.episode, e.success) for e in eps] == [
-        ("uniform_int4", "bA", 1, 0, True),
-        ("uniform_int4", "bA", 1, 1, False),
+    # migration budget_rules names the rules the old budget judged by (any env step, per-episode oracle)
+    assert [(e.variant, e.budget, e.seed, e.episode, e.success, e.rules) for e in eps] == [
+        ("uniform_int4", "bA_anystep", 1, 0, True, "any_step/episode"),
+        ("uniform_int4", "bA_anystep", 1, 1, False, "any_step/episode"),
     ]
+    assert reg.provenance()["budget_renames"] == {"bA_anystep": "bA"}
     assert eps[1].signals == {"div_visual_emb": 4.0}
     (run,) = reg.run_records()
     assert run.success_rate == 0.5 and run.size_mib == 1.25
@@ -202,3 +204,61 @@ def test_full_disk_is_a_clear_error_and_the_registry_stays_readable(tmp_path):
     assert "rc=1" in r.stdout, r.stdout + r.stderr
     assert "the disk is full" in r.stderr and "Traceback" not in r.stderr
     assert "seed 1: 2 episodes" in r.stdout  # unchanged and readable
+
+
+def _v2_registry_with_old_budgets(path):
+    """A registry at schema 2 holding budgets stored by an mbq whose oracle_stop was a bool."""
+    import json
+
+    conn = sqlite3.connect(path, isolation_level=None)
+    db._apply_migrations(conn, upto=2)
+    t = "2026-01-01T00:00:00.000+00:00"
+    x = conn.execute
+    old_ba = {"goal_H": 9, "opt_steps": 2, "max_iter": 2, "samples": 300, "topk": 30, "var_scale": 1.0, "alpha": 1.0,
+              "oracle_stop": True, "frameskip": 5}
+    mine = {**old_ba, "goal_H": 2, "samples": 16, "topk": 4, "oracle_stop": False}
+    x("BEGIN IMMEDIATE")
+    x("INSERT INTO models (id, name, weight_hash, path, config_json, created_at) VALUES (1, 'default', ?, NULL, '{}', ?)", ("ab" * 32, t))
+    x("INSERT INTO variants (id, content_hash, name, aliases_json, family, created_at) VALUES (1, ?, 'fp32', '[]', 'full', ?)", ("cd" * 32, t))
+    x("INSERT INTO goal_sets (id, name, env, layout_json, sampler, created_at) VALUES (1, 'wall', 'wall', '{\"D\":30,\"W\":32}', 'v1', ?)", (t,))
+    x("INSERT INTO goals (id, goal_set_id, seed, episode, start_x, start_y, goal_x, goal_y, init_dist) VALUES (1, 1, 1, 0, 10, 20, 50, 20, 40)")
+    for bid, name, f in ((1, "bA", old_ba), (2, "mine", mine), (3, "mine_anystep_nooracle", {**mine, "goal_H": 3})):
+        x("INSERT INTO budgets (id, name, content_hash, fields_json, created_at) VALUES (?, ?, ?, ?, ?)",
+          (bid, name, f"{bid:064x}", json.dumps(f), t))
+        x("INSERT INTO runs (id, model_id, variant_id, budget_id, goal_set_id, seed, state, n_episodes, created_at)"
+          " VALUES (?, 1, 1, ?, 1, 1, 'done', 1, ?)", (bid, bid, t))
+        x("INSERT INTO episodes (run_id, goal_id, episode, success, final_dist, init_dist, attempt, created_at)"
+          " VALUES (?, 1, 0, 1, 2.0, 40.0, 1, ?)", (bid, t))
+    x("COMMIT")
+    conn.close()
+
+
+def test_migration_budget_rules_names_old_budgets_and_maps_them_to_any_step(tmp_path):
+    from mbq.plan import get_budget
+
+    path = tmp_path / "v2.db"
+    _v2_registry_with_old_budgets(path)
+    reg = open_registry(path)
+    runs = {r.run.id: r for r in reg.run_summaries()}
+    assert (runs[1].budget, runs[1].budget_rules, runs[1].budget_renamed_from) == ("bA_anystep", "any_step/episode", "bA")
+    assert (runs[2].budget, runs[2].budget_rules) == ("mine_anystep_nooracle2", "any_step/none")  # the name was taken
+    # every old budget is renamed by the same rule, whatever its old name
+    assert (runs[3].budget, runs[3].budget_rules, runs[3].budget_renamed_from) == (
+        "mine_anystep_nooracle_anystep_nooracle", "any_step/none", "mine_anystep_nooracle")
+    # the old bA is now exactly the shipped bA_anystep: planning under that name continues its runs
+    b = get_budget("bA_anystep")
+    assert reg.upsert_budget(b.name, b.settings(), b.content_hash) == runs[1].run.budget_id
+    # ... while the shipped bA (iteration end, batch oracle) is a new budget, never mixed with it
+    a = get_budget("bA")
+    assert reg.upsert_budget(a.name, a.settings(), a.content_hash) not in {r.run.budget_id for r in runs.values()}
+    with sqlite3.connect(path) as c:
+        assert c.execute("SELECT name FROM schema_version WHERE version = 3").fetchone()[0] == "budget_rules"
+    # a run's rules show in `mbq runs show`
+    from typer.testing import CliRunner
+
+    from mbq.cli import app
+
+    reg.close()
+    r = CliRunner().invoke(app, ["runs", "show", "1", "--db", str(path)])
+    assert r.exit_code == 0, r.output
+    assert "success judged at any env step, oracle stop episode" in r.output and "named 'bA' before migration" in r.output

@@ -150,6 +150,9 @@ def runs_list(
     console.print(_summary_table(rows, title=f"{len(rows)} runs in {db}"))
 
 
+_RULE_WORDS = {"iteration_end": "at the end of each MPC iteration", "any_step": "at any env step"}
+
+
 @runs_app.command("show")
 def runs_show(
     run: Annotated[str, typer.Argument(help="Run id, or variant/budget/seed (e.g. fp32/bA/1).")],
@@ -168,6 +171,9 @@ def runs_show(
         f"run {rr.id}: {r.ref}{aliases}",
         f"variant hash {r.variant_hash}",
         f"model {r.model} ({r.model_hash[:16]}), goal set {r.goal_set}, seed {rr.seed}",
+        f"budget {r.budget}: success judged {_RULE_WORDS.get(r.budget_rules.split('/')[0], '?')}, "
+        f"oracle stop {r.budget_rules.split('/')[-1]} (rules {r.budget_rules})"
+        + (f"; named {r.budget_renamed_from!r} before migration budget_rules" if r.budget_renamed_from else ""),
         f"state {rr.state}, attempt {rr.attempt}, episodes {r.n_done}/{rr.n_episodes}, success {_fmt(r.success_rate)}",
         f"started {rr.started_at or '-'}, finished {rr.finished_at or '-'}, code {rr.code_version or '-'}",
     ]

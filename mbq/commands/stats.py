@@ -203,6 +203,17 @@ def paired(
     console.print(_paired_table(escape(f"{a.name} (A) vs {b.name} (B)  [{d.source}]"), comp.results))
     console.print(_boot_note(seed, resamples))
     _unpaired_notes(comp.results)
+    _rules_note(d.episodes, [r.budget for r in comp.per_budget])
+
+
+def _rules_note(episodes, budgets) -> None:
+    """Say why there is no pooled row when the budgets judge success under different rules."""
+    from mbq.stats import mixed_rules
+
+    mixed = mixed_rules(episodes, budgets) if len(budgets) > 1 else None
+    if mixed:
+        console.print(escape("not pooled: the budgets judge success under different rules (success_at/oracle_stop): "
+                             + ", ".join(f"{b} {r or 'unrecorded'}" for b, r in sorted(mixed.items()))))
 
 
 def _unpaired_notes(results) -> None:
@@ -245,6 +256,7 @@ def matchups_cmd(
         t.add_row(escape(r.budget), str(r.n_units), str(r.a_only), str(r.b_only), str(r.both), str(r.neither), _p(r.p_sign),
                   style="bold" if r.budget == "pooled" else None)
     console.print(t)
+    _rules_note(d.episodes, [r.budget for r in tab.rows if r.budget != "pooled"])
 
 
 @stats_app.command("bins")

@@ -18,7 +18,7 @@ study_app = typer.Typer(
     no_args_is_help=True,
 )
 
-StudyArg = Annotated[str, typer.Argument(help="A shipped study (demo, paper, strict) or a path to a study .toml file.")]
+StudyArg = Annotated[str, typer.Argument(help="A shipped study (demo, paper, rules, strict) or a path to a study .toml file.")]
 OutOpt = Annotated[
     Optional[Path],
     typer.Option("--out", "-o", file_okay=False, help="Output folder for stats, frontier and report (default ./study-NAME)."),
@@ -86,7 +86,7 @@ def study_show(study: StudyArg, out: OutOpt = None, db: DbOption = DEFAULT_DB) -
     for name, b in rs.budgets.items():
         s = b.settings()
         console.print(f"budget {name}: goal_H {s['goal_H']}, opt_steps {s['opt_steps']}, max_iter {s['max_iter']}, "
-                      f"samples {s['samples']}, topk {s['topk']}, oracle_stop {s['oracle_stop']}")
+                      f"samples {s['samples']}, topk {s['topk']}, success_at {s['success_at']}, oracle_stop {s['oracle_stop']}")
     t = Table(title=f"{len(rs.cells)} cells", caption="episodes: stored / asked for")
     for c in ("stage", "variant", "budget", "seed", "episodes", "status"):
         t.add_column(c, justify="right" if c in ("seed", "episodes") else "left", overflow="fold")

@@ -34,7 +34,7 @@ The two judging rules (both part of the identity; reference: dino-wm.md section 
   batch is one run: a (seed, episode range) cell, so it is fixed by the study; an episode's outcome
   then depends on the other episodes of its run); "episode": each episode stops once its own mean
   plan succeeds. A registry made before these settings existed stored `oracle_stop = true/false`
-  meaning ("any_step", "episode" / "none"): see `legacy_settings`.
+  meaning ("any_step", "episode" / "none"): see `legacy_settings` (mbq.records.legacy_budget_settings).
 """
 
 from __future__ import annotations
@@ -48,6 +48,8 @@ from pathlib import Path
 from typing import Any, Mapping
 
 from mbq.errors import ConfigError, UnknownNameError
+from mbq.records import budget_rules as rules_of  # noqa: F401  (re-exported by mbq.plan)
+from mbq.records import legacy_budget_settings as legacy_settings  # noqa: F401
 
 _NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.\-]{0,63}$")
 _INT_FIELDS = ("goal_H", "opt_steps", "max_iter", "samples", "topk", "frameskip")
@@ -184,26 +186,6 @@ def settings_hash(settings: Mapping[str, Any]) -> str:
     d = {k: v for k, v in settings.items() if not (k in _ADDED_LATER and v == _ADDED_LATER[k])}
     payload = json.dumps({"v": _HASH_VERSION, **d}, sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(payload.encode()).hexdigest()
-
-
-def legacy_settings(settings: Mapping[str, Any]) -> dict[str, Any]:
-    """Settings stored before success_at existed (`oracle_stop` a bool), in today's terms.
-
-    Such budgets latched success at any env step; `oracle_stop = true` stopped each episode on its own:
-    true -> (any_step, episode), false -> (any_step, none). Settings already in today's form are
-    returned unchanged.
-    """
-    d = dict(settings)
-    if isinstance(d.get("oracle_stop", True), bool) and "success_at" not in d:
-        d["oracle_stop"] = "episode" if d.get("oracle_stop", True) else "none"
-        d["success_at"] = "any_step"
-    return d
-
-
-def rules_of(settings: Mapping[str, Any]) -> str:
-    """The "success_at/oracle_stop" label of stored budget settings (legacy ones translated)."""
-    d = legacy_settings(settings)
-    return f"{d.get('success_at', 'iteration_end')}/{d.get('oracle_stop', 'none')}"
 
 
 def _strip_prefix(msg: str) -> str:

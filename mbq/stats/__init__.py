@@ -35,7 +35,9 @@ from mbq.stats.units import (
     budgets_of,
     dedupe_episodes,
     dedupe_runs,
+    mixed_rules,
     paired_units,
+    rules_by_budget,
     runs_from_episodes,
     single_source,
 )
@@ -68,6 +70,8 @@ __all__ = [
     "compare_paired",
     "dedupe_episodes",
     "dedupe_runs",
+    "mixed_rules",
+    "rules_by_budget",
     "default_comparisons",
     "default_n_bins",
     "difficulty_bins",

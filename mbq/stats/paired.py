@@ -23,7 +23,7 @@ from scipy import stats as sps
 from mbq.errors import InputError
 from mbq.records import EpisodeRecord, VariantInfo
 from mbq.stats._result import Result
-from mbq.stats.units import POOLED, budgets_of, paired_units
+from mbq.stats.units import POOLED, budgets_of, mixed_rules, paired_units
 
 DEFAULT_RESAMPLES = 4000
 DEFAULT_SEED = 0
@@ -216,7 +216,9 @@ def compare_paired(
 ) -> PairedComparison:
     """Paired comparison per budget (default: every budget where both variants have results) and pooled.
 
-    The pooled result uses the units of the listed budgets only (unit = (budget, seed, episode)).
+    The pooled result uses the units of the listed budgets only (unit = (budget, seed, episode)); it is
+    None when those budgets judge success under different rules (`EpisodeRecord.rules`): such
+    episodes are never pooled.
     """
     if budgets is None:
         ba = set(budgets_of(episodes, [a.content_hash]))
@@ -226,9 +228,9 @@ def compare_paired(
         paired_result(episodes, a, b, bud, seed=seed, n_resamples=n_resamples, level=level) for bud in budgets
     )
     pooled_res = None
-    if pooled:
-        wanted = set(budgets)
-        sub = [r for r in episodes if r.budget in wanted]
+    wanted = set(budgets)
+    sub = [r for r in episodes if r.budget in wanted and r.variant_hash in (a.content_hash, b.content_hash)]
+    if pooled and mixed_rules(sub) is None:
         pooled_res = paired_result(sub, a, b, None, seed=seed, n_resamples=n_resamples, level=level)
     return PairedComparison(a.name, b.name, per, pooled_res)
 
@@ -262,13 +264,17 @@ class MatchupTable(Result):
 def matchups(
     episodes: Sequence[EpisodeRecord], a: VariantInfo, b: VariantInfo, *, budgets: Sequence[str] | None = None
 ) -> MatchupTable:
-    """A-only wins, B-only wins, both succeed, both fail, per budget and pooled (no bootstrap)."""
+    """A-only wins, B-only wins, both succeed, both fail, per budget and pooled (no bootstrap).
+
+    No pooled row when the budgets judge success under different rules (they are never pooled).
+    """
     if budgets is None:
         budgets = sorted(set(budgets_of(episodes, [a.content_hash])) & set(budgets_of(episodes, [b.content_hash])))
     wanted = set(budgets)
     sub = [r for r in episodes if r.budget in wanted]
     rows = []
-    for bud in (*budgets, None):
+    mixed = mixed_rules([r for r in sub if r.variant_hash in (a.content_hash, b.content_hash)])
+    for bud in (*budgets, *(() if mixed else (None,))):
         pu = paired_units(sub, a.content_hash, b.content_hash, bud)
         ya, yb = pu.y_a.astype(bool), pu.y_b.astype(bool)
         a_only, b_only = int(np.sum(ya & ~yb)), int(np.sum(~ya & yb))

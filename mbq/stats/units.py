@@ -209,6 +209,11 @@ def paired_units(episodes: Sequence[EpisodeRecord], hash_a: str, hash_b: str, bu
     single_source(episodes)
     # duplicates are counted among the two variants' records only (within the budget asked for)
     mine = [r for r in episodes if r.variant_hash in (hash_a, hash_b) and (budget is None or r.budget == budget)]
+    if budget is None and (mixed := mixed_rules(mine)):
+        raise InputError(
+            "budgets judged under different rules are not pooled: "
+            + ", ".join(f"{b} {r or 'unrecorded'}" for b, r in sorted(mixed.items()))
+        )
     kept, dedup = dedupe_episodes(mine)
     a = outcomes_by_unit(kept, hash_a, budget)
     b = outcomes_by_unit(kept, hash_b, budget)
@@ -226,6 +231,22 @@ def paired_units(episodes: Sequence[EpisodeRecord], hash_a: str, hash_b: str, bu
         n_only_b=len(set(b) - set(a)),
         dedup=dedup,
     )
+
+
+def rules_by_budget(episodes: Iterable[EpisodeRecord], budgets: Iterable[str] | None = None) -> dict[str, str | None]:
+    """budget -> its judging rules ("success_at/oracle_stop", None where not recorded), for `budgets` (None = all)."""
+    want = None if budgets is None else set(budgets)
+    out: dict[str, str | None] = {}
+    for r in episodes:
+        if want is None or r.budget in want:
+            out.setdefault(r.budget, r.rules)
+    return out
+
+
+def mixed_rules(episodes: Iterable[EpisodeRecord], budgets: Iterable[str] | None = None) -> dict[str, str | None] | None:
+    """The budgets' rules when they judge success under more than one rule set (so must not be pooled), else None."""
+    rules = rules_by_budget(episodes, budgets)
+    return rules if len(set(rules.values())) > 1 else None
 
 
 def budgets_of(episodes: Iterable[EpisodeRecord], hashes: Iterable[str] | None = None) -> list[str]:

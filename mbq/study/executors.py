@@ -8,7 +8,9 @@ touches the registry, so a worker can run on another machine that shares only th
 
 Outcomes do not depend on where a unit runs: each episode's planner noise comes from its own
 generator seeded by `episode_noise_seed(goal set, seed, episode)`, and the planner's outcome is
-invariant to the composition of its batch.
+invariant to the composition of its batch. Under a budget with oracle_stop = "batch" a unit is one
+oracle batch (the original's all-of-the-batch stop): the runner then sends all of a run's episodes in
+its unit, so an episode's outcome depends on its run's episodes and on nothing else.
 
 Executors:
 - `SerialExecutor`: units one after the other in this process;

@@ -524,6 +524,8 @@ def _plan(reg, rs, setups, executor, progress, outcome: StudyOutcome, version: s
                     continue
                 beat.add(u.run_id)
                 eps = tuple(e for e in u.episodes if e.episode not in c.stored)
+                if eps and u.budget.get("oracle_stop") == "batch":
+                    eps = u.episodes  # the run is one oracle batch: planned whole, the stored ones not stored again
                 todo.append(u if len(eps) == len(u.episodes) else _replace_eps(u, eps))
             if progress is not None:
                 progress.plan_start(len(rs.cells), cells_done, rs.n_episodes, eps_done)
