@@ -1,7 +1,8 @@
 """The shipped default model's three targets (issue 16), measured and printed; nothing is asserted.
 
     .venv/bin/python benchmarks/default_model_targets.py [--model default] [--budget dinowm]
-                                                         [--seeds 3] [--episodes 50] [--skip-planning]
+                                                         [--seeds 3] [--episodes 50] [--workers 2]
+                                                         [--skip-planning]
 
 1. FP planning success at the budget over the paired episodes of seeds 1..seeds (the starts, goals
    and CEM noise `mbq goals` + `mbq plan` use), beside the random-policy floor and the true-dynamics
@@ -15,6 +16,7 @@
 from __future__ import annotations
 
 import argparse
+import multiprocessing as mp
 import time
 
 import numpy as np
@@ -34,6 +36,7 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--episodes", type=int, default=50)
     ap.add_argument("--skip-planning", action="store_true", help="only targets 2 and 3")
+    ap.add_argument("--workers", type=int, default=1, help="processes planning seeds in parallel (1 thread each)")
     args = ap.parse_args()
     model = load_model(args.model)
     info = model.info
@@ -53,21 +56,39 @@ def main() -> None:
 
     if args.skip_planning:
         return
-    budget = get_budget(args.budget)
-    floors, ceils, mine = [], [], []
     t0 = time.perf_counter()
-    for seed in range(1, args.seeds + 1):
-        specs = bench_specs(args.episodes, seed=seed, goal_set="wall")
-        floors += [r.success for r in random_policy_episodes(model, specs, budget)]
-        ceils += [r.success for r in plan_episodes(TrueDynamicsModel(model), specs, budget)]
-        s = [r.success for r in plan_episodes(model, specs, budget)]
-        mine += s
-        print(f"    seed {seed}: model {np.mean(s):.2f}", flush=True)
+    seeds = list(range(1, args.seeds + 1))
+    jobs = [(args.model, args.budget, seed, args.episodes) for seed in seeds]
+    if args.workers > 1:
+        ctx = mp.get_context("spawn")
+        with ctx.Pool(min(args.workers, len(jobs))) as pool:
+            per_seed = pool.map(_plan_seed, jobs)
+    else:
+        per_seed = [_plan_seed(j) for j in jobs]
+    floors, ceils, mine = ([x for r in per_seed for x in r[i]] for i in range(3))
+    for seed, r in zip(seeds, per_seed):
+        print(f"    seed {seed}: model {np.mean(r[2]):.2f}, true dynamics {np.mean(r[1]):.2f}, "
+              f"random {np.mean(r[0]):.2f}  ({r[3]:.0f} s)")
     f, c, s = float(np.mean(floors)), float(np.mean(ceils)), float(np.mean(mine))
     target = 0.90 if c >= 0.95 else 0.95 * c
-    print(f"[1] FP success at {args.budget} over {len(mine)} episodes: {s:.3f} (random policy {f:.3f}, "
-          f"true dynamics {c:.3f}); target >= {target:.3f}: {'met' if s >= target else 'NOT met'} "
-          f"({time.perf_counter() - t0:.0f} s)")
+    budget = get_budget(args.budget)
+    print(f"[1] FP success at {args.budget} ({budget.success_at}, oracle stop {budget.oracle_stop}) over "
+          f"{len(mine)} episodes: {s:.3f} (random policy {f:.3f}, true dynamics {c:.3f}); target >= "
+          f"{target:.3f}: {'met' if s >= target else 'NOT met'} ({time.perf_counter() - t0:.0f} s wall)")
+
+
+def _plan_seed(job: tuple[str, str, int, int]) -> tuple[list[bool], list[bool], list[bool], float]:
+    """(random, true dynamics, model) successes of one seed's paired episodes, and the seconds taken."""
+    name, budget_name, seed, episodes = job
+    torch.set_num_threads(1)
+    t = time.perf_counter()
+    model = load_model(name)
+    budget = get_budget(budget_name)
+    specs = bench_specs(episodes, seed=seed, goal_set="wall")  # as `mbq goals` + `mbq plan` draw them
+    floor = [bool(r.success) for r in random_policy_episodes(model, specs, budget)]
+    ceil = [bool(r.success) for r in plan_episodes(TrueDynamicsModel(model), specs, budget)]
+    mine = [bool(r.success) for r in plan_episodes(model, specs, budget)]
+    return floor, ceil, mine, time.perf_counter() - t
 
 
 if __name__ == "__main__":

@@ -2,7 +2,16 @@
 
 Three phases, as DINO-WM with its frozen DINOv2 encoder:
 
-1. Encoder pretraining, self-supervised, on single Wall frames: **masked patch reconstruction**
+1. Encoder pretraining, self-supervised. Two objectives (``TrainConfig.enc_objective``):
+
+   ``dino`` (the shipped default's, preset wall-dino): DINOv2's self-distillation (DINO on the CLS
+   token over multi-crop views, iBOT on masked patches, Sinkhorn-Knopp centring, KoLeo; see
+   mbq.model.pretrain) on a generic corpus of drawn pictures (mbq.model.corpus: Wall frames at random
+   layouts, colours and dot sizes, shapes, textures, noise), not on the training trajectories, as
+   DINOv2 never saw the task. The EMA teacher's encoder is kept, and the share of its output that
+   its blocks make on held-out task frames is recorded (``encoder_block_share``).
+
+   ``masked_pixels`` (the previous default's, preset wall-small), on single Wall frames: **masked patch reconstruction**
    (half of the patches replaced by DINOv2's ``mask_token``; a linear head, discarded afterwards,
    reconstructs the pixels of every patch from its output token; pixels that differ from the mean
    training frame weigh more, since the dot covers a few pixels of a static picture). Why this
@@ -12,7 +21,10 @@ Three phases, as DINO-WM with its frozen DINOv2 encoder:
    masked patches forces every token to carry where the dot is (not only the token whose patch holds
    it), which gives the planner's visual cost a smooth shape; and it needs no augmentations, no
    teacher and no large batches, so it trains in minutes on 2 cores. Contrastive or self-distillation
-   objectives (DINO) need augmentations that the Wall's single-dot frames do not support well.
+   objectives (DINO) need augmentations that the Wall's single-dot frames do not support well (the
+   wall-dino recipe meets this with its generic corpus, whose pictures do). Its drawback, measured by
+   ``mbq models inspect``: the blocks made about 12 % of the encoder's output (the patch embedding
+   the rest), so the encoder was close to a linear patch projection and its bits barely mattered.
 2. The encoder is frozen and every frame encoded once (cached). The predictor and the proprio/action
    encoders train with DINO-WM's loss: MSE between predicted and target next-frame tokens over the
    visual and proprio features (action features excluded, targets detached), frameskip model steps,
@@ -20,7 +32,7 @@ Three phases, as DINO-WM with its frozen DINOv2 encoder:
    decaying rate gets more out of the few epochs a CPU affords).
    Option (off by default, not DINO-WM's): ``rollout_steps`` k > 1 applies the same loss along a
    k-step open-loop rollout (predicted frames fed back with the next action's embedding).
-   Then, for wall-small (``tune_epochs`` > 0; not DINO-WM's either), a short second pass at a lower
+   Then, for wall-small and wall-dino (``tune_epochs`` > 0; not DINO-WM's either), a short second pass at a lower
    rate applies that loss along ``tune_steps``-step rollouts, starting from the one-step model: the
    planner rolls 5 to 12 steps open loop, and this pass cuts the held-out position error after six
    steps by about a quarter. In a probe on the previous default model (already trained further on
