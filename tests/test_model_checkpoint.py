@@ -149,13 +149,21 @@ def test_config_round_trips_and_rejects_what_it_does_not_know():
 # ----- the shipped default model -----------------------------------------------------------------------
 
 
+# The weights `mbq train --preset wall-dino --seed 0 --threads 1` made (issue 16); a rerun in a fresh
+# process reproduced them bit for bit. Changing the shipped model means changing this line.
+DEFAULT_WEIGHT_HASH = "e60441f7e0a045b3"
+
+
 def test_the_shipped_default_model_loads_and_matches_its_record():
     folder = default_model_path()
     assert (folder / "model.safetensors").stat().st_size < 5 * 2**20  # a few MB at most
     m = load_model("default")
     meta = read_metadata(folder)
     assert weight_hash(m.state_dict()) == meta["weight_hash"]
-    assert m.config == PRESETS["wall-small"]
+    assert meta["weight_hash"].startswith(DEFAULT_WEIGHT_HASH)
+    assert meta["train_command"].startswith("mbq train --preset wall-dino --seed 0")
+    assert meta["metrics"]["train_config"]["enc_objective"] == "dino"
+    assert m.config == PRESETS["wall-dino"]
     assert m.config.encoder.depth == 12
     c = param_counts(m)
     assert 0.5 <= c["encoder"]["linear"] / c["predictor"]["linear"] <= 2.0
