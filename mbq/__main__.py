@@ -1,3 +1,3 @@
-from mbq.cli import main
+from mbq.entry import main
 
 main()

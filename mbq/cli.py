@@ -19,7 +19,8 @@ except ImportError:  # pragma: no cover
     from click import exceptions as _cexc
 
 from mbq import __version__, interrupt
-from mbq.errors import MbqError
+from mbq.entry import INTERRUPTED
+from mbq.errors import Interrupted, MbqError
 
 
 class MbqGroup(TyperGroup):
@@ -39,7 +40,12 @@ class MbqGroup(TyperGroup):
         except typer.Exit as e:
             sys.exit(e.exit_code)
         except (typer.Abort, KeyboardInterrupt):
-            _fail("interrupted; finished work is committed, rerun the same command to resume")
+            _fail(INTERRUPTED)
+        except OSError as e:
+            # a last guard: every output path is checked before work starts (common.check_writable_*),
+            # so this is a disk filling up or a folder removed meanwhile; still one line, not a traceback
+            where = f" {e.filename}" if e.filename else ""
+            _fail(f"cannot write{where}: {e.strerror or e}")
         except _cexc.NoArgsIsHelpError:
             sys.exit(0)
         except _cexc.ClickException as e:
@@ -54,6 +60,22 @@ class MbqGroup(TyperGroup):
         if not standalone_mode:
             return rv
         sys.exit(rv if isinstance(rv, int) else 0)
+
+
+    def make_context(self, *args, **kwargs):
+        try:  # parsing the root options may import pydantic (typer's coercion): seconds under load
+            return super().make_context(*args, **kwargs)
+        except KeyboardInterrupt:
+            raise Interrupted(INTERRUPTED) from None
+
+    def invoke(self, ctx):
+        try:
+            return super().invoke(ctx)
+        except KeyboardInterrupt:
+            # typer would turn a KeyboardInterrupt raised inside a command (say during its imports or
+            # the model load, before the planner's own handling) into exit code 130 with no message;
+            # mbq's contract is one line and exit code 1.
+            raise Interrupted(INTERRUPTED) from None
 
 
 def _install_sigint_handler():
@@ -109,7 +131,7 @@ _register_commands()
 
 
 def main() -> None:
-    """Console entry point."""
+    """Console entry point of installs made before `mbq.entry` (which also guards the imports)."""
     app(keep_sigint=True)
 
 

@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
+import os
+import tempfile
 from pathlib import Path
 from typing import Annotated
 
 import typer
-from rich.console import Console
+from rich.console import Console, ConsoleDimensions
+
+from mbq.errors import InputError
 
 DEFAULT_DB = Path("mbq.db")
 
@@ -25,5 +29,58 @@ ModelOption = Annotated[
     typer.Option("--model", "-m", envvar="MBQ_MODEL", help="Model name in the registry, a checkpoint path, or 'default'."),
 ]
 
-console = Console()
-err_console = Console(stderr=True)
+PIPE_WIDTH = 10_000  # piped or redirected output: wide enough that no table cuts a number or a header
+
+
+class _Console(Console):
+    """A rich console that, when its output is not a terminal, never narrows tables to 80 columns
+    (rich's default then, or $COLUMNS): a file or a pipe gets every number and header whole."""
+
+    @property
+    def size(self) -> ConsoleDimensions:
+        if not self.is_terminal:
+            return ConsoleDimensions(PIPE_WIDTH, super().size.height)
+        return super().size
+
+    @size.setter
+    def size(self, new_size) -> None:
+        Console.size.fset(self, new_size)
+
+
+console = _Console()
+err_console = _Console(stderr=True)
+
+
+def check_writable_dir(folder: Path, option: str = "--out", shown: Path | None = None) -> None:
+    """Fail with one clear line, before any work, when `folder` cannot be created or written to.
+
+    Probes with a real temporary entry (permissions, read-only file systems and /proc all answer
+    honestly that way), and leaves nothing behind: a folder that does not exist yet is not made here.
+    """
+    folder = Path(folder)
+    shown = folder if shown is None else shown
+    probe_in = folder
+    while not probe_in.exists():
+        if probe_in.parent == probe_in:
+            break
+        probe_in = probe_in.parent
+    if probe_in.exists() and not probe_in.is_dir():
+        what = "is not a folder" if probe_in == shown else f"cannot be written: {probe_in} is not a folder"
+        raise InputError(f"{option} {shown} {what}; choose another {option}")
+    try:
+        if probe_in == folder:
+            with tempfile.TemporaryFile(dir=folder):
+                pass
+        else:
+            os.rmdir(tempfile.mkdtemp(prefix=".mbq-probe-", dir=probe_in))
+    except OSError as e:
+        reason = e.strerror or type(e).__name__
+        raise InputError(f"{option} {shown} cannot be written ({reason} in {probe_in}); choose another {option}") from None
+
+
+def check_writable_file(path: Path, option: str = "--out") -> None:
+    """Like `check_writable_dir` for a file to write: its folder must be writable, and it not a folder."""
+    path = Path(path)
+    if path.is_dir():
+        raise InputError(f"{option} {path} is a folder; give a file name")
+    check_writable_dir(path.parent, option, shown=path)

@@ -97,6 +97,9 @@ def dinowm(
             f"model name {model_name!r} is not allowed; use letters, digits, '.', '_' and '-' (at most 64)"
         )
     folder = out if out is not None else mbq_home() / "models" / model_name
+    from mbq.commands.common import check_writable_dir
+
+    check_writable_dir(folder)
     if (folder / "model.json").exists() and not force:
         raise InputError(f"{folder} already holds a checkpoint; pass --force to overwrite it, or choose --name/--out")
     for cls in drop_class or []:

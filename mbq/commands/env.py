@@ -14,7 +14,7 @@ from typing import Annotated, Optional
 import typer
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-from mbq.commands.common import console
+from mbq.commands.common import check_writable_file, console
 from mbq.errors import InputError
 
 env_app = typer.Typer(name="env", help="Look at the Wall environment.", no_args_is_help=True)
@@ -67,6 +67,7 @@ def render(
 
     from mbq.env import CANVAS, Layout, check_states, distance, render_batch, rollout_batch
 
+    check_writable_file(out)
     lay = Layout.parse(layout)
     s = check_states(parse_point(start, "--start"), lay)
     g = check_states(parse_point(goal, "--goal"), lay)
@@ -141,6 +142,7 @@ def data_wall(
     """Generate random-walk (and door-passing) Wall trajectories with images and statistics."""
     from mbq.env.data import generate_dataset, save_dataset
 
+    check_writable_file(out)
     frames = episodes * (length + 1)
     est = frames * img_size * img_size * 3
     if est > 8 * 2**30:

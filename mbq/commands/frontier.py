@@ -9,7 +9,7 @@ from typing import Annotated
 import typer
 from rich.table import Table
 
-from mbq.commands.common import DEFAULT_DB, DbOption, console
+from mbq.commands.common import DEFAULT_DB, DbOption, check_writable_dir, console
 from mbq.commands.report import BudgetsOpt, ModelFilterOpt, SourceOpt, load_inputs
 
 
@@ -29,6 +29,8 @@ def frontier(
     from mbq.report.tables import frontier_table
     from mbq.errors import MbqError
 
+    if out is not None:
+        check_writable_dir(out)
     data = ReportData(load_inputs(db, source, model, budget))
     try:
         points = data.points

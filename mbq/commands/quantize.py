@@ -10,7 +10,7 @@ import typer
 from rich import box
 from rich.table import Table
 
-from mbq.commands.common import DEFAULT_DB, DbOption, console
+from mbq.commands.common import DEFAULT_DB, DbOption, check_writable_dir, console
 from mbq.errors import ConfigError, UnknownNameError
 
 ModelRef = Annotated[
@@ -116,6 +116,8 @@ def quantize(
     from mbq.quant.groups import all_linears, group_of
 
     _check_name(variant)
+    if not list_layers:  # before the model is loaded: the default folder's parents are known already
+        check_writable_dir(out if out is not None else db.parent / f"{db.stem}-artifacts" / "variants")
     net, label = _load(model, allow_preset=list_layers, db=db)
     rv = resolve_variant(variant, net)
     if list_layers:

@@ -12,7 +12,7 @@ from typing import Annotated
 
 import typer
 
-from mbq.commands.common import DEFAULT_DB, DbOption, console, err_console
+from mbq.commands.common import DEFAULT_DB, DbOption, check_writable_dir, console, err_console
 from mbq.errors import ConfigError, InputError, UnknownNameError
 
 SourceOpt = Annotated[
@@ -119,8 +119,9 @@ def report(
             inputs = load_inputs(db, source, model, budget, title=title, seed=seed, n_resamples=resamples)
             sys.stdout.write(render_table(inputs, only, fmt))
             return
-    inputs = load_inputs(db, source, model, budget, title=title, seed=seed, n_resamples=resamples)
     out = out if out is not None else Path("report")
+    check_writable_dir(out)
+    inputs = load_inputs(db, source, model, budget, title=title, seed=seed, n_resamples=resamples)
     with err_console.status("building the report") as status:
         res = build_report(inputs, out, fmt, only=only, compile_pdf=compile_pdf,
                            on_piece=lambda k: status.update(f"building {k}"))

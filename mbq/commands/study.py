@@ -188,6 +188,13 @@ def study_run(
     ex = make_executor(executor.value, workers=workers, scheduler=scheduler)
     spec, rs, reg = _resolve(study, db, write=True)
     out_dir = _out(out, spec.name)
+    from mbq.commands.common import check_writable_dir
+
+    try:
+        check_writable_dir(out_dir)
+    except BaseException:
+        reg.close()
+        raise
     try:
         if isinstance(ex, DaskExecutor):
             ex.connect()

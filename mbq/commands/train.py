@@ -55,6 +55,9 @@ def train(
     if threads is not None:
         torch.set_num_threads(threads)
     out = out or Path("runs") / f"{cfg.name}-seed{seed}"
+    from mbq.commands.common import check_writable_dir
+
+    check_writable_dir(out)
     t0 = time.perf_counter()
     with Progress(
         TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
