@@ -50,6 +50,8 @@ DEFAULT_GOAL_SET = "wall"
 GOAL_SAMPLER = "mbq.env.sample_start_goal(numpy.random.default_rng([seed, episode]), layout)"
 HEARTBEAT_S = 20.0  # how often a running process refreshes its runs' heartbeat
 GRACE_S = 300.0  # a `running` run whose heartbeat is older than this is taken as abandoned
+MAX_GOALS = 100_000  # goals per request (seeds x episodes); the paper's study needs about 1,000
+GOAL_CHUNK = 2_000  # goals drawn and committed together (progress is reported per chunk)
 MAX_BATCH = 64  # episodes per planner call (all their samples go through the model together)
 
 
@@ -122,16 +124,25 @@ def draw_goals(seeds: Iterable[int], episodes: Iterable[int], layout: Any = None
 
 
 def ensure_goals(
-    reg: Registry, name: str, seeds: Sequence[int], n_episodes: int, env: str = "wall", layout: dict | None = None
+    reg: Registry,
+    name: str,
+    seeds: Sequence[int],
+    n_episodes: int,
+    env: str = "wall",
+    layout: dict | None = None,
+    progress: Callable[[int, int], None] | None = None,
 ) -> tuple[int, int]:
     """Make sure goal set `name` has episodes 0..n_episodes-1 for every seed; returns (added, existing).
 
     A new goal set takes `layout` (default: the fixed Wall layout); an existing one keeps its own.
+    At most MAX_GOALS goals per request (seeds x episodes), so a typo cannot fill the disk. New goals
+    are drawn and committed in chunks of GOAL_CHUNK, each chunk reported as progress(done, total).
     """
     if env != "wall":
         raise UnknownNameError("env", env, ["wall"])
     if n_episodes < 1:
         raise InputError(f"--episodes must be at least 1 (got {n_episodes})")
+    check_goal_count(len(seeds), n_episodes)
     gs = reg.goal_set(name)
     if gs is not None:
         stored = json.loads(gs.layout_json)
@@ -143,9 +154,31 @@ def ensure_goals(
     layout = layout_dict(layout)
     have = {(g.seed, g.episode) for g in reg.goals(name)} if gs is not None else set()
     missing = [(s, e) for s in seeds for e in range(n_episodes) if (s, e) not in have]
-    rows = [g for s, e in missing for g in draw_goals([s], [e], layout)]
-    added, _ = reg.add_goals(name, env, layout, GOAL_SAMPLER, rows)
+    added = 0
+    if progress is not None:
+        progress(0, len(missing))
+    for i in range(0, max(len(missing), 1), GOAL_CHUNK):
+        chunk = missing[i : i + GOAL_CHUNK]
+        rows = [g for s, e in chunk for g in draw_goals([s], [e], layout)]
+        n, _ = reg.add_goals(name, env, layout, GOAL_SAMPLER, rows)  # also creates the goal set when new
+        added += n
+        if progress is not None:
+            progress(i + len(chunk), len(missing))
     return added, len(seeds) * n_episodes - added
+
+
+def _n(n: int, word: str) -> str:
+    return f"{n} {word}{'' if n == 1 else 's'}"
+
+
+def check_goal_count(n_seeds: int, n_episodes: int) -> None:
+    """InputError when seeds x episodes is more than one request may make (MAX_GOALS)."""
+    n = n_seeds * n_episodes
+    if n > MAX_GOALS:
+        raise InputError(
+            f"{n_seeds:,} seeds x {n_episodes:,} episodes = {n:,} goals, more than the {MAX_GOALS:,} one command "
+            f"makes (each episode is planned once per variant and budget: that many would take years); ask for fewer"
+        )
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -269,7 +302,7 @@ def prepare_plan(
         notes.append(f"run {rid}: recovered (its process stopped without finishing)")
     added, _ = ensure_goals(reg, goal_set, seeds, n_episodes)
     if added:
-        notes.append(f"goal set {goal_set!r}: made {added} new goals")
+        notes.append(f"goal set {goal_set!r}: made {added} new goal{'' if added == 1 else 's'}")
     info = getattr(model, "info", None) or {}
     whash = info.get("weight_hash")
     if not whash:
@@ -318,11 +351,11 @@ def prepare_plan(
             todo = [e for e in range(n_episodes) if e not in stored]
             cell = f"{vw.name}/{budget.name}/{seed}"
             if not todo:
-                notes.append(f"{cell}: all {n_episodes} episodes already stored, skipped")
+                notes.append(f"{cell}: {'the' if n_episodes == 1 else 'all'} {_n(n_episodes, 'episode')} already stored, skipped")
                 reg.close_run_if_complete(rid)
                 continue
             if len(todo) < n_episodes:
-                notes.append(f"{cell}: {n_episodes - len(todo)} episodes already stored, {len(todo)} to plan")
+                notes.append(f"{cell}: {_n(n_episodes - len(todo), 'episode')} already stored, {len(todo)} to plan")
             vw.tasks += [EpisodeTask.of(rid, goal_set, goals[(seed, e)]) for e in todo]
     return PlanSetup(
         model=model, model_id=model_id, model_name=model_name, budget=budget, budget_id=budget_id,
@@ -440,6 +473,7 @@ class PlanOutcome:
 
     run_ids: list[int]  # every run of the requested cells
     planned: int = 0  # episodes planned and committed now
+    planned_for_others: int = 0  # of those, episodes another process asked for (it raised a held run's target)
     skipped_busy: list[str] = field(default_factory=list)  # runs held by another live process
     notes: list[str] = field(default_factory=list)
 
@@ -470,10 +504,13 @@ def plan_cells(
     if progress is not None:
         progress.start(total)
 
+    asked = {(t.run_id, t.episode) for w in setup.work for t in w.tasks}
+
     def on_done(task: EpisodeTask, result: Any) -> None:
         with interrupt.deferred():  # a Ctrl-C waits until the episode is stored and counted
             if commit_episode(reg, task, result):
                 outcome.planned += 1
+                outcome.planned_for_others += (task.run_id, task.episode) not in asked
         if progress is not None:
             progress.advance(task, result)
         interrupt.check()  # a Ctrl-C that an earlier step swallowed stops here, after the commit
@@ -603,7 +640,9 @@ __all__ = [
     "PlanOutcome",
     "PlanSetup",
     "VariantWork",
+    "MAX_GOALS",
     "build_variant_model",
+    "check_goal_count",
     "claim_for_planning",
     "code_version",
     "commit_episode",

@@ -36,6 +36,11 @@ topk = 4
 MBQ = [sys.executable, "-m", "mbq"]
 
 
+def planned_now(n: int) -> str:
+    """The plan summary's title phrase for n episodes ('1 episode planned now', '3 episodes ...')."""
+    return f"{n} episode{'' if n == 1 else 's'} planned now"
+
+
 def tiny_env(tmp_path: Path) -> dict[str, str]:
     """Environment for `mbq` subprocesses: the tiny preset as a checkpoint, the tiny budgets, one thread."""
     from mbq.model import build_model, save_checkpoint

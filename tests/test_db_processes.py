@@ -12,6 +12,7 @@ import time
 import pytest
 
 from mbq.db import open_registry
+from fault_common import planned_now
 
 pytestmark = pytest.mark.slow
 
@@ -102,6 +103,6 @@ def test_sigkill_mid_sweep_then_rerun_equals_an_uninterrupted_run(tmp_path, env)
 
     r = subprocess.run(_cmd(db), env=env, capture_output=True, text=True, timeout=240)
     assert r.returncode == 0, r.stdout + r.stderr
-    assert f"{len(reference) - partial} episodes planned now" in r.stdout
+    assert planned_now(len(reference) - partial) in r.stdout
     assert ("recovered" in r.stdout) == bool(left_running), r.stdout
     assert _outcomes(db) == reference

@@ -14,6 +14,7 @@ import signal
 import pytest
 
 from fault_common import (
+    planned_now,
     assert_consistent,
     n_episodes,
     outcomes,
@@ -75,7 +76,7 @@ def test_sigkill_at_several_points_then_rerun_equals_an_uninterrupted_run(tmp_pa
     r = run(plan_cmd(db, VARIANTS, SEEDS, EPISODES, budget="slow"), env)
     assert r.returncode == 0, r.stdout + r.stderr
     assert "recovered" in r.stdout
-    assert f"{TOTAL - stored[-1]} episodes planned now" in r.stdout, r.stdout
+    assert planned_now(TOTAL - stored[-1]) in r.stdout, r.stdout
 
     assert outcomes(db) == reference
     assert n_episodes(db) == TOTAL

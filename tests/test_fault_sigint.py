@@ -15,6 +15,7 @@ import time
 import pytest
 
 from fault_common import (
+    planned_now,
     assert_consistent,
     error_lines,
     n_episodes,
@@ -84,7 +85,7 @@ def test_sigint_between_variants_keeps_the_finished_variant_and_resumes(tmp_path
 
     r = run(args, env)
     assert r.returncode == 0, r.stdout + r.stderr
-    assert f"{6 - stored} episodes planned now" in r.stdout
+    assert planned_now(6 - stored) in r.stdout
     after = outcomes(db)
     assert len(after) == 6 and {k: after[k] for k in kept} == kept
     assert_consistent(db)
@@ -106,7 +107,7 @@ def test_sigint_right_after_a_claim_leaves_the_run_resumable(tmp_path):
 
     r = run(args, env)
     assert r.returncode == 0, r.stdout + r.stderr
-    assert f"{9 - stored} episodes planned now" in r.stdout
+    assert planned_now(9 - stored) in r.stdout
     assert_consistent(db)
 
 
@@ -129,6 +130,6 @@ def test_sigint_during_a_burst_of_commits(tmp_path, signals):
 
     r = run(args, env)
     assert r.returncode == 0, r.stdout + r.stderr
-    assert f"{24 - stored} episodes planned now" in r.stdout
+    assert planned_now(24 - stored) in r.stdout
     assert n_episodes(db) == 24
     assert_consistent(db)

@@ -23,6 +23,7 @@ from pathlib import Path
 import pytest
 
 from fault_common import (
+    planned_now,
     MBQ,
     _NO_MOUNT,
     assert_consistent,
@@ -121,7 +122,7 @@ def test_disk_full_in_the_middle_of_a_sweep(tmp_path):
     assert res["show"]["rc"] == 0 and "state done" in res["show"]["out"], res["show"]
     rerun = res["rerun"]
     assert rerun["rc"] == 0, rerun
-    assert f"{20 - res['at_full']} episodes planned now" in rerun["out"], rerun["out"]
+    assert planned_now(20 - res['at_full']) in rerun["out"], rerun["out"]
     copy = tmp_path / "copy.db"
     assert n_episodes(copy) == 2 + 18
     assert_consistent(copy)
@@ -271,4 +272,4 @@ def test_a_folder_where_wal_cannot_work_is_named_and_the_registry_stays_readable
     assert logical_digest(backing / "old.db") == before
     # back on a local disk the registry works as before
     r = run(plan_cmd(backing / "old.db", ["fp32"], [1], 3), env)
-    assert r.returncode == 0 and "1 episodes planned now" in r.stdout, r.stdout + r.stderr
+    assert r.returncode == 0 and "1 episode planned now" in r.stdout, r.stdout + r.stderr

@@ -8,6 +8,8 @@ import pytest
 import sqlalchemy as sa
 from typer.testing import CliRunner
 
+from fault_common import planned_now
+
 from mbq.cli import app
 from mbq.db import EpisodeRow, RunRow, open_registry
 from mbq.errors import Interrupted
@@ -73,7 +75,7 @@ def test_more_episodes_plan_only_the_new_ones(tiny, tmp_path):
     assert _plan("--variant", "fp32", "--seed", "3", "--episodes", "1").exit_code == 0
     before = _episodes(tmp_path / "mbq.db")
     r = _plan("--variant", "fp32", "--seed", "3", "--episodes", "3")
-    assert r.exit_code == 0 and "2 episodes planned now" in r.output and "1 episodes already stored" in r.output
+    assert r.exit_code == 0 and "2 episodes planned now" in r.output and "1 episode already stored" in r.output
     after = _episodes(tmp_path / "mbq.db")
     assert sorted(after) == [("fp32", 3, e) for e in range(3)] and after[("fp32", 3, 0)] == before[("fp32", 3, 0)]
 
@@ -104,7 +106,7 @@ def test_resume_after_a_crash_plans_exactly_the_missing_episodes(tiny, tmp_path)
         s.exec(sa.update(RunRow).values(state="running", pid=999999, host="crashed-host", heartbeat=old))
     r = _plan("--variant", "fp32", "--seed", "1", "--episodes", "3")
     assert r.exit_code == 0, r.output
-    assert "recovered" in r.output and "1 episodes planned now" in r.output
+    assert "recovered" in r.output and "1 episode planned now" in r.output
     after = _episodes(tmp_path / "mbq.db")
     assert after == reference  # the same outcome, bit for bit, for the re-planned episode too
     reg = open_registry(tmp_path / "mbq.db")
@@ -152,7 +154,7 @@ def test_ctrl_c_commits_finished_episodes_and_leaves_the_run_resumable(tiny, tmp
     (run,) = reg.run_summaries()
     assert run.run.state == "pending" and run.n_done >= 1 and run.run.pid is None
     r = _plan("--variant", "fp32", "--seed", "1", "--episodes", "3")
-    assert r.exit_code == 0 and f"{3 - run.n_done} episodes planned now" in r.output
+    assert r.exit_code == 0 and planned_now(3 - run.n_done) in r.output
     assert open_registry(tmp_path / "mbq.db").run_summaries()[0].run.state == "done"
 
 

@@ -51,6 +51,11 @@ console = _Console()
 err_console = _Console(stderr=True)
 
 
+def plural(n: int, word: str, many: str | None = None) -> str:
+    """'1 run', '2 runs', '1,000 goals'."""
+    return f"{n:,} {word if n == 1 else (many or word + 's')}"
+
+
 def check_writable_dir(folder: Path, option: str = "--out", shown: Path | None = None) -> None:
     """Fail with one clear line, before any work, when `folder` cannot be created or written to.
 

@@ -7,9 +7,10 @@ from collections import defaultdict
 from typing import Annotated, Optional
 
 import typer
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
-from mbq.commands.common import DEFAULT_DB, DbOption, console
+from mbq.commands.common import DEFAULT_DB, DbOption, console, plural
 
 goals_app = typer.Typer(
     name="goals",
@@ -22,7 +23,11 @@ SeedsOption = Annotated[
     int, typer.Option("--seeds", min=1, max=10_000, help="Seeds 1..N (each seed has its own episodes).")
 ]
 EpisodesOption = Annotated[int, typer.Option("--episodes", "-n", min=1, max=100_000, help="Episodes per seed.")]
-NameOption = Annotated[str, typer.Option("--name", help="Goal set name (default: the env's name, 'wall').")]
+NameOption = Annotated[str, typer.Option("--name", help="Goal set name.")]
+NewNameOption = Annotated[
+    Optional[str],
+    typer.Option("--name", help="Goal set name (default: the env's name, 'wall', or wall-W<W>-D<D> with --layout)."),
+]
 
 
 def seed_list(seeds: int | None, seed: list[int] | None, default: int = 3) -> list[int]:
@@ -42,7 +47,7 @@ def goals(
     seeds: SeedsOption = 3,
     seed: Annotated[Optional[list[int]], typer.Option("--seed", help="Explicit seed (repeatable); overrides --seeds.")] = None,
     episodes: EpisodesOption = 10,
-    name: NameOption = "",
+    name: NewNameOption = None,
     layout: Annotated[
         Optional[str], typer.Option("--layout", help="Wall layout W,D for a new goal set (default: the fixed 32,30).")
     ] = None,
@@ -52,21 +57,35 @@ def goals(
     if ctx.invoked_subcommand is not None:
         return
     from mbq.db import open_registry
-    from mbq.errors import UnknownNameError
-    from mbq.execute import layout_dict, ensure_goals
+    from mbq.errors import InputError, UnknownNameError
+    from mbq.execute import GOAL_CHUNK, check_goal_count, ensure_goals, layout_dict
 
     if env != "wall":
         raise UnknownNameError("env", env, ["wall"])
-    if not name:
+    if name is not None and not name.strip():
+        raise InputError("--name must not be empty; leave it out for the default goal set name")
+    if name is None:
         lay = layout_dict(layout)
         name = env if lay == layout_dict(None) else f"{env}-W{lay['W']}-D{lay['D']}"
     seed_ids = seed_list(seeds, seed)
+    check_goal_count(len(seed_ids), episodes)  # before the registry is opened (or made)
     with open_registry(db) as reg:
-        added, existing = ensure_goals(reg, name, seed_ids, episodes, env=env, layout=layout)
+        with Progress(TextColumn("drawing goals"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
+                      console=console, transient=True) as bar:
+            task = None
+
+            def report(done: int, total: int) -> None:
+                nonlocal task
+                if total > GOAL_CHUNK:  # only long work gets a bar
+                    if task is None:
+                        task = bar.add_task("goals", total=total)
+                    bar.update(task, completed=done)
+
+            added, existing = ensure_goals(reg, name, seed_ids, episodes, env=env, layout=layout, progress=report)
         n_total = len(reg.goals(name))
     console.print(
-        f"goal set [bold]{name}[/]: {added} new, {existing} already stored "
-        f"(seeds {_ranges(seed_ids)}, episodes 0..{episodes - 1}); {n_total} goals in {db}"
+        f"goal set [bold]{name}[/]: {added:,} new, {existing:,} already stored "
+        f"(seeds {_ranges(seed_ids)}, episodes 0..{episodes - 1}); {plural(n_total, 'goal')} in {db}"
     )
 
 

@@ -10,7 +10,7 @@ import typer
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
-from mbq.commands.common import DEFAULT_DB, DbOption, ModelOption, console
+from mbq.commands.common import DEFAULT_DB, DbOption, ModelOption, console, plural
 
 runs_app = typer.Typer(name="runs", help="List and show the runs stored in the registry.", no_args_is_help=True)
 
@@ -20,6 +20,10 @@ class RunState(str, Enum):  # = mbq.db.RUN_STATES (a test keeps them equal)
     running = "running"
     done = "done"
     failed = "failed"
+
+
+def _duration(s: float) -> str:
+    return f"{s:.0f} s" if s < 120 else f"{s / 60:.1f} min" if s < 7200 else f"{s / 3600:.1f} h"
 
 
 def _fmt(x: float | None, spec: str = ".2f") -> str:
@@ -34,16 +38,24 @@ def _budget(name: str, budgets_file: Path | None):
 
 
 class _RichProgress:
-    """Renders plan_cells' progress: one bar over all episodes, with an ETA and the running success."""
+    """Renders plan_cells' progress: one bar over all episodes, with an ETA and the running success;
+    before the first episode, an estimate of the time from the registry's measured throughput."""
 
-    def __init__(self, progress: Progress):
+    def __init__(self, progress: Progress, estimate: tuple[float, int] | None = None):
         self.p = progress
         self.task = None
         self.name = ""
         self.ok = self.n = 0
+        self.estimate = estimate
 
     def start(self, total: int) -> None:
         if self.task is None:
+            if total and self.estimate is not None:
+                s_ep, n = self.estimate
+                self.p.console.print(
+                    f"estimate: {total} episodes x {s_ep:.2f} s = {_duration(total * s_ep)} "
+                    f"(mean of {plural(n, 'episode')} stored at this budget)"
+                )
             self.task = self.p.add_task("planning", total=total)
         else:  # runs taken by another process leave fewer episodes to plan
             self.p.update(self.task, total=total)
@@ -67,21 +79,30 @@ def plan(
     seed: Annotated[Optional[list[int]], typer.Option("--seed", help="Explicit seed (repeatable); overrides --seeds.")] = None,
     episodes: Annotated[int, typer.Option("--episodes", "-n", min=1, max=100_000, help="Episodes per seed.")] = 10,
     model: ModelOption = "default",
-    goals: Annotated[str, typer.Option("--goals", help="Goal set (made if missing).")] = "wall",
+    goals: Annotated[
+        str,
+        typer.Option("--goals", help="Goal set, made with `mbq goals --name NAME`; only the default 'wall' is made "
+                                     "here when missing (new seeds and episodes are added to an existing set)."),
+    ] = "wall",
     budgets_file: Annotated[
         Optional[Path],
         typer.Option("--budgets", envvar="MBQ_BUDGETS", exists=True, dir_okay=False, help="TOML file of user budgets."),
+    ] = None,
+    threads: Annotated[
+        Optional[int], typer.Option("--threads", min=1, max=256, help="torch CPU threads (default: torch's own choice).")
     ] = None,
     db: DbOption = DEFAULT_DB,
 ) -> None:
     """Plan every paired episode of (variant x seed) under a budget that is not yet in the registry.
 
     Episodes are committed as they finish: Ctrl-C or a crash loses at most the ones in flight, and
-    rerunning the same command plans exactly the missing ones.
+    rerunning the same command plans exactly the missing ones. A run another live process is planning
+    is left to it (that process also plans the episodes asked for here); the command then says so and
+    still exits 0, so check `mbq runs list` once that process is done.
     """
     from mbq.commands.goals import seed_list
     from mbq.db import open_registry
-    from mbq.execute import plan_cells
+    from mbq.execute import DEFAULT_GOAL_SET, check_goal_count, plan_cells
 
     from mbq.commands.quantize import _check_name
 
@@ -89,7 +110,15 @@ def plan(
     for v in variant:  # unknown names fail before anything is loaded or written
         _check_name(v)
     seed_ids = seed_list(seeds, seed)
+    check_goal_count(len(seed_ids), episodes)
+    if goals != DEFAULT_GOAL_SET:
+        _check_goal_set(db, goals, seed_ids, episodes)
+    if threads is not None:
+        import torch
+
+        torch.set_num_threads(threads)
     with open_registry(db) as reg:
+        estimate = _throughput(reg, b.name)
         columns = (
             TextColumn("{task.description}"),
             BarColumn(),
@@ -101,32 +130,69 @@ def plan(
         with Progress(*columns, console=console, transient=False) as progress:
             outcome = plan_cells(
                 reg, model_ref=model, variants=variant, budget=b, seeds=seed_ids, n_episodes=episodes,
-                goal_set=goals, progress=_RichProgress(progress),
+                goal_set=goals, progress=_RichProgress(progress, estimate),
             )
         for note in outcome.notes:
             console.print(f"[dim]{note}[/]")
         for note in outcome.skipped_busy:
-            console.print(f"[yellow]skipped {note}[/]")
+            console.print(f"[yellow]skipped {note}; that process also plans the episodes asked for here[/]")
         summaries = reg.run_summaries(run_ids=outcome.run_ids)
-    console.print(_summary_table(summaries, title=f"budget {b.name}: {outcome.planned} episodes planned now"))
+    title = f"budget {b.name}: {plural(outcome.planned, 'episode')} planned now"
+    if outcome.planned_for_others:
+        title += (f" ({outcome.planned_for_others} of them because another process raised a run's episode "
+                  "target while this one held it)")
+    console.print(_summary_table(summaries, title=title))
+
+
+def _check_goal_set(db: Path, name: str, seeds: list[int], episodes: int) -> None:
+    """A goal set other than the default must exist already: a typo must not make a new one."""
+    from mbq.db import open_registry
+    from mbq.errors import UnknownNameError
+
+    names: list[str] = []
+    if Path(db).exists():
+        with open_registry(db, readonly=True) as reg:
+            if reg.goal_set(name) is not None:
+                return
+            names = reg.goal_set_names()
+    seeds_opt = f"--seeds {seeds[-1]}" if seeds == list(range(1, len(seeds) + 1)) else " ".join(f"--seed {s}" for s in seeds)
+    raise UnknownNameError(
+        "goal set", name, names,
+        hint=f"make it with `mbq goals --name {name} {seeds_opt} --episodes {episodes}`; "
+             "`mbq plan` makes only the default goal set 'wall' by itself",
+    )
+
+
+def _throughput(reg, budget: str) -> tuple[float, int] | None:
+    """(mean planning seconds per episode, episodes measured) of this registry's runs at `budget`."""
+    done = [r for r in reg.run_summaries(budget=budget) if r.n_done and r.mean_wall_time_s is not None]
+    n = sum(r.n_done for r in done)
+    if not n:
+        return None
+    return sum(r.mean_wall_time_s * r.n_done for r in done) / n, n
+
+
+S_EP_NOTE = ("s/ep: planning seconds per episode, its share of the batch it was planned in (a variant's "
+             "seeds are planned together, so the shares of a batch are alike)")
 
 
 def _summary_table(summaries, title: str) -> Table:
-    t = Table(title=title, caption="success: share of episodes; final dist: mean pixels to the goal; s/ep: planning seconds per episode")
+    t = Table(title=title, caption="success: share of episodes; final dist: mean pixels to the goal; " + S_EP_NOTE)
     t.add_column("run", justify="right")
     t.add_column("variant", no_wrap=True)
     t.add_column("budget", no_wrap=True)
+    t.add_column("goals", no_wrap=True)
     for col in ("seed", "state", "eps", "success", "final dist", "s/ep"):
-        t.add_column(col, justify="left" if col == "state" else "right")
+        t.add_column(col, justify="left" if col == "state" else "right", no_wrap=True)
     for r in summaries:
         t.add_row(
-            str(r.run.id), r.variant, r.budget, str(r.run.seed), r.run.state, f"{r.n_done}/{r.run.n_episodes}",
+            str(r.run.id), r.variant, r.budget, r.goal_set, str(r.run.seed), r.run.state, f"{r.n_done}/{r.run.n_episodes}",
             _fmt(r.success_rate), _fmt(r.mean_final_dist), _fmt(r.mean_wall_time_s),
         )
     if len(summaries) > 1:
         n = sum(r.n_done for r in summaries)
         ok = sum(r.n_success for r in summaries)
-        t.add_row("", "all", "", "", "", str(n), _fmt(ok / n if n else None), "", "", style="bold")
+        t.add_row("", "all", "", "", "", "", str(n), _fmt(ok / n if n else None), "", "", style="bold")
     return t
 
 
@@ -147,7 +213,7 @@ def runs_list(
     if not rows:
         console.print("no runs match; plan some with `mbq plan --variant fp32 --budget bA`")
         return
-    console.print(_summary_table(rows, title=f"{len(rows)} runs in {db}"))
+    console.print(_summary_table(rows, title=f"{plural(len(rows), 'run')} in {db}"))
 
 
 @runs_app.command("show")
@@ -182,8 +248,11 @@ def runs_show(
         return
     t = Table()
     signal_names = sorted({k for _, sig in episodes for k in sig})
-    for col in ("episode", "success", "init dist", "final dist", "MPC iters", "env steps", "wall s", "forward passes", *signal_names):
+    for col in ("episode", "success", "init dist", "final dist", "MPC iters", "env steps", "s (batch share)",
+                "forward passes", *signal_names):
         t.add_column(col, justify="right")
+    t.caption = ("s (batch share): this episode's share of the wall time of the batch it was planned in; "
+                 "episodes that ran the same MPC iterations together get the same share")
     for e, sig in episodes:
         t.add_row(
             str(e.episode), "yes" if e.success else "no", _fmt(e.init_dist), _fmt(e.final_dist), str(e.mpc_iters),
