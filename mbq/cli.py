@@ -89,6 +89,32 @@ def _install_sigint_handler():
     return previous
 
 
+def _help_conventions() -> None:
+    """Help in the usual notation: VARIANT for a required argument, [NAME] for an optional one (typer
+    0.29 writes {variant}), and no value type after a flag, which takes none (typer writes <bool>)."""
+    from typer.core import TyperArgument, TyperOption
+
+    def usage_name(self) -> str:
+        name = self.display_name_raw
+        name = name if self.metavar is not None else name.upper()
+        name = name if self.required else f"[{name}]"
+        return name + ("..." if self.nargs != 1 and not name.endswith("...") else "")
+
+    plain_type = TyperOption.display_type_rich
+
+    def option_type(self, ctx):
+        if self.is_flag and not self.count:
+            return None
+        return plain_type(self, ctx)
+
+    if hasattr(TyperArgument, "_usage_display_name"):
+        TyperArgument._usage_display_name = usage_name
+    TyperOption.display_type_rich = option_type
+
+
+_help_conventions()
+
+
 def _fail(message: str) -> None:
     typer.echo(f"error: {message}", err=True)
     sys.exit(1)

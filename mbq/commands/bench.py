@@ -118,7 +118,7 @@ def bench(
     threads: Annotated[int, typer.Option("--threads", min=0, max=1024, help="torch threads (0: leave torch's default).")] = 0,
 ) -> None:
     """Measure planner throughput, batching, the rollout FLOP rate, and per variant load time, planning
-    time, peak memory and disk size (see the README's performance section)."""
+    time, peak memory and disk size (the README's "Measured figures" table lists them)."""
     import torch
 
     from mbq.bench import check_device, run_bench, run_gpu_bench

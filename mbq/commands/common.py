@@ -47,8 +47,64 @@ class _Console(Console):
         Console.size.fset(self, new_size)
 
 
+JsonFlag = Annotated[bool, typer.Option("--json", help="Print one JSON document instead of tables.")]
+
+
+def emit_json(doc) -> None:
+    """Print `doc` as JSON on stdout (non-finite floats as null, so any JSON reader takes it)."""
+    import json
+    import math
+
+    def clean(x):
+        if isinstance(x, float) and not math.isfinite(x):
+            return None
+        if isinstance(x, dict):
+            return {str(k): clean(v) for k, v in x.items()}
+        if isinstance(x, (list, tuple)):
+            return [clean(v) for v in x]
+        return x
+
+    typer.echo(json.dumps(clean(doc), indent=2, default=str, allow_nan=False))
+
+
 console = _Console()
 err_console = _Console(stderr=True)
+
+
+def known_budget(name: str) -> bool:
+    """True if `name` is a built-in budget or one of the user budgets file ($MBQ_BUDGETS)."""
+    from mbq.errors import MbqError
+    from mbq.plan import get_budget, load_budgets
+
+    try:
+        extra = load_budgets(Path(os.environ["MBQ_BUDGETS"])) if os.environ.get("MBQ_BUDGETS") else None
+        get_budget(name, extra)
+    except (MbqError, OSError):
+        return False
+    return True
+
+
+def known_variant(name: str) -> bool:
+    """True if `name` follows the variant naming grammar (a file path is not a name)."""
+    from mbq.errors import MbqError
+    from mbq.quant.variants import _looks_like_path, parse_variant_name
+
+    if _looks_like_path(name):
+        return False
+    try:
+        parse_variant_name(name)
+    except MbqError:
+        return False
+    return True
+
+
+def no_results(kind: str, name: str, source: str, have: list[str], plan_hint: str) -> InputError:
+    """The error for a known variant or budget that has no results yet (not a typo: says how to get them)."""
+    msg = f"{kind} {name!r} is known but has no results in {source}"
+    msg += f" ({kind}s with results: {', '.join(have) or 'none'})"
+    if source == "mbq":
+        msg += f"; plan it with `{plan_hint}`"
+    return InputError(msg)
 
 
 def plural(n: int, word: str, many: str | None = None) -> str:

@@ -10,7 +10,7 @@ import typer
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
-from mbq.commands.common import DEFAULT_DB, DbOption, console, plural
+from mbq.commands.common import DEFAULT_DB, DbOption, JsonFlag, console, emit_json, plural
 
 goals_app = typer.Typer(
     name="goals",
@@ -93,6 +93,7 @@ def goals(
 def show(
     name: NameOption = "wall",
     seed: Annotated[Optional[list[int]], typer.Option("--seed", help="Only this seed (repeatable).")] = None,
+    as_json: JsonFlag = False,
     db: DbOption = DEFAULT_DB,
 ) -> None:
     """List a goal set's start and goal states with their start-goal distances."""
@@ -102,6 +103,13 @@ def show(
         gs = reg.goal_set(name)
         rows = reg.goals(name, seeds=seed or None)
     layout = json.loads(gs.layout_json) if gs else {}
+    if as_json:
+        emit_json({
+            "name": name, "env": gs.env if gs else None, "layout": layout, "sampler": gs.sampler if gs else None,
+            "goals": [{"seed": g.seed, "episode": g.episode, "start": [g.start_x, g.start_y],
+                       "goal": [g.goal_x, g.goal_y], "init_dist": g.init_dist} for g in rows],
+        })
+        return
     t = Table(title=f"goal set {name} (env {gs.env if gs else '?'}, layout {layout})")
     for col in ("seed", "episode", "start (x, y)", "goal (x, y)", "start-goal dist"):
         t.add_column(col, justify="right")

@@ -10,7 +10,7 @@ import typer
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
-from mbq.commands.common import DEFAULT_DB, DbOption, ModelOption, console, plural
+from mbq.commands.common import DEFAULT_DB, DbOption, JsonFlag, ModelOption, console, emit_json, plural
 
 runs_app = typer.Typer(name="runs", help="List and show the runs stored in the registry.", no_args_is_help=True)
 
@@ -201,6 +201,7 @@ def runs_list(
     variant: Annotated[Optional[str], typer.Option("--variant", "-v", help="Only this variant (name, alias or hash).")] = None,
     budget: Annotated[Optional[str], typer.Option("--budget", "-b", help="Only this budget.")] = None,
     state: Annotated[Optional[RunState], typer.Option("--state", help="Only runs in this state.")] = None,
+    as_json: JsonFlag = False,
     db: DbOption = DEFAULT_DB,
 ) -> None:
     """List the runs (variant x budget x seed cells) with their state and outcomes."""
@@ -210,15 +211,40 @@ def runs_list(
         if variant is not None:
             reg.find_variant(variant)  # unknown names list the stored ones
         rows = reg.run_summaries(variant=variant, budget=budget, state=state.value if state else None)
+    if as_json:
+        emit_json({"registry": str(db), "runs": [_run_doc(r) for r in rows]})
+        return
     if not rows:
         console.print("no runs match; plan some with `mbq plan --variant fp32 --budget bA`")
         return
     console.print(_summary_table(rows, title=f"{plural(len(rows), 'run')} in {db}"))
 
 
+def _run_doc(r) -> dict:
+    rr = r.run
+    return {
+        "id": rr.id, "variant": r.variant, "variant_hash": r.variant_hash, "aliases": list(r.aliases),
+        "budget": r.budget, "goal_set": r.goal_set, "model": r.model, "model_hash": r.model_hash, "seed": rr.seed,
+        "state": rr.state, "episodes_done": r.n_done, "episodes_asked": rr.n_episodes, "successes": r.n_success,
+        "success_rate": r.success_rate, "mean_final_dist": r.mean_final_dist,
+        "mean_wall_time_s_batch_share": r.mean_wall_time_s, "attempt": rr.attempt, "code_version": rr.code_version,
+        "started_at": rr.started_at, "finished_at": rr.finished_at, "pid": rr.pid, "host": rr.host, "note": rr.error,
+    }
+
+
+def _episode_doc(e, sig: dict) -> dict:
+    return {
+        "episode": e.episode, "success": bool(e.success), "init_dist": e.init_dist, "final_dist": e.final_dist,
+        "final_xy": None if e.final_x is None else [e.final_x, e.final_y], "mpc_iters": e.mpc_iters,
+        "env_steps": e.env_steps, "wall_time_s_batch_share": e.wall_time_s, "forward_passes": e.forward_passes,
+        "attempt": e.attempt, "created_at": e.created_at, "signals": dict(sorted(sig.items())),
+    }
+
+
 @runs_app.command("show")
 def runs_show(
     run: Annotated[str, typer.Argument(help="Run id, or variant/budget/seed (e.g. fp32/bA/1).")],
+    as_json: JsonFlag = False,
     db: DbOption = DEFAULT_DB,
 ) -> None:
     """Show one run: what produced it, its state, every episode and its signals."""
@@ -228,6 +254,10 @@ def runs_show(
         r = reg.find_run(run)
         episodes = reg.episode_rows(r.run.id)
         run_signals = reg.run_signals(r.run.id)
+    if as_json:
+        emit_json({**_run_doc(r), "run_signals": dict(sorted(run_signals.items())),
+                   "episodes": [_episode_doc(e, sig) for e, sig in episodes]})
+        return
     rr = r.run
     aliases = f" (also: {', '.join(r.aliases)})" if r.aliases else ""
     lines = [

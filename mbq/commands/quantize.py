@@ -10,7 +10,7 @@ import typer
 from rich import box
 from rich.table import Table
 
-from mbq.commands.common import DEFAULT_DB, DbOption, check_writable_dir, console
+from mbq.commands.common import DEFAULT_DB, DbOption, JsonFlag, check_writable_dir, console, emit_json
 from mbq.errors import ConfigError, UnknownNameError
 
 ModelRef = Annotated[
@@ -21,6 +21,18 @@ ModelRef = Annotated[
         envvar="MBQ_MODEL",
         help="'default' (the shipped model), a model name in the registry, or a checkpoint path; for sizes "
         "and --list-layers also a preset name such as 'dinowm' (built on the meta device, no weights).",
+    ),
+]
+
+
+SizeModelRef = Annotated[
+    str,
+    typer.Option(
+        "--model",
+        "-m",
+        envvar="MBQ_MODEL",
+        help="'default' (the shipped model), a model name in the registry, a checkpoint path, or a preset name "
+        "such as 'dinowm' (built on the meta device, no weights: sizes only).",
     ),
 ]
 
@@ -145,7 +157,7 @@ variants_app = typer.Typer(help="Named quantization variants and bit maps.", no_
 
 
 @variants_app.command("list")
-def variants_list(model: ModelRef = "default", db: DbOption = DEFAULT_DB) -> None:
+def variants_list(model: SizeModelRef = "default", as_json: JsonFlag = False, db: DbOption = DEFAULT_DB) -> None:
     """Every named variant with its content hash and sizes for the model."""
     from mbq.quant import list_variant_names, resolve_variant, size_report
 
@@ -159,12 +171,19 @@ def variants_list(model: ModelRef = "default", db: DbOption = DEFAULT_DB) -> Non
     t.add_column("MiB", justify="right", no_wrap=True)
     t.add_column("same as", overflow="fold")
     first: dict[str, str] = {}
+    docs = []
     for n in list_variant_names():
         rv = resolve_variant(n, net)
         rep = size_report(net, rv)
         same = first.setdefault(rv.content_hash, n)
+        docs.append({"name": n, "content_hash": rv.content_hash, "family": rv.family,
+                     "encoder": _group_label(rv, "encoder"), "predictor": _group_label(rv, "predictor"),
+                     "size_mib": rep.total_mib, "same_as": None if same == n else same})
         t.add_row(n, rv.content_hash[:8], rv.family, _group_label(rv, "encoder"), _group_label(rv, "predictor"),
                   f"{rep.total_mib:.3f}", "" if same == n else same)
+    if as_json:
+        emit_json({"model": label, "variants": docs})
+        return
     console.print(t)
     console.print("Names also accepted: eEpP (E, P in 2..8, 16, 32), ret<pct>_tail|head, suffixes _asym and "
                   "_g32|_g64|_g128 (e.g. uniform_int4_asym_g128), or a .toml/.json bit-map file.")
@@ -173,7 +192,8 @@ def variants_list(model: ModelRef = "default", db: DbOption = DEFAULT_DB) -> Non
 @variants_app.command("show")
 def variants_show(
     variant: Annotated[str, typer.Argument(help="Variant name or a .toml/.json bit map.")],
-    model: ModelRef = "default",
+    model: SizeModelRef = "default",
+    as_json: JsonFlag = False,
     db: DbOption = DEFAULT_DB,
 ) -> None:
     """What a variant means, its identity, bits per group and sizes."""
@@ -187,6 +207,18 @@ def variants_show(
         desc = describe_name(rv.name) if rv.source == "named" else f"bit map from {rv.source}"
     except ConfigError:
         desc = ""
+    if as_json:
+        rep = size_report(net, rv)
+        emit_json({
+            "name": rv.name, "description": desc, "source": rv.source, "content_hash": rv.content_hash,
+            "family": rv.family, "method": rv.method, "options": dict(rv.options), "rest_bits": rv.rest_bits,
+            "same_as": list(aliases_of(rv, net)), "model": label,
+            "layers": {g: dict(layers) for g, layers in rv.layers_by_group().items()},
+            "groups": {g: {"paper_mib": s.paper_mib, "payload_bytes": s.payload_bytes, "values": s.numel,
+                           "int_layers": s.n_quantized} for g, s in rep.groups.items()},
+            "total_mib": rep.total_mib, "payload_bytes": rep.payload_bytes,
+        })
+        return
     console.print(f"[bold]{rv.name}[/bold]: {desc}")
     if rv.source == "named" and rv.name == "fp32":
         console.print(FP16_NOTE)

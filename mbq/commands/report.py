@@ -12,7 +12,7 @@ from typing import Annotated
 
 import typer
 
-from mbq.commands.common import DEFAULT_DB, DbOption, check_writable_dir, console, err_console
+from mbq.commands.common import DEFAULT_DB, DbOption, check_writable_dir, console, err_console, known_budget, no_results
 from mbq.errors import ConfigError, InputError, UnknownNameError
 
 SourceOpt = Annotated[
@@ -58,6 +58,8 @@ def load_inputs(db: Path | None, source: str | None, model: str | None, budgets:
     have = {r.budget for r in episodes} | {r.budget for r in runs}
     for b in budgets or []:
         if b not in have:
+            if known_budget(b):
+                raise no_results("budget", b, src, sorted(have), f"mbq plan --variant fp32 --budget {b}")
             raise UnknownNameError("budget", b, sorted(have), hint=f"budgets with results in {src}")
     hashes = {r.variant_hash for r in episodes} | {r.variant_hash for r in runs}
     return ReportInputs(
@@ -83,16 +85,24 @@ def _pick_source(present: list[str], wanted: str | None) -> str:
 def _piece_help() -> str:
     from mbq.report.catalog import FIGURES, TABLES  # light: keeps matplotlib out of CLI start-up
 
-    return f"Build one piece only. Tables: {', '.join(TABLES)}. Figures: {', '.join(FIGURES)}."
+    return (f"Pieces for --only: tables {', '.join(TABLES)}; figures {', '.join(FIGURES)}.")
+
+
+def _report_help() -> str:
+    from mbq.report.catalog import FIGURES, TABLES
+
+    return (f"Write the study report: {len(TABLES)} tables, {len(FIGURES)} figures and a provenance section, all "
+            "from the registry (Markdown unless --latex).\n\nSections whose data is missing are skipped with a note "
+            "naming the command that would produce it.\n\n" + _piece_help())
 
 
 def report(
     latex: Annotated[bool, typer.Option("--latex", help="Write main.tex (booktabs tables, PDF figures).")] = False,
-    markdown: Annotated[bool, typer.Option("--markdown", help="Write report.md with 300-dpi PNG figures.")] = False,
+    markdown: Annotated[bool, typer.Option("--markdown", help="Write report.md with 300-dpi PNG figures (the default).")] = False,
     out: Annotated[Path | None, typer.Option("--out", "-o", file_okay=False,
                                              help="Output folder (default ./report). With --only TABLE and no "
                                                   "--out, the table is printed to stdout.")] = None,
-    only: Annotated[str | None, typer.Option("--only", help="Build one table or figure (see the list below).")] = None,
+    only: Annotated[str | None, typer.Option("--only", help="Build one table or figure (names in the description above).")] = None,
     compile_pdf: Annotated[bool, typer.Option("--compile", help="Compile main.tex with pdflatex (needs --latex).")] = False,
     source: SourceOpt = None,
     model: ModelFilterOpt = None,
@@ -102,14 +112,11 @@ def report(
     resamples: Annotated[int, typer.Option("--resamples", min=1, help="Bootstrap resamples.")] = 4000,
     db: DbOption = DEFAULT_DB,
 ) -> None:
-    """Write the study report: five tables, eight figures and a provenance section, all from the registry.
-
-    Sections whose data is missing are skipped with a note naming the command that would produce it.
-    """
+    """Write the study report (the help text is made by `_report_help`, from the catalog)."""
     from mbq.report.build import build_report, piece, render_table
 
-    if latex == markdown:
-        raise ConfigError("choose one format: --latex or --markdown")
+    if latex and markdown:
+        raise ConfigError("choose one format: --latex or --markdown (Markdown is the default)")
     fmt = "latex" if latex else "markdown"
     if only is not None:
         p = piece(only)
@@ -137,4 +144,4 @@ def report(
 
 def register(app: typer.Typer) -> None:
     """Add `mbq report` to the root app."""
-    app.command("report", help=(report.__doc__ or "") + "\n\n" + _piece_help())(report)
+    app.command("report", help=_report_help())(report)

@@ -11,7 +11,7 @@ import typer
 from rich.markup import escape
 from rich.table import Table
 
-from mbq.commands.common import DEFAULT_DB, DbOption, console
+from mbq.commands.common import DEFAULT_DB, DbOption, console, known_budget, known_variant, no_results
 from mbq.errors import InputError, UnknownNameError
 
 stats_app = typer.Typer(
@@ -113,9 +113,22 @@ def _load(
     budgets = sorted(set(budgets_of(eps)) | {r.budget for r in (rr or [])})
     if budget != "all":
         if budget not in budgets:
+            if known_budget(budget):
+                raise no_results("budget", budget, src, budgets, f"mbq plan --variant fp32 --budget {budget}")
             raise UnknownNameError("budget", budget, ["all", *budgets], hint=f"budgets with results in {src}")
         budgets = [budget]
     return _Data(src, eps, rr, index, budgets)
+
+
+def _variant(d: _Data, name: str):
+    """The variant with results called `name`; a known variant without results says how to plan it."""
+    try:
+        return d.index.resolve(name)
+    except UnknownNameError:
+        if known_variant(name):
+            b = d.budgets[0] if len(d.budgets) == 1 else "bA"
+            raise no_results("variant", name, d.source, d.index.names(), f"mbq plan --variant {name} --budget {b}") from None
+        raise
 
 
 # --------------------------------------------------------------------------------------------------
@@ -193,7 +206,7 @@ def paired(
     from mbq.stats import compare_paired
 
     d = _load(db, source, budget, model=model, goals=goals)
-    a, b = d.index.resolve(variant_a), d.index.resolve(variant_b)
+    a, b = _variant(d, variant_a), _variant(d, variant_b)
     if a.content_hash == b.content_hash:
         raise InputError(f"{variant_a} and {variant_b} are one configuration (content hash {a.content_hash[:12]})")
     comp = compare_paired(d.episodes, a, b, budgets=d.budgets, pooled=len(d.budgets) > 1, seed=seed, n_resamples=resamples)
@@ -231,7 +244,7 @@ def matchups_cmd(
     from mbq.stats import matchups
 
     d = _load(db, source, budget, model=model, goals=goals)
-    a, b = d.index.resolve(variant_a), d.index.resolve(variant_b)
+    a, b = _variant(d, variant_a), _variant(d, variant_b)
     if a.content_hash == b.content_hash:
         raise InputError(f"{variant_a} and {variant_b} are one configuration (content hash {a.content_hash[:12]})")
     tab = matchups(d.episodes, a, b, budgets=d.budgets)
@@ -267,7 +280,7 @@ def bins_cmd(
     d = _load(db, source, budget, model=model, goals=goals)
     infos = []
     for v in variants:
-        info = d.index.resolve(v)
+        info = _variant(d, v)
         if info.content_hash not in {i.content_hash for i in infos}:
             infos.append(info)
     n = {BinsChoice.auto: None, BinsChoice.tertiles: 3, BinsChoice.halves: 2}[bins]
