@@ -91,7 +91,8 @@ def _install_sigint_handler():
 
 def _help_conventions() -> None:
     """Help in the usual notation: VARIANT for a required argument, [NAME] for an optional one (typer
-    0.29 writes {variant}), and no value type after a flag, which takes none (typer writes <bool>)."""
+    0.29 writes {variant}), no value type after a flag, which takes none (typer writes <bool>), and
+    long choice lists that wrap between choices (typer's cut 'failed' into 'faile d' at 80 columns)."""
     from typer.core import TyperArgument, TyperOption
 
     def usage_name(self) -> str:
@@ -105,7 +106,9 @@ def _help_conventions() -> None:
     def option_type(self, ctx):
         if self.is_flag and not self.count:
             return None
-        return plain_type(self, ctx)
+        shown = plain_type(self, ctx)
+        # spaces around the choices' bars let a narrow help wrap between choices, not inside a word
+        return shown.replace("|", " | ") if isinstance(shown, str) and len(shown) > 16 else shown
 
     if hasattr(TyperArgument, "_usage_display_name"):
         TyperArgument._usage_display_name = usage_name

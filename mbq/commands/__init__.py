@@ -15,6 +15,7 @@ COMMAND_MODULES: list[str] = [
     "dinowm",
     "frontier",
     "report",
+    "export",
     "study",
     "bench",
 ]

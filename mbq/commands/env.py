@@ -58,7 +58,9 @@ def render(
     img_size: Annotated[int, typer.Option("--img-size", min=8, max=512, help="Side of the model's view.")] = 32,
     actions: Annotated[
         Optional[Path],
-        typer.Option("--actions", exists=True, dir_okay=False, help="JSON file: a list of (ax, ay) pairs, executed from the start."),
+        typer.Option("--actions", exists=True, dir_okay=False,
+                     help="JSON file: a list of [ax, ay] raw env actions (one per env step; each proposes a move "
+                          "of 2 x action canvas pixels before the wall rules), executed from the start."),
     ] = None,
     out: Annotated[Path, typer.Option("--out", "-o", dir_okay=False, help="PNG file to write.")] = Path("wall.png"),
 ) -> None:

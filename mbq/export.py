@@ -1,0 +1,157 @@
+"""Every stored episode of this registry's own runs as one flat record with its full provenance, for
+scripts: `mbq export episodes` writes them as CSV or JSON lines, and `load_episodes` returns them to
+Python as plain dicts (or, with pandas installed, as a DataFrame via `episodes_frame`).
+
+    from mbq.export import load_episodes, episodes_frame
+    rows = load_episodes("mbq.db")                 # list of dicts, one per episode (FIELDS order)
+    df = episodes_frame("mbq.db", budget="bA")      # the same as a pandas DataFrame (pandas optional)
+
+Each record holds: the run (id, state, attempt, code version of its last claim), the model (name, weight
+hash), the variant (name, content hash), the budget (name, content hash, settings as JSON), the goal
+set (name, layout), seed, episode, the CEM noise seed, the start and goal states, the outcome
+(success, distances, final state, MPC iterations, env steps, forward passes, the episode's share of
+its batch's seconds), every divergence signal as `signal.<name>`, and the executed actions (JSON list
+of [ax, ay] raw env actions), or "not recorded" for an episode stored before mbq kept them.
+Imported outcomes (`mbq import`) carry no such provenance and are not exported here.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+from pathlib import Path
+from typing import Any, Iterable, Sequence
+
+from mbq.errors import InputError
+
+NOT_RECORDED = "not recorded"
+
+FIELDS: tuple[str, ...] = (
+    "run_id", "run_state", "run_attempt", "code_version",
+    "model", "model_hash",
+    "variant", "variant_hash",
+    "budget", "budget_hash", "budget_settings",
+    "goal_set", "layout",
+    "seed", "episode", "noise_seed",
+    "start_x", "start_y", "goal_x", "goal_y", "init_dist",
+    "success", "final_dist", "final_x", "final_y",
+    "mpc_iters", "env_steps", "forward_passes", "wall_time_s_batch_share",
+    "episode_attempt", "stored_at",
+    "actions",
+)
+
+
+def load_episodes(
+    db: str | Path = "mbq.db",
+    *,
+    budget: str | None = None,
+    variant: str | None = None,
+    goal_set: str | None = None,
+    model: str | None = None,
+) -> list[dict[str, Any]]:
+    """Every stored episode of the registry at `db` as a plain dict (keys: FIELDS, then the sorted
+    `signal.<name>` keys), ordered by (budget, variant, goal set, seed, episode). Read-only.
+
+    budget, goal_set: names; variant: a name, alias or content-hash prefix; model: a name or weight hash.
+    """
+    from mbq.db import open_registry
+
+    reg = open_registry(db, readonly=True)
+    try:
+        return _records(reg, budget=budget, variant=variant, goal_set=goal_set, model=model)
+    finally:
+        reg.close()
+
+
+def episodes_frame(db: str | Path = "mbq.db", **filters: Any):
+    """`load_episodes` as a pandas DataFrame (pandas is optional: install it with `pip install pandas`)."""
+    try:
+        import pandas as pd
+    except ImportError:
+        raise InputError("episodes_frame needs pandas: `pip install pandas` (load_episodes needs nothing)") from None
+    return pd.DataFrame(load_episodes(db, **filters))
+
+
+def _records(reg, *, budget=None, variant=None, goal_set=None, model=None) -> list[dict[str, Any]]:
+    import sqlalchemy as sa
+    from sqlmodel import select
+
+    from mbq.db import (BudgetRow, EpisodeRow, EpisodeSignalRow, GoalRow, GoalSetRow, ModelRow, RunRow,
+                        VariantRow)
+    from mbq.plan import episode_noise_seed
+
+    has_actions = hasattr(EpisodeRow, "actions_json")
+    with reg.read() as s:
+        q = (
+            select(EpisodeRow, RunRow, VariantRow, BudgetRow, ModelRow, GoalSetRow, GoalRow)
+            .join(RunRow, RunRow.id == EpisodeRow.run_id)
+            .join(VariantRow, VariantRow.id == RunRow.variant_id)
+            .join(BudgetRow, BudgetRow.id == RunRow.budget_id)
+            .join(ModelRow, ModelRow.id == RunRow.model_id)
+            .join(GoalSetRow, GoalSetRow.id == RunRow.goal_set_id)
+            .join(GoalRow, GoalRow.id == EpisodeRow.goal_id)
+        )
+        if budget is not None:
+            q = q.where(BudgetRow.name == budget)
+        if goal_set is not None:
+            q = q.where(GoalSetRow.name == goal_set)
+        if model is not None:
+            q = q.where(sa.or_(ModelRow.name == model, ModelRow.weight_hash.startswith(model)))
+        rows = list(s.exec(q))
+        signals: dict[int, dict[str, float]] = {}
+        for r in s.exec(select(EpisodeSignalRow)):
+            signals.setdefault(r.episode_id, {})[r.name] = r.value
+    names = sorted({k for d in signals.values() for k in d})
+    out = []
+    for ep, run, var, bud, mod, gs, goal in rows:
+        if variant is not None and variant not in (var.name, *var.aliases) and not var.content_hash.startswith(variant):
+            continue
+        stored_noise = getattr(ep, "noise_seed", None)
+        rec: dict[str, Any] = {
+            "run_id": run.id, "run_state": run.state, "run_attempt": run.attempt, "code_version": run.code_version,
+            "model": mod.name, "model_hash": mod.weight_hash,
+            "variant": var.name, "variant_hash": var.content_hash,
+            "budget": bud.name, "budget_hash": bud.content_hash, "budget_settings": bud.fields_json,
+            "goal_set": gs.name, "layout": goal.layout_json,
+            "seed": run.seed, "episode": ep.episode,
+            "noise_seed": stored_noise if stored_noise is not None else episode_noise_seed(gs.name, run.seed, ep.episode),
+            "start_x": goal.start_x, "start_y": goal.start_y, "goal_x": goal.goal_x, "goal_y": goal.goal_y,
+            "init_dist": ep.init_dist,
+            "success": bool(ep.success), "final_dist": ep.final_dist, "final_x": ep.final_x, "final_y": ep.final_y,
+            "mpc_iters": ep.mpc_iters, "env_steps": ep.env_steps, "forward_passes": ep.forward_passes,
+            "wall_time_s_batch_share": ep.wall_time_s, "episode_attempt": ep.attempt, "stored_at": ep.created_at,
+            "actions": (ep.actions_json if has_actions and ep.actions_json is not None else NOT_RECORDED),
+        }
+        sig = signals.get(ep.id, {})
+        for n in names:
+            rec[f"signal.{n}"] = sig.get(n)
+        out.append(rec)
+    out.sort(key=lambda r: (r["budget"], r["variant"], r["goal_set"], r["model"], r["seed"], r["episode"]))
+    return out
+
+
+def write_csv(records: Sequence[dict[str, Any]], fh: io.TextIOBase) -> None:
+    """CSV with a header row; None is an empty cell, the actions a JSON list (or "not recorded")."""
+    keys = list(records[0]) if records else list(FIELDS)
+    w = csv.DictWriter(fh, fieldnames=keys, lineterminator="\n")
+    w.writeheader()
+    for r in records:
+        w.writerow({k: ("" if v is None else v) for k, v in r.items()})
+
+
+def write_jsonl(records: Iterable[dict[str, Any]], fh: io.TextIOBase) -> None:
+    """One JSON object per line; the actions as a JSON list (or the string "not recorded")."""
+    import math
+
+    for r in records:
+        doc = {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in r.items()}
+        if isinstance(doc.get("actions"), str) and doc["actions"] != NOT_RECORDED:
+            doc["actions"] = json.loads(doc["actions"])
+        for k in ("budget_settings", "layout"):
+            if isinstance(doc.get(k), str):
+                doc[k] = json.loads(doc[k])
+        fh.write(json.dumps(doc, allow_nan=False, default=str) + "\n")
+
+
+__all__ = ["FIELDS", "NOT_RECORDED", "episodes_frame", "load_episodes", "write_csv", "write_jsonl"]
