@@ -163,6 +163,30 @@ CASES = [
     ("nan-study", ["study", "run", "nan_study.toml"], ["episodes", "nan"]),
     ("nan-outcomes-strict", ["import", "outcomes", "nan_outcomes.csv", "--strict"], ["line 2", "not a finite number"]),
     ("nan-outcomes", ["import", "outcomes", "nan_outcomes.csv"], ["nothing to import"]),
+    # typos that must not make anything new; sizes that must be refused before any work
+    ("unknown-goal-set-plan", [*PLAN, "--variant", "fp32", "--goals", "wal"],
+     ["unknown goal set 'wal'", "valid: wall", "mbq goals --name wal --seeds 1 --episodes 3"]),
+    ("goals-too-many", ["goals", "--seeds", "10000", "--episodes", "100000"], ["1,000,000,000 goals", "ask for fewer"]),
+    ("plan-too-many", ["plan", "--budget", "tiny", "--variant", "fp32", "--seeds", "10000", "-n", "100000"],
+     ["1,000,000,000 goals"]),
+    ("goals-empty-name", ["goals", "--name", ""], ["--name must not be empty"]),
+    # known names without results: not 'unknown', and the command that makes them
+    ("known-variant-no-results", ["stats", "paired", "mixed_int4", "fp32"],
+     ["variant 'mixed_int4' is known but has no results", "mbq plan --variant mixed_int4 --budget tiny"]),
+    ("known-budget-no-results", ["stats", "paired", "fp32", "uniform_int4", "--budget", "bB"],
+     ["budget 'bB' is known but has no results", "(budgets with results: tiny)", "mbq plan --variant fp32 --budget bB"]),
+    ("known-budget-no-results-frontier", ["frontier", "--budget", "slow"], ["budget 'slow' is known but has no results"]),
+    # output paths that cannot be written: refused before any work, nothing printed
+    ("report-out-proc", ["report", "--markdown", "--out", "/proc/nope"], ["--out /proc/nope cannot be written"]),
+    ("report-out-under-a-file", ["report", "--out", "/dev/null/x"], ["/dev/null is not a folder"]),
+    ("frontier-out-under-a-file", ["frontier", "--out", "/dev/null/x"], ["--out /dev/null/x cannot be written", "/dev/null is not a folder"]),
+    ("quantize-out-proc", ["quantize", "e6p4", "-m", "tiny-model", "--out", "/proc/nope"], ["--out /proc/nope cannot be written"]),
+    ("quantize-registry-in-proc", ["quantize", "e6p4", "-m", "tiny-model", "--db", "/proc/mbq.db"],
+     ["--out /proc/mbq-artifacts/variants cannot be written"]),
+    ("render-out-under-a-file", ["env", "render", "--start", "10,10", "--goal", "50,10", "--out", "/dev/null/x.png"],
+     ["/dev/null is not a folder"]),
+    ("export-out-proc", ["export", "episodes", "--out", "/proc/x.csv"], ["--out /proc/x.csv cannot be written"]),
+    ("train-out-proc", ["train", "--preset", "tiny", "--out", "/proc/nope"], ["--out /proc/nope cannot be written"]),
     # external outcomes CSV with missing columns
     ("outcomes-missing-column", ["import", "outcomes", "no_success.csv"], ["missing column success"]),
     ("outcomes-unknown-format", ["import", "outcomes", "not_outcomes.csv"], ["episode_id", "success_rate"]),
@@ -189,6 +213,7 @@ def test_bad_input_is_one_line_exit_1_and_changes_nothing(cwd, argv, needles):
     err = [ln for ln in r.stderr.splitlines() if ln.strip()]
     assert len(err) == 1 and err[0].startswith("error: "), r.stderr
     assert "Traceback" not in r.output
+    assert not r.stdout.strip(), f"printed before the error: {r.stdout}"
     for n in needles:
         assert n in err[0], err[0]
     assert _digests(cwd) == before, "the registry (or a damaged registry file) changed"

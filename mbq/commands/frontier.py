@@ -42,7 +42,9 @@ def frontier(
         from mbq.report.render import cell_text
 
         tab = frontier_table(points)
-        t = Table(title=f"success-size frontier  [{data.inputs.source}]")
+        from rich.markup import escape
+
+        t = Table(title=escape(f"success-size frontier  [{data.inputs.source}]"))  # [mbq] is not a style
         for c in tab.columns:
             left = c in ("Budget", "Variant", "Family")
             t.add_column(c, justify="left" if left else "right", no_wrap=c in ("Variant", "95% CI"))
