@@ -7,6 +7,7 @@ later on, not a traceback from inside an import.
 
 from __future__ import annotations
 
+import os
 import signal
 import sys
 
@@ -26,8 +27,17 @@ def main() -> None:
         # root group's own handling too
         app(keep_sigint=True)
     except KeyboardInterrupt:
-        sys.stderr.write(f"error: {INTERRUPTED}\n")
-        sys.exit(1)
+        # Nothing has started yet (no registry is open), so the process may end at once; and it must:
+        # a KeyboardInterrupt that went through an eval() on its way here (typer evaluates the commands'
+        # annotations) leaves CPython's "unhandled Ctrl-C" mark set, and a normal exit would then
+        # re-raise SIGINT on the process (exit status -2 / 130) after printing this line.
+        for stream in (sys.stdout, sys.stderr):
+            try:
+                stream.flush()
+            except (OSError, ValueError):
+                pass
+        os.write(2, f"error: {INTERRUPTED}\n".encode())
+        os._exit(1)
 
 
 if __name__ == "__main__":  # pragma: no cover

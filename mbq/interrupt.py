@@ -11,16 +11,23 @@ it the handler only latches the request, and leaving the section raises it.
 `on_sigint` is that handler (the CLI installs it): one Ctrl-C is one request, so a second press
 within REPEAT_S seconds does not land a second KeyboardInterrupt in the middle of the first one's
 clean-up (runs released, connections closed), where libraries print tracebacks; a later press raises
-again.
+again. A press that lands while a module is being imported (most of a command's first seconds go to
+importing torch and the rest) is raised only once that import is over, so no module is left
+half-imported and no "Exception ignored" is printed.
 """
 
 from __future__ import annotations
 
 import contextlib
+import signal
 import time
-from typing import Iterator
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:  # the console entry imports this module first: it stays light
+    from collections.abc import Iterator
 
 REPEAT_S = 2.0  # a Ctrl-C this soon after the last one is taken as the same request
+RETRY_S = 0.02  # a request that landed inside an import is tried again this much later
 _state = {"requested": False, "depth": 0, "last_press": float("-inf")}
 
 
@@ -34,7 +41,34 @@ def on_sigint(signum, frame) -> None:
     _state["last_press"] = now
     if deferring():
         return
+    _raise_when_safe(frame)
+
+
+def _raise_when_safe(frame) -> None:
+    """Raise KeyboardInterrupt, unless `frame` is inside an import or a __del__: there CPython either
+    prints "Exception ignored" and drops it (the import system's lock callbacks), or a library's broad
+    `except` around an import swallows it and leaves that module half-initialised for later calls
+    (numpy without `multiply`). Then the request stays latched and is raised again RETRY_S later."""
+    if _unsafe(frame) and hasattr(signal, "setitimer"):
+        signal.signal(signal.SIGALRM, _retry)
+        signal.setitimer(signal.ITIMER_REAL, RETRY_S)
+        return
     raise KeyboardInterrupt
+
+
+def _unsafe(frame) -> bool:
+    if frame is not None and frame.f_code.co_name == "__del__":
+        return True
+    while frame is not None:
+        if frame.f_code.co_filename.startswith("<frozen importlib"):
+            return True
+        frame = frame.f_back
+    return False
+
+
+def _retry(signum, frame) -> None:
+    if _state["requested"] and not deferring():  # a deferred() section raises it when it ends
+        _raise_when_safe(frame)
 
 
 def request() -> None:

@@ -10,9 +10,10 @@ from __future__ import annotations
 
 import json
 import math
+import re
 
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 from typer.testing import CliRunner
 
@@ -291,3 +292,196 @@ coords = st.one_of(junk, st.tuples(st.one_of(st.floats(-10, 80), st.sampled_from
 @given(_argv(["--start", "--goal", "--layout", "--img-size", "--bogus"], coords))
 def test_env_render_arguments(cli_home, monkeypatch, argv):
     _invoke_ok(["env", "render", *argv, "--out", str(cli_home / "fuzz.png")], {}, cli_home, monkeypatch)
+
+
+# ----------------------------------------------------------------------------------------------------
+# every command: random bad input, unwritable output paths, early interrupts
+# ----------------------------------------------------------------------------------------------------
+
+
+def _registry_bytes(d) -> dict[str, str]:
+    """The registry's files byte for byte (the database and any WAL / shared-memory file beside it)."""
+    from fault_common import file_digest
+
+    return {p.name: file_digest(p) for p in sorted(d.glob("r.db*"))}
+
+
+def _strict(argv, env, cwd, monkeypatch):
+    """Exit 0, or exit 1 with exactly one `error:` line, nothing before it on stdout, and no traceback;
+    when refused, the registry is unchanged byte for byte."""
+    before = _registry_bytes(cwd)
+    monkeypatch.chdir(cwd)
+    r = runner.invoke(app, argv, env=env)
+    assert r.exit_code in (0, 1), (argv, r.exit_code, r.output)  # 130 (or 2) nowhere
+    assert isinstance(r.exception, (SystemExit, type(None))), f"{argv}: unhandled {type(r.exception).__name__}: {r.exception}"
+    assert "Traceback" not in r.output
+    if r.exit_code == 1:
+        err = [ln for ln in r.stderr.splitlines() if ln.strip()]
+        assert len(err) == 1 and err[0].startswith("error: "), (argv, r.stderr)
+        assert _registry_bytes(cwd) == before, f"{argv}: refused, but the registry changed"
+    return r
+
+
+def _leaf_commands():
+    """(path, option names) of every leaf command of the CLI, walked from the click tree."""
+    import typer.main
+
+    out = []
+
+    def walk(cmd, path):
+        subs = getattr(cmd, "commands", None)
+        if subs:
+            if getattr(cmd, "invoke_without_command", False) and path:
+                out.append((path, [o for p in cmd.params for o in p.opts if o.startswith("-")]))
+            for name, sub in subs.items():
+                walk(sub, [*path, name])
+        else:
+            out.append((path, [o for p in cmd.params for o in p.opts if o.startswith("-")]))
+
+    walk(typer.main.get_command(app), [])
+    return out
+
+
+# Long work when the arguments happen to be valid (training, benchmarks, datasets, whole studies,
+# planning): driven with bad input by the tests above and in tests/test_bad_input.py instead.
+SLOW = {("train",), ("bench",), ("data", "wall"), ("study", "run"), ("import", "dinowm"), ("plan",)}
+LEAVES = [(p, opts) for p, opts in _leaf_commands() if tuple(p) not in SLOW]
+
+
+def test_the_fuzzed_commands_cover_the_cli():
+    paths = {tuple(p) for p, _ in _leaf_commands()}
+    assert {("runs", "list"), ("runs", "show"), ("goals",), ("goals", "show"), ("variants", "list"),
+            ("variants", "show"), ("export", "episodes"), ("report",), ("frontier",), ("quantize",)} <= paths
+    assert len(LEAVES) >= len(paths) - len(SLOW)
+
+
+@st.composite
+def command_lines(draw):
+    path, opts = draw(st.sampled_from(LEAVES))
+    pairs = draw(st.lists(st.tuples(st.sampled_from([*opts, "--bogus"] if opts else ["--bogus"]), junk), max_size=4))
+    extra = draw(st.lists(junk, max_size=2))
+    return [*path, *(x for kv in pairs for x in kv if x != "--help"), *extra]
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
+@given(command_lines())
+def test_every_command_with_random_bad_input(cli_home, monkeypatch, argv):
+    env = {"MBQ_MODEL": str(cli_home / "tiny-model"), "MBQ_DB": str(cli_home / "r.db"),
+           "MBQ_BUDGETS": str(cli_home / "budgets.toml")}
+    _strict(argv, env, cli_home, monkeypatch)
+
+
+def _unwritable_paths():
+    paths = ["/proc/nope", "/proc/nope/deeper", "/dev/null/x", "/dev/null/x/y"]
+    return st.sampled_from(paths)
+
+
+WRITERS = [
+    lambda p: ["report", "--markdown", "--out", p],
+    lambda p: ["report", "--latex", "--out", p],
+    lambda p: ["frontier", "--out", p],
+    lambda p: ["quantize", "e6p4", "--out", p],
+    lambda p: ["quantize", "fp32", "--db", f"{p}/mbq.db"],  # the default artifact folder beside that registry
+    lambda p: ["env", "render", "--start", "10,10", "--goal", "50,10", "--out", f"{p}/w.png"],
+    lambda p: ["export", "episodes", "--out", f"{p}/e.csv"],
+    lambda p: ["export", "episodes", "-f", "jsonl", "--out", p],
+    lambda p: ["train", "--preset", "tiny", "--out", p],
+    lambda p: ["data", "wall", "-n", "2", "--out", f"{p}/d.safetensors"],
+    lambda p: ["study", "run", "demo", "--out", p],
+]
+
+
+@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
+@given(st.sampled_from(range(len(WRITERS))), _unwritable_paths())
+def test_unwritable_output_paths_are_refused_before_any_work(cli_home, monkeypatch, which, path):
+    env = {"MBQ_MODEL": str(cli_home / "tiny-model"), "MBQ_DB": str(cli_home / "r.db"),
+           "MBQ_BUDGETS": str(cli_home / "budgets.toml")}
+    argv = WRITERS[which](path)
+    r = _strict(argv, env, cli_home, monkeypatch)
+    assert r.exit_code == 1, (argv, r.output)
+    assert not r.stdout.strip(), f"{argv}: printed before the error: {r.stdout}"
+    assert "cannot be written" in r.stderr or "not a folder" in r.stderr, r.stderr
+
+
+def test_a_read_only_folder_is_refused_before_any_work(cli_home, tmp_path, monkeypatch):
+    """report and quantize in a folder that cannot be written (its default outputs go there)."""
+    import os
+
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    ro.chmod(0o555)
+    try:
+        if os.access(ro, os.W_OK):  # root ignores the mode bits; /proc stands in for a read-only folder
+            ro = type(ro)("/proc")
+        env = {"MBQ_MODEL": str(cli_home / "tiny-model"), "MBQ_DB": str(cli_home / "r.db"),
+               "MBQ_BUDGETS": str(cli_home / "budgets.toml")}
+        for argv in (["report", "--markdown"], ["report"], ["quantize", "e6p4", "--db", str(ro / "mbq.db")]):
+            before = _registry_bytes(cli_home)
+            monkeypatch.chdir(ro)
+            r = runner.invoke(app, argv, env=env)
+            err = [ln for ln in r.stderr.splitlines() if ln.strip()]
+            assert r.exit_code == 1 and len(err) == 1 and "cannot be written" in err[0], (argv, r.output)
+            assert not r.stdout.strip() and _registry_bytes(cli_home) == before
+    finally:
+        (tmp_path / "ro").chmod(0o755)
+
+
+def test_a_ctrl_c_inside_a_command_is_one_line_and_exit_1(cli_home, monkeypatch):
+    """typer turns a KeyboardInterrupt raised in a command into exit code 130 and no message; mbq's
+    contract is one line and exit 1 (here the Ctrl-C lands while the goals are being drawn)."""
+    import mbq.execute
+
+    def pressed(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(mbq.execute, "ensure_goals", pressed)
+    r = _strict(["goals", "--seeds", "1", "-n", "1"], {"MBQ_DB": str(cli_home / "r.db")}, cli_home, monkeypatch)
+    assert r.exit_code == 1 and "error: interrupted" in r.stderr
+
+
+EARLY = [
+    ["plan", "-b", "tiny", "-v", "fp32", "-v", "uniform_int4", "--seed", "1", "--seed", "2", "-n", "2"],
+    ["goals", "--seeds", "2", "-n", "3000"],
+    ["quantize", "e6p4"],
+    ["report", "--markdown", "--resamples", "200"],
+    ["runs", "list"],
+    ["export", "episodes"],
+]
+
+
+@settings(max_examples=int(__import__("os").environ.get("MBQ_EARLY_EXAMPLES", "6")), deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
+@given(st.sampled_from(range(len(EARLY))), st.floats(0.3, 2.5))
+def test_an_early_ctrl_c_is_one_line_and_exit_1(cli_home, tmp_path_factory, which, delay):
+    """A real process and a real SIGINT in its first seconds (start-up, imports, model loading):
+    exit 1 with the documented line, or 0 if it had finished; never 130, never a traceback."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from fault_common import copy_registry
+
+    d = tmp_path_factory.mktemp("early")
+    copy_registry(cli_home / "r.db", d / "r.db")
+    env = dict(os.environ, MBQ_MODEL=str(cli_home / "tiny-model"), MBQ_DB=str(d / "r.db"),
+               MBQ_BUDGETS=str(cli_home / "budgets.toml"), OMP_NUM_THREADS="1")
+    p = subprocess.Popen([sys.executable, "-m", "mbq", *EARLY[which]], cwd=d, env=env, stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True)
+    try:
+        time.sleep(delay)
+        p.send_signal(signal.SIGINT)
+        out, err = p.communicate(timeout=300)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    # Before mbq.entry.main has installed mbq's handler (interpreter start-up, site, the import of
+    # mbq.entry itself: tens of milliseconds, more under load) Python's own Ctrl-C handling applies.
+    before_mbq = "Fatal Python error: init_import_site" in err or (
+        "Traceback" in err and not re.search(r'entry\.py", line \d+, in main', err))
+    assume(not before_mbq)
+    assert p.returncode in (0, 1), (EARLY[which], delay, p.returncode, err)
+    assert "Traceback" not in err and "KeyboardInterrupt" not in err, err
+    if p.returncode == 1:
+        lines = [ln for ln in err.splitlines() if ln.strip()]
+        assert len(lines) == 1 and lines[0].startswith("error: interrupted"), err
