@@ -195,6 +195,27 @@ class EpisodeRow(SQLModel, table=True):
     final_y: float | None = None
     attempt: int = 0
     created_at: str = Field(default_factory=utcnow)
+    # The executed raw env actions, (env_steps, 2) little-endian float64 (`pack_actions`), and the
+    # episode's CEM noise seed; NULL for episodes stored before migration 4 ("not recorded").
+    actions: bytes | None = None
+    noise_seed: int | None = Field(default=None, sa_column=sa.Column(sa.BigInteger, nullable=True))
+
+
+def pack_actions(actions: Any) -> bytes:
+    """(T, 2) raw env actions -> the bytes stored in episodes.actions (float64, exact on replay)."""
+    import numpy as np
+
+    a = np.ascontiguousarray(np.asarray(actions, dtype="<f8").reshape(-1, 2))
+    return a.tobytes()
+
+
+def unpack_actions(blob: bytes | None):
+    """episodes.actions -> (T, 2) float64 array; None when the episode's actions were not recorded."""
+    if blob is None:
+        return None
+    import numpy as np
+
+    return np.frombuffer(blob, dtype="<f8").reshape(-1, 2).copy()
 
 
 class EpisodeSignalRow(SQLModel, table=True):
@@ -470,12 +491,19 @@ def _m3_budget_rules(conn: sqlite3.Connection) -> None:
         )
 
 
+_M4_EPISODE_ACTIONS = """
+ALTER TABLE episodes ADD COLUMN actions BLOB;
+ALTER TABLE episodes ADD COLUMN noise_seed INTEGER
+"""
+
+
 # (version, name, SQL script or a function of the raw connection). Version i is reached by applying
 # migrations 1..i in order, all pending ones in one transaction.
 MIGRATIONS: tuple[tuple[int, str, Any], ...] = (
     (1, "initial", _M1_INITIAL),
     (2, "run_signals_and_external_sources", _M2_RUN_SIGNALS_AND_EXTERNAL),
     (3, "budget_rules", _m3_budget_rules),
+    (4, "episode_actions", _M4_EPISODE_ACTIONS),
 )
 SCHEMA_VERSION = MIGRATIONS[-1][0]
 
@@ -1106,8 +1134,13 @@ class Registry:
         forward_passes: int | None = None,
         final_xy: Sequence[float] | None = None,
         signals: dict[str, float] | None = None,
+        actions: Any = None,
+        noise_seed: int | None = None,
     ) -> int:
-        """Insert one finished episode and its signals in one transaction (DuplicateError if stored)."""
+        """Insert one finished episode and its signals in one transaction (DuplicateError if stored).
+
+        actions: the executed raw env actions, (env_steps, 2), stored exactly (float64); None = not recorded.
+        """
         with self.session() as s:
             run = s.get(RunRow, run_id)
             row = EpisodeRow(
@@ -1124,6 +1157,8 @@ class Registry:
                 final_x=None if final_xy is None else float(final_xy[0]),
                 final_y=None if final_xy is None else float(final_xy[1]),
                 attempt=run.attempt if run else 0,
+                actions=None if actions is None else pack_actions(actions),
+                noise_seed=None if noise_seed is None else int(noise_seed),
             )
             s.add(row)
             s.flush()
@@ -1832,6 +1867,8 @@ def _pid_alive(pid: int) -> bool:
 __all__ = [
     "SCHEMA_VERSION",
     "MIGRATIONS",
+    "pack_actions",
+    "unpack_actions",
     "RUN_STATES",
     "SIGNALS",
     "DuplicateError",

@@ -455,6 +455,8 @@ def commit_episode(reg: Registry, task: EpisodeTask, result: Any) -> bool:
             forward_passes=result.forward_passes,
             final_xy=result.final_state,
             signals=result.signals,
+            actions=getattr(result, "actions", None),
+            noise_seed=task.noise_seed,
         )
     except DuplicateError:
         return False

@@ -78,10 +78,9 @@ def _records(reg, *, budget=None, variant=None, goal_set=None, model=None) -> li
     from sqlmodel import select
 
     from mbq.db import (BudgetRow, EpisodeRow, EpisodeSignalRow, GoalRow, GoalSetRow, ModelRow, RunRow,
-                        VariantRow)
+                        VariantRow, unpack_actions)
     from mbq.plan import episode_noise_seed
 
-    has_actions = hasattr(EpisodeRow, "actions_json")
     with reg.read() as s:
         q = (
             select(EpisodeRow, RunRow, VariantRow, BudgetRow, ModelRow, GoalSetRow, GoalRow)
@@ -107,21 +106,22 @@ def _records(reg, *, budget=None, variant=None, goal_set=None, model=None) -> li
     for ep, run, var, bud, mod, gs, goal in rows:
         if variant is not None and variant not in (var.name, *var.aliases) and not var.content_hash.startswith(variant):
             continue
-        stored_noise = getattr(ep, "noise_seed", None)
+        acts = unpack_actions(ep.actions)
         rec: dict[str, Any] = {
             "run_id": run.id, "run_state": run.state, "run_attempt": run.attempt, "code_version": run.code_version,
             "model": mod.name, "model_hash": mod.weight_hash,
             "variant": var.name, "variant_hash": var.content_hash,
             "budget": bud.name, "budget_hash": bud.content_hash, "budget_settings": bud.fields_json,
-            "goal_set": gs.name, "layout": goal.layout_json,
+            "goal_set": gs.name, "layout": goal.layout_json if goal.layout_json not in (None, "", "{}") else gs.layout_json,
             "seed": run.seed, "episode": ep.episode,
-            "noise_seed": stored_noise if stored_noise is not None else episode_noise_seed(gs.name, run.seed, ep.episode),
+            # stored with the episode since migration 4; for older episodes recomputed with the current rule
+            "noise_seed": ep.noise_seed if ep.noise_seed is not None else episode_noise_seed(gs.name, run.seed, ep.episode),
             "start_x": goal.start_x, "start_y": goal.start_y, "goal_x": goal.goal_x, "goal_y": goal.goal_y,
             "init_dist": ep.init_dist,
             "success": bool(ep.success), "final_dist": ep.final_dist, "final_x": ep.final_x, "final_y": ep.final_y,
             "mpc_iters": ep.mpc_iters, "env_steps": ep.env_steps, "forward_passes": ep.forward_passes,
             "wall_time_s_batch_share": ep.wall_time_s, "episode_attempt": ep.attempt, "stored_at": ep.created_at,
-            "actions": (ep.actions_json if has_actions and ep.actions_json is not None else NOT_RECORDED),
+            "actions": NOT_RECORDED if acts is None else json.dumps(acts.tolist()),
         }
         sig = signals.get(ep.id, {})
         for n in names:

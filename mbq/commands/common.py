@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import os
 import tempfile
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 from rich.console import Console, ConsoleDimensions
@@ -69,6 +70,47 @@ def emit_json(doc) -> None:
 
 console = _Console()
 err_console = _Console(stderr=True)
+
+
+@dataclass(frozen=True)
+class StoredEpisode:
+    """One stored episode with what it takes to replay it (read by `runs show --episode`, `env render --run`)."""
+
+    run_ref: str  # e.g. "3 (fp32/bA/1)"
+    episode: int
+    success: bool
+    start: tuple[float, float]
+    goal: tuple[float, float]
+    layout: dict  # {"W": ..., "D": ...}
+    final: tuple[float, float] | None
+    actions: Any  # (T, 2) float64 raw env actions, or None: stored before mbq recorded them
+    row: Any  # the EpisodeRow
+    signals: dict
+
+
+def stored_episode(db: Path, run: str, episode: int) -> StoredEpisode:
+    """Episode `episode` of run `run` (id or variant/budget/seed); one clear error when it is not stored."""
+    import json
+
+    from mbq.db import open_registry, unpack_actions
+
+    with open_registry(db, readonly=True) as reg:
+        r = reg.find_run(run)
+        rows = {e.episode: (e, sig) for e, sig in reg.episode_rows(r.run.id)}
+        if episode not in rows:
+            have = sorted(rows)
+            shown = f"{have[0]}..{have[-1]}" if have and have == list(range(have[0], have[-1] + 1)) else ", ".join(map(str, have))
+            raise InputError(f"run {r.run.id} ({r.ref}) has no stored episode {episode}; stored: {shown or 'none'}")
+        e, sig = rows[episode]
+        (g,) = [g for g in reg.goals(r.goal_set, seeds=[r.run.seed]) if g.id == e.goal_id]
+        gs = reg.goal_set(r.goal_set)
+    layout = json.loads(g.layout_json or "{}") or json.loads(gs.layout_json or "{}")  # early goals left theirs empty
+    return StoredEpisode(
+        run_ref=f"{r.run.id} ({r.ref})", episode=episode, success=bool(e.success), start=(g.start_x, g.start_y),
+        goal=(g.goal_x, g.goal_y), layout=layout,
+        final=None if e.final_x is None else (e.final_x, e.final_y), actions=unpack_actions(e.actions), row=e,
+        signals=sig,
+    )
 
 
 def known_budget(name: str) -> bool:

@@ -14,7 +14,7 @@ from typing import Annotated, Optional
 import typer
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-from mbq.commands.common import check_writable_file, console
+from mbq.commands.common import DEFAULT_DB, DbOption, check_writable_file, console
 from mbq.errors import InputError
 
 env_app = typer.Typer(name="env", help="Look at the Wall environment.", no_args_is_help=True)
@@ -52,8 +52,8 @@ def read_actions(path: Path) -> list[tuple[float, float]]:
 
 @env_app.command("render")
 def render(
-    start: Annotated[str, typer.Option("--start", help="Start state X,Y in canvas pixels.")],
-    goal: Annotated[str, typer.Option("--goal", help="Goal state X,Y in canvas pixels.")],
+    start: Annotated[Optional[str], typer.Option("--start", help="Start state X,Y in canvas pixels (not with --run).")] = None,
+    goal: Annotated[Optional[str], typer.Option("--goal", help="Goal state X,Y in canvas pixels (not with --run).")] = None,
     layout: Annotated[Optional[str], typer.Option("--layout", help="Wall layout W,D (default 32,30).")] = None,
     img_size: Annotated[int, typer.Option("--img-size", min=8, max=512, help="Side of the model's view.")] = 32,
     actions: Annotated[
@@ -63,33 +63,66 @@ def render(
                           "of 2 x action canvas pixels before the wall rules), executed from the start."),
     ] = None,
     out: Annotated[Path, typer.Option("--out", "-o", dir_okay=False, help="PNG file to write.")] = Path("wall.png"),
+    run: Annotated[
+        Optional[str], typer.Option("--run", help="Draw a stored episode of this run (id or variant/budget/seed).")
+    ] = None,
+    episode: Annotated[Optional[int], typer.Option("--episode", "-e", min=0, help="The episode of --run.")] = None,
+    db: DbOption = DEFAULT_DB,
 ) -> None:
-    """Write a PNG of the world: the canvas with start, goal and trajectory, and the model's views."""
+    """Write a PNG of the world: the canvas with start, goal and trajectory, and the model's views.
+
+    Either --start and --goal (and --actions to execute), or --run and --episode for a stored episode
+    (its start, goal, layout and executed actions; failures included).
+    """
     import numpy as np
 
     from mbq.env import CANVAS, Layout, check_states, distance, render_batch, rollout_batch
 
     check_writable_file(out)
-    lay = Layout.parse(layout)
-    s = check_states(parse_point(start, "--start"), lay)
-    g = check_states(parse_point(goal, "--goal"), lay)
-    acts = read_actions(actions) if actions is not None else []
+    stored_final, not_recorded = None, False
+    if run is not None or episode is not None:
+        if run is None or episode is None:
+            raise InputError("--run and --episode go together (e.g. --run 3 --episode 0)")
+        if start is not None or goal is not None or actions is not None or layout is not None:
+            raise InputError("--run draws a stored episode: drop --start, --goal, --layout and --actions")
+        from mbq.commands.common import stored_episode
+
+        ep = stored_episode(db, run, episode)
+        lay = Layout.parse(f"{ep.layout['W']},{ep.layout['D']}")
+        s, g = np.array(ep.start, dtype=np.float64), np.array(ep.goal, dtype=np.float64)
+        if ep.actions is None:  # stored before mbq kept actions: at most the final position is known
+            acts, stored_final, not_recorded = [], ep.final, True
+        else:
+            acts = [tuple(a) for a in ep.actions]
+    else:
+        if start is None or goal is None:
+            raise InputError("give --start X,Y and --goal X,Y, or --run R --episode E for a stored episode")
+        lay = Layout.parse(layout)
+        s = check_states(parse_point(start, "--start"), lay)
+        g = check_states(parse_point(goal, "--goal"), lay)
+        acts = read_actions(actions) if actions is not None else []
     traj = rollout_batch(s[None], np.array(acts, dtype=np.float64).reshape(1, -1, 2), lay.wall_x, lay.door_y)[0]
-    final = traj[-1]
+    final = traj[-1] if stored_final is None else np.array(stored_final, dtype=np.float64)
     canvas = render_batch(final[None], CANVAS, lay.wall_x, lay.door_y)[0]
     views = render_batch(np.stack([s, g, final]), img_size, lay.wall_x, lay.door_y)
     d_final = float(distance(final, g))
-    _figure(canvas, views, traj, g, lay, img_size, d_final, bool(acts), out)
+    _figure(canvas, views, traj, g, lay, img_size, d_final, bool(acts) or stored_final is not None, out,
+            final_only=stored_final)
     msg = f"wrote {out}: start ({s[0]:.2f}, {s[1]:.2f}), goal ({g[0]:.2f}, {g[1]:.2f}), distance {float(distance(s, g)):.2f}"
+    if not_recorded:
+        msg += "; actions not recorded (episode stored before mbq kept them): "
+        msg += ("no final position stored either" if stored_final is None else
+                f"final position only, ({final[0]:.2f}, {final[1]:.2f}), distance {d_final:.2f}")
+        msg += f", {'success' if ep.success else 'no success'} as stored"
     if acts:
-        msg += (
-            f"; after {len(acts)} actions at ({final[0]:.2f}, {final[1]:.2f}), distance {d_final:.2f}, "
-            f"{'success' if d_final < 4.5 else 'no success'}"
-        )
+        verdict = ("success" if d_final < 4.5 else "no success") if run is None else (
+            f"{'success' if ep.success else 'no success'} as stored (judged by the run's budget)")
+        msg += f"; after {len(acts)} actions at ({final[0]:.2f}, {final[1]:.2f}), distance {d_final:.2f}, {verdict}"
     console.print(msg, highlight=False, soft_wrap=True)
 
 
-def _figure(canvas, views, traj, goal, lay, img_size: int, d_final: float, with_actions: bool, out: Path) -> None:
+def _figure(canvas, views, traj, goal, lay, img_size: int, d_final: float, with_actions: bool, out: Path,
+            final_only=None) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -106,9 +139,13 @@ def _figure(canvas, views, traj, goal, lay, img_size: int, d_final: float, with_
         ax.plot(traj[:, 0], traj[:, 1], "-", color="tab:blue", lw=1.2, marker=".", ms=3, label="trajectory")
     ax.plot(*traj[0], "o", mfc="none", mec="tab:red", ms=10, mew=1.5, label="start")
     ax.plot(*goal, "x", color="tab:green", ms=10, mew=2.5, label="goal")
+    if final_only is not None:
+        ax.plot(*final_only, "s", mfc="none", mec="tab:blue", ms=8, mew=1.5, label="final (actions not recorded)")
     ax.add_patch(plt.Circle(tuple(goal), 4.5, fill=False, ec="tab:green", ls="--", lw=1))
     title = f"world 65x65, W={lay.wall_x}, D={lay.door_y}"
-    if with_actions:
+    if final_only is not None:
+        title += f"\nsteps not recorded, final distance {d_final:.2f}"
+    elif with_actions:
         title += f"\n{len(traj) - 1} steps, final distance {d_final:.2f}"
     ax.set_title(title, fontsize=9)
     ax.set_xlabel("x (column)")

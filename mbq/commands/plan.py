@@ -247,11 +247,18 @@ _RULE_WORDS = {"iteration_end": "at the end of each MPC iteration", "any_step": 
 @runs_app.command("show")
 def runs_show(
     run: Annotated[str, typer.Argument(help="Run id, or variant/budget/seed (e.g. fp32/bA/1).")],
+    episode: Annotated[
+        Optional[int], typer.Option("--episode", "-e", min=0, help="List this episode's executed steps instead.")
+    ] = None,
     as_json: JsonFlag = False,
     db: DbOption = DEFAULT_DB,
 ) -> None:
-    """Show one run: what produced it, its state, every episode and its signals."""
+    """Show one run: what produced it, its state, every episode and its signals (or one episode's steps)."""
     from mbq.db import open_registry
+
+    if episode is not None:
+        _show_steps(db, run, episode, as_json)
+        return
 
     with open_registry(db, readonly=True) as reg:
         r = reg.find_run(run)
@@ -296,6 +303,48 @@ def runs_show(
             *(_fmt(sig.get(k), ".3f") for k in signal_names),
         )
     console.print(t)
+
+
+def _show_steps(db: Path, run: str, episode: int, as_json: bool) -> None:
+    """The executed steps of one stored episode, replayed from its start under the Wall rules."""
+    import numpy as np
+
+    from mbq.commands.common import stored_episode
+    from mbq.env import distance, rollout_batch
+
+    ep = stored_episode(db, run, episode)
+    head = (f"run {ep.run_ref}, episode {episode}: {'success' if ep.success else 'no success'}; start "
+            f"({ep.start[0]:.2f}, {ep.start[1]:.2f}), goal ({ep.goal[0]:.2f}, {ep.goal[1]:.2f}), layout "
+            f"W={ep.layout['W']}, D={ep.layout['D']}")
+    if ep.actions is None:
+        if as_json:
+            emit_json({"run": ep.run_ref, "episode": episode, "success": ep.success, "steps": None,
+                       "actions": "not recorded", "final": ep.final})
+            return
+        console.print(head)
+        fin = "-" if ep.final is None else f"({ep.final[0]:.2f}, {ep.final[1]:.2f})"
+        console.print(f"steps: not recorded (stored before mbq kept each episode's actions); final position {fin}")
+        return
+    traj = rollout_batch(np.array(ep.start)[None], ep.actions[None], ep.layout["W"], ep.layout["D"])[0]
+    goal = np.array(ep.goal)
+    steps = [{"step": t + 1, "action": [float(a[0]), float(a[1])], "state": [float(x[0]), float(x[1])],
+              "dist": float(distance(x, goal))} for t, (a, x) in enumerate(zip(ep.actions, traj[1:]))]
+    if as_json:
+        emit_json({"run": ep.run_ref, "episode": episode, "success": ep.success, "start": list(ep.start),
+                   "goal": list(ep.goal), "layout": ep.layout, "steps": steps})
+        return
+    console.print(head)
+    t = Table(caption="action: raw env action (the move proposed is 2 x action pixels); state after the step; "
+                      "dist: pixels to the goal")
+    for col in ("step", "ax", "ay", "x", "y", "dist"):
+        t.add_column(col, justify="right")
+    for s in steps:
+        t.add_row(str(s["step"]), f"{s['action'][0]:+.3f}", f"{s['action'][1]:+.3f}", f"{s['state'][0]:.2f}",
+                  f"{s['state'][1]:.2f}", f"{s['dist']:.2f}")
+    console.print(t)
+    if ep.final is not None and not np.allclose(traj[-1], ep.final, atol=1e-9):
+        console.print(f"[yellow]note: the replay ends at ({traj[-1][0]:.2f}, {traj[-1][1]:.2f}), the stored final "
+                      f"state is ({ep.final[0]:.2f}, {ep.final[1]:.2f})[/]")
 
 
 def register(app: typer.Typer) -> None:

@@ -132,6 +132,8 @@ class EpisodeResult:
         predicted frame (samples x goal_H per CEM step run).
     cem_steps: CEM optimisation steps run in total (smaller than mpc_iters * opt_steps after oracle stops).
     final_state: (x, y) of the final state.
+    actions: the raw env actions executed, one (ax, ay) per env step (env_steps of them); replayed from
+        the start with mbq.env.rollout_batch they end exactly at final_state. None where not kept.
     signals: dict with the keys of mbq.records.SIGNALS (NaN where not measurable):
         div_visual_emb: L2 norm of encoder(real final obs).visual - predicted final latent visual, the
             prediction being the open-loop rollout of all executed actions from the initial observation;
@@ -156,6 +158,7 @@ class EpisodeResult:
     div_proprio_sq: float = math.nan
     success_step: int | None = None
     cem_steps: int = 0
+    actions: tuple[tuple[float, float], ...] | None = None
 
     def to_dict(self) -> dict:
         """JSON-ready dict (NaN signals stay NaN floats; json.dumps writes them as NaN)."""
@@ -333,6 +336,7 @@ class _MPCRun:
         self.env_steps = np.zeros(e, dtype=np.int64)
         self.mpc_iters = np.zeros(e, dtype=np.int64)
         self.cem_steps = np.zeros(e, dtype=np.int64)
+        self.raw_executed: list[list[np.ndarray]] = [[] for _ in range(e)]  # per episode, per iteration
         # Executed actions in the normalised space, (E, max_iter * H, A), filled as iterations run:
         # the open-loop divergence rollout replays them from the initial observation.
         self.executed = torch.empty((e, budget.max_iter * budget.goal_H, self.amap.width), dtype=self.dtype, device=self.device)
@@ -382,6 +386,8 @@ class _MPCRun:
                 self.state[act], raw, self.goals[act], self.wall_x[act], self.door_y[act], self._judge_every
             )
             n_exec = np.where(ok, step_at, h * fs)  # env steps really executed this iteration
+            for j, i in enumerate(act):
+                self.raw_executed[i].append(raw[j, : n_exec[j]])
             # Steps after success executed the zero action: record them as normalize(0).
             held = torch.arange(h * fs, device=self.device)[None, :] >= torch.from_numpy(n_exec).to(self.device)[:, None]
             nz = self.amap.norm_zero.reshape(fs, ad).repeat(h, 1)  # (H*fs, 2)
@@ -444,6 +450,7 @@ class _MPCRun:
                 div_proprio_sq=float(sq_p[j]),
                 success_step=int(self.success_step[i]) if ok else None,
                 cem_steps=int(self.cem_steps[i]),
+                actions=tuple(map(tuple, np.concatenate(self.raw_executed[i]).tolist())) if self.raw_executed[i] else (),
             )
             self.results[i] = r
             if self.callback is not None:
