@@ -163,3 +163,60 @@ def test_episodes_frame_without_pandas_names_the_install(home):
     d, _ = home
     with pytest.raises(InputError, match="pip install pandas"):
         episodes_frame(d / "r.db")
+
+
+def test_stored_actions_replay_to_the_stored_final_state(home):
+    """Every planned episode keeps its executed actions: replayed from its start under the Wall rules
+    they end exactly at the stored final state; `runs show --episode` lists them and `env render --run`
+    draws them."""
+    import numpy as np
+
+    from mbq.env import rollout_batch
+    from mbq.export import load_episodes
+
+    d, env = home
+    for r in load_episodes(d / "r.db"):
+        acts = np.array(json.loads(r["actions"]), dtype=np.float64).reshape(1, -1, 2)
+        lay = json.loads(r["layout"])
+        end = rollout_batch(np.array([[r["start_x"], r["start_y"]]]), acts, lay["W"], lay["D"])[0, -1]
+        assert acts.shape[1] == r["env_steps"]
+        assert (end[0], end[1]) == (r["final_x"], r["final_y"])  # exact: the planner stepped the same function
+    doc = _json(["runs", "show", "1", "--episode", "0"], env)
+    assert len(doc["steps"]) == recs_steps(d, 1, 0) and doc["steps"][0]["step"] == 1
+    out = d / "ep.png"
+    r = runner.invoke(app, ["env", "render", "--run", "1", "--episode", "1", "--out", str(out)], env=env)
+    assert r.exit_code == 0 and out.stat().st_size > 1000 and "as stored" in r.stdout, r.output
+    r = runner.invoke(app, ["runs", "show", "1", "--episode", "7"], env=env)
+    assert r.exit_code == 1 and "no stored episode 7; stored: 0..1" in r.stderr
+
+
+def recs_steps(d, run_id: int, episode: int) -> int:
+    from mbq.export import load_episodes
+
+    (r,) = [r for r in load_episodes(d / "r.db") if r["run_id"] == run_id and r["episode"] == episode]
+    return r["env_steps"]
+
+
+def test_episodes_stored_before_actions_were_kept_still_list_show_render_and_export(tmp_path):
+    """The checked-in schema-v1 registry (episodes without actions), upgraded: listed, shown, drawn and
+    exported, each saying the steps were not recorded."""
+    import shutil
+    from pathlib import Path
+
+    from mbq.db import open_registry
+    from mbq.export import NOT_RECORDED, load_episodes
+
+    db = tmp_path / "old.db"
+    shutil.copy(Path(__file__).parent / "data" / "registry_v1.db", db)
+    open_registry(db).close()  # the upgrade any write command would make
+    env = {"MBQ_DB": str(db)}
+    r = runner.invoke(app, ["runs", "list"], env=env)
+    assert r.exit_code == 0 and "2/2" in r.stdout, r.output
+    r = runner.invoke(app, ["runs", "show", "1", "--episode", "0"], env=env)
+    assert r.exit_code == 0 and "steps: not recorded" in r.stdout, r.output
+    r = runner.invoke(app, ["env", "render", "--run", "1", "--episode", "0", "--out", str(tmp_path / "o.png")], env=env)
+    assert r.exit_code == 0 and "actions not recorded" in r.stdout and (tmp_path / "o.png").exists(), r.output
+    recs = load_episodes(db)
+    assert len(recs) == 2 and all(x["actions"] == NOT_RECORDED for x in recs)
+    r = runner.invoke(app, ["export", "episodes", "-f", "jsonl"], env=env)
+    assert r.exit_code == 0 and [json.loads(ln)["actions"] for ln in r.stdout.splitlines()] == [NOT_RECORDED] * 2
