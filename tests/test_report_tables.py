@@ -74,12 +74,15 @@ def test_paired_effects_cells_are_the_stats_results(data):
 def test_core_outcomes_has_one_row_per_variant_and_columns_per_budget(data):
     t = T.core_outcomes_table(data.points)
     assert len(t.rows) == len(S.SPECS)
-    assert t.columns[4:] == ["bA success", "bA 95% CI", "bA seeds", "bB success", "bB 95% CI", "bB seeds"]
+    assert t.columns[4:] == ["bA success", "bA n", "bA CI seeds", "bA CI episodes",
+                             "bB success", "bB n", "bB CI seeds", "bB CI episodes"]
     fp = next(r for r in t.rows if r[0] == "fp32")
     p = next(p for p in data.points if p.variant == "fp32" and p.budget == "bB")
-    assert fp[7].value == p.success and fp[9] == 2
+    assert fp[8].value == p.success and fp[9] == "20/2"  # n: episodes/seeds
+    assert (fp[10].low, fp[10].high) == (p.ci_low, p.ci_high) and (fp[11].low, fp[11].high) == (p.ep_low, p.ep_high)
     e4p6 = next(r for r in t.rows if r[0] == "e4p6")
-    assert e4p6[7:] == [None, None, None]  # not run at bB
+    assert e4p6[8:] == [None] * 4  # not run at bB
+    assert "t-interval" in t.notes[0] and "Wilson" in t.notes[0]
 
 
 def test_difficulty_table_cells(data):
@@ -112,6 +115,12 @@ def test_matchups_and_size_fairness(data):
         assert a.family != b.family and a.budget == b.budget
         assert abs(a.size_mib - b.size_mib) <= 0.15 * max(a.size_mib, b.size_mib)
         assert res is None or res.variant_a == a.variant
+    # one row, one set of units: both success columns and the delta come from the shared pairs
+    ft = T.size_fairness_table(pairs, 0.15)
+    for row, (a, b, res) in zip(ft.rows, pairs):
+        if res is not None:
+            assert row[6] == res.stats.n_units
+            assert row[7].value - row[8].value == pytest.approx(row[9].value)
 
 
 @pytest.mark.skipif(shutil.which("pdflatex") is None, reason="pdflatex not installed (CI installs TeX Live)")

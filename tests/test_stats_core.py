@@ -50,8 +50,15 @@ def test_paired_delta_hand_worked():
     assert r.success_a == pytest.approx(0.6) and r.success_b == pytest.approx(0.4)
     assert r.p_sign == pytest.approx(1.0)  # binomtest(2, 3): p = 1
     assert -1.0 <= r.ci_low <= r.delta <= r.ci_high <= 1.0
+    assert -1.0 <= r.boot_low <= r.delta <= r.boot_high <= 1.0
     # resampled means of 5 values in {-1, 0, 1} are multiples of 1/5
-    assert round(r.ci_low * 5) == pytest.approx(r.ci_low * 5) and round(r.ci_high * 5) == pytest.approx(r.ci_high * 5)
+    assert round(r.boot_low * 5) == pytest.approx(r.boot_low * 5) and round(r.boot_high * 5) == pytest.approx(r.boot_high * 5)
+    # the score interval solves Tango's statistic = +-z at its ends
+    from mbq.stats.intervals import _tango_z
+
+    z = sps.norm.ppf(0.975)
+    assert float(_tango_z(2.0, 1.0, 5.0, r.ci_low)) == pytest.approx(z, abs=1e-6)
+    assert float(_tango_z(2.0, 1.0, 5.0, r.ci_high)) == pytest.approx(-z, abs=1e-6)
 
 
 def test_bootstrap_reproducible_and_seed_matters():
@@ -59,9 +66,9 @@ def test_bootstrap_reproducible_and_seed_matters():
     y_a, y_b = rng.integers(0, 2, 40), rng.integers(0, 2, 40)
     r1 = S.paired_delta(y_a, y_b, seed=11)
     r2 = S.paired_delta(y_a, y_b, seed=11)
-    assert (r1.ci_low, r1.ci_high) == (r2.ci_low, r2.ci_high)
+    assert (r1.boot_low, r1.boot_high) == (r2.boot_low, r2.boot_high)
     assert r1.seed == 11 and r1.n_resamples == 4000
-    cis = {S.paired_delta(y_a, y_b, seed=s, n_resamples=200).ci_low for s in range(8)}
+    cis = {S.paired_delta(y_a, y_b, seed=s, n_resamples=200).boot_low for s in range(8)}
     assert len(cis) > 1  # the seed is really used
 
 
@@ -85,11 +92,16 @@ def test_bootstrap_is_independent_of_chunking(monkeypatch):
 
 def test_degenerate_cases():
     zero = S.paired_delta(np.zeros(6, int), np.zeros(6, int))
-    assert (zero.delta, zero.ci_low, zero.ci_high, zero.p_sign) == (0.0, 0.0, 0.0, 1.0)
+    assert (zero.delta, zero.boot_low, zero.boot_high, zero.p_sign) == (0.0, 0.0, 0.0, 1.0)
+    # no discordant pair: the bootstrap collapses, the score interval is z^2 / (n + z^2) either side
+    z2 = sps.norm.ppf(0.975) ** 2
+    assert (zero.ci_low, zero.ci_high) == pytest.approx((-z2 / (6 + z2), z2 / (6 + z2)), abs=1e-9)
     same = S.paired_delta(np.ones(4, int), np.ones(4, int))
-    assert (same.delta, same.ci_low, same.ci_high, same.p_sign, same.both) == (0.0, 0.0, 0.0, 1.0, 4)
+    assert (same.delta, same.boot_low, same.boot_high, same.p_sign, same.both) == (0.0, 0.0, 0.0, 1.0, 4)
+    assert same.ci_low < 0 < same.ci_high
     single = S.paired_delta(np.array([1]), np.array([0]))
-    assert (single.n_units, single.delta, single.ci_low, single.ci_high) == (1, 1.0, 1.0, 1.0)
+    assert (single.n_units, single.delta, single.boot_low, single.boot_high) == (1, 1.0, 1.0, 1.0)
+    assert single.ci_low < 1.0 == pytest.approx(single.ci_high)
     assert single.p_sign == 1.0  # one discordant pair: two-sided p = 1
     empty = S.paired_delta(np.array([], int), np.array([], int))
     assert empty.n_units == 0 and empty.delta is None and empty.ci_low is None and empty.p_sign == 1.0
@@ -245,16 +257,20 @@ def test_power_bad_input():
 
 
 def test_run_level_ci_hand_worked_and_clipped():
-    m, sd, lo, hi = S.run_level_ci([0.5, 0.5, 0.6])
-    assert m == pytest.approx(1.6 / 3)
+    m, sd, lo, hi, agree = S.run_level_ci([5, 5, 6], [10, 10, 10])
+    assert m == pytest.approx(1.6 / 3) and not agree
     assert sd == pytest.approx(math.sqrt(((0.5 - m) ** 2 * 2 + (0.6 - m) ** 2) / 2))
-    h = 1.96 * sd / math.sqrt(3)
+    h = sps.t.ppf(0.975, 2) * sd / math.sqrt(3)  # t with seeds - 1 degrees of freedom, not 1.96
     assert (lo, hi) == pytest.approx((m - h, m + h))
-    _, _, lo, hi = S.run_level_ci([1.0, 0.8])
+    _, _, lo, hi, _ = S.run_level_ci([10, 8], [10, 10])
     assert hi == 1.0 and lo < 0.9
-    _, _, lo, _ = S.run_level_ci([0.0, 0.1])
+    _, _, lo, _, _ = S.run_level_ci([0, 1], [10, 10])
     assert lo == 0.0
-    assert S.run_level_ci([0.3]) == (0.3, None, 0.3, 0.3)
+    # all seeds agree (or one seed): the Wilson interval over the pooled episodes, never zero-width
+    w = sps.binomtest(0, 30).proportion_ci(method="wilson")
+    assert S.run_level_ci([0, 0, 0], [10, 10, 10]) == pytest.approx((0.0, 0.0, 0.0, w.high, True))
+    w = sps.binomtest(3, 10).proportion_ci(method="wilson")
+    assert S.run_level_ci([3], [10]) == pytest.approx((0.3, None, w.low, w.high, True))
 
 
 def test_run_level_summary_groups_by_hash():
@@ -265,6 +281,9 @@ def test_run_level_summary_groups_by_hash():
     ]
     (row,) = S.run_level_summary(runs)
     assert row.n_seeds == 2 and row.mean == pytest.approx(0.2) and row.size_mib == 68.1
+    assert (row.n_episodes, row.n_successes) == (20, 4)
+    w = sps.binomtest(4, 20).proportion_ci(method="wilson")
+    assert (row.ep_low, row.ep_high) == pytest.approx((w.low, w.high))
 
 
 # ---------------------------------------------------------------------------------------------- mech

@@ -10,7 +10,7 @@ import typer
 from rich.table import Table
 
 from mbq.commands.common import DEFAULT_DB, DbOption, console
-from mbq.commands.report import BudgetsOpt, ModelFilterOpt, SourceOpt, load_inputs
+from mbq.commands.report import BudgetsOpt, LevelOpt, ModelFilterOpt, SourceOpt, load_inputs
 
 
 def frontier(
@@ -19,17 +19,18 @@ def frontier(
                                              help="Also write frontier.pdf/.png and the table (.tex, .md) here.")] = None,
     source: SourceOpt = None,
     model: ModelFilterOpt = None,
+    level: LevelOpt = 0.95,
     as_json: Annotated[bool, typer.Option("--json", help="Print the points as JSON.")] = False,
     db: DbOption = DEFAULT_DB,
 ) -> None:
-    """Success against model size per budget: run-level CI and the Pareto flag of every variant."""
+    """Success against model size per budget: n, both intervals and the Pareto flag of every variant."""
     from mbq.report.build import save_figure
     from mbq.report.data import Missing, ReportData
     from mbq.report.figures import frontier_figure
-    from mbq.report.tables import frontier_table
+    from mbq.report.tables import frontier_table, run_ci_note
     from mbq.errors import MbqError
 
-    data = ReportData(load_inputs(db, source, model, budget))
+    data = ReportData(load_inputs(db, source, model, budget, level=level))
     try:
         points = data.points
     except Missing as e:
@@ -43,14 +44,13 @@ def frontier(
         t = Table(title=f"success-size frontier  [{data.inputs.source}]")
         for c in tab.columns:
             left = c in ("Budget", "Variant", "Family")
-            t.add_column(c, justify="left" if left else "right", no_wrap=c in ("Variant", "95% CI"))
+            t.add_column(c, justify="left" if left else "right", no_wrap=c in ("Variant", "CI seeds", "CI episodes"))
         for row in tab.rows:
             cells = [cell_text(c) for c in row]
             cells[-1] = "★" if row[-1] else ""
             t.add_row(*cells, style="bold" if row[-1] else None)
         console.print(t)
-        console.print("success: run-level mean over seeds; CI: mean ± 1.96 sd/√seeds clipped to [0, 1]; "
-                      "★: no other variant is smaller and more successful")
+        console.print(run_ci_note(level) + " ★: no other variant is smaller and more successful.")
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
         tab = frontier_table(points)

@@ -24,6 +24,10 @@ ModelFilterOpt = Annotated[
     str | None,
     typer.Option("--model", "-m", help="Only runs of this model (name or weight hash); sizes are of this model."),
 ]
+LevelOpt = Annotated[
+    float,
+    typer.Option("--level", min=0.5, max=0.999, help="Confidence level of every interval (e.g. 0.9, 0.95, 0.99)."),
+]
 BudgetsOpt = Annotated[
     list[str] | None,
     typer.Option("--budget", "-b", help="Only these budgets (repeat the option); default: every budget with results."),
@@ -100,6 +104,7 @@ def report(
     title: Annotated[str, typer.Option("--title", help="Report title.")] = "mbq study report",
     seed: Annotated[int, typer.Option("--seed", help="Bootstrap seed (recorded in the report).")] = 0,
     resamples: Annotated[int, typer.Option("--resamples", min=1, help="Bootstrap resamples.")] = 4000,
+    level: LevelOpt = 0.95,
     db: DbOption = DEFAULT_DB,
 ) -> None:
     """Write the study report: five tables, eight figures and a provenance section, all from the registry.
@@ -116,10 +121,12 @@ def report(
         if compile_pdf:
             raise ConfigError("--compile builds the whole report; drop --only")
         if p.kind == "table" and out is None:
-            inputs = load_inputs(db, source, model, budget, title=title, seed=seed, n_resamples=resamples)
+            inputs = load_inputs(db, source, model, budget, title=title, seed=seed, n_resamples=resamples,
+                                 level=level)
             sys.stdout.write(render_table(inputs, only, fmt))
             return
-    inputs = load_inputs(db, source, model, budget, title=title, seed=seed, n_resamples=resamples)
+    inputs = load_inputs(db, source, model, budget, title=title, seed=seed, n_resamples=resamples,
+                                 level=level)
     out = out if out is not None else Path("report")
     with err_console.status("building the report") as status:
         res = build_report(inputs, out, fmt, only=only, compile_pdf=compile_pdf,

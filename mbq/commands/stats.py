@@ -31,6 +31,10 @@ SourceOpt = Annotated[
 ]
 SeedOpt = Annotated[int, typer.Option("--seed", help="Seed of the bootstrap (recorded in the output).")]
 ResamplesOpt = Annotated[int, typer.Option("--resamples", min=1, help="Bootstrap resamples.")]
+LevelOpt = Annotated[
+    float,
+    typer.Option("--level", min=0.5, max=0.999, help="Confidence level of every interval (e.g. 0.9, 0.95, 0.99)."),
+]
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print machine-readable JSON instead of tables.")]
 ModelSel = Annotated[
     str | None, typer.Option("--model", "-m", help="This registry's runs of one model (name or weight hash), if it has several.")
@@ -140,36 +144,47 @@ def _emit_json(payload: dict) -> None:
     typer.echo(json.dumps(payload, indent=2, sort_keys=False))
 
 
-def _paired_table(title: str, results, a_label: str = "A", b_label: str = "B") -> Table:
+def _lv(level: float) -> str:
+    return f"{100 * level:g}%"
+
+
+def _paired_table(title: str, results, level: float, a_label: str = "A", b_label: str = "B") -> Table:
     t = Table(title=title)
     for c, j in (
-        ("budget", "left"), ("n", "right"), (f"success {a_label}", "right"), (f"success {b_label}", "right"),
-        ("delta", "right"), ("95% CI", "right"), ("sign p", "right"), ("A-only", "right"), ("B-only", "right"),
-        ("both", "right"), ("neither", "right"),
+        ("budget", "left"), ("pairs", "right"), (f"success {a_label}", "right"), (f"success {b_label}", "right"),
+        ("delta", "right"), (f"{_lv(level)} CI (score)", "right"), ("bootstrap CI", "right"), ("sign p", "right"),
+        ("A-only", "right"), ("B-only", "right"), ("both", "right"), ("neither", "right"),
     ):
         t.add_column(c, justify=j)
     for r in results:
         s = r.stats
         t.add_row(
             escape(r.budget), str(s.n_units), _f(s.success_a), _f(s.success_b),
-            "-" if s.delta is None else f"{s.delta:+.3f}", _ci(s.ci_low, s.ci_high), _p(s.p_sign),
-            str(s.a_only), str(s.b_only), str(s.both), str(s.neither),
+            "-" if s.delta is None else f"{s.delta:+.3f}", _ci(s.ci_low, s.ci_high), _ci(s.boot_low, s.boot_high),
+            _p(s.p_sign), str(s.a_only), str(s.b_only), str(s.both), str(s.neither),
             style="bold" if r.budget == "pooled" else None,
         )
     return t
 
 
-def _meta(d: _Data, seed: int | None = None, resamples: int | None = None) -> dict:
+def _meta(d: _Data, seed: int | None = None, resamples: int | None = None, level: float | None = None) -> dict:
     from mbq.stats import DUPLICATE_RULE
 
     m: dict[str, Any] = {"source": d.source, "budgets": d.budgets, "duplicate_rule": DUPLICATE_RULE}
+    if level is not None:
+        m["level"] = level
     if seed is not None:
-        m["bootstrap"] = {"seed": seed, "resamples": resamples, "method": "percentile", "level": 0.95}
+        m["bootstrap"] = {"seed": seed, "resamples": resamples, "method": "percentile", "level": level}
     return m
 
 
-def _boot_note(seed: int, resamples: int) -> str:
-    return f"95% percentile bootstrap over paired units, {resamples} resamples, seed {seed}; sign test: exact two-sided binomial on discordant pairs"
+def _boot_note(seed: int, resamples: int, level: float) -> str:
+    from mbq.stats import PAIRED_BOOT, PAIRED_SCORE
+
+    return (f"pairs: the (seed, episode) units both variants have (only those are compared); "
+            f"CI: {_lv(level)} {PAIRED_SCORE} (keeps its coverage with few discordant pairs); "
+            f"bootstrap CI: {PAIRED_BOOT}, {resamples} resamples, seed {seed}; "
+            "sign test: exact two-sided binomial on discordant pairs")
 
 
 # --------------------------------------------------------------------------------------------------
@@ -186,22 +201,24 @@ def paired(
     goals: GoalsSel = None,
     seed: SeedOpt = 0,
     resamples: ResamplesOpt = 4000,
+    level: LevelOpt = 0.95,
     as_json: JsonOpt = False,
     db: DbOption = DEFAULT_DB,
 ) -> None:
-    """Paired delta A - B with a bootstrap CI and the exact sign test, per budget and pooled."""
+    """Paired delta A - B with a score CI, a bootstrap CI and the exact sign test, per budget and pooled."""
     from mbq.stats import compare_paired
 
     d = _load(db, source, budget, model=model, goals=goals)
     a, b = d.index.resolve(variant_a), d.index.resolve(variant_b)
     if a.content_hash == b.content_hash:
         raise InputError(f"{variant_a} and {variant_b} are one configuration (content hash {a.content_hash[:12]})")
-    comp = compare_paired(d.episodes, a, b, budgets=d.budgets, pooled=len(d.budgets) > 1, seed=seed, n_resamples=resamples)
+    comp = compare_paired(d.episodes, a, b, budgets=d.budgets, pooled=len(d.budgets) > 1, seed=seed,
+                          n_resamples=resamples, level=level)
     if as_json:
-        _emit_json({**_meta(d, seed, resamples), **comp.to_dict()})
+        _emit_json({**_meta(d, seed, resamples, level), **comp.to_dict()})
         return
-    console.print(_paired_table(escape(f"{a.name} (A) vs {b.name} (B)  [{d.source}]"), comp.results))
-    console.print(_boot_note(seed, resamples))
+    console.print(_paired_table(escape(f"{a.name} (A) vs {b.name} (B)  [{d.source}]"), comp.results, level))
+    console.print(_boot_note(seed, resamples, level))
     _unpaired_notes(comp.results)
 
 
@@ -299,6 +316,7 @@ def mech_cmd(
     goals: GoalsSel = None,
     seed: SeedOpt = 0,
     resamples: ResamplesOpt = 4000,
+    level: LevelOpt = 0.95,
     as_json: JsonOpt = False,
     db: DbOption = DEFAULT_DB,
 ) -> None:
@@ -330,6 +348,7 @@ def all_cmd(
     goals: GoalsSel = None,
     seed: SeedOpt = 0,
     resamples: ResamplesOpt = 4000,
+    level: LevelOpt = 0.95,
     as_json: JsonOpt = False,
     db: DbOption = DEFAULT_DB,
 ) -> None:
@@ -337,22 +356,22 @@ def all_cmd(
     from mbq.stats import study_table
 
     d = _load(db, source, budget, model=model, goals=goals)
-    tab = study_table(d.episodes, d.index, budgets=d.budgets, seed=seed, n_resamples=resamples)
+    tab = study_table(d.episodes, d.index, budgets=d.budgets, seed=seed, n_resamples=resamples, level=level)
     if as_json:
-        _emit_json({**_meta(d, seed, resamples), **tab.to_dict()})
+        _emit_json({**_meta(d, seed, resamples, level), **tab.to_dict()})
         return
     if not tab.rows:
         console.print("no default comparison is possible: need mixed_intB with uniform_intB, or eEpP with uniform_int4/mixed_int4, at one budget")
         return
     t = Table(title=escape(f"default comparisons  [{d.source}]"))
-    for c in ("A", "B", "budget", "n", "success A", "success B", "delta", "95% CI", "sign p", "Holm p"):
+    for c in ("A", "B", "budget", "pairs", "success A", "success B", "delta", f"{_lv(level)} CI (score)", "sign p", "Holm p"):
         t.add_column(c, justify="left" if c in ("A", "B", "budget") else "right")
     for row in tab.rows:
         r, s = row.result, row.result.stats
         t.add_row(escape(r.variant_a), escape(r.variant_b), escape(r.budget), str(s.n_units), _f(s.success_a), _f(s.success_b),
                   "-" if s.delta is None else f"{s.delta:+.3f}", _ci(s.ci_low, s.ci_high), _p(s.p_sign), _p(row.p_holm))
     console.print(t)
-    console.print(_boot_note(seed, resamples) + f"; Holm adjustment over the {len(tab.rows)} rows")
+    console.print(_boot_note(seed, resamples, level) + f"; Holm adjustment over the {len(tab.rows)} rows")
 
 
 @stats_app.command("power")

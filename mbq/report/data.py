@@ -47,6 +47,7 @@ class ReportInputs:
     budgets: Sequence[str] | None = None
     seed: int = stats.DEFAULT_SEED
     n_resamples: int = stats.DEFAULT_RESAMPLES
+    level: float = stats.DEFAULT_LEVEL
     size_tolerance: float = DEFAULT_SIZE_TOLERANCE
     title: str = "mbq study report"
     source: str | None = None  # which registry source the records came from, for the provenance
@@ -91,7 +92,7 @@ class ReportData:
     def points(self) -> list[FrontierPoint]:
         """One point per (variant, budget): run-level success and CI (mbq.stats), sizes, Pareto flag."""
         self.require_results()
-        summary = stats.run_level_summary(self.runs)
+        summary = stats.run_level_summary(self.runs, level=self.inputs.level)
         infos = {v.content_hash: v for v in self.index.variants}
         raw = []
         for s in summary:
@@ -106,8 +107,9 @@ class ReportData:
                 out.append(FrontierPoint(
                     variant=v.name, variant_hash=v.content_hash, family=v.family, budget=budget, size_mib=size,
                     disk_bytes=v.disk_bytes, success=s.mean, ci_low=s.ci_low, ci_high=s.ci_high, n_seeds=s.n_seeds,
-                    pareto=flag, encoder_bits=v.encoder_bits, predictor_bits=v.predictor_bits,
-                    retention_pct=v.retention_pct, retention_order=v.retention_order,
+                    pareto=flag, n_episodes=s.n_episodes, n_successes=s.n_successes, ep_low=s.ep_low,
+                    ep_high=s.ep_high, seeds_agree=s.seeds_agree, level=s.level, encoder_bits=v.encoder_bits,
+                    predictor_bits=v.predictor_bits, retention_pct=v.retention_pct, retention_order=v.retention_order,
                 ))
         return out
 
@@ -131,7 +133,7 @@ class ReportData:
         """The study's default comparisons with Holm-adjusted p values (as `mbq stats all`)."""
         self._need_episodes()
         table = stats.study_table(self.episodes, self.index, seed=self.inputs.seed,
-                                  n_resamples=self.inputs.n_resamples)
+                                  n_resamples=self.inputs.n_resamples, level=self.inputs.level)
         if not table.rows and not self.declared_results():
             raise Missing("no default comparison has data (mixed_intB with uniform_intB at one budget, or an "
                           "asymmetric eEpP with uniform_int4/mixed_int4): run e.g. "
@@ -170,7 +172,7 @@ class ReportData:
         out = []
         for va, vb in self._declared_pairs():
             comp = stats.compare_paired(self.episodes, va, vb, pooled=False, seed=self.inputs.seed,
-                                        n_resamples=self.inputs.n_resamples)
+                                        n_resamples=self.inputs.n_resamples, level=self.inputs.level)
             out += [r for r in comp.per_budget if (va.content_hash, vb.content_hash, r.budget) not in have]
         return out
 
@@ -261,7 +263,8 @@ class ReportData:
                 res = None
                 if self.episodes:
                     r = stats.paired_result(self.episodes, infos[lo.variant_hash], infos[hi.variant_hash], budget,
-                                            seed=self.inputs.seed, n_resamples=self.inputs.n_resamples)
+                                            seed=self.inputs.seed, n_resamples=self.inputs.n_resamples,
+                                            level=self.inputs.level)
                     res = r if r.stats.n_units else None
                 out.append((lo, hi, res))
         if not out:

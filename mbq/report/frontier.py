@@ -55,8 +55,9 @@ def _finite(x) -> bool:
 class FrontierPoint:
     """One (variant, budget) point of the frontier.
 
-    success is the mean of run-level success over seeds; ci_low/ci_high the run-level interval
-    (mean +- 1.96 sd / sqrt(n_seeds), clipped to [0, 1]) as mbq.stats computes it.
+    success is the mean of run-level success over seeds; ci_low/ci_high the run-level interval over
+    seeds and ep_low/ep_high the Wilson interval over the pooled episodes, as mbq.stats.run_level_summary
+    computes them (mbq.stats.intervals says which is which and why).
     """
 
     variant: str
@@ -70,6 +71,12 @@ class FrontierPoint:
     ci_high: float
     n_seeds: int
     pareto: bool = False
+    n_episodes: int = 0
+    n_successes: int = 0
+    ep_low: float = float("nan")
+    ep_high: float = float("nan")
+    seeds_agree: bool = False
+    level: float = 0.95
     encoder_bits: int | None = None
     predictor_bits: int | None = None
     retention_pct: int | None = None

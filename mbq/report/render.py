@@ -97,11 +97,16 @@ class Interval:
     low: float | None
     high: float | None
     digits: int = 2
+    mark: str = ""  # a footnote mark after the interval (e.g. "*": another method stood in)
 
     def text(self) -> str:
-        if self.low is None or self.high is None:
+        if self.low is None or self.high is None or _nan(self.low) or _nan(self.high):
             return ""
-        return f"[{Num(self.low, self.digits).text()}, {Num(self.high, self.digits).text()}]"
+        return f"[{Num(self.low, self.digits).text()}, {Num(self.high, self.digits).text()}]{self.mark}"
+
+
+def _nan(x) -> bool:
+    return isinstance(x, float) and math.isnan(x)
 
 
 @dataclass(frozen=True)

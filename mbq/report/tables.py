@@ -13,7 +13,31 @@ from mbq.report.render import Interval, Num, Table
 
 TABLE_KEYS = ("core-outcomes", "paired-effects", "size-fairness", "matchups", "difficulty-bins", "frontier-table")
 
-RUN_CI_NOTE = "Success: mean of run-level success over seeds; CI: mean ± 1.96 sd/√seeds, clipped to [0, 1]."
+def level_text(level: float) -> str:
+    """95 % as "95%" (the level every CI header and note names)."""
+    return f"{100 * level:g}%"
+
+
+def run_ci_note(level: float) -> str:
+    """What the success columns of the outcome tables are (one sentence each, shared by the tables)."""
+    lv = level_text(level)
+    return (f"Success: mean of the seeds' success rates; n: episodes/seeds behind it. CI seeds: {lv} t-interval over "
+            "the seed means with seeds − 1 degrees of freedom (* where every seed had the same rate: the Wilson "
+            f"interval over the pooled episodes stands in, never a zero-width interval). CI episodes: {lv} Wilson "
+            "score interval over the pooled episodes, the right one when seeds only draw start-goal pairs "
+            "(mbq's own runs).")
+
+
+def _n(p) -> str:
+    return f"{p.n_episodes}/{p.n_seeds}"
+
+
+def _seed_ci(p) -> Interval:
+    return Interval(p.ci_low, p.ci_high, mark="*" if p.seeds_agree else "")
+
+
+def _ep_ci(p) -> Interval:
+    return Interval(p.ep_low, p.ep_high)
 
 
 def _budgets(points: Sequence[Any]) -> list[str]:
@@ -51,14 +75,15 @@ def core_outcomes_table(points: Sequence[FrontierPoint]) -> Table:
         first.setdefault(p.variant_hash, p)
     cols = ["Variant", "Family", "Size (MiB)", "Disk (MiB)"]
     for b in budgets:
-        cols += [f"{b} success", f"{b} 95% CI", f"{b} seeds"]
+        cols += [f"{b} success", f"{b} n", f"{b} CI seeds", f"{b} CI episodes"]
     rows = []
+    level = points[0].level if points else 0.95
     for h in sorted(by_var, key=lambda h: variant_sort_key(first[h])):
         p0 = first[h]
         row: list[Any] = [p0.variant, p0.family, _mib(p0.size_mib), _mib(p0.disk_mib)]
         for b in budgets:
             p = by_var[h].get(b)
-            row += [None, None, None] if p is None else [Num(p.success), Interval(p.ci_low, p.ci_high), p.n_seeds]
+            row += [None] * 4 if p is None else [Num(p.success), _n(p), _seed_ci(p), _ep_ci(p)]
         rows.append(row)
     return _without_empty(Table(
         key="core-outcomes",
@@ -67,7 +92,9 @@ def core_outcomes_table(points: Sequence[FrontierPoint]) -> Table:
         columns=cols,
         rows=rows,
         align="ll" + "r" * (len(cols) - 2),
-        notes=(RUN_CI_NOTE, "Size: the paper's idealised packed-size convention.", "Disk: bytes of mbq's packed artifact."),
+        notes=(run_ci_note(level), "Each variant's own episodes: where variants have different n, compare them "
+               "in the paired-effects table, which uses shared units only.",
+               "Size: the paper's idealised packed-size convention.", "Disk: bytes of mbq's packed artifact."),
     ), "Disk (MiB)")
 
 
@@ -79,23 +106,37 @@ def frontier_table(points: Sequence[FrontierPoint]) -> Table:
     rows, rules = [], set()
     for i, p in enumerate(pts):
         rows.append([p.budget, p.variant, p.family, _mib(p.size_mib), _mib(p.disk_mib), Num(p.success),
-                     Interval(p.ci_low, p.ci_high), p.n_seeds, bool(p.pareto)])
+                     p.n_episodes, p.n_seeds, _seed_ci(p), _ep_ci(p), bool(p.pareto)])
         if i + 1 < len(pts) and pts[i + 1].budget != p.budget:
             rules.add(i)
     return _without_empty(Table(
         key="frontier-table",
         title="Success-size frontier",
         caption="Variants by size within each budget; Pareto marks the non-dominated points (smaller and more successful).",
-        columns=["Budget", "Variant", "Family", "Size (MiB)", "Disk (MiB)", "Success", "95% CI", "Seeds", "Pareto"],
+        columns=["Budget", "Variant", "Family", "Size (MiB)", "Disk (MiB)", "Success", "Episodes", "Seeds",
+                 "CI seeds", "CI episodes", "Pareto"],
         rows=rows,
-        align="lllrrrrrc",
+        align="lllrrrrrrrc",
         rules_after=frozenset(rules),
-        notes=(RUN_CI_NOTE, "Variants without a recorded size are never on the frontier."),
+        notes=(run_ci_note(pts[0].level if pts else 0.95).replace("n: episodes/seeds behind it. ", ""),
+               "Variants without a recorded size are never on the frontier."),
     ), "Disk (MiB)")
 
 
+def paired_note(level: float, reps: Sequence[int] = (), seeds: Sequence[int] = ()) -> str:
+    """What the paired columns are: the shared units, the score CI and the bootstrap beside it."""
+    boot = ""
+    if reps:
+        boot = (f" (the percentile bootstrap over units, {', '.join(map(str, sorted(set(reps))))} resamples, seed "
+                f"{', '.join(map(str, sorted(set(seeds))))}, is in `mbq stats paired`)")
+    return ("Pairs: the (seed, episode) units both variants have; success of A and B, delta and CI use these "
+            f"shared units only. CI: {level_text(level)} Tango score interval for a paired difference of "
+            "proportions, which keeps its coverage when discordant pairs are few and is never zero-width"
+            f"{boot}; p: exact two-sided sign test on the discordant pairs.")
+
+
 def paired_effects_table(study_rows: Sequence[Any], extra: Sequence[Any] = ()) -> Table:
-    """Paired effects: n pairs, success of A and B, delta, bootstrap CI, sign-test p (raw and Holm).
+    """Paired effects: n pairs, success of A and B on them, delta, score CI, sign-test p (raw and Holm).
 
     Args:
         study_rows: mbq.stats.study.StudyRow objects (the study's default comparisons, Holm over all).
@@ -112,12 +153,9 @@ def paired_effects_table(study_rows: Sequence[Any], extra: Sequence[Any] = ()) -
         ])
         if i + 1 < len(entries) and entries[i + 1][0].budget != res.budget:
             rules.add(i)
-    seeds = {r.stats.seed for r, _ in entries}
-    reps = {r.stats.n_resamples for r, _ in entries}
+    level = entries[0][0].stats.level if entries else 0.95
     notes = [
-        "Delta = mean over paired units (seed, episode) of success(A) - success(B); CI: percentile bootstrap over "
-        f"units ({', '.join(map(str, sorted(reps)))} resamples, seed {', '.join(map(str, sorted(seeds)))}); "
-        "p: exact two-sided sign test on discordant pairs.",
+        paired_note(level, [r.stats.n_resamples for r, _ in entries], [r.stats.seed for r, _ in entries]),
         "Holm: adjusted over all default comparisons together.",
     ]
     if extra:
@@ -126,7 +164,8 @@ def paired_effects_table(study_rows: Sequence[Any], extra: Sequence[Any] = ()) -
         key="paired-effects",
         title="Paired effects",
         caption="Paired success differences between variants on shared start-goal pairs.",
-        columns=["Budget", "A", "B", "Pairs", "Succ. A", "Succ. B", "Delta", "95% CI", "A only", "B only", "p", "p (Holm)"],
+        columns=["Budget", "A", "B", "Pairs", "Succ. A", "Succ. B", "Delta", f"{level_text(level)} CI", "A only",
+                 "B only", "p", "p (Holm)"],
         rows=rows,
         align="lll" + "r" * 9,
         rules_after=frozenset(rules),
@@ -135,20 +174,27 @@ def paired_effects_table(study_rows: Sequence[Any], extra: Sequence[Any] = ()) -
 
 
 def size_fairness_table(pairs: Sequence[tuple[FrontierPoint, FrontierPoint, Any]], tolerance: float) -> Table:
-    """Near-size variants side by side: each pair's sizes, success and the paired delta (A - B).
+    """Near-size variants side by side: sizes, then success of each and the delta on their shared units.
+
+    Every success number of a row is computed on the same paired units (a row never mixes units); a
+    pair without shared units shows its sizes only.
 
     Args:
         pairs: (A, B, PairedResult or None) per pair, A the smaller model, from near_size_pairs.
         tolerance: the size tolerance used to form the pairs (fraction of the larger size).
     """
     rows, rules = [], set()
+    level = 0.95
     for i, (a, b, res) in enumerate(pairs):
         s = res.stats if res is not None else None
+        if s is not None:
+            level = s.level
         rows.append([
-            a.budget, a.variant, _mib(a.size_mib), Num(a.success), b.variant, _mib(b.size_mib), Num(b.success),
+            a.budget, a.variant, _mib(a.size_mib), b.variant, _mib(b.size_mib),
             Num(b.size_mib / a.size_mib, 2) if a.size_mib else None,  # a ratio, not a size
-            None if s is None else Num(s.delta, 3), None if s is None else Interval(s.ci_low, s.ci_high, 3),
-            None if s is None else s.n_units,
+            None if s is None else s.n_units, None if s is None else Num(s.success_a),
+            None if s is None else Num(s.success_b), None if s is None else Num(s.delta, 3),
+            None if s is None else Interval(s.ci_low, s.ci_high, 3),
         ])
         if i + 1 < len(pairs) and pairs[i + 1][0].budget != a.budget:
             rules.add(i)
@@ -156,13 +202,13 @@ def size_fairness_table(pairs: Sequence[tuple[FrontierPoint, FrontierPoint, Any]
         key="size-fairness",
         title="Size fairness",
         caption=f"Variants of different families within {tolerance:.0%} of each other's size, side by side.",
-        columns=["Budget", "A (smaller)", "Size A", "Succ. A", "B", "Size B", "Succ. B", "B/A size", "Delta A-B",
-                 "95% CI", "Pairs"],
+        columns=["Budget", "A (smaller)", "Size A", "B", "Size B", "B/A size", "Pairs", "Succ. A", "Succ. B",
+                 "Delta A-B", f"{level_text(level)} CI"],
         rows=rows,
-        align="ll" + "rr" + "l" + "r" * 6,
+        align="ll" + "r" + "l" + "r" * 7,
         rules_after=frozenset(rules),
-        notes=("Sizes in MiB (paper convention); success is run-level; delta and CI are paired over shared units "
-               "(percentile bootstrap).",),
+        notes=("Sizes in MiB (paper convention). " + paired_note(level),
+               "A row without pairs has no shared units: plan both variants on the same goals and seeds."),
     )
 
 

@@ -4,6 +4,16 @@ Never imports typer, rich, sqlmodel or mbq.db. What a paired unit is and how dup
 is decided in one place, mbq.stats.units.
 """
 
+from mbq.stats.intervals import (
+    PAIRED_BOOT,
+    PAIRED_SCORE,
+    SEED_T,
+    WILSON,
+    check_level,
+    paired_score_interval,
+    seed_t_interval,
+    wilson_interval,
+)
 from mbq.stats.bins import BinCell, BinsResult, default_n_bins, difficulty_bins, difficulty_bins_all, quantile_edges
 from mbq.stats.mech import MECH_SIGNALS, MechResult, MechRow, mechanistic, spearman_bootstrap_ci
 from mbq.stats.multiple import holm
@@ -41,6 +51,14 @@ from mbq.stats.units import (
 )
 
 __all__ = [
+    "PAIRED_BOOT",
+    "PAIRED_SCORE",
+    "SEED_T",
+    "WILSON",
+    "check_level",
+    "paired_score_interval",
+    "seed_t_interval",
+    "wilson_interval",
     "DEFAULT_LEVEL",
     "DEFAULT_RESAMPLES",
     "DEFAULT_SEED",

@@ -1,10 +1,14 @@
-"""Paired comparison of two variants on shared units: delta, percentile bootstrap CI, exact sign test.
+"""Paired comparison of two variants on shared units: delta, score and bootstrap CIs, exact sign test.
 
 Definitions (study protocol, Statistics):
 - d_u = y_A(u) - y_B(u) in {-1, 0, 1}; delta = mean(d).
-- CI: percentile bootstrap over units: resample n units with replacement `n_resamples` times from
+- CI (ci_low, ci_high): Tango's score interval for a paired difference of proportions
+  (mbq.stats.intervals.paired_score_interval). It keeps its coverage when discordant pairs are few
+  and is never zero-width; with none of 30 pairs discordant it is [-0.11, +0.11].
+- Bootstrap CI beside it (boot_low, boot_high): percentile bootstrap over units: resample n units with replacement `n_resamples` times from
   ``np.random.default_rng(seed)``, take the (1-level)/2 and (1+level)/2 quantiles (numpy's default
-  linear interpolation) of the resampled means. All-zero d gives exactly [0, 0].
+  linear interpolation) of the resampled means. All-zero d gives exactly [0, 0], which is why it is
+  not the headline interval.
 - Sign test: two-sided exact binomial test (p = 0.5) on the discordant pairs (A-only vs B-only wins),
   i.e. the exact McNemar test, via scipy.stats.binomtest; p = 1 when there is no discordant pair.
 
@@ -23,6 +27,7 @@ from scipy import stats as sps
 from mbq.errors import InputError
 from mbq.records import EpisodeRecord, VariantInfo
 from mbq.stats._result import Result
+from mbq.stats.intervals import PAIRED_SCORE, check_level, paired_score_interval
 from mbq.stats.units import POOLED, budgets_of, paired_units
 
 DEFAULT_RESAMPLES = 4000
@@ -59,8 +64,7 @@ def bootstrap_mean_ci(
 def _check_boot_args(n_resamples: int, level: float) -> None:
     if int(n_resamples) < 1:
         raise InputError(f"the number of bootstrap resamples must be at least 1, got {n_resamples}")
-    if not (0 < level < 1):
-        raise InputError(f"the confidence level must lie strictly between 0 and 1, got {level}")
+    check_level(level)
 
 
 def sign_test_p(n_a_only: int, n_b_only: int) -> float:
@@ -84,7 +88,7 @@ class PairedStats(Result):
     success_a: float | None  # mean of y_A; None when n_units = 0
     success_b: float | None
     delta: float | None  # mean(y_A - y_B)
-    ci_low: float | None
+    ci_low: float | None  # score interval (ci_method); None when n_units = 0
     ci_high: float | None
     p_sign: float  # exact two-sided sign test; 1.0 with no discordant pair
     a_only: int  # A succeeds, B fails
@@ -94,6 +98,9 @@ class PairedStats(Result):
     level: float
     n_resamples: int
     seed: int
+    boot_low: float | None = None  # percentile bootstrap over units, beside the score interval
+    boot_high: float | None = None
+    ci_method: str = PAIRED_SCORE
 
 
 def paired_delta(
@@ -104,7 +111,7 @@ def paired_delta(
     n_resamples: int = DEFAULT_RESAMPLES,
     level: float = DEFAULT_LEVEL,
 ) -> PairedStats:
-    """Paired delta, bootstrap CI, sign test and matchup counts for outcomes y_a, y_b: (n,) in {0, 1}.
+    """Paired delta, score and bootstrap CIs, sign test and matchup counts for outcomes y_a, y_b: (n,) in {0, 1}.
 
     Unit u of y_a must be the same unit as u of y_b. n = 0 gives None for every mean/CI and p = 1.
     """
@@ -130,13 +137,14 @@ def paired_delta(
         lo = hi = 0.0  # every resample of an all-zero vector has mean exactly 0
     else:
         lo, hi = bootstrap_mean_ci(d, seed=seed, n_resamples=n_resamples, level=level)
+    s_lo, s_hi = paired_score_interval(a_only, b_only, n, level)
     return PairedStats(
         n_units=n,
         success_a=float(a.mean()),
         success_b=float(b.mean()),
         delta=float(d.mean()),
-        ci_low=lo,
-        ci_high=hi,
+        ci_low=float(s_lo),
+        ci_high=float(s_hi),
         p_sign=p,
         a_only=a_only,
         b_only=b_only,
@@ -145,6 +153,8 @@ def paired_delta(
         level=level,
         n_resamples=int(n_resamples),
         seed=int(seed),
+        boot_low=lo,
+        boot_high=hi,
     )
 
 
