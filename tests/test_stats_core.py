@@ -443,3 +443,37 @@ def test_duplicate_count_is_about_the_compared_variants():
     assert r.n_duplicates_dropped == 0
     r = S.paired_result(eps + [ep(B, "bA", 1, 0, True)], A, B, "bA", n_resamples=10)
     assert r.n_duplicates_dropped == 1 and r.stats.b_only == 0 and r.stats.a_only == 1  # first B record kept
+
+
+def _episodes_for_mech(n_seeds=4, per_seed=40):
+    rng = np.random.default_rng(2)
+    out = []
+    for s in range(1, n_seeds + 1):
+        for e in range(per_seed):
+            div = float(rng.uniform(0, 100))
+            ok = bool(rng.random() < 1 - div / 100)
+            out.append(EpisodeRecord("v", "hv", "bA", s, e, ok, 10.0, final_dist=2.0 if ok else 9.0,
+                                     signals={"div_visual_emb": div}))
+    return out
+
+
+def test_mech_episode_level_with_a_cluster_bootstrap_over_seeds():
+    eps = _episodes_for_mech()
+    runs = S.runs_from_episodes(eps)
+    res = S.mechanistic(runs, eps, seed=1, n_resamples=500)
+    by = {r.signal: r for r in res.rows}
+    v = by["div_visual_emb"]
+    ref = sps.spearmanr([float(r.success) for r in eps], [r.signals["div_visual_emb"] for r in eps])
+    assert v.ep_rho == pytest.approx(ref.statistic) and v.n_episodes == 160 and v.n_clusters == 4
+    assert v.ep_ci_low < v.ep_rho < v.ep_ci_high < 0
+    # success is final_dist < radius: that row is marked, not presented as a finding
+    assert by["final_dist"].definitional and not v.definitional
+    assert by["final_dist"].ep_rho == pytest.approx(-1.0)
+    # whole seeds are resampled: every resample of a single seed is that seed, so there is no CI
+    one = S.mechanistic(S.runs_from_episodes(eps[:40]), eps[:40], n_resamples=100)
+    assert {r.signal: r for r in one.rows}["div_visual_emb"].ep_ci_low is None
+    # the cluster CI is reproducible and depends on its seed
+    a = S.spearman_cluster_ci(np.arange(8.0), np.arange(8.0) % 3, np.repeat([1, 2, 3, 4], 2), seed=5, n_resamples=200)
+    assert a == S.spearman_cluster_ci(np.arange(8.0), np.arange(8.0) % 3, np.repeat([1, 2, 3, 4], 2), seed=5,
+                                      n_resamples=200)
+    assert a[3] == 4

@@ -320,23 +320,31 @@ def mech_cmd(
     as_json: JsonOpt = False,
     db: DbOption = DEFAULT_DB,
 ) -> None:
-    """Spearman rho between run-level success and each run-level divergence signal, with bootstrap CIs."""
+    """Spearman rho between success and each divergence signal: over runs, and over episodes with a cluster bootstrap over seeds."""
     from mbq.stats import mechanistic
 
     d = _load(db, source, budget, runs=True, model=model, goals=goals)
-    res = mechanistic(d.runs or [], budgets=d.budgets, seed=seed, n_resamples=resamples)
+    res = mechanistic(d.runs or [], d.episodes, budgets=d.budgets, seed=seed, n_resamples=resamples, level=level)
     if as_json:
-        _emit_json({**_meta(d, seed, resamples), **res.to_dict()})
+        _emit_json({**_meta(d, seed, resamples, level), **res.to_dict()})
         return
-    t = Table(title=escape(f"success vs divergence over {res.n_points} (variant, budget, seed) points at {', '.join(res.budgets)}  [{d.source}]"))
-    for c in ("signal", "points", "Spearman rho", "95% CI", "p"):
+    lv = _lv(level)
+    t = Table(title=escape(f"success vs divergence at {', '.join(d.budgets)}  [{d.source}]"))
+    for c in ("signal", "runs", "run-level rho", f"{lv} CI", "p", "episodes", "seeds", "episode rho",
+              f"{lv} CI (seeds)"):
         t.add_column(c, justify="left" if c == "signal" else "right")
     for r in res.rows:
-        t.add_row(r.signal, str(r.n_points), _f(r.rho), _ci(r.ci_low, r.ci_high), _p(r.p_value))
+        name = f"{r.signal} (definitional)" if r.definitional else r.signal
+        t.add_row(name, str(r.n_points), _f(r.rho), _ci(r.ci_low, r.ci_high), _p(r.p_value), str(r.n_episodes),
+                  str(r.n_clusters), _f(r.ep_rho), _ci(r.ep_ci_low, r.ep_ci_high),
+                  style="dim" if r.definitional else None)
     console.print(t)
     console.print(
-        f"identical configurations count once ({res.n_duplicates_dropped} duplicate points dropped); "
-        f"CI: percentile bootstrap over points, {resamples} resamples, seed {seed}"
+        f"runs: (variant, budget, seed) points, identical configurations once ({res.n_duplicates_dropped} duplicate "
+        f"points dropped), CI a percentile bootstrap over points; episode rho: over every episode (success 0/1), CI a "
+        f"cluster bootstrap over seeds (whole seeds resampled); {resamples} resamples, seed {seed}. "
+        "definitional: success is defined from this signal (final distance below the success radius), so its "
+        "correlation is guaranteed and says nothing about a mechanism."
     )
 
 

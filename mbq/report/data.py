@@ -226,10 +226,11 @@ class ReportData:
         """Spearman rho between run-level success and each divergence signal."""
         self.require_results()
         try:
-            res = stats.mechanistic(self.runs, seed=self.inputs.seed, n_resamples=self.inputs.n_resamples)
+            res = stats.mechanistic(self.runs, self.episodes, seed=self.inputs.seed,
+                                    n_resamples=self.inputs.n_resamples, level=self.inputs.level)
         except MbqError as e:
             raise Missing(str(e)) from e
-        if not any(r.rho is not None for r in res.rows):
+        if not any(r.rho is not None for r in res.rows if not r.definitional):
             if not any(r.n_points >= 2 for r in res.rows):
                 raise Missing("no run-level divergence signals: `mbq plan` records them per episode; "
                               "for imported results add `--mech FILE` to `mbq import outcomes`")

@@ -15,7 +15,16 @@ from mbq.stats.intervals import (
     wilson_interval,
 )
 from mbq.stats.bins import BinCell, BinsResult, default_n_bins, difficulty_bins, difficulty_bins_all, quantile_edges
-from mbq.stats.mech import MECH_SIGNALS, MechResult, MechRow, mechanistic, spearman_bootstrap_ci
+from mbq.stats.mech import (
+    DEFINITIONAL,
+    MECH_SIGNALS,
+    MechResult,
+    MechRow,
+    episode_signal,
+    mechanistic,
+    spearman_bootstrap_ci,
+    spearman_cluster_ci,
+)
 from mbq.stats.multiple import holm
 from mbq.stats.paired import (
     DEFAULT_LEVEL,
@@ -60,6 +69,9 @@ __all__ = [
     "seed_t_interval",
     "wilson_interval",
     "DEFAULT_LEVEL",
+    "DEFINITIONAL",
+    "episode_signal",
+    "spearman_cluster_ci",
     "DEFAULT_RESAMPLES",
     "DEFAULT_SEED",
     "DUPLICATE_RULE",
