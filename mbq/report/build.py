@@ -17,7 +17,7 @@ from mbq.errors import ConfigError, MbqError, UnknownNameError
 from mbq.report import figures as F
 from mbq.report import tables as T
 from mbq.report.data import Missing, ReportData, ReportInputs
-from mbq.report.render import Table, latex_escape, markdown_escape
+from mbq.report.render import Table, latex_escape, latex_text, markdown_escape
 
 import matplotlib.pyplot as plt  # noqa: E402  (backend set by mbq.report.palette via figures)
 
@@ -32,8 +32,21 @@ class Piece:
     key: str
     kind: str  # "table" or "figure"
     section: str
-    caption: str
+    caption: str  # "{bars}" stands for what the success bars are (interval_text), filled in per report
     make: Callable[[ReportData], Any]  # -> Table or matplotlib Figure; may raise Missing
+
+    def caption_for(self, d: ReportData) -> str:
+        return self.caption.replace("{bars}", interval_text(d))
+
+
+def interval_text(d: ReportData) -> str:
+    """What the success bars of the figures are, for this report's data and level."""
+    lv = f"{100 * d.inputs.level:g}%"
+    if d.interval == "episodes":
+        return (f"bars: {lv} Wilson interval over the pooled episodes (this registry's seeds only draw the "
+                "start-goal pairs, so episodes are independent units)")
+    return (f"bars: {lv} t-interval over the seed means with seeds - 1 degrees of freedom (imported seeds may "
+            "differ systematically; Wilson over the pooled episodes where all seeds agree)")
 
 
 def _difficulty_fig(d: ReportData):
@@ -64,32 +77,36 @@ def _need(fn, note):
 PIECES: tuple[Piece, ...] = (
     Piece("core-outcomes", "table", "Outcomes", "Core outcomes.", lambda d: T.core_outcomes_table(d.points)),
     Piece("frontier", "figure", "Outcomes",
-          "Success against model size per budget. Bars: run-level 95% CI; stars: Pareto-optimal variants "
-          "(no other variant is smaller and more successful), joined by the dashed frontier.",
-          _need(lambda d: F.frontier_figure(d.sized_points()), "record variant sizes with `mbq plan`")),
+          "Success against model size per budget, every variant labelled; {bars}; rings: Pareto-optimal variants "
+          "(no other variant is smaller and more successful), joined by the dashed frontier; n per point under "
+          "each panel's title.",
+          _need(lambda d: F.frontier_figure(d.sized_points(), interval=d.interval),
+                "record variant sizes with `mbq plan`")),
     Piece("frontier-table", "table", "Outcomes", "Frontier.", lambda d: T.frontier_table(d.points)),
     Piece("bit-ladder", "figure", "Bit widths",
-          "Uniform and predictor-only (mixed) quantization over bit widths; dashed line and band: full precision and its CI.",
-          _need(lambda d: F.bit_ladder_figure(d.points),
+          "Uniform and predictor-only (mixed) quantization over bit widths; dashed line and band: full precision "
+          "and its interval; {bars}.",
+          _need(lambda d: F.bit_ladder_figure(d.points, interval=d.interval),
                 "run `mbq plan --variant uniform_int8 --variant mixed_int8 --variant uniform_int4 --variant mixed_int4 --budget bA`")),
     Piece("budget-sensitivity", "figure", "Bit widths",
-          "Success of each variant under each planning budget (variants run under two or more budgets), run-level 95% CI.",
-          _need(lambda d: F.budget_sensitivity_figure(d.points),
+          "Success of each variant under each planning budget (variants run under two or more budgets); {bars}.",
+          _need(lambda d: F.budget_sensitivity_figure(d.points, interval=d.interval),
                 "run the same variants under a second budget, e.g. `mbq plan --variant fp32 --variant mixed_int4 --budget bB`")),
     Piece("allocation-map", "figure", "Bit allocation",
           "Asymmetric allocation map: encoder bits against predictor bits; colour: success, marker area: model size, "
-          "stars: Pareto-optimal variants of the budget.",
+          "rings: Pareto-optimal variants of the budget; n per cell under each title.",
           _need(lambda d: F.allocation_map_figure(d.points),
                 "run asymmetric variants, e.g. `mbq plan --variant e8p4 --variant e4p8 --budget bA`")),
     Piece("retention", "figure", "Bit allocation",
           "Encoder retention: share of encoder blocks kept at full precision (INT4 elsewhere, predictor INT4); "
-          "0% is uniform INT4, 100% predictor-only INT4. Bars: run-level 95% CI.",
-          _need(lambda d: F.retention_figure(d.points),
+          "0% is uniform INT4, 100% predictor-only INT4; {bars}.",
+          _need(lambda d: F.retention_figure(d.points, interval=d.interval),
                 "run `mbq plan --variant ret25_tail --variant ret50_tail --variant ret75_tail --budget bA`")),
     Piece("paired-effects", "table", "Paired effects", "Paired effects.",
           lambda d: T.paired_effects_table(d.study.rows, d.declared_results())),
     Piece("forest", "figure", "Paired effects",
-          "Paired success differences (A − B) with 95% percentile-bootstrap CIs over shared start-goal pairs; "
+          "Paired success differences (A − B) on the start-goal pairs both variants have, with Tango score "
+          "intervals (they keep their coverage with few discordant pairs and never collapse to zero width); "
           "right: delta [CI], exact sign-test p and the number of pairs.",
           _need(_forest, "run two variants on the same goals")),
     Piece("size-fairness", "table", "Size fairness", "Size fairness.",
@@ -97,11 +114,13 @@ PIECES: tuple[Piece, ...] = (
     Piece("matchups", "table", "Strict replication", "Matchups.", lambda d: T.matchups_table(d.matchup_tables)),
     Piece("difficulty-bins", "table", "Difficulty", "Difficulty bins.", lambda d: T.difficulty_bins_table(d.bins)),
     Piece("difficulty", "figure", "Difficulty",
-          "Success by start-goal distance bin (quantile bins with the edges of the difficulty table) for a few key variants.",
+          "Success by start-goal distance bin (quantile bins with the edges of the difficulty table) for a few key "
+          "variants; bars: Wilson intervals over the bin's episodes; n: episodes per variant in the bin.",
           _need(_difficulty_fig, "plan episodes with `mbq plan`")),
     Piece("mechanistic", "figure", "Mechanism",
-          "Run-level success against divergence signals, one point per (variant, budget, seed); dashed: least-squares "
-          "guide line; the statistic is Spearman's rho with its bootstrap CI.",
+          "Run-level success against divergence signals, one point per (variant, budget, seed). Above each panel: "
+          "Spearman's rho over the runs (bootstrap over runs, which are not independent) and over every episode "
+          "(cluster bootstrap over whole seeds). Final distance has no panel: success is defined from it.",
           _need(lambda d: F.mechanistic_figure(d.mech, _dedup_runs(d), d.families),
                 "plan runs with `mbq plan` (signals are recorded per episode)")),
 )
@@ -225,12 +244,12 @@ def build_report(
     prov = provenance_items(inputs, data)
     if fmt == "latex":
         res.main = out_dir / "main.tex"
-        res.main.write_text(_latex_document(inputs.title, built, res.skipped, prov))
+        res.main.write_text(_latex_document(inputs.title, built, res.skipped, prov, data))
         if compile_pdf:
             res.pdf = compile_latex(res.main)
     else:
         res.main = out_dir / "report.md"
-        res.main.write_text(_markdown_document(inputs.title, built, res.skipped, prov))
+        res.main.write_text(_markdown_document(inputs.title, built, res.skipped, prov, data))
     return res
 
 
@@ -297,7 +316,7 @@ def _sections(built: dict[str, Any], skipped: list[tuple[str, str]]):
         yield sec, [(p, built.get(p.key), skipped_d.get(p.key)) for p in ps]
 
 
-def _latex_document(title: str, built: dict[str, Any], skipped, prov) -> str:
+def _latex_document(title: str, built: dict[str, Any], skipped, prov, data: ReportData) -> str:
     L = [
         r"\documentclass[10pt,a4paper]{article}",
         r"\usepackage[T1]{fontenc}",
@@ -308,6 +327,7 @@ def _latex_document(title: str, built: dict[str, Any], skipped, prov) -> str:
         r"\usepackage{caption}",
         r"\usepackage{float}",
         r"\usepackage[section]{placeins}",  # figures stay in their section
+        r"\usepackage{needspace}",  # a section heading never ends a page alone
         r"\renewcommand{\topfraction}{0.9}\renewcommand{\bottomfraction}{0.8}",
         r"\renewcommand{\textfraction}{0.07}\renewcommand{\floatpagefraction}{0.75}",
         r"\usepackage[hidelinks]{hyperref}",
@@ -321,10 +341,12 @@ def _latex_document(title: str, built: dict[str, Any], skipped, prov) -> str:
         "no value was typed by hand. The provenance section at the end says what produced them.",
     ]
     for sec, items in _sections(built, skipped):
+        # a heading needs room for what follows (its first figure or table) on the same page
+        L.append(r"\Needspace{0.3\textheight}")
         L.append(rf"\section{{{latex_escape(sec)}}}")
         for p, obj, note in items:
             if note is not None:
-                L.append(rf"\paragraph{{Not available: {latex_escape(p.key)}.}} {latex_escape(note)}.")
+                L.append(rf"\paragraph{{Not available: {latex_escape(p.key)}.}} {latex_text(note)}.")
             elif p.kind == "table":
                 L.append(rf"\input{{tables/{p.key}.tex}}")
             else:
@@ -334,7 +356,7 @@ def _latex_document(title: str, built: dict[str, Any], skipped, prov) -> str:
                     r"\begin{figure}[!htbp]",
                     r"\centering",
                     rf"\includegraphics[width={width}]{{figures/{p.key}.pdf}}",
-                    rf"\caption{{{latex_escape(p.caption)}}}",
+                    rf"\caption{{{latex_text(p.caption_for(data))}}}",
                     rf"\label{{fig:{p.key}}}",
                     r"\end{figure}",
                 ]
@@ -357,7 +379,7 @@ def _latex_hashes(text: str) -> str:
     return re.sub(r"\b[0-9a-f]{16,}\b", tt, text)
 
 
-def _markdown_document(title: str, built: dict[str, Any], skipped, prov) -> str:
+def _markdown_document(title: str, built: dict[str, Any], skipped, prov, data: ReportData) -> str:
     M = [f"# {title}", "",
          "Every number in this report is computed by `mbq.stats` from the records in the registry; no value was "
          "typed by hand. The provenance section at the end says what produced them.", ""]
@@ -369,7 +391,7 @@ def _markdown_document(title: str, built: dict[str, Any], skipped, prov) -> str:
             elif p.kind == "table":
                 M += [obj.to_markdown(), ""]
             else:
-                M += [f"![{p.key}](figures/{p.key}.png)", "", f"*Figure ({p.key}).* {p.caption}", ""]
+                M += [f"![{p.key}](figures/{p.key}.png)", "", f"*Figure ({p.key}).* {p.caption_for(data)}", ""]
     M += ["## Provenance", ""]
     M += [f"- **{k}:** {markdown_escape(v)}" for k, v in prov]
     return "\n".join(M) + "\n"

@@ -113,6 +113,13 @@ class ReportData:
                 ))
         return out
 
+    @property
+    def interval(self) -> str:
+        """Which success interval the figures draw: "episodes" (Wilson) for mbq's own runs, whose seeds
+        only draw start-goal pairs, "seeds" (t over seed means) for imported results, whose seeds may be
+        training or planner seeds that differ systematically."""
+        return "episodes" if self.inputs.source in (None, "mbq") else "seeds"
+
     def sized_points(self) -> list[FrontierPoint]:
         pts = [p for p in self.points if p.size_mib is not None]
         if not pts:
@@ -218,7 +225,7 @@ class ReportData:
             hashes = {r.variant_hash for r in self.episodes if r.budget == budget}
             infos = [v for v in self.index.variants if v.content_hash in hashes]
             infos.sort(key=lambda v: variant_sort_key(pts[(v.content_hash, budget)]) if (v.content_hash, budget) in pts else (99,))
-            out.append(stats.difficulty_bins(self.episodes, infos, budget))
+            out.append(stats.difficulty_bins(self.episodes, infos, budget, level=self.inputs.level))
         return out
 
     @cached_property
@@ -269,10 +276,27 @@ class ReportData:
                     res = r if r.stats.n_units else None
                 out.append((lo, hi, res))
         if not out:
-            raise Missing(f"no two variants of different families lie within {tol:.0%} of each other's size; "
-                          "plan a variant of matching size, e.g. `mbq plan --variant e8p4 --budget bA`")
+            raise Missing(f"no two variants of different families lie within {tol:.0%} of each other's size"
+                          f"{self._nearest_pair_note(pts)}; plan a variant of another family whose size "
+                          "(`mbq quantize VARIANT` prints it) lies within that tolerance of one already planned")
         out.sort(key=lambda t: (budget_sort_key(t[0].budget), t[0].size_mib))
         return out
+
+    @staticmethod
+    def _nearest_pair_note(pts: Sequence[FrontierPoint]) -> str:
+        """The closest pair of different families, so the reader sees how far off the nearest one is."""
+        best = None
+        for a in pts:
+            for b in pts:
+                if a.family != b.family and a.size_mib <= b.size_mib and a.variant_hash != b.variant_hash:
+                    gap = b.size_mib / a.size_mib - 1 if a.size_mib > 0 else float("inf")
+                    if best is None or gap < best[0]:
+                        best = (gap, a, b)
+        if best is None:
+            return ""
+        gap, a, b = best
+        return (f" (the nearest pair, {a.variant} at {a.size_mib:.3g} MiB and {b.variant} at {b.size_mib:.3g} MiB, "
+                f"is {gap:.0%} apart)")
 
     # -- selections for figures --------------------------------------------------------------------
 

@@ -66,14 +66,15 @@ def _panels(n: int, axes, width_per: float = 3.4, height: float = 2.9, sharey: b
     return fig, list(ax[0])
 
 
-def _family_legend(ax, families: Sequence[str], *, pareto: bool = False, loc="lower right", **kw):
+def _family_legend(ax, families: Sequence[str], *, pareto: bool = False, loc="lower right", hollow=False, **kw):
     handles = [
         Line2D([], [], linestyle="none", marker=palette.family_style(f).marker, color=palette.family_style(f).color,
+               markerfacecolor="none" if hollow else palette.family_style(f).color,
                label=palette.family_style(f).label, markersize=5)
         for f in sorted(set(families), key=lambda f: _FAMILY_ORDER.get(f, 99))
     ]
     if pareto:
-        handles.append(Line2D([], [], linestyle="-", marker="*", color="#222222", markerfacecolor="none",
+        handles.append(Line2D([], [], linestyle="--", marker="o", color="#222222", markerfacecolor="none",
                               markersize=9, lw=0.8, label="Pareto frontier"))
     return ax.legend(handles=handles, loc=loc, frameon=False, **kw)
 
@@ -100,25 +101,54 @@ def _by_budget(points: Sequence[Any]) -> dict[str, list]:
     return {b: out[b] for b in sorted(out, key=budget_sort_key)}
 
 
+def _span(values: Sequence[int]) -> str:
+    lo, hi = min(values), max(values)
+    return f"{lo}" if lo == hi else f"{lo}-{hi}"
+
+
+def n_text(points: Sequence[Any]) -> str:
+    """How many episodes and seeds stand behind each plotted success value, e.g. "n = 30 episodes, 3 seeds"."""
+    eps = [p.n_episodes for p in points if getattr(p, "n_episodes", 0)]
+    seeds = [p.n_seeds for p in points]
+    if not seeds:
+        return ""
+    ep = f"{_span(eps)} episodes, " if eps else ""
+    return f"n = {ep}{_span(seeds)} seed{'s' if max(seeds) > 1 else ''} per point"
+
+
+def _title(ax: Axes, title: str, points: Sequence[Any]) -> None:
+    ax.set_title(title, fontsize=9, loc="center", pad=12)
+    ax.text(0.5, 1.01, n_text(points), transform=ax.transAxes, ha="center", va="bottom", fontsize=6.5,
+            color="#444444", gid="n-text")
+
+
 # --- (1) frontier ---------------------------------------------------------------------------------
 
 
-def frontier_figure(points: Sequence[FrontierPoint], axes=None) -> Figure:
-    """Success against paper-convention size, one panel per budget.
+def frontier_figure(points: Sequence[FrontierPoint], axes=None, *, interval: str = "episodes") -> Figure:
+    """Success against paper-convention size, one panel per budget, every point labelled.
 
-    Run-level CI bars, stars on the non-dominated points, the frontier joined in size order, labels on
-    the Pareto points. Points without a size are left out (the table still lists them).
+    CI bars (interval: "episodes" = Wilson over the pooled episodes, "seeds" = t over seed means), rings
+    around the non-dominated points (behind their dots, so no dot is hidden), the frontier joined in size
+    order, n per point under each title. Points without a size are left out (the table lists them).
+    Panels are stacked, each the width of the page, so every variant's label has room.
     """
     pts = [p for p in points if p.size_mib is not None]
     if not pts:
         raise ValueError("frontier figure: no point has a size")
     groups = _by_budget(pts)
     with palette.report_style():
-        fig, axs = _panels(len(groups), axes, width_per=3.6, height=3.1)
+        if axes is None:
+            fig, ax_grid = plt.subplots(len(groups), 1, figsize=(MAX_WIDTH_IN, 3.0 * len(groups) + 0.5),
+                                        squeeze=False, layout="constrained")
+            axs = list(ax_grid[:, 0])
+        else:
+            fig, axs = _panels(len(groups), axes)
         for ax, (budget, ps) in zip(axs, groups.items()):
             for p in ps:
                 st = palette.family_style(p.family)
-                _errorbar(ax, p.size_mib, p.success, p.ci_low, p.ci_high, color=st.color, marker=st.marker,
+                lo, hi = p.bar(interval)
+                _errorbar(ax, p.size_mib, p.success, lo, hi, color=st.color, marker=st.marker,
                           zorder=3, gid=f"point:{p.variant}")
             flags = [p.pareto for p in ps]
             order = frontier_order([p.size_mib for p in ps], [p.success for p in ps], flags)
@@ -127,8 +157,8 @@ def frontier_figure(points: Sequence[FrontierPoint], axes=None) -> Figure:
                 ax.plot([p.size_mib for p in front], [p.success for p in front], color="#222222", lw=0.8,
                         ls="--", zorder=2, gid="frontier-line")
                 ax.scatter([p.size_mib for p in front], [p.success for p in front], gid="pareto-stars",
-                           **palette.PARETO_STAR)
-            ax.set_title(f"budget {budget}")
+                           **palette.PARETO_RING)
+            _title(ax, f"budget {budget}", ps)
             ax.set_xlabel("model size (MiB, packed convention)")
             _success_axis(ax)
             lo, hi = min(p.size_mib for p in ps), max(p.size_mib for p in ps)
@@ -138,17 +168,16 @@ def frontier_figure(points: Sequence[FrontierPoint], axes=None) -> Figure:
                        ncol=min(4, len({p.family for p in pts}) + 1))
         fig.canvas.draw()  # fix the layout before labels are placed in display coordinates
         for ax, ps in zip(axs, groups.values()):
-            front = [p for p in ps if p.pareto]
-            place_labels(ax, [p.size_mib for p in front], [p.success for p in front], [p.variant for p in front],
-                         avoid_xy=[(p.size_mib, p.success) for p in ps],
-                         avoid_bars=[(p.size_mib, p.ci_low, p.ci_high) for p in ps])
+            place_labels(ax, [p.size_mib for p in ps], [p.success for p in ps], [p.variant for p in ps],
+                         avoid_bars=[(p.size_mib, *p.bar(interval)) for p in ps], fontsize=6.0)
     return fig
 
 
 # --- (2) budget sensitivity -------------------------------------------------------------------------
 
 
-def budget_sensitivity_figure(points: Sequence[FrontierPoint], ax: Axes | None = None) -> Figure:
+def budget_sensitivity_figure(points: Sequence[FrontierPoint], ax: Axes | None = None, *,
+                              interval: str = "episodes") -> Figure:
     """Success of each variant under each budget, side by side (variants run under two or more budgets)."""
     budgets_of: dict[str, set] = {}
     for p in points:
@@ -163,7 +192,7 @@ def budget_sensitivity_figure(points: Sequence[FrontierPoint], ax: Axes | None =
             variants.append(p.variant)
     with palette.report_style():
         if ax is None:
-            fig, ax = plt.subplots(figsize=(min(MAX_WIDTH_IN, max(3.6, 0.5 * len(variants) + 1.5)), 3.0),
+            fig, ax = plt.subplots(figsize=(min(MAX_WIDTH_IN, max(3.6, 0.8 * len(variants) + 1.0)), 3.2),
                                    layout="constrained")
         fig = ax.figure
         width = 0.7 / len(budgets)
@@ -175,20 +204,24 @@ def budget_sensitivity_figure(points: Sequence[FrontierPoint], ax: Axes | None =
                 if p.budget != b:
                     continue
                 x = variants.index(p.variant) + (j - (len(budgets) - 1) / 2) * width
-                _errorbar(ax, x, p.success, p.ci_low, p.ci_high, color=color,
+                _errorbar(ax, x, p.success, *p.bar(interval), color=color,
                           marker=palette.family_style(p.family).marker, zorder=3, gid=f"point:{b}:{p.variant}")
                 xs.append(x)
                 ys.append(p.success)
         ax.set_xticks(range(len(variants)))
-        ax.set_xticklabels(variants, rotation=35, ha="right")
+        # 90 degrees once the labels' slanted boxes would run into each other
+        slant = len(variants) <= 8
+        ax.set_xticklabels(variants, rotation=30 if slant else 90, ha="right" if slant else "center",
+                           rotation_mode="anchor" if slant else "default")
         for lab in ax.get_xticklabels():
             lab.set_color(palette.family_style(fam[lab.get_text()]).color)
         ax.set_xlim(-0.6, len(variants) - 0.4)
         ax.grid(axis="x", visible=False)
         _success_axis(ax)
-        ax.legend(handles=[Line2D([], [], ls="none", marker="o", color=palette.series_color(j), label=f"budget {b}")
-                           for j, b in enumerate(budgets)], frameon=False, loc="upper right",
-                  ncol=len(budgets))
+        ax.set_title(n_text(pts), fontsize=6.5, color="#444444")
+        fig.legend(handles=[Line2D([], [], ls="none", marker="o", color=palette.series_color(j), label=f"budget {b}")
+                            for j, b in enumerate(budgets)], frameon=False, loc="outside upper center",
+                   ncol=len(budgets))
     return fig
 
 
@@ -210,7 +243,8 @@ def retention_level(p) -> int | None:
     return None
 
 
-def retention_figure(points: Sequence[FrontierPoint], ax: Axes | None = None) -> Figure:
+def retention_figure(points: Sequence[FrontierPoint], ax: Axes | None = None, *,
+                     interval: str = "episodes") -> Figure:
     """Success against the share of encoder blocks kept at full precision (INT4 elsewhere), with CI."""
     ladder = [p for p in points if retention_level(p) is not None]
     if not any(p.family == "retention" for p in ladder):
@@ -232,13 +266,13 @@ def retention_figure(points: Sequence[FrontierPoint], ax: Axes | None = None) ->
                 if not any(p.family == "retention" for p in series):
                     continue
                 color = palette.series_color(k)
-                dx = (k - 0.5 * (len(budgets) * len(orders) - 1)) * 1.2  # keep overlapping bars apart
+                dx = (k - 0.5 * (len(budgets) * len(orders) - 1)) * 2.5  # keep overlapping bars apart
                 xs = [retention_level(p) + dx for p in series]
                 ys = [p.success for p in series]
                 ls = "-" if order == "tail" else ":"
                 ax.plot(xs, ys, color=color, ls=ls, lw=1.2, zorder=2)
                 for x, p in zip(xs, series):
-                    _errorbar(ax, x, p.success, p.ci_low, p.ci_high, color=color,
+                    _errorbar(ax, x, p.success, *p.bar(interval), color=color,
                               marker=palette.family_style("retention").marker, zorder=3,
                               gid=f"point:{b}:{order}:{retention_level(p)}")
                 label = f"{b}, {order}-first" if len(orders) > 1 or len(budgets) > 1 else f"{order}-first"
@@ -249,14 +283,15 @@ def retention_figure(points: Sequence[FrontierPoint], ax: Axes | None = None) ->
         ax.set_xlim(-8, 108)
         ax.set_xlabel("encoder blocks kept at full precision (%)")
         _success_axis(ax)
-        ax.legend(handles=handles, frameon=False, loc="upper left")
+        ax.set_title(n_text(ladder), fontsize=6.5, color="#444444")
+        fig.legend(handles=handles, frameon=False, loc="outside lower center", ncol=min(3, len(handles)))
     return fig
 
 
 # --- (6) bit ladder ------------------------------------------------------------------------------------
 
 
-def bit_ladder_figure(points: Sequence[FrontierPoint], axes=None) -> Figure:
+def bit_ladder_figure(points: Sequence[FrontierPoint], axes=None, *, interval: str = "episodes") -> Figure:
     """Uniform and mixed success over bit widths (high to low), one panel per budget; fp as a band."""
     ladder = [p for p in points if p.family in ("uniform", "mixed") and p.predictor_bits is not None]
     if not ladder:
@@ -268,7 +303,7 @@ def bit_ladder_figure(points: Sequence[FrontierPoint], axes=None) -> Figure:
         fig, axs = _panels(len(groups), axes, width_per=3.2, height=2.9)
         for ax, (b, ps) in zip(axs, groups.items()):
             for fp in full[b][:1]:
-                ax.axhspan(fp.ci_low, fp.ci_high, color="#000000", alpha=0.08, lw=0)
+                ax.axhspan(*fp.bar(interval), color="#000000", alpha=0.08, lw=0)
                 ax.axhline(fp.success, color="#000000", lw=0.9, ls="--", label=f"{fp.variant}")
             for fam in ("uniform", "mixed"):
                 series = sorted((p for p in ps if p.family == fam), key=lambda p: -p.predictor_bits)
@@ -279,19 +314,19 @@ def bit_ladder_figure(points: Sequence[FrontierPoint], axes=None) -> Figure:
                 xs = [all_bits.index(p.predictor_bits) + off for p in series]
                 ax.plot(xs, [p.success for p in series], color=st.color, lw=1.2, zorder=2)
                 for x, p in zip(xs, series):
-                    _errorbar(ax, x, p.success, p.ci_low, p.ci_high, color=st.color, marker=st.marker, zorder=3,
+                    _errorbar(ax, x, p.success, *p.bar(interval), color=st.color, marker=st.marker, zorder=3,
                               gid=f"point:{b}:{p.variant}")
             ax.set_xticks(range(len(all_bits)))
             ax.set_xticklabels([f"{bits}" for bits in all_bits])
             ax.set_xlim(-0.5, len(all_bits) - 0.5)
             ax.set_xlabel("bits (predictor; encoder too for uniform)")
-            ax.set_title(f"budget {b}")
+            _title(ax, f"budget {b}", ps + full[b][:1])
             _success_axis(ax)
         handles = [Line2D([], [], color=palette.family_style(f).color, marker=palette.family_style(f).marker,
                           label=palette.family_style(f).label, markersize=5) for f in ("uniform", "mixed")]
         if any(full.values()):
             handles.append(Line2D([], [], color="#000000", ls="--", label="full precision (band: CI)"))
-        axs[-1].legend(handles=handles, frameon=False, loc="lower left")
+        fig.legend(handles=handles, frameon=False, loc="outside lower center", ncol=len(handles))
     return fig
 
 
@@ -338,10 +373,11 @@ def allocation_map_figure(points: Sequence[FrontierPoint], axes=None) -> Figure:
                             c=[p.success for p, _, _ in here], s=[area(p.size_mib) for p, _, _ in here],
                             cmap="viridis", vmin=0, vmax=1, edgecolors="#333333", linewidths=0.5, zorder=3,
                             gid="cells")
-            star = [(e, q) for p, e, q in here if p.pareto]
-            if star:
-                ax.scatter([pos[e] for e, _ in star], [pos[q] for _, q in star], marker="*", s=55, c="white",
-                           edgecolors="#111111", linewidths=0.6, zorder=4, gid="pareto-stars")
+            star = [(p, e, q) for p, e, q in here if p.pareto]
+            if star:  # a ring just outside the cell's own disc: the colour stays visible
+                ax.scatter([pos[e] for _, e, _ in star], [pos[q] for _, _, q in star],
+                           s=[(math.sqrt(area(p.size_mib)) + 5) ** 2 for p, _, _ in star], facecolor="none",
+                           edgecolors="#111111", linewidths=1.0, zorder=2.5, gid="pareto-stars")
             ax.set_xticks(range(len(ticks)))
             ax.set_xticklabels(names)
             ax.set_yticks(range(len(ticks)))
@@ -349,19 +385,38 @@ def allocation_map_figure(points: Sequence[FrontierPoint], axes=None) -> Figure:
             ax.set_xlim(-0.6, len(ticks) - 0.4)
             ax.set_ylim(-0.6, len(ticks) - 0.4)
             ax.set_xlabel("encoder bits")
-            ax.set_title(f"budget {b}")
+            _title(ax, f"budget {b}", [p for p, _, _ in here])
             ax.set_aspect("equal", adjustable="box")
         axs[0].set_ylabel("predictor bits")
         cb = fig.colorbar(sc, ax=axs, shrink=0.85, pad=0.02)
         cb.set_label("success rate")
-        ref = [s for s in (smax * 0.25, smax * 0.5, smax) if s > 0]
         handles = [Line2D([], [], ls="none", marker="o", markersize=math.sqrt(area(s)), markerfacecolor="#bbbbbb",
-                          markeredgecolor="#333333", markeredgewidth=0.5, label=f"{s:.0f} MiB") for s in ref]
-        handles.append(Line2D([], [], ls="none", marker="*", markersize=8, markerfacecolor="white",
-                              markeredgecolor="#111111", label="Pareto"))
+                          markeredgecolor="#333333", markeredgewidth=0.5, label=f"{_mib_label(s)} MiB")
+                   for s in size_ticks(smax)]
+        handles.append(Line2D([], [], ls="none", marker="o", markersize=9, markerfacecolor="none",
+                              markeredgecolor="#111111", label="Pareto (ring)"))
         fig.legend(handles=handles, frameon=False, loc="outside lower center", ncol=len(handles), fontsize=7.5,
                    columnspacing=1.6)
     return fig
+
+
+def size_ticks(smax: float) -> list[float]:
+    """Up to three distinct round sizes (1, 2 or 5 x 10^k) for a marker-area legend, the largest <= smax."""
+    if not smax > 0:
+        return []
+    out: list[float] = []
+    k = math.floor(math.log10(smax))
+    cands = sorted({m * 10.0 ** e for e in range(k - 2, k + 1) for m in (1, 2, 5) if m * 10.0 ** e <= smax})
+    for c in reversed(cands):
+        if not out or c <= out[-1] / 2:  # clearly different areas, never two equal labels
+            out.append(c)
+        if len(out) == 3:
+            break
+    return sorted(out)
+
+
+def _mib_label(x: float) -> str:
+    return f"{x:g}"
 
 
 # --- (4) difficulty-conditioned success -----------------------------------------------------------------
@@ -399,16 +454,22 @@ def difficulty_figure(bins: Sequence[Any], families: dict[str, str] | None = Non
                 ys = [c.success if c.success is not None else 0.0 for c in cells]
                 ax.bar(xs, ys, width=w * 0.92, color=colors[name], edgecolor="white", linewidth=0.4,
                        label=name, gid=f"bars:{b.budget}:{name}")
+                lo = [y - (c.ci_low if c.ci_low is not None else y) for y, c in zip(ys, cells)]
+                hi = [(c.ci_high if c.ci_high is not None else y) - y for y, c in zip(ys, cells)]
+                ax.errorbar(xs, ys, yerr=[lo, hi], fmt="none", ecolor="#333333", elinewidth=0.7, capsize=1.5,
+                            zorder=3, gid=f"ci:{b.budget}:{name}")
                 for x, c in zip(xs, cells):
                     if c.success == 0:  # a zero-height bar is invisible: say it is a measured zero
-                        ax.text(x, 0.01, "0", ha="center", va="bottom", fontsize=6, color=colors[name])
+                        ax.text(x, -0.005, "0", ha="center", va="top", fontsize=6, color=colors[name])
             ax.set_xticks(range(b.n_bins))
             ax.set_xticklabels([f"{_bin_name(i, b.n_bins)}\n{b.edges[i]:.0f}–{b.edges[i + 1]:.0f} px\nn={b.units_per_bin[i]}"
                                 for i in range(b.n_bins)])
             ax.grid(axis="x", visible=False)
-            ax.set_title(f"budget {b.budget}")
+            ax.set_title(f"budget {b.budget}", pad=12)
+            ax.text(0.5, 1.01, "n: episodes per variant in the bin; bars: Wilson CI", transform=ax.transAxes,
+                    ha="center", va="bottom", fontsize=6.5, color="#444444")
             ax.set_xlabel("start-goal distance bin")
-            ax.set_ylim(0, 1.05)
+            ax.set_ylim(-0.05, 1.08)
             ax.set_ylabel("success rate")
         handles, labels = [], []
         for ax in axs:
@@ -445,25 +506,32 @@ def mechanistic_figure(
     signals: Sequence[str] | None = None,
     axes=None,
 ) -> Figure:
-    """Run-level success against each divergence signal, with a least-squares guide line and rho.
+    """Run-level success against each divergence signal, with the run- and episode-level Spearman rho.
+
+    Signals that define success (final distance) get no panel: their correlation is guaranteed. No line
+    is fitted (the runs are not independent); the statistics printed are rho over runs (bootstrap over
+    runs) and rho over episodes (cluster bootstrap over seeds), with their n. Markers are hollow, so
+    points of different families at the same place stay visible.
 
     Args:
         mech: mbq.stats.mech.MechResult (rho, CI and n per signal are taken from it).
         runs: the run-level records the result was computed on, already deduplicated by mbq.stats.
         families: variant hash -> family.
-        signals: which signals get a panel (default: every signal of `mech` with a defined rho).
+        signals: which signals get a panel (default: every non-definitional signal with a defined rho).
     """
     from mbq.stats.mech import run_signal
 
     families = families or {}
     rows = {r.signal: r for r in mech.rows}
-    wanted = list(signals) if signals is not None else [r.signal for r in mech.rows if r.rho is not None]
+    wanted = list(signals) if signals is not None else [
+        r.signal for r in mech.rows if r.rho is not None and not r.definitional]
     wanted = [s for s in wanted if s in rows]
     if not wanted:
-        raise ValueError("mechanistic figure: no signal with a defined correlation")
+        raise ValueError("mechanistic figure: no non-definitional signal with a defined correlation")
     budgets = set(mech.budgets)
+    lv = f"{100 * mech.level:g}%"
     with palette.report_style():
-        fig, axs = _panels(len(wanted), axes, width_per=3.2, height=2.8)
+        fig, axs = _panels(len(wanted), axes, width_per=3.4, height=3.1)
         fams_seen = []
         for ax, s in zip(axs, wanted):
             pts = [(run_signal(r, s), r.success_rate, families.get(r.variant_hash, "custom"))
@@ -473,26 +541,24 @@ def mechanistic_figure(
                 st = palette.family_style(fam)
                 xs = [x for x, _, f in pts if f == fam]
                 ys = [y for _, y, f in pts if f == fam]
-                ax.scatter(xs, ys, color=st.color, marker=st.marker, s=22, edgecolors="white", linewidths=0.4,
-                           zorder=3, gid=f"points:{s}:{fam}")
+                ax.scatter(xs, ys, facecolors="none", edgecolors=st.color, marker=st.marker, s=26, linewidths=0.9,
+                           alpha=0.85, zorder=3, gid=f"points:{s}:{fam}")
                 fams_seen.append(fam)
-            xs = np.array([x for x, _, _ in pts], dtype=float)
-            ys = np.array([y for _, y, _ in pts], dtype=float)
-            if xs.size >= 2 and np.ptp(xs) > 0:
-                slope, icpt = np.polyfit(xs, ys, 1)  # a visual guide only; the statistic shown is rho
-                gx = np.linspace(xs.min(), xs.max(), 50)
-                ax.plot(gx, slope * gx + icpt, color="#444444", lw=1.0, ls="--", zorder=2, gid="trend")
             row = rows[s]
-            txt = f"Spearman ρ = {row.rho:.2f}" if row.rho is not None else "ρ undefined"
-            if row.ci_low is not None:
-                txt += f"\n[{row.ci_low:.2f}, {row.ci_high:.2f}], n = {row.n_points}"
-            else:
-                txt += f"\nn = {row.n_points}"
-            ax.text(0.97, 0.97, txt, transform=ax.transAxes, ha="right", va="top", fontsize=6.5,
-                    bbox=dict(boxstyle="round,pad=0.3", fc="white", ec="#cccccc", lw=0.5))
+            lines = []
+            if row.rho is not None:
+                ci = f" [{row.ci_low:.2f}, {row.ci_high:.2f}]" if row.ci_low is not None else ""
+                lines.append(f"runs: ρ = {row.rho:.2f}{ci}, n = {row.n_points}")
+            if row.ep_rho is not None:
+                ci = f" [{row.ep_ci_low:.2f}, {row.ep_ci_high:.2f}]" if row.ep_ci_low is not None else ""
+                lines.append(f"episodes: ρ = {row.ep_rho:.2f}{ci}")
+                lines.append(f"n = {row.n_episodes} episodes, {row.n_clusters} seeds")
+            ax.set_title("\n".join(lines), fontsize=6.5, loc="left", color="#222222")
             ax.set_xlabel(SIGNAL_LABELS.get(s, s))
             _success_axis(ax, "run-level success rate")
-        _family_legend(fig, fams_seen, loc="outside lower center", ncol=min(6, len(set(fams_seen))))
+        _family_legend(fig, fams_seen, loc="outside lower center", ncol=min(3, len(set(fams_seen))), hollow=True)
+        fig.text(0.0, 0.0, f"Spearman ρ, {lv} CIs: runs bootstrapped over runs; episodes over whole seeds",
+                 fontsize=6, color="#444444", ha="left", va="bottom")
     return fig
 
 
@@ -500,7 +566,10 @@ def mechanistic_figure(
 
 
 def forest_figure(results: Sequence[Any], families: dict[str, str] | None = None, ax: Axes | None = None) -> Figure:
-    """Paired deltas (A - B success) with their bootstrap CIs, one row per comparison and budget.
+    """Paired deltas (A - B success) with their score CIs, one row per comparison and budget.
+
+    Each CI has end caps, so a narrow one stays visible; colour follows variant A's family and a legend
+    names the families; the right-hand column gives delta [CI], the sign-test p and the pairs n.
 
     Args:
         results: mbq.stats.paired.PairedResult objects, in display order (top to bottom).
@@ -511,35 +580,42 @@ def forest_figure(results: Sequence[Any], families: dict[str, str] | None = None
         raise ValueError("forest plot: no comparison with paired units")
     families = families or {}
     n = len(rows)
+    lv = f"{100 * rows[0].stats.level:g}%"
     with palette.report_style():
         if ax is None:
-            fig, ax = plt.subplots(figsize=(7.0, 0.28 * n + 1.0), layout="constrained")
+            fig, ax = plt.subplots(figsize=(MAX_WIDTH_IN, max(2.6, 0.26 * n + 1.4)), layout="constrained")
         fig = ax.figure
         ys = np.arange(n)[::-1]
+        fams = []
         for y, r in zip(ys, rows):
-            st = palette.family_style(families.get(r.hash_a, "custom"))
+            fam = families.get(r.hash_a, "custom")
+            fams.append(fam)
+            st = palette.family_style(fam)
             s = r.stats
             pooled = r.budget == "pooled"
-            ax.plot([s.ci_low, s.ci_high], [y, y], color=st.color, lw=1.4 if pooled else 1.0, zorder=2)
-            ax.scatter([s.delta], [y], color=st.color, marker="D" if pooled else "o", s=28 if pooled else 20,
+            ax.errorbar([s.delta], [y], xerr=[[s.delta - s.ci_low], [s.ci_high - s.delta]], fmt="none",
+                        ecolor=st.color, elinewidth=1.4 if pooled else 1.0, capsize=2.5, zorder=2)
+            ax.scatter([s.delta], [y], color=st.color, marker="D" if pooled else st.marker, s=28 if pooled else 20,
                        edgecolors="white", linewidths=0.4, zorder=3, gid=f"delta:{r.variant_a}:{r.variant_b}:{r.budget}")
         ax.axvline(0, color="#555555", lw=0.8, zorder=1)
         for k in range(1, n):  # a faint rule between comparisons (rows of one comparison stay together)
             if (rows[k].variant_a, rows[k].variant_b) != (rows[k - 1].variant_a, rows[k - 1].variant_b):
                 ax.axhline(ys[k] + 0.5, color="#dddddd", lw=0.6, zorder=0)
         ax.set_yticks(ys)
-        ax.set_yticklabels([f"{r.variant_a} vs {r.variant_b} · {r.budget}" for r in rows])
+        ax.set_yticklabels([f"{r.variant_a} vs {r.variant_b} · {r.budget}" for r in rows], fontsize=7)
         ax.set_ylim(-0.7, n - 0.3)
         ax.grid(axis="y", visible=False)
         lim = max(0.25, max(max(abs(r.stats.ci_low), abs(r.stats.ci_high)) for r in rows) * 1.08)
         ax.set_xlim(-lim, lim)
-        ax.set_xlabel("paired success difference, A − B (95% bootstrap CI)")
+        ax.set_xlabel(f"paired success difference, A − B ({lv} score CI over shared pairs)")
         # numbers as a right-hand column, outside the data area, so they never collide with whiskers
         for y, r in zip(ys, rows):
             s = r.stats
             ax.annotate(f"{s.delta:+.2f} [{s.ci_low:+.2f}, {s.ci_high:+.2f}]  p{_p(s.p_sign)}  n={s.n_units}",
                         (1.0, y), xycoords=("axes fraction", "data"), xytext=(6, 0), textcoords="offset points",
-                        va="center", ha="left", fontsize=7, family="monospace")
+                        va="center", ha="left", fontsize=6.5, family="monospace")
+        _family_legend(fig, fams, loc="outside lower center", ncol=min(4, len(set(fams))),
+                       title="colour and marker: family of variant A", title_fontsize=7)
     return fig
 
 

@@ -82,6 +82,12 @@ class FrontierPoint:
     retention_pct: int | None = None
     retention_order: str | None = None
 
+    def bar(self, interval: str = "episodes") -> tuple[float, float]:
+        """The success interval a figure draws: "episodes" (Wilson) or "seeds" (t over seed means)."""
+        if interval == "seeds" or not (math.isfinite(self.ep_low) and math.isfinite(self.ep_high)):
+            return self.ci_low, self.ci_high
+        return self.ep_low, self.ep_high
+
     @property
     def disk_mib(self) -> float | None:
         """Real artifact size in MiB, when the artifact was written."""

@@ -172,3 +172,44 @@ def labels_overlap(annotations: Sequence[Annotation]) -> bool:
     renderer = annotations[0].figure.canvas.get_renderer()
     boxes = [_text_box(a, renderer) for a in annotations]
     return any(_overlap(boxes[i], boxes[j]) > 0 for i in range(len(boxes)) for j in range(i + 1, len(boxes)))
+
+
+def _visible_texts(fig) -> list[Text]:
+    """Every drawn, non-empty text of a figure: titles, axis and tick labels, legends, annotations."""
+    undrawn = set()
+    for ax in fig.axes:
+        for axis in (ax.xaxis, ax.yaxis):
+            lo, hi = sorted(axis.get_view_interval())
+            eps = 1e-9 * max(1.0, abs(hi - lo))
+            for tick in axis.get_major_ticks() + axis.get_minor_ticks():
+                if not lo - eps <= tick.get_loc() <= hi + eps:  # matplotlib does not draw these
+                    undrawn.update((id(tick.label1), id(tick.label2)))
+    return [t for t in fig.findobj(Text)
+            if t.get_visible() and t.get_text().strip() and id(t) not in undrawn]
+
+
+def text_problems(fig, *, tolerance_px: float = 0.5) -> list[str]:
+    """What a reader would see wrong with a figure's text, measured with the renderer's extents.
+
+    Draws the figure, then reports every text whose box leaves the canvas and every pair of texts whose
+    boxes overlap by more than `tolerance_px` in both directions (the box of an annotation is its text,
+    without its leader line). Returns human-readable lines; an empty list means none.
+    """
+    fig.canvas.draw()
+    renderer = fig.canvas.get_renderer()
+    canvas = fig.bbox
+    texts = _visible_texts(fig)
+    boxes = [Text.get_window_extent(t, renderer) for t in texts]
+    problems = []
+    for t, b in zip(texts, boxes):
+        if b.x0 < canvas.x0 - tolerance_px or b.x1 > canvas.x1 + tolerance_px or b.y0 < canvas.y0 - tolerance_px \
+                or b.y1 > canvas.y1 + tolerance_px:
+            problems.append(f"off the canvas: {t.get_text()!r}")
+    for i in range(len(boxes)):
+        for j in range(i + 1, len(boxes)):
+            a, b = boxes[i], boxes[j]
+            w = min(a.x1, b.x1) - max(a.x0, b.x0)
+            h = min(a.y1, b.y1) - max(a.y0, b.y0)
+            if w > tolerance_px and h > tolerance_px:
+                problems.append(f"overlap: {texts[i].get_text()!r} and {texts[j].get_text()!r}")
+    return problems

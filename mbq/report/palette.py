@@ -41,7 +41,8 @@ assert set(FAMILY_STYLES) == set(FAMILIES), "palette must cover mbq.records.FAMI
 # Budgets and other secondary categories (bars, lines) cycle through these, in order of appearance.
 SERIES_COLORS = ("#0072B2", "#D55E00", "#009E73", "#CC79A7", "#E69F00", "#56B4E9", "#F0E442", "#000000")
 
-PARETO_STAR = dict(marker="*", s=150, facecolor="none", edgecolor="#222222", linewidths=1.1, zorder=5)
+# A ring around a Pareto point, drawn behind the point's own marker so it never hides it.
+PARETO_RING = dict(marker="o", s=110, facecolor="none", edgecolor="#222222", linewidths=0.9, zorder=2.5)
 
 # Readable at a single-column width in a paper (about 3.3 in) and on screen.
 RC = {

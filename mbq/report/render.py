@@ -52,9 +52,33 @@ def latex_escape(text: str) -> str:
     return "".join(c if ord(c) < 256 else "?" for c in out)
 
 
+_CODE_RE = re.compile(r"`([^`]+)`")
+
+
+def latex_code(text: str) -> str:
+    """A command as LaTeX typewriter text that copies back exactly: `--` stays two hyphens, quotes straight."""
+    out = latex_escape(text).replace("-", "-{}").replace("'", r"\textquotesingle{}")
+    return r"\texttt{" + out.replace('"', r"\textquotedbl{}") + "}"
+
+
+def latex_text(text: str) -> str:
+    """Prose for LaTeX: `backticked` spans become typewriter commands (no curly quotes, no en dashes);
+    elsewhere the text is escaped and a double hyphen is kept as two hyphens."""
+    parts = _CODE_RE.split(str(text))
+    out = []
+    for i, part in enumerate(parts):
+        out.append(latex_code(part) if i % 2 else latex_escape(part).replace("--", "-{}-"))
+    return "".join(out)
+
+
 def markdown_escape(text: str) -> str:
-    """Escape the characters that would break a Markdown table cell or turn into emphasis."""
-    return str(text).replace("|", r"\|").replace("_", r"\_").replace("*", r"\*")
+    """Escape the characters that would break a Markdown table cell or turn into emphasis.
+
+    `Code spans` are left as they are (a backslash there would show), except for "|" in a table.
+    """
+    parts = _CODE_RE.split(str(text))
+    return "".join(f"`{p.replace('|', '&#124;')}`" if i % 2 else
+                   p.replace("|", r"\|").replace("_", r"\_").replace("*", r"\*") for i, p in enumerate(parts))
 
 
 @dataclass(frozen=True)
@@ -150,7 +174,7 @@ class Table:
             r"\begin{table}[H]" if here else r"\begin{table}[htbp]",
             r"\centering",
             r"\small",
-            rf"\caption{{{latex_escape(self.caption)}}}",
+            rf"\caption{{{latex_text(self.caption)}}}",
             rf"\label{{{label or 'tab:' + self.key}}}",
             r"\resizebox{\ifdim\width>\linewidth\linewidth\else\width\fi}{!}{%",
             rf"\begin{{tabular}}{{{self.alignment}}}",
@@ -165,7 +189,7 @@ class Table:
         lines += [r"\bottomrule", r"\end{tabular}%", "}"]
         if self.notes:
             lines.append(r"\par\smallskip\footnotesize")
-            lines.append(r"\\ ".join(latex_escape(n) for n in self.notes))
+            lines.append(r"\\ ".join(latex_text(n) for n in self.notes))
         lines.append(r"\end{table}")
         return "\n".join(lines) + "\n"
 

@@ -17,6 +17,7 @@ import numpy as np
 from mbq.errors import InputError
 from mbq.records import EpisodeRecord, VariantInfo
 from mbq.stats._result import Result
+from mbq.stats.intervals import wilson_interval
 from mbq.stats.units import budgets_of, dedupe_episodes, outcomes_by_unit, single_source
 
 # Protocol defaults (tertiles at bA, halves at bB); any other budget gets tertiles.
@@ -54,6 +55,8 @@ class BinCell(Result):
     n: int
     successes: int
     success: float | None  # None when the variant has no unit in the bin
+    ci_low: float | None = None  # Wilson over the bin's episodes (mbq.stats.intervals)
+    ci_high: float | None = None
 
 
 @dataclass(frozen=True)
@@ -73,8 +76,9 @@ def difficulty_bins(
     variants: Sequence[VariantInfo],
     budget: str,
     n_bins: int | None = None,
+    level: float = 0.95,
 ) -> BinsResult:
-    """Success per variant per start-goal distance quantile bin within one budget.
+    """Success per variant per start-goal distance quantile bin within one budget, with Wilson CIs.
 
     n_bins None uses the protocol default for the budget. Duplicates are dropped first.
     """
@@ -99,8 +103,11 @@ def difficulty_bins(
     for v, m in zip(variants, per_var):
         for i in range(k):
             ys = [int(bool(r.success)) for key, r in m.items() if b_of[key] == i]
+            lo = hi = None
+            if ys:
+                lo, hi = (float(x) for x in wilson_interval(sum(ys), len(ys), level))
             cells.append(
-                BinCell(v.name, v.content_hash, i, len(ys), int(sum(ys)), float(np.mean(ys)) if ys else None)
+                BinCell(v.name, v.content_hash, i, len(ys), int(sum(ys)), float(np.mean(ys)) if ys else None, lo, hi)
             )
     return BinsResult(budget, k, tuple(float(e) for e in edges), len(keys), units_per_bin, tuple(cells))
 
@@ -110,8 +117,9 @@ def difficulty_bins_all(
     variants: Sequence[VariantInfo],
     budgets: Sequence[str] | None = None,
     n_bins: int | None = None,
+    level: float = 0.95,
 ) -> tuple[BinsResult, ...]:
     """difficulty_bins for each budget (default: every budget where any of the variants has results)."""
     if budgets is None:
         budgets = budgets_of(episodes, [v.content_hash for v in variants])
-    return tuple(difficulty_bins(episodes, variants, b, n_bins) for b in budgets)
+    return tuple(difficulty_bins(episodes, variants, b, n_bins, level) for b in budgets)
