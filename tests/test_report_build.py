@@ -143,12 +143,21 @@ def test_missing_sections_are_skipped_with_the_command_to_run(tmp_path):
     skipped = dict(re.findall(r"\\paragraph\{Not available: ([a-z-]+)\.\} (.*)", tex))
     # fp, uniform and mixed still fill the allocation map; no two of the three are near in size
     assert set(skipped) == {"budget-sensitivity", "retention", "size-fairness"}
-    assert "mbq plan --variant ret25\\_tail" in skipped["retention"]
-    assert "--budget bB" in skipped["budget-sensitivity"]
+    # commands are typewriter text whose double hyphens stay two hyphens (no en dash, no curly quotes)
+    assert "\\texttt{mbq plan -{}-{}variant ret25\\_tail" in skipped["retention"]
+    assert "-{}-{}budget bB" in skipped["budget-sensitivity"]
+    assert "`" not in skipped["retention"]
+    # the size-fairness note names the nearest pair and how far apart it is, not a variant outside the tolerance
+    assert "e8p4" not in skipped["size-fairness"] and "apart" in skipped["size-fairness"]
     assert "skipped retention" in r.output
     assert (out / "figures" / "frontier.pdf").exists() and not (out / "figures" / "retention.pdf").exists()
     if HAVE_PDFLATEX:
         assert (out / "main.pdf").exists()
+        if shutil.which("pdftotext"):
+            import subprocess
+
+            text = subprocess.run(["pdftotext", str(out / "main.pdf"), "-"], capture_output=True, text=True).stdout
+            assert "mbq plan --variant ret25_tail" in " ".join(text.split())
 
 
 def test_several_sources_need_a_choice(tmp_path):

@@ -54,14 +54,19 @@ def test_frontier_panels_points_stars_and_labels(data, tmp_path):
         line = [ln for ln in ax.lines if ln.get_gid() == "frontier-line"][0]
         assert len(line.get_xdata()) == n_pareto
         assert np.all(np.diff(line.get_xdata()) >= 0)  # joined in size order
-        assert sorted(t.get_text() for t in ax.texts) == sorted(p.variant for p in data.points if p.budget == b and p.pareto)
+        # every variant is labelled, not only the Pareto ones
+        labels = [t for t in ax.texts if t.get_gid() != "n-text"]
+        assert sorted(t.get_text() for t in labels) == sorted(p.variant for p in data.points if p.budget == b)
+        (n,) = [t.get_text() for t in ax.texts if t.get_gid() == "n-text"]
+        assert n == ("n = 30 episodes, 3 seeds per point" if b == "bA" else "n = 20 episodes, 2 seeds per point")
     paths = save_figure(fig, tmp_path / "frontier")
     fig.canvas.draw()  # the final layout, as a reader sees it, in screen coordinates
     renderer = fig.canvas.get_renderer()
     for ax in axs:
-        assert not labels_overlap(ax.texts)
+        labels = [t for t in ax.texts if t.get_gid() != "n-text"]
+        assert not labels_overlap(labels)
         fig_box = fig.bbox
-        for t in ax.texts:
+        for t in labels:
             bb = Text.get_window_extent(t, renderer)  # the label itself, without its leader line
             assert fig_box.x0 <= bb.x0 and bb.x1 <= fig_box.x1 and fig_box.y0 <= bb.y0 and bb.y1 <= fig_box.y1
     assert [p.suffix for p in paths] == [".pdf", ".png"]
@@ -133,11 +138,19 @@ def test_difficulty_bars(data):
     n_a = len({c.variant for c in sub[0].cells})
     n_b = len({c.variant for c in sub[1].cells})
     assert n_a == 5 and n_b == 4
-    assert sum(len(p.patches) for p in axs[0].containers) == 3 * n_a
-    assert sum(len(p.patches) for p in axs[1].containers) == 2 * n_b
-    heights = sorted(r.get_height() for r in axs[0].containers[0].patches)
-    want = sorted(c.success for c in sub[0].cells if c.variant == sub[0].cells[0].variant)
-    assert heights == pytest.approx(want)
+    from matplotlib.container import BarContainer, ErrorbarContainer
+
+    bars = [[c for c in ax.containers if isinstance(c, BarContainer)] for ax in axs]
+    assert sum(len(p.patches) for p in bars[0]) == 3 * n_a
+    assert sum(len(p.patches) for p in bars[1]) == 2 * n_b
+    heights = sorted(r.get_height() for r in bars[0][0].patches)
+    first = sorted((c for c in sub[0].cells if c.variant == sub[0].cells[0].variant), key=lambda c: c.bin)
+    assert heights == pytest.approx(sorted(c.success for c in first))
+    # each bar has its Wilson interval
+    errs = [c for c in axs[0].containers if isinstance(c, ErrorbarContainer)]
+    assert len(errs) == n_a
+    segs = errs[0].lines[2][0].get_segments()
+    assert [v for s in segs for v in (s[0][1], s[1][1])] == pytest.approx([v for c in first for v in (c.ci_low, c.ci_high)])
 
 
 def test_mechanistic_scatter(data):
@@ -146,12 +159,16 @@ def test_mechanistic_scatter(data):
     runs, _ = dedupe_runs(data.runs)
     fig = F.mechanistic_figure(data.mech, runs, data.families)
     axs = panels(fig)
-    assert len(axs) == 3
-    for ax, row in zip(axs, data.mech.rows):
+    rows = [r for r in data.mech.rows if not r.definitional]
+    assert len(axs) == 2 == len(rows)  # final distance defines success: no panel for it
+    assert [ax.get_xlabel() for ax in axs] == [F.SIGNAL_LABELS[r.signal] for r in rows]
+    for ax, row in zip(axs, rows):
         n = sum(len(c.get_offsets()) for c in ax.collections if (c.get_gid() or "").startswith("points:"))
         assert n == row.n_points == len(runs)
-        assert any(ln.get_gid() == "trend" for ln in ax.lines)
-        assert f"{row.rho:.2f}" in ax.texts[0].get_text()
+        assert not ax.lines  # no line fitted through dependent runs
+        title = ax.get_title(loc="left")
+        assert f"{row.rho:.2f}" in title and f"{row.ep_rho:.2f}" in title
+        assert f"n = {row.n_episodes} episodes, {row.n_clusters} seeds" in title
 
 
 def test_forest_plot(data):
@@ -163,6 +180,37 @@ def test_forest_plot(data):
     xs = [c.get_offsets()[0][0] for c in deltas]
     assert xs == pytest.approx([r.stats.delta for r in res])
     assert len(ax.get_yticklabels()) == len(res)
+
+
+def test_every_figure_keeps_its_text_on_the_canvas_and_apart(data):
+    """Renderer extents: no title, tick label, legend entry or annotation leaves the canvas or overlaps another."""
+    from mbq.report.build import PIECES
+    from mbq.report.labels import text_problems
+
+    built = 0
+    for p in PIECES:
+        if p.kind != "figure":
+            continue
+        fig = p.make(data)
+        assert text_problems(fig) == [], p.key
+        import matplotlib.pyplot as plt
+
+        plt.close(fig)
+        built += 1
+    assert built == 8
+
+
+def test_text_problems_sees_clipped_and_overlapping_text():
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(3, 2))
+    ax.text(0.5, 0.5, "first label", transform=ax.transAxes)
+    ax.text(0.52, 0.5, "second label", transform=ax.transAxes)
+    ax.text(0.98, 0.1, "runs off the right edge", transform=ax.transAxes)
+    found = " | ".join(__import__("mbq.report.labels", fromlist=["x"]).text_problems(fig))
+    assert "overlap: 'first label' and 'second label'" in found
+    assert "off the canvas: 'runs off the right edge'" in found
+    plt.close(fig)
 
 
 def test_figures_refuse_empty_input():
