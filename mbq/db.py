@@ -26,6 +26,7 @@ imported results in `external_variants`, rather than on the variant row itself.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import hashlib
 import json
 import math
@@ -157,13 +158,16 @@ class BudgetRow(SQLModel, table=True):
 
 class RunRow(SQLModel, table=True):
     __tablename__ = "runs"
-    __table_args__ = (sa.UniqueConstraint("model_id", "variant_id", "budget_id", "goal_set_id", "seed"),)
+    __table_args__ = (
+        sa.UniqueConstraint("model_id", "variant_id", "budget_id", "goal_set_id", "seed", "noise_rep"),
+    )
     id: int | None = Field(default=None, primary_key=True)
     model_id: int = Field(foreign_key="models.id")
     variant_id: int = Field(foreign_key="variants.id")
     budget_id: int = Field(foreign_key="budgets.id")
     goal_set_id: int = Field(foreign_key="goal_sets.id")
     seed: int
+    noise_rep: int = 0  # planner-noise repetition of the same goals (0 = the episode's original noise seed)
     state: str = "pending"
     n_episodes: int = 0  # episodes asked for (the largest --episodes so far)
     attempt: int = 0
@@ -470,12 +474,58 @@ def _m3_budget_rules(conn: sqlite3.Connection) -> None:
         )
 
 
+_M4_RUNS = """
+CREATE TABLE runs_m4 (
+    id INTEGER PRIMARY KEY,
+    model_id INTEGER NOT NULL REFERENCES models(id),
+    variant_id INTEGER NOT NULL REFERENCES variants(id),
+    budget_id INTEGER NOT NULL REFERENCES budgets(id),
+    goal_set_id INTEGER NOT NULL REFERENCES goal_sets(id),
+    seed INTEGER NOT NULL,
+    noise_rep INTEGER NOT NULL DEFAULT 0 CHECK (noise_rep >= 0),
+    state TEXT NOT NULL DEFAULT 'pending' CHECK (state IN ('pending', 'running', 'done', 'failed')),
+    n_episodes INTEGER NOT NULL DEFAULT 0,
+    attempt INTEGER NOT NULL DEFAULT 0,
+    heartbeat TEXT,
+    pid INTEGER,
+    host TEXT,
+    started_at TEXT,
+    finished_at TEXT,
+    code_version TEXT,
+    error TEXT,
+    created_at TEXT NOT NULL,
+    UNIQUE (model_id, variant_id, budget_id, goal_set_id, seed, noise_rep)
+);
+INSERT INTO runs_m4 (id, model_id, variant_id, budget_id, goal_set_id, seed, noise_rep, state, n_episodes, attempt,
+                     heartbeat, pid, host, started_at, finished_at, code_version, error, created_at)
+    SELECT id, model_id, variant_id, budget_id, goal_set_id, seed, 0, state, n_episodes, attempt,
+           heartbeat, pid, host, started_at, finished_at, code_version, error, created_at FROM runs;
+DROP TABLE runs;
+ALTER TABLE runs_m4 RENAME TO runs;
+CREATE INDEX ix_runs_state ON runs (state)
+"""
+
+
+def _m4_run_noise_rep(conn: sqlite3.Connection) -> None:
+    """Runs get `noise_rep`, part of their key: the same goals planned again with another planner noise
+    seed (frozen; never edit). Every existing run becomes rep 0, which is today's noise seed.
+
+    SQLite cannot change a table's UNIQUE constraint in place, so the table is rebuilt (SQLite's
+    documented procedure: foreign keys off around the transaction, checked before it commits).
+    """
+    for stmt in _split_sql(_M4_RUNS):
+        conn.execute(stmt)
+
+
+_m4_run_noise_rep.foreign_keys_off = True  # type: ignore[attr-defined]
+
 # (version, name, SQL script or a function of the raw connection). Version i is reached by applying
 # migrations 1..i in order, all pending ones in one transaction.
 MIGRATIONS: tuple[tuple[int, str, Any], ...] = (
     (1, "initial", _M1_INITIAL),
     (2, "run_signals_and_external_sources", _M2_RUN_SIGNALS_AND_EXTERNAL),
     (3, "budget_rules", _m3_budget_rules),
+    (4, "run_noise_rep", _m4_run_noise_rep),
 )
 SCHEMA_VERSION = MIGRATIONS[-1][0]
 
@@ -496,8 +546,23 @@ def _apply_migrations(conn: sqlite3.Connection, upto: int = SCHEMA_VERSION) -> l
     """Apply the pending migrations up to `upto` in one BEGIN IMMEDIATE transaction.
 
     Runs on a raw pysqlite connection in autocommit mode; the version is re-read inside the
-    transaction, so two processes opening a fresh registry at once migrate it once.
+    transaction, so two processes opening a fresh registry at once migrate it once. A migration that
+    rebuilds a table (marked `foreign_keys_off`) runs with foreign keys off, as SQLite requires; they
+    are checked with `PRAGMA foreign_key_check` before the commit and switched back on after it.
     """
+    fk_on = bool(conn.execute("PRAGMA foreign_keys").fetchone()[0])
+    before = _schema_version(conn)
+    rebuild = any(getattr(m, "foreign_keys_off", False) for v, _, m in MIGRATIONS if before < v <= upto)
+    if rebuild and fk_on:
+        conn.execute("PRAGMA foreign_keys = OFF")  # a no-op inside a transaction: set before BEGIN
+    try:
+        return _apply_migrations_tx(conn, upto)
+    finally:
+        if rebuild and fk_on:
+            conn.execute("PRAGMA foreign_keys = ON")
+
+
+def _apply_migrations_tx(conn: sqlite3.Connection, upto: int) -> list[str]:
     conn.execute("BEGIN IMMEDIATE")
     try:
         conn.execute(_SCHEMA_TABLE)
@@ -515,6 +580,9 @@ def _apply_migrations(conn: sqlite3.Connection, upto: int = SCHEMA_VERSION) -> l
                     (version, name, utcnow()),
                 )
                 applied.append(name)
+        bad = conn.execute("PRAGMA foreign_key_check").fetchall()
+        if bad:
+            raise RegistryError(f"migration left {len(bad)} dangling references (first: {bad[0]}); nothing was changed")
         conn.execute("COMMIT")
         return applied
     except BaseException:
@@ -975,9 +1043,13 @@ class Registry:
     # -- runs and episodes -----------------------------------------------------------------------
 
     def get_or_create_run(
-        self, model_id: int, variant_id: int, budget_id: int, goal_set_id: int, seed: int, n_episodes: int
+        self, model_id: int, variant_id: int, budget_id: int, goal_set_id: int, seed: int, n_episodes: int,
+        noise_rep: int = 0,
     ) -> int:
-        """The id of the run of this cell (created pending if new); raises its episode target if asked for more."""
+        """The id of the run of this cell (created pending if new); raises its episode target if asked for more.
+
+        noise_rep > 0 is the same goals planned again under another planner noise seed (part of the key).
+        """
         with self.session() as s:
             row = s.exec(
                 select(RunRow).where(
@@ -986,6 +1058,7 @@ class Registry:
                     RunRow.budget_id == budget_id,
                     RunRow.goal_set_id == goal_set_id,
                     RunRow.seed == seed,
+                    RunRow.noise_rep == noise_rep,
                 )
             ).first()
             if row is None:
@@ -995,6 +1068,7 @@ class Registry:
                     budget_id=budget_id,
                     goal_set_id=goal_set_id,
                     seed=seed,
+                    noise_rep=noise_rep,
                     n_episodes=n_episodes,
                 )
                 s.add(row)
@@ -1006,7 +1080,9 @@ class Registry:
                 s.add(row)
             return row.id
 
-    def run_of_cell(self, model_id: int, variant_id: int, budget_id: int, goal_set_id: int, seed: int) -> RunRow | None:
+    def run_of_cell(
+        self, model_id: int, variant_id: int, budget_id: int, goal_set_id: int, seed: int, noise_rep: int = 0
+    ) -> RunRow | None:
         """The run of this cell, or None (read only)."""
         with self.read() as s:
             return s.exec(
@@ -1016,6 +1092,7 @@ class Registry:
                     RunRow.budget_id == budget_id,
                     RunRow.goal_set_id == goal_set_id,
                     RunRow.seed == seed,
+                    RunRow.noise_rep == noise_rep,
                 )
             ).first()
 
@@ -1306,13 +1383,15 @@ class Registry:
         source: str | None = None,
         model: str | None = None,
         goal_set: str | None = None,
+        noise_rep: int | None = 0,
     ) -> list[EpisodeRecord]:
         """Every stored episode as an EpisodeRecord, ordered by (source, budget, variant, seed, episode).
 
         budget: a name or names; variants: names, aliases or content hashes; source: "mbq" for this
         registry's own runs, "import:<name>" (or just the name) for one imported source, None for all.
         model and goal_set (names or hash) filter mbq's own runs. Records of different sources are never
-        paired by the registry; a caller mixing sources should group by `record.source`.
+        paired by the registry; a caller mixing sources should group by `record.source`. noise_rep: the
+        planner-noise repetition of mbq's own runs (0, today's noise seed, by default; None for all).
         """
         out: list[EpisodeRecord] = []
         budgets = _as_set(budget)
@@ -1326,6 +1405,8 @@ class Registry:
                     .join(BudgetRow, BudgetRow.id == RunRow.budget_id)
                 )
                 q = self._run_filters(s, q, model, goal_set)
+                if noise_rep is not None:  # the statistics use one noise rep; `mbq stats variance` takes all
+                    q = q.where(RunRow.noise_rep == noise_rep)
                 rows = list(s.exec(q))
                 sig: dict[int, dict[str, float]] = {}
                 for r in s.exec(select(EpisodeSignalRow)):
@@ -1333,12 +1414,13 @@ class Registry:
                 for ep, run, var, bud in rows:
                     if budgets and bud.name not in budgets or not vmatch(var.id):
                         continue
-                    out.append(_episode_record(ep, var, bud.name, run.seed, sig.get(ep.id, {}), "mbq",
-                                               budget_rules(json.loads(bud.fields_json or "{}"))))
+                    rec = _episode_record(ep, var, bud.name, run.seed, sig.get(ep.id, {}), "mbq",
+                                          budget_rules(json.loads(bud.fields_json or "{}")))
+                    out.append(dataclasses.replace(rec, noise_rep=int(run.noise_rep)) if run.noise_rep else rec)
             if source != "mbq":
                 for ep, src, var in self._external_rows(s, ExternalEpisodeRow, source, budgets, vmatch):
                     out.append(_episode_record(ep, var, ep.budget, ep.seed, json.loads(ep.signals_json), f"import:{src.name}"))
-        out.sort(key=lambda r: (r.source, r.budget, r.variant, r.seed, r.episode))
+        out.sort(key=lambda r: (r.source, r.budget, r.variant, r.seed, r.noise_rep, r.episode))
         return out
 
     def run_records(
@@ -1349,6 +1431,7 @@ class Registry:
         source: str | None = None,
         model: str | None = None,
         goal_set: str | None = None,
+        noise_rep: int | None = 0,
     ) -> list[RunRecord]:
         """One RunRecord per (variant, budget, seed) cell with at least one episode (filters as episode_records).
 
@@ -1371,6 +1454,8 @@ class Registry:
                     )
                 )
                 q = self._run_filters(s, q, model, goal_set)
+                if noise_rep is not None:  # the statistics use one noise rep; `mbq stats variance` takes all
+                    q = q.where(RunRow.noise_rep == noise_rep)
                 runs = [r for r in s.exec(q) if (not budgets or r[2].name in budgets) and vmatch(r[1].id)]
                 eps: dict[int, list[EpisodeRow]] = {}
                 for e in s.exec(select(EpisodeRow)):

@@ -168,15 +168,15 @@ class EpisodeTask:
     noise_seed: int
 
     @classmethod
-    def of(cls, run_id: int, goal_set: str, g: GoalRow) -> "EpisodeTask":
-        """The task of a stored goal within a run; its CEM noise is keyed by (goal set, seed, episode)."""
+    def of(cls, run_id: int, goal_set: str, g: GoalRow, noise_rep: int = 0) -> "EpisodeTask":
+        """The task of a stored goal within a run; its CEM noise is keyed by (goal set, seed, episode, rep)."""
         from mbq.plan import episode_noise_seed
 
         lay = json.loads(g.layout_json)
         return cls(
             run_id=run_id, goal_id=g.id, seed=g.seed, episode=g.episode, start=(g.start_x, g.start_y),
             goal=(g.goal_x, g.goal_y), wall_x=lay["W"], door_y=lay["D"],
-            noise_seed=episode_noise_seed(goal_set, g.seed, g.episode),
+            noise_seed=episode_noise_seed(goal_set, g.seed, g.episode, noise_rep),
         )
 
     def spec(self):
@@ -211,7 +211,7 @@ class PlanSetup:
     seeds: list[int]
     n_episodes: int
     work: list[VariantWork]
-    run_ids: dict[tuple[int, int], int]  # (variant_id, seed) -> run id
+    run_ids: dict[tuple[int, int, int], int]  # (variant_id, seed, noise rep) -> run id
     notes: list[str] = field(default_factory=list)
 
     @property
@@ -250,8 +250,12 @@ def prepare_plan(
     n_episodes: int,
     goal_set: str = DEFAULT_GOAL_SET,
     grace_s: float = GRACE_S,
+    noise_reps: int = 1,
 ) -> PlanSetup:
     """Resolve and record model, variants and budget; make goals; create runs; list missing episodes.
+
+    noise_reps K plans each goal K times, rep r with its own planner noise seed (rep 0: the usual one);
+    each rep is its own run, keyed by the rep.
 
     Everything that can be wrong with the request (unknown model or variant, bad bit-map file) is found
     before the registry is written to.
@@ -311,12 +315,12 @@ def prepare_plan(
             notes.append(f"{name} is stored as {vw.name} (same configuration)")
         by_hash[rv.content_hash] = vw
         work.append(vw)
-        for seed in seeds:
-            cell = f"{vw.name}/{budget.name}/{seed}"
+        for seed, rep in ((s, r) for s in seeds for r in range(noise_reps)):
+            cell = f"{vw.name}/{budget.name}/{seed}" + (f" rep {rep}" if rep else "")
             if budget.oracle_stop == "batch":
-                _check_batch_target(reg, (model_id, vid, budget_id, gs_row.id, seed), n_episodes, cell)
-            rid = reg.get_or_create_run(model_id, vid, budget_id, gs_row.id, seed, n_episodes)
-            run_ids[(vid, seed)] = rid
+                _check_batch_target(reg, (model_id, vid, budget_id, gs_row.id, seed, rep), n_episodes, cell)
+            rid = reg.get_or_create_run(model_id, vid, budget_id, gs_row.id, seed, n_episodes, noise_rep=rep)
+            run_ids[(vid, seed, rep)] = rid
             stored = reg.stored_episodes(rid)
             todo = [e for e in range(n_episodes) if e not in stored]
             if not todo:
@@ -328,14 +332,14 @@ def prepare_plan(
             # oracle_stop = "batch": the run's episodes are one oracle batch, so a resumed run plans
             # all of them again (same outcomes) and stores only the missing ones
             plan = range(n_episodes) if budget.oracle_stop == "batch" else todo
-            vw.tasks += [EpisodeTask.of(rid, goal_set, goals[(seed, e)]) for e in plan]
+            vw.tasks += [EpisodeTask.of(rid, goal_set, goals[(seed, e)], rep) for e in plan]
     return PlanSetup(
         model=model, model_id=model_id, model_name=model_name, budget=budget, budget_id=budget_id,
         goal_set=goal_set, seeds=seeds, n_episodes=n_episodes, work=work, run_ids=run_ids, notes=notes,
     )
 
 
-def _check_batch_target(reg: Registry, key: tuple[int, int, int, int, int], n_episodes: int, cell: str) -> None:
+def _check_batch_target(reg: Registry, key: tuple[int, ...], n_episodes: int, cell: str) -> None:
     """Under oracle_stop = "batch" a run's episodes 0..n-1 are one batch: its n cannot change once stored."""
     run = reg.run_of_cell(*key)
     if run is None or run.n_episodes == n_episodes or not reg.stored_episodes(run.id):
@@ -501,11 +505,12 @@ def plan_cells(
     grace_s: float = GRACE_S,
     heartbeat_s: float = HEARTBEAT_S,
     max_batch: int = MAX_BATCH,
+    noise_reps: int = 1,
 ) -> PlanOutcome:
-    """Plan every requested (variant, seed) episode not yet stored, committing each as it finishes."""
+    """Plan every requested (variant, seed, noise rep) episode not yet stored, committing each as it finishes."""
     setup = prepare_plan(
         reg, model_ref=model_ref, variants=variants, budget=budget, seeds=seeds, n_episodes=n_episodes,
-        goal_set=goal_set, grace_s=grace_s,
+        goal_set=goal_set, grace_s=grace_s, noise_reps=noise_reps,
     )
     outcome = PlanOutcome(run_ids=sorted(set(setup.run_ids.values())), notes=list(setup.notes))
     version = code_version()
@@ -625,7 +630,7 @@ def _missing_tasks(reg: Registry, goal_set: str, run_id: int, batch: bool = Fals
         missing = list(range(run.n_episodes))
     goals = {g.episode: g for g in reg.goals(goal_set, seeds=[run.seed], episodes=run.n_episodes)}
     # the goal is made before any run asks for it; without it there is nothing to plan
-    return [EpisodeTask.of(run_id, goal_set, goals[e]) for e in missing if e in goals]
+    return [EpisodeTask.of(run_id, goal_set, goals[e], run.noise_rep) for e in missing if e in goals]
 
 
 def release_runs(reg: Registry, run_ids: Iterable[int], state: str, error: str | None = None) -> None:

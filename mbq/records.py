@@ -71,6 +71,7 @@ class EpisodeRecord:
     signals: dict[str, float] = field(default_factory=dict)
     source: str = "mbq"  # "mbq" or "import:<file name>"
     rules: str | None = None  # the budget's "success_at/oracle_stop" (None: not recorded, e.g. imported)
+    noise_rep: int = 0  # planner-noise repetition of the same goals (0: the episode's original noise seed)
 
 
 @dataclass(frozen=True)

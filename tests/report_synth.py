@@ -87,9 +87,15 @@ BUDGET_FIELDS = {
 }
 
 
-def own_registry(path, n_episodes: int = 6, names=None):
+NOISE_REP_VARIANTS = ("fp32", "uniform_int4")
+
+
+def own_registry(path, n_episodes: int = 6, names=None, noise_reps: int = 1):
     """A registry holding the synthetic episodes as this registry's own runs (source "mbq"), written
-    through the registry's API the way `mbq plan` writes: model, variants with sizes, budgets, goals, runs."""
+    through the registry's API the way `mbq plan` writes: model, variants with sizes, budgets, goals, runs.
+
+    noise_reps > 1 adds reps 1..K-1 of NOISE_REP_VARIANTS at bA: the same goals with outcomes redrawn
+    (made-up planner noise), as `mbq plan --noise-reps K` stores them."""
     from mbq.db import open_registry
 
     eps = episodes(n_episodes=n_episodes, names=names)
@@ -117,6 +123,20 @@ def own_registry(path, n_episodes: int = 6, names=None):
                 reg.claim_run(runs[key], grace_s=60, code_version="0.1.0+synthetic")
             reg.record_episode(runs[key], goal_id[(r.seed, r.episode)], r.episode, success=r.success,
                                init_dist=r.init_dist, final_dist=r.final_dist, signals=r.signals)
+        rng = np.random.default_rng(99)
+        for r in eps:
+            if r.budget != "bA" or r.variant not in NOISE_REP_VARIANTS:
+                continue
+            for rep in range(1, noise_reps):
+                key = (r.variant_hash, r.budget, r.seed, rep)
+                if key not in runs:
+                    runs[key] = reg.get_or_create_run(model_id, vid[r.variant_hash], bid[r.budget], gs.id, r.seed,
+                                                      n_episodes, noise_rep=rep)
+                    reg.claim_run(runs[key], grace_s=60, code_version="0.1.0+synthetic")
+                # a goal keeps its outcome with probability 0.7 and is redrawn otherwise
+                ok = r.success if rng.random() < 0.7 else bool(rng.random() < 0.5)
+                reg.record_episode(runs[key], goal_id[(r.seed, r.episode)], r.episode, success=ok,
+                                   init_dist=r.init_dist, final_dist=r.final_dist, signals=r.signals)
         for run_id in runs.values():
             reg.finish_run(run_id, "done")
     finally:

@@ -37,7 +37,7 @@ def full_db(tmp_path_factory):
 @pytest.fixture(scope="module")
 def own_db(tmp_path_factory):
     """The synthetic study stored as this registry's own runs (source "mbq"), as `mbq plan` stores them."""
-    return S.own_registry(tmp_path_factory.mktemp("own") / "mbq.db", n_episodes=4)
+    return S.own_registry(tmp_path_factory.mktemp("own") / "mbq.db", n_episodes=4, noise_reps=3)
 
 
 def mbq(*args):
@@ -60,9 +60,15 @@ def test_full_latex_report_compiles(own_db, tmp_path):
     assert r.exit_code == 0, r.output
     tex = (out / "main.tex").read_text()
     assert "Not available" not in tex  # the synthetic study has every piece
-    for key in ("core-outcomes", "frontier-table", "paired-effects", "size-fairness", "matchups", "difficulty-bins"):
+    for key in ("core-outcomes", "frontier-table", "paired-effects", "episodes-needed", "noise-split", "size-fairness",
+                "matchups", "difficulty-bins"):
         assert rf"\input{{tables/{key}.tex}}" in tex
         assert r"\toprule" in (out / "tables" / f"{key}.tex").read_text()
+    noise = (out / "tables" / "noise-split.tex").read_text()
+    # 12 goals at bA with 3 reps each, in the report's variant order
+    assert noise.index("bA & fp32 & $12$ & $3$") < noise.index("bA & uniform\\_int4 & $12$ & $3$")
+    needed = (out / "tables" / "episodes-needed.tex").read_text()
+    assert "paired episodes" in needed and "power" in needed
     figs = re.findall(r"\\includegraphics\[[^]]*\]\{figures/([a-z-]+)\.pdf\}", tex)
     assert sorted(figs) == sorted(["frontier", "budget-sensitivity", "retention", "difficulty", "mechanistic",
                                    "bit-ladder", "allocation-map", "forest"])
@@ -142,7 +148,8 @@ def test_missing_sections_are_skipped_with_the_command_to_run(tmp_path):
     tex = (out / "main.tex").read_text()
     skipped = dict(re.findall(r"\\paragraph\{Not available: ([a-z-]+)\.\} (.*)", tex))
     # fp, uniform and mixed still fill the allocation map; no two of the three are near in size
-    assert set(skipped) == {"budget-sensitivity", "retention", "size-fairness"}
+    assert set(skipped) == {"budget-sensitivity", "retention", "size-fairness", "noise-split"}
+    assert "-{}-{}noise-{}reps 3" in skipped["noise-split"]
     # commands are typewriter text whose double hyphens stay two hyphens (no en dash, no curly quotes)
     assert "\\texttt{mbq plan -{}-{}variant ret25\\_tail" in skipped["retention"]
     assert "-{}-{}budget bB" in skipped["budget-sensitivity"]

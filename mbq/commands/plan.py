@@ -66,6 +66,10 @@ def plan(
     seeds: Annotated[int, typer.Option("--seeds", min=1, max=10_000, help="Seeds 1..N.")] = 3,
     seed: Annotated[Optional[list[int]], typer.Option("--seed", help="Explicit seed (repeatable); overrides --seeds.")] = None,
     episodes: Annotated[int, typer.Option("--episodes", "-n", min=1, max=100_000, help="Episodes per seed.")] = 10,
+    noise_reps: Annotated[int, typer.Option(
+        "--noise-reps", min=1, max=100,
+        help="Plan each goal K times, each with its own planner noise seed (rep 0 is the usual one); the reps "
+             "feed `mbq stats variance`.")] = 1,
     model: ModelOption = "default",
     goals: Annotated[str, typer.Option("--goals", help="Goal set (made if missing).")] = "wall",
     budgets_file: Annotated[
@@ -101,7 +105,7 @@ def plan(
         with Progress(*columns, console=console, transient=False) as progress:
             outcome = plan_cells(
                 reg, model_ref=model, variants=variant, budget=b, seeds=seed_ids, n_episodes=episodes,
-                goal_set=goals, progress=_RichProgress(progress),
+                goal_set=goals, progress=_RichProgress(progress), noise_reps=noise_reps,
             )
         for note in outcome.notes:
             console.print(f"[dim]{note}[/]")
@@ -120,7 +124,8 @@ def _summary_table(summaries, title: str) -> Table:
         t.add_column(col, justify="left" if col == "state" else "right")
     for r in summaries:
         t.add_row(
-            str(r.run.id), r.variant, r.budget, str(r.run.seed), r.run.state, f"{r.n_done}/{r.run.n_episodes}",
+            str(r.run.id), r.variant, r.budget, str(r.run.seed) + (f" rep {r.run.noise_rep}" if r.run.noise_rep else ""),
+            r.run.state, f"{r.n_done}/{r.run.n_episodes}",
             _fmt(r.success_rate), _fmt(r.mean_final_dist), _fmt(r.mean_wall_time_s),
         )
     if len(summaries) > 1:

@@ -49,6 +49,10 @@ def load_inputs(db: Path | None, source: str | None, model: str | None, budgets:
                 raise ConfigError("--model filters this registry's own runs; imported sources have no model")
             kw["model"] = model
         episodes = reg.episode_records(**kw)
+        from mbq.stats import has_noise_reps
+
+        every_rep = reg.episode_records(**kw, noise_rep=None) if src == "mbq" else []
+        rep_episodes = every_rep if has_noise_reps(every_rep) else []
         runs = reg.run_records(**kw)
         variants = reg.variant_infos(model=model) if src == "mbq" else reg.variant_infos(source=src)
         prov = reg.provenance()
@@ -66,7 +70,7 @@ def load_inputs(db: Path | None, source: str | None, model: str | None, budgets:
     hashes = {r.variant_hash for r in episodes} | {r.variant_hash for r in runs}
     return ReportInputs(
         episodes=episodes, runs=runs, variants=[v for v in variants if v.content_hash in hashes], provenance=prov,
-        budgets=budgets or None, source=src, **settings,
+        budgets=budgets or None, source=src, rep_episodes=rep_episodes, **settings,
     )
 
 
@@ -107,7 +111,7 @@ def report(
     level: LevelOpt = 0.95,
     db: DbOption = DEFAULT_DB,
 ) -> None:
-    """Write the study report: five tables, eight figures and a provenance section, all from the registry.
+    """Write the study report: eight tables, eight figures and a provenance section, all from the registry.
 
     Sections whose data is missing are skipped with a note naming the command that would produce it.
     """

@@ -16,7 +16,8 @@ from mbq.errors import InputError, UnknownNameError
 
 stats_app = typer.Typer(
     name="stats",
-    help="Paired statistics: deltas with bootstrap CIs and sign tests, matchups, difficulty bins, mechanism, power.",
+    help="Paired statistics: deltas with score and bootstrap CIs and sign tests, matchups, difficulty bins, "
+         "mechanism, the noise split, power.",
     no_args_is_help=True,
 )
 
@@ -87,7 +88,8 @@ def _one_of(kind: str, option: str, found: set[str], wanted: str | None) -> None
 
 
 def _load(
-    db, source: str | None, budget: str, *, runs: bool = False, model: str | None = None, goals: str | None = None
+    db, source: str | None, budget: str, *, runs: bool = False, model: str | None = None, goals: str | None = None,
+    all_reps: bool = False,
 ) -> _Data:
     from mbq.db import open_registry
     from mbq.stats import VariantIndex, budgets_of
@@ -105,7 +107,7 @@ def _load(
             filters.update(model=model, goal_set=goals)
         elif model is not None or goals is not None:
             raise InputError("--model and --goals select among this registry's own runs (--source mbq)")
-        eps = reg.episode_records(**filters)
+        eps = reg.episode_records(**filters, noise_rep=None if all_reps else 0)
         rr = reg.run_records(**filters) if runs else None
         infos = reg.variant_infos(model=model) if src == "mbq" else reg.variant_infos(source=src)
     finally:
@@ -392,6 +394,53 @@ def all_cmd(
                   "-" if s.delta is None else f"{s.delta:+.3f}", _ci(s.ci_low, s.ci_high), _p(s.p_sign), _p(row.p_holm))
     console.print(t)
     console.print(_boot_note(seed, resamples, level) + f"; Holm adjustment over the {len(tab.rows)} rows")
+
+
+@stats_app.command("variance")
+def variance_cmd(
+    variant: Annotated[str, typer.Argument(metavar="A", help="The variant (name, alias or content hash).")],
+    budget: BudgetOpt = "all",
+    source: SourceOpt = None,
+    model: ModelSel = None,
+    goals: GoalsSel = None,
+    n_floor: Annotated[int, typer.Option("--at", min=1, help="Episodes at which to quote the sds of a success rate.")] = 50,
+    seed: SeedOpt = 0,
+    resamples: ResamplesOpt = 4000,
+    level: LevelOpt = 0.95,
+    as_json: JsonOpt = False,
+    db: DbOption = DEFAULT_DB,
+) -> None:
+    """Split the variance of A's success into goal sampling and planner noise (needs `mbq plan --noise-reps K`)."""
+    from mbq.stats import variance_split
+
+    d = _load(db, source, budget, model=model, goals=goals, all_reps=True)
+    a = d.index.resolve(variant)
+    budgets = [b for b in d.budgets if any(r.budget == b and r.variant_hash == a.content_hash for r in d.episodes)]
+    if not budgets:
+        raise InputError(f"{variant} has no episodes at {', '.join(d.budgets)}")
+    res = [variance_split(d.episodes, a.content_hash, b, n_floor=n_floor, seed=seed, n_resamples=resamples,
+                          level=level) for b in budgets]
+    if as_json:
+        _emit_json({**_meta(d, seed, resamples, level), "splits": [r.to_dict() for r in res]})
+        return
+    lv = _lv(level)
+    t = Table(title=escape(f"variance of success of {a.name}: goal sampling vs planner noise  [{d.source}]"))
+    for c in ("budget", "goals", "reps", "success", "var goal", "var noise", "noise share", f"{lv} CI",
+              f"noise sd at {n_floor}", f"total sd at {n_floor}"):
+        t.add_column(c, justify="left" if c == "budget" else "right")
+    for r in res:
+        t.add_row(escape(r.budget), str(r.n_goals), str(r.n_reps), _f(r.success), _f(r.var_goal, 4), _f(r.var_noise, 4),
+                  _f(r.share_noise, 2), _ci(r.share_noise_low, r.share_noise_high), _f(r.noise_sd_at_n),
+                  _f(r.total_sd_at_n))
+    console.print(t)
+    console.print(
+        "one-way random-effects ANOVA over the goals planned with every rep: var noise = within-goal mean square "
+        "(the planner's noise with the goal fixed), var goal = (between - within) / reps; sd at n: of a success "
+        f"rate over n episodes, one rep each; CI: bootstrap over goals, {resamples} resamples, seed {seed}"
+    )
+    for r in res:
+        if r.n_goals_left_out:
+            console.print(escape(f"{r.budget}: {r.n_goals_left_out} goals with fewer than {r.n_reps} reps left out"))
 
 
 @stats_app.command("power")

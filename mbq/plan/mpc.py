@@ -66,15 +66,21 @@ _SIGNAL_KEYS = ("div_visual_emb", "div_proprio_emb", "visual_dist", "div_visual_
 assert set(_SIGNAL_KEYS) == set(SIGNALS), "EpisodeResult.signals must carry exactly mbq.records.SIGNALS"
 
 
-def episode_noise_seed(goal_set_id: str, seed: int, episode: int) -> int:
-    """The CEM noise seed of one paired episode: a stable hash of (goal set, seed, episode).
+def episode_noise_seed(goal_set_id: str, seed: int, episode: int, rep: int = 0) -> int:
+    """The CEM noise seed of one paired episode: a stable hash of (goal set, seed, episode[, rep]).
+
+    rep > 0 is a planner-noise repetition of the same episode (`mbq plan --noise-reps`); rep 0 hashes
+    exactly what it always did, so stored episodes keep their noise seed.
 
     sha256-based, so identical in every process, platform and Python version (unlike hash()).
     Returns a non-negative int below 2**63 (fits SQLite's INTEGER and torch.Generator.manual_seed).
     """
     if not isinstance(goal_set_id, str):
         raise TypeError("goal_set_id must be a str")
-    payload = f"{_NOISE_SEED_VERSION}|{goal_set_id}|{int(seed)}|{int(episode)}".encode()
+    if int(rep) < 0:
+        raise InputError(f"the noise rep must be >= 0, got {rep}")
+    payload = f"{_NOISE_SEED_VERSION}|{goal_set_id}|{int(seed)}|{int(episode)}" + (f"|rep{int(rep)}" if rep else "")
+    payload = payload.encode()
     return int.from_bytes(hashlib.sha256(payload).digest()[:8], "big") & (2**63 - 1)
 
 

@@ -109,6 +109,9 @@ PIECES: tuple[Piece, ...] = (
           "intervals (they keep their coverage with few discordant pairs and never collapse to zero width); "
           "right: delta [CI], exact sign-test p and the number of pairs.",
           _need(_forest, "run two variants on the same goals")),
+    Piece("episodes-needed", "table", "Paired effects", "Episodes needed.",
+          lambda d: T.episodes_needed_table(d.episodes_needed)),
+    Piece("noise-split", "table", "Noise", "Noise split.", lambda d: T.noise_split_table(d.noise_splits)),
     Piece("size-fairness", "table", "Size fairness", "Size fairness.",
           lambda d: T.size_fairness_table(d.near_size_pairs, d.inputs.size_tolerance)),
     Piece("matchups", "table", "Strict replication", "Matchups.", lambda d: T.matchups_table(d.matchup_tables)),
@@ -126,7 +129,7 @@ PIECES: tuple[Piece, ...] = (
 )
 
 PIECE_KEYS = tuple(p.key for p in PIECES)
-SECTION_ORDER = ("Outcomes", "Bit widths", "Bit allocation", "Paired effects", "Size fairness",
+SECTION_ORDER = ("Outcomes", "Bit widths", "Bit allocation", "Paired effects", "Noise", "Size fairness",
                  "Strict replication", "Difficulty", "Mechanism")
 
 

@@ -51,6 +51,7 @@ class ReportInputs:
     size_tolerance: float = DEFAULT_SIZE_TOLERANCE
     title: str = "mbq study report"
     source: str | None = None  # which registry source the records came from, for the provenance
+    rep_episodes: Sequence[EpisodeRecord] = ()  # every planner-noise rep (only when some rep > 0), for the noise split
 
 
 class ReportData:
@@ -297,6 +298,55 @@ class ReportData:
         gap, a, b = best
         return (f" (the nearest pair, {a.variant} at {a.size_mib:.3g} MiB and {b.variant} at {b.size_mib:.3g} MiB, "
                 f"is {gap:.0%} apart)")
+
+    # -- noise and power ---------------------------------------------------------------------------
+
+    @cached_property
+    def noise_splits(self) -> list[Any]:
+        """Goal-sampling vs planner-noise variance per (variant, budget) planned with noise reps."""
+        self.require_results()
+        want = None if self.inputs.budgets is None else set(self.inputs.budgets)
+        eps = [r for r in self.inputs.rep_episodes if want is None or r.budget in want]
+        if not stats.has_noise_reps(eps):
+            raise Missing("no goal was planned with more than one planner noise seed: run e.g. "
+                          "`mbq plan --variant fp32 --budget bA --noise-reps 3`")
+        from mbq.report.figures import budget_sort_key
+
+        cells = sorted({(r.variant_hash, r.budget) for r in eps if r.noise_rep},
+                       key=lambda c: (budget_sort_key(c[1]), c[0]))
+        out = []
+        for h, b in cells:
+            try:
+                out.append(stats.variance_split(eps, h, b, seed=self.inputs.seed, n_resamples=self.inputs.n_resamples,
+                                                level=self.inputs.level))
+            except MbqError:
+                continue  # reps of a single goal: nothing to split
+        if not out:
+            raise Missing("no variant has two goals planned with two or more noise reps: run e.g. "
+                          "`mbq plan --variant fp32 --budget bA --noise-reps 3`")
+        from mbq.report.figures import variant_sort_key
+
+        pts = {(p.variant_hash, p.budget): p for p in self.points}
+        return sorted(out, key=lambda r: (budget_sort_key(r.budget),
+                                          variant_sort_key(pts[(r.variant_hash, r.budget)])
+                                          if (r.variant_hash, r.budget) in pts else (99,)))
+
+    @cached_property
+    def episodes_needed(self) -> list[tuple[str, int, int, float]]:
+        """(budget, discordant pairs, pairs, discordance rate) over the default comparisons' shared units."""
+        rows = [r.result for r in self.study.rows] + list(self.declared_results())
+        out: dict[str, list[int]] = {}
+        for r in rows:
+            c = out.setdefault(r.budget, [0, 0])
+            c[0] += r.stats.a_only + r.stats.b_only
+            c[1] += r.stats.n_units
+        res = [(b, k, n, k / n) for b, (k, n) in out.items() if n > 0 and k > 0]
+        if not res:
+            raise Missing("no paired comparison has a discordant pair yet, so the discordance rate that sets "
+                          "the episodes a difference needs is unknown; plan two variants on the same goals")
+        from mbq.report.figures import budget_sort_key
+
+        return sorted(res, key=lambda t: budget_sort_key(t[0]))
 
     # -- selections for figures --------------------------------------------------------------------
 

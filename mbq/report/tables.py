@@ -11,7 +11,8 @@ from typing import Any, Sequence
 from mbq.report.frontier import FrontierPoint
 from mbq.report.render import Interval, Num, Table
 
-TABLE_KEYS = ("core-outcomes", "paired-effects", "size-fairness", "matchups", "difficulty-bins", "frontier-table")
+TABLE_KEYS = ("core-outcomes", "paired-effects", "size-fairness", "matchups", "difficulty-bins", "frontier-table",
+              "episodes-needed", "noise-split")
 
 def level_text(level: float) -> str:
     """95 % as "95%" (the level every CI header and note names)."""
@@ -266,4 +267,73 @@ def difficulty_bins_table(bins: Sequence[Any]) -> Table:
         rules_after=frozenset(rules),
         notes=("Bins are quantiles of the initial distance over the union of the variants' units "
                "(first bin closed at the minimum); cells: success (successes/episodes).",),
+    )
+
+
+POWER_DELTAS = (0.10, 0.20)
+
+
+def episodes_needed_table(rows: Sequence[tuple[str, int, int, float]], deltas: Sequence[float] = POWER_DELTAS,
+                          alpha: float = 0.05, power: float = 0.8) -> Table:
+    """Paired episodes an exact sign test needs for a given difference, at each budget's discordance rate.
+
+    Args:
+        rows: (budget, discordant pairs, pairs, discordance rate) from ReportData.episodes_needed.
+    """
+    from mbq.errors import MbqError
+    from mbq.stats import required_units
+
+    out = []
+    for budget, k, n, q in rows:
+        cells: list[Any] = [budget, f"{k}/{n}", Num(q)]
+        for dlt in deltas:
+            if dlt > q:
+                cells.append(None)  # a difference larger than the discordance cannot occur
+                continue
+            try:
+                cells.append(required_units(dlt, q, alpha=alpha, power=power).n_units)
+            except MbqError:
+                cells.append(None)
+        out.append(cells)
+    first = rows[0]
+    eg = out[0][3] if out[0][3] is not None else None
+    sentence = (f"At {first[0]}, where {first[3]:.0%} of the shared pairs were discordant, detecting a "
+                f"{deltas[0]:.0%}-point difference with {power:.0%} power needs {eg} paired episodes."
+                if eg is not None else "")
+    return Table(
+        key="episodes-needed",
+        title="Episodes a difference needs",
+        caption="How many paired episodes an exact two-sided sign test needs (alpha 0.05, power 80%) to detect a "
+                "difference, at the discordance rate seen in this study's comparisons.",
+        columns=["Budget", "Discordant/pairs", "Discordance"] + [f"n for {d:.0%}" for d in deltas],
+        rows=out,
+        align="lrr" + "r" * len(deltas),
+        notes=(sentence + " Discordance: share of the default comparisons' shared pairs where exactly one variant "
+               "succeeded; n: the smallest number of paired episodes whose exact power reaches 80% "
+               "(`mbq stats power --delta D --discordance Q`); – where the difference exceeds the discordance.",),
+    )
+
+
+def noise_split_table(splits: Sequence[Any]) -> Table:
+    """Goal-sampling and planner-noise variance of success (mbq.stats.variance.VarianceSplit objects)."""
+    rows = []
+    level = splits[0].level if splits else 0.95
+    n_at = splits[0].n_floor if splits else 50
+    for r in splits:
+        rows.append([r.budget, r.variant, r.n_goals, r.n_reps, Num(r.success), Num(r.var_goal, 4),
+                     Num(r.var_noise, 4), Num(r.share_noise), Interval(r.share_noise_low, r.share_noise_high),
+                     Num(r.noise_sd_at_n, 3), Num(r.total_sd_at_n, 3)])
+    return Table(
+        key="noise-split",
+        title="Noise split",
+        caption="Variance of success split into goal sampling and planner noise, from the same goals planned "
+                "with several planner noise seeds.",
+        columns=["Budget", "Variant", "Goals", "Reps", "Success", "Var goal", "Var noise", "Noise share",
+                 f"{level_text(level)} CI", f"Noise sd ({n_at} ep.)", f"Total sd ({n_at} ep.)"],
+        rows=rows,
+        align="ll" + "r" * 9,
+        notes=("One-way random-effects ANOVA over the goals planned with every rep: var noise is the within-goal "
+               "mean square (planner noise with the goal fixed), var goal (between - within) / reps. Sd at n: of a "
+               "success rate over n episodes, one rep each; the noise sd is what rerunning the same goals with "
+               "other noise seeds moves. CI: percentile bootstrap over goals.",),
     )

@@ -44,6 +44,7 @@ from mbq.stats.paired import (
 )
 from mbq.stats.power import PowerResult, required_units, sign_test_power
 from mbq.stats.runlevel import RunLevelCI, run_level_ci, run_level_summary
+from mbq.stats.variance import VarianceSplit, has_noise_reps, variance_components, variance_split
 from mbq.stats.study import StudyRow, StudyTable, default_comparisons, study_table
 from mbq.stats.units import (
     DUPLICATE_RULE,
@@ -72,6 +73,10 @@ __all__ = [
     "wilson_interval",
     "DEFAULT_LEVEL",
     "DEFINITIONAL",
+    "VarianceSplit",
+    "has_noise_reps",
+    "variance_components",
+    "variance_split",
     "episode_signal",
     "spearman_cluster_ci",
     "DEFAULT_RESAMPLES",

@@ -31,9 +31,9 @@ DUPLICATE_RULE = "keep the first occurrence in input order; later ones are dropp
 UnitKey = tuple[str, int, int]  # (budget, seed, episode)
 
 
-def episode_key(r: EpisodeRecord) -> tuple[str, str, int, int]:
-    """Identity of an episode result: (variant hash, budget, seed, episode)."""
-    return (r.variant_hash, r.budget, int(r.seed), int(r.episode))
+def episode_key(r: EpisodeRecord) -> tuple[str, str, int, int, int]:
+    """Identity of an episode result: (variant hash, budget, seed, episode, planner-noise rep)."""
+    return (r.variant_hash, r.budget, int(r.seed), int(r.episode), int(r.noise_rep))
 
 
 def run_key(r: RunRecord) -> tuple[str, str, int]:
