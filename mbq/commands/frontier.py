@@ -7,6 +7,7 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
+from rich import box
 from rich.table import Table
 
 from mbq.commands.common import DEFAULT_DB, DbOption, console
@@ -41,12 +42,16 @@ def frontier(
         from mbq.report.render import cell_text
 
         tab = frontier_table(points)
-        t = Table(title=f"success-size frontier  [{data.inputs.source}]")
-        for c in tab.columns:
-            left = c in ("Budget", "Variant", "Family")
-            t.add_column(c, justify="left" if left else "right", no_wrap=c in ("Variant", "CI seeds", "CI episodes"))
+        t = Table(title=f"success-size frontier  [{data.inputs.source}]", box=box.SIMPLE_HEAD, pad_edge=False, padding=(0, 1), collapse_padding=True)
+        # the terminal shows the columns a reader compares; the written table (--out) has all of them
+        keep = [k for k, c in enumerate(tab.columns) if c not in ("Family", "Disk (MiB)")]
+        short = {"Size (MiB)": "MiB", "Episodes": "eps", "Seeds": "seeds", "Success": "succ", "Pareto": "★"}
+        for k in keep:
+            c = tab.columns[k]
+            t.add_column(short.get(c, c), justify="left" if c in ("Budget", "Variant") else "right",
+                         no_wrap=c in ("Variant", "CI seeds", "CI episodes"))
         for row in tab.rows:
-            cells = [cell_text(c) for c in row]
+            cells = [cell_text(row[k]) for k in keep]
             cells[-1] = "★" if row[-1] else ""
             t.add_row(*cells, style="bold" if row[-1] else None)
         console.print(t)
