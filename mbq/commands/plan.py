@@ -62,7 +62,7 @@ def plan(
     variant: Annotated[
         list[str], typer.Option("--variant", "-v", help="Variant name or bit-map file (repeatable).", show_default=False)
     ],
-    budget: Annotated[str, typer.Option("--budget", "-b", help="Budget name: bA, bB, bB_light, dinowm or one from --budgets.")],
+    budget: Annotated[str, typer.Option("--budget", "-b", help="Budget name: bA, bB, bB_light, dinowm (the original's rules: success at iteration end, batch oracle stop), the same with _nooracle (no oracle) or _anystep (success at any env step, per-episode oracle), or one from --budgets.")],
     seeds: Annotated[int, typer.Option("--seeds", min=1, max=10_000, help="Seeds 1..N.")] = 3,
     seed: Annotated[Optional[list[int]], typer.Option("--seed", help="Explicit seed (repeatable); overrides --seeds.")] = None,
     episodes: Annotated[int, typer.Option("--episodes", "-n", min=1, max=100_000, help="Episodes per seed.")] = 10,
