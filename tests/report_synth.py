@@ -82,8 +82,10 @@ def episodes(seed: int = 0, n_episodes: int = 10, names=None, budgets=("bA", "bB
 
 
 BUDGET_FIELDS = {
-    "bA": {"goal_H": 9, "opt_steps": 2, "max_iter": 2, "samples": 300, "topk": 30},
-    "bB": {"goal_H": 12, "opt_steps": 3, "max_iter": 3, "samples": 300, "topk": 30},
+    "bA": {"goal_H": 9, "opt_steps": 2, "max_iter": 2, "samples": 300, "topk": 30, "success_at": "iteration_end",
+           "oracle_stop": "batch"},
+    "bB": {"goal_H": 12, "opt_steps": 3, "max_iter": 3, "samples": 300, "topk": 30, "success_at": "iteration_end",
+           "oracle_stop": "batch"},
 }
 
 

@@ -101,6 +101,14 @@ def test_markdown_report_with_png_figures(full_db, tmp_path):
     assert "## Provenance" in md and "| mixed\\_int4 |" in md
 
 
+def test_provenance_states_each_budgets_judging_rules(own_db, tmp_path):
+    out = tmp_path / "md"
+    r = mbq("report", "--markdown", "--out", out, "--resamples", 100, "--db", own_db)
+    assert r.exit_code == 0, r.output
+    prov = (out / "report.md").read_text().split("## Provenance")[1]
+    assert prov.count("success judged at iteration\\_end, oracle stop batch") == 2  # bA and bB
+
+
 def test_one_table_to_stdout_for_pasting(full_db):
     r = mbq("report", "--only", "paired-effects", "--latex", "--resamples", 100, "--db", full_db)
     assert r.exit_code == 0, r.output

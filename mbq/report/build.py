@@ -14,6 +14,7 @@ from typing import Any, Callable, Sequence
 
 from mbq import __version__
 from mbq.errors import ConfigError, MbqError, UnknownNameError
+from mbq.records import budget_rules
 from mbq.report import figures as F
 from mbq.report import tables as T
 from mbq.report.data import Missing, ReportData, ReportInputs
@@ -258,9 +259,17 @@ def provenance_items(inputs: ReportInputs, data: ReportData) -> list[tuple[str, 
     items.append(("Code version", ", ".join(map(str, cv)) if cv else f"not recorded per run; report by mbq {__version__}"))
     budgets = sorted({r.budget for r in data.episodes} | {r.budget for r in data.runs}, key=F.budget_sort_key)
     known = prov.get("budgets") or {}
+    renamed = prov.get("budget_renames") or {}
     for b in budgets:
         fields = known.get(b)
-        desc = ", ".join(f"{k}={v}" for k, v in fields.items() if k != "name") if isinstance(fields, dict) else "as imported"
+        if isinstance(fields, dict):
+            rules = budget_rules(fields).split("/")
+            desc = (f"success judged at {rules[0]}, oracle stop {rules[1]}; "
+                    + ", ".join(f"{k}={v}" for k, v in fields.items() if k not in ("name", "success_at", "oracle_stop")))
+            if b in renamed:
+                desc += f" (stored as {renamed[b]} before migration budget_rules)"
+        else:
+            desc = "as imported"
         items.append((f"Budget {b}", desc))
     for g in prov.get("goal_sets") or []:
         seeds = g.get("seeds") or []
