@@ -170,7 +170,7 @@ def test_a_valid_study_passes_the_fuzzed_checks():
 
 budget_tables = st.dictionaries(
     st.sampled_from(["goal_H", "opt_steps", "max_iter", "samples", "topk", "var_scale", "alpha", "oracle_stop",
-                     "frameskip", "name", "bogus"]),
+                     "success_at", "frameskip", "name", "bogus"]),
     st.one_of(st.integers(-5, 10_000), st.floats(allow_nan=True, allow_infinity=True), st.booleans(), names),
     max_size=10,
 )
@@ -179,8 +179,9 @@ budget_tables = st.dictionaries(
 num = st.one_of(st.integers(-1, 400), st.floats(-1, 5), st.sampled_from([math.nan, math.inf, True]))
 near_valid_budget = st.fixed_dictionaries(
     {"goal_H": st.integers(0, 6), "opt_steps": st.integers(0, 4), "max_iter": st.integers(0, 4)},
-    optional={"samples": num, "topk": num, "var_scale": num, "alpha": num, "oracle_stop": st.one_of(st.booleans(), num),
-              "frameskip": num},
+    optional={"samples": num, "topk": num, "var_scale": num, "alpha": num,
+              "oracle_stop": st.one_of(st.booleans(), num, st.sampled_from(["none", "batch", "episode", "all"])),
+              "success_at": st.one_of(num, st.sampled_from(["iteration_end", "any_step", "end"])), "frameskip": num},
 )
 budget_docs = st.one_of(
     st.dictionaries(st.sampled_from(["budgets", "t", "x"]), st.dictionaries(names, budget_tables, max_size=3), max_size=2),
@@ -200,6 +201,7 @@ def test_any_budget_document_parses_or_raises_an_mbq_error(doc):
     for b in budgets.values():  # what parses is a usable budget
         assert b.goal_H >= 1 and b.opt_steps >= 1 and b.max_iter >= 1 and 1 <= b.topk <= b.samples
         assert math.isfinite(b.var_scale) and math.isfinite(b.alpha)
+        assert b.oracle_stop in ("none", "batch", "episode") and b.success_at in ("iteration_end", "any_step")
 
 
 # ----------------------------------------------------------------------------------------------------

@@ -183,7 +183,9 @@ def throughput(model, budget: Budget, specs: Sequence[EpisodeSpec], *, loop: boo
     specs = list(specs)
     device = _model_device(model)
     t, c = time.perf_counter(), time.process_time()
-    batched = plan_episodes(model, specs, budget)
+    # each episode its own oracle batch (oracle_stop = "batch"), as in the per-episode loop below, so the
+    # two compare like with like; the other modes ignore the labels
+    batched = plan_episodes(model, specs, budget, batches=list(range(len(specs))))
     sync(device)
     wall, cpu = time.perf_counter() - t, time.process_time() - c
     loop_s = identical = None

@@ -74,7 +74,9 @@ def bench_planner(model: WorldModel, budget: Budget, specs: Sequence[EpisodeSpec
     """Time plan_episodes batched over `specs`, then (if loop) one call per episode; compare outcomes."""
     specs = list(specs)
     t = time.perf_counter()
-    batched = plan_episodes(model, specs, budget)
+    # each episode its own oracle batch (oracle_stop = "batch"), as in the per-episode loop below, so the
+    # two compare like with like; the other modes ignore the labels
+    batched = plan_episodes(model, specs, budget, batches=list(range(len(specs))))
     batched_s = time.perf_counter() - t
     loop_s = identical = None
     if loop:
