@@ -2,7 +2,8 @@
 
 A budget holds every planner setting that is kept fixed within a comparison. The built-in budgets
 are the study's bA and bB, the strict replication's lighter bB (`bB_light`) and DINO-WM's own Wall
-defaults (`dinowm`). Users add budgets in TOML, in the same form a study file uses::
+defaults (`dinowm`), each under the original's judging rules and as `<name>_nooracle` and
+`<name>_anystep` (see `RULE_SUFFIXES`). Users add budgets in TOML, in the same form a study file uses::
 
     [budgets.tiny]        # one table per budget; the table name is the budget name
     goal_H = 2            # planning horizon in model steps (required)
