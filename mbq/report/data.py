@@ -47,9 +47,11 @@ class ReportInputs:
     budgets: Sequence[str] | None = None
     seed: int = stats.DEFAULT_SEED
     n_resamples: int = stats.DEFAULT_RESAMPLES
+    level: float = stats.DEFAULT_LEVEL
     size_tolerance: float = DEFAULT_SIZE_TOLERANCE
     title: str = "mbq study report"
     source: str | None = None  # which registry source the records came from, for the provenance
+    rep_episodes: Sequence[EpisodeRecord] = ()  # every planner-noise rep (only when some rep > 0), for the noise split
 
 
 class ReportData:
@@ -91,7 +93,7 @@ class ReportData:
     def points(self) -> list[FrontierPoint]:
         """One point per (variant, budget): run-level success and CI (mbq.stats), sizes, Pareto flag."""
         self.require_results()
-        summary = stats.run_level_summary(self.runs)
+        summary = stats.run_level_summary(self.runs, level=self.inputs.level)
         infos = {v.content_hash: v for v in self.index.variants}
         raw = []
         for s in summary:
@@ -106,10 +108,18 @@ class ReportData:
                 out.append(FrontierPoint(
                     variant=v.name, variant_hash=v.content_hash, family=v.family, budget=budget, size_mib=size,
                     disk_bytes=v.disk_bytes, success=s.mean, ci_low=s.ci_low, ci_high=s.ci_high, n_seeds=s.n_seeds,
-                    pareto=flag, encoder_bits=v.encoder_bits, predictor_bits=v.predictor_bits,
-                    retention_pct=v.retention_pct, retention_order=v.retention_order,
+                    pareto=flag, n_episodes=s.n_episodes, n_successes=s.n_successes, ep_low=s.ep_low,
+                    ep_high=s.ep_high, seeds_agree=s.seeds_agree, level=s.level, encoder_bits=v.encoder_bits,
+                    predictor_bits=v.predictor_bits, retention_pct=v.retention_pct, retention_order=v.retention_order,
                 ))
         return out
+
+    @property
+    def interval(self) -> str:
+        """Which success interval the figures draw: "episodes" (Wilson) for mbq's own runs, whose seeds
+        only draw start-goal pairs, "seeds" (t over seed means) for imported results, whose seeds may be
+        training or planner seeds that differ systematically."""
+        return "episodes" if self.inputs.source in (None, "mbq") else "seeds"
 
     def sized_points(self) -> list[FrontierPoint]:
         pts = [p for p in self.points if p.size_mib is not None]
@@ -131,7 +141,7 @@ class ReportData:
         """The study's default comparisons with Holm-adjusted p values (as `mbq stats all`)."""
         self._need_episodes()
         table = stats.study_table(self.episodes, self.index, seed=self.inputs.seed,
-                                  n_resamples=self.inputs.n_resamples)
+                                  n_resamples=self.inputs.n_resamples, level=self.inputs.level)
         if not table.rows and not self.declared_results():
             raise Missing("no default comparison has data (mixed_intB with uniform_intB at one budget, or an "
                           "asymmetric eEpP with uniform_int4/mixed_int4): run e.g. "
@@ -170,7 +180,7 @@ class ReportData:
         out = []
         for va, vb in self._declared_pairs():
             comp = stats.compare_paired(self.episodes, va, vb, pooled=False, seed=self.inputs.seed,
-                                        n_resamples=self.inputs.n_resamples)
+                                        n_resamples=self.inputs.n_resamples, level=self.inputs.level)
             out += [r for r in comp.per_budget if (va.content_hash, vb.content_hash, r.budget) not in have]
         return out
 
@@ -216,7 +226,7 @@ class ReportData:
             hashes = {r.variant_hash for r in self.episodes if r.budget == budget}
             infos = [v for v in self.index.variants if v.content_hash in hashes]
             infos.sort(key=lambda v: variant_sort_key(pts[(v.content_hash, budget)]) if (v.content_hash, budget) in pts else (99,))
-            out.append(stats.difficulty_bins(self.episodes, infos, budget))
+            out.append(stats.difficulty_bins(self.episodes, infos, budget, level=self.inputs.level))
         return out
 
     @cached_property
@@ -224,10 +234,11 @@ class ReportData:
         """Spearman rho between run-level success and each divergence signal."""
         self.require_results()
         try:
-            res = stats.mechanistic(self.runs, seed=self.inputs.seed, n_resamples=self.inputs.n_resamples)
+            res = stats.mechanistic(self.runs, self.episodes, seed=self.inputs.seed,
+                                    n_resamples=self.inputs.n_resamples, level=self.inputs.level)
         except MbqError as e:
             raise Missing(str(e)) from e
-        if not any(r.rho is not None for r in res.rows):
+        if not any(r.rho is not None for r in res.rows if not r.definitional):
             if not any(r.n_points >= 2 for r in res.rows):
                 raise Missing("no run-level divergence signals: `mbq plan` records them per episode; "
                               "for imported results add `--mech FILE` to `mbq import outcomes`")
@@ -261,14 +272,81 @@ class ReportData:
                 res = None
                 if self.episodes:
                     r = stats.paired_result(self.episodes, infos[lo.variant_hash], infos[hi.variant_hash], budget,
-                                            seed=self.inputs.seed, n_resamples=self.inputs.n_resamples)
+                                            seed=self.inputs.seed, n_resamples=self.inputs.n_resamples,
+                                            level=self.inputs.level)
                     res = r if r.stats.n_units else None
                 out.append((lo, hi, res))
         if not out:
-            raise Missing(f"no two variants of different families lie within {tol:.0%} of each other's size; "
-                          "plan a variant of matching size, e.g. `mbq plan --variant e8p4 --budget bA`")
+            raise Missing(f"no two variants of different families lie within {tol:.0%} of each other's size"
+                          f"{self._nearest_pair_note(pts)}; plan a variant of another family whose size "
+                          "(`mbq quantize VARIANT` prints it) lies within that tolerance of one already planned")
         out.sort(key=lambda t: (budget_sort_key(t[0].budget), t[0].size_mib))
         return out
+
+    @staticmethod
+    def _nearest_pair_note(pts: Sequence[FrontierPoint]) -> str:
+        """The closest pair of different families, so the reader sees how far off the nearest one is."""
+        best = None
+        for a in pts:
+            for b in pts:
+                if a.family != b.family and a.size_mib <= b.size_mib and a.variant_hash != b.variant_hash:
+                    gap = b.size_mib / a.size_mib - 1 if a.size_mib > 0 else float("inf")
+                    if best is None or gap < best[0]:
+                        best = (gap, a, b)
+        if best is None:
+            return ""
+        gap, a, b = best
+        return (f" (the nearest pair, {a.variant} at {a.size_mib:.3g} MiB and {b.variant} at {b.size_mib:.3g} MiB, "
+                f"is {gap:.0%} apart)")
+
+    # -- noise and power ---------------------------------------------------------------------------
+
+    @cached_property
+    def noise_splits(self) -> list[Any]:
+        """Goal-sampling vs planner-noise variance per (variant, budget) planned with noise reps."""
+        self.require_results()
+        want = None if self.inputs.budgets is None else set(self.inputs.budgets)
+        eps = [r for r in self.inputs.rep_episodes if want is None or r.budget in want]
+        if not stats.has_noise_reps(eps):
+            raise Missing("no goal was planned with more than one planner noise seed: run e.g. "
+                          "`mbq plan --variant fp32 --budget bA --noise-reps 3`")
+        from mbq.report.figures import budget_sort_key
+
+        cells = sorted({(r.variant_hash, r.budget) for r in eps if r.noise_rep},
+                       key=lambda c: (budget_sort_key(c[1]), c[0]))
+        out = []
+        for h, b in cells:
+            try:
+                out.append(stats.variance_split(eps, h, b, seed=self.inputs.seed, n_resamples=self.inputs.n_resamples,
+                                                level=self.inputs.level))
+            except MbqError:
+                continue  # reps of a single goal: nothing to split
+        if not out:
+            raise Missing("no variant has two goals planned with two or more noise reps: run e.g. "
+                          "`mbq plan --variant fp32 --budget bA --noise-reps 3`")
+        from mbq.report.figures import variant_sort_key
+
+        pts = {(p.variant_hash, p.budget): p for p in self.points}
+        return sorted(out, key=lambda r: (budget_sort_key(r.budget),
+                                          variant_sort_key(pts[(r.variant_hash, r.budget)])
+                                          if (r.variant_hash, r.budget) in pts else (99,)))
+
+    @cached_property
+    def episodes_needed(self) -> list[tuple[str, int, int, float]]:
+        """(budget, discordant pairs, pairs, discordance rate) over the default comparisons' shared units."""
+        rows = [r.result for r in self.study.rows] + list(self.declared_results())
+        out: dict[str, list[int]] = {}
+        for r in rows:
+            c = out.setdefault(r.budget, [0, 0])
+            c[0] += r.stats.a_only + r.stats.b_only
+            c[1] += r.stats.n_units
+        res = [(b, k, n, k / n) for b, (k, n) in out.items() if n > 0 and k > 0]
+        if not res:
+            raise Missing("no paired comparison has a discordant pair yet, so the discordance rate that sets "
+                          "the episodes a difference needs is unknown; plan two variants on the same goals")
+        from mbq.report.figures import budget_sort_key
+
+        return sorted(res, key=lambda t: budget_sort_key(t[0]))
 
     # -- selections for figures --------------------------------------------------------------------
 
