@@ -33,7 +33,7 @@ FIELDS: tuple[str, ...] = (
     "variant", "variant_hash",
     "budget", "budget_hash", "budget_settings",
     "goal_set", "layout",
-    "seed", "episode", "noise_seed",
+    "seed", "noise_rep", "episode", "noise_seed",
     "start_x", "start_y", "goal_x", "goal_y", "init_dist",
     "success", "final_dist", "final_x", "final_y",
     "mpc_iters", "env_steps", "forward_passes", "wall_time_s_batch_share",
@@ -113,9 +113,9 @@ def _records(reg, *, budget=None, variant=None, goal_set=None, model=None) -> li
             "variant": var.name, "variant_hash": var.content_hash,
             "budget": bud.name, "budget_hash": bud.content_hash, "budget_settings": bud.fields_json,
             "goal_set": gs.name, "layout": goal.layout_json if goal.layout_json not in (None, "", "{}") else gs.layout_json,
-            "seed": run.seed, "episode": ep.episode,
-            # stored with the episode since migration 4; for older episodes recomputed with the current rule
-            "noise_seed": ep.noise_seed if ep.noise_seed is not None else episode_noise_seed(gs.name, run.seed, ep.episode),
+            "seed": run.seed, "noise_rep": run.noise_rep, "episode": ep.episode,
+            # stored with the episode since migration 5; for older episodes recomputed with the current rule
+            "noise_seed": ep.noise_seed if ep.noise_seed is not None else episode_noise_seed(gs.name, run.seed, ep.episode, run.noise_rep),
             "start_x": goal.start_x, "start_y": goal.start_y, "goal_x": goal.goal_x, "goal_y": goal.goal_y,
             "init_dist": ep.init_dist,
             "success": bool(ep.success), "final_dist": ep.final_dist, "final_x": ep.final_x, "final_y": ep.final_y,

@@ -74,10 +74,14 @@ def plan(
     variant: Annotated[
         list[str], typer.Option("--variant", "-v", help="Variant name or bit-map file (repeatable).", show_default=False)
     ],
-    budget: Annotated[str, typer.Option("--budget", "-b", help="Budget name: bA, bB, bB_light, dinowm or one from --budgets.")],
+    budget: Annotated[str, typer.Option("--budget", "-b", help="Budget name: bA, bB, bB_light, dinowm (the original's rules: success at iteration end, batch oracle stop), the same with _nooracle (no oracle) or _anystep (success at any env step, per-episode oracle), or one from --budgets.")],
     seeds: Annotated[int, typer.Option("--seeds", min=1, max=10_000, help="Seeds 1..N.")] = 3,
     seed: Annotated[Optional[list[int]], typer.Option("--seed", help="Explicit seed (repeatable); overrides --seeds.")] = None,
     episodes: Annotated[int, typer.Option("--episodes", "-n", min=1, max=100_000, help="Episodes per seed.")] = 10,
+    noise_reps: Annotated[int, typer.Option(
+        "--noise-reps", min=1, max=100,
+        help="Plan each goal K times, each with its own planner noise seed (rep 0 is the usual one); the reps "
+             "feed `mbq stats variance`.")] = 1,
     model: ModelOption = "default",
     goals: Annotated[
         str,
@@ -130,7 +134,7 @@ def plan(
         with Progress(*columns, console=console, transient=False) as progress:
             outcome = plan_cells(
                 reg, model_ref=model, variants=variant, budget=b, seeds=seed_ids, n_episodes=episodes,
-                goal_set=goals, progress=_RichProgress(progress, estimate),
+                goal_set=goals, progress=_RichProgress(progress, estimate), noise_reps=noise_reps,
             )
         for note in outcome.notes:
             console.print(f"[dim]{note}[/]")
@@ -186,7 +190,8 @@ def _summary_table(summaries, title: str) -> Table:
         t.add_column(col, justify="left" if col == "state" else "right", no_wrap=True)
     for r in summaries:
         t.add_row(
-            str(r.run.id), r.variant, r.budget, r.goal_set, str(r.run.seed), r.run.state, f"{r.n_done}/{r.run.n_episodes}",
+            str(r.run.id), r.variant, r.budget, r.goal_set, str(r.run.seed) + (f" rep {r.run.noise_rep}" if r.run.noise_rep else ""),
+            r.run.state, f"{r.n_done}/{r.run.n_episodes}",
             _fmt(r.success_rate), _fmt(r.mean_final_dist), _fmt(r.mean_wall_time_s),
         )
     if len(summaries) > 1:
@@ -225,6 +230,7 @@ def _run_doc(r) -> dict:
     return {
         "id": rr.id, "variant": r.variant, "variant_hash": r.variant_hash, "aliases": list(r.aliases),
         "budget": r.budget, "goal_set": r.goal_set, "model": r.model, "model_hash": r.model_hash, "seed": rr.seed,
+        "noise_rep": rr.noise_rep,
         "state": rr.state, "episodes_done": r.n_done, "episodes_asked": rr.n_episodes, "successes": r.n_success,
         "success_rate": r.success_rate, "mean_final_dist": r.mean_final_dist,
         "mean_wall_time_s_batch_share": r.mean_wall_time_s, "attempt": rr.attempt, "code_version": rr.code_version,
