@@ -40,7 +40,7 @@ import torch
 from mbq.bench.machine import MachineInfo, machine_info
 from mbq.bench.measure import RolloutRate, Throughput, matmul_peak, matmul_rates, rollout_rate, rollout_ratio, throughput
 from mbq.errors import ConfigError, InputError, MbqError
-from mbq.plan import Budget, get_budget
+from mbq.plan import BUILTIN_BUDGETS, Budget, get_budget
 from mbq.plan.bench import bench_specs
 
 FULL_VARIANTS = ("fp32", "fp16", "uniform_int8", "uniform_int4", "w8a8")
@@ -265,12 +265,12 @@ def plan_peak_rss(ckpt: Path, budget: Budget, episodes: int, folder: Path) -> in
     budgets = folder / "budgets.toml"
     s = budget.settings()
     lines = [f"[budgets.{budget.name}]"] + [
-        f"{k} = {str(v).lower() if isinstance(v, bool) else v}" for k, v in s.items()
+        f"{k} = {json.dumps(v)}" for k, v in s.items()  # JSON scalars are TOML scalars (true, 1.0, "none")
     ]
     budgets.write_text("\n".join(lines) + "\n")
     args = ["plan", "--model", str(ckpt), "--variant", "fp32", "--budget", budget.name, "--seed", "1",
             "--episodes", str(episodes), "--db", str(folder / "rss.db")]
-    if budget.name not in ("bA", "bB", "bB_light", "dinowm"):
+    if budget.name not in BUILTIN_BUDGETS:
         args += ["--budgets", str(budgets)]
     res = _run_child({"mode": "cli", "args": args, "threads": torch.get_num_threads()}, folder, "plan-rss")
     if res["exit_code"] != 0:
