@@ -8,6 +8,8 @@ Public API:
     sample_layout(rng) -> Layout                                         W in [20, 45), D in [10, 55)
     Layout(wall_x=32, door_y=30); check_states; distance; is_success; SUCCESS_RADIUS = 4.5
     WallEnv, registered with Gymnasium as "mbq/Wall-v0"
+    mbq.env.pusht: the PushT world (PushTWorlds, rollout_batch, render_batch, is_success, PushTEnv
+        registered as "mbq/PushT-v0"; imported on demand, it needs pymunk)
     mbq.env.data: generate_dataset, save_dataset, load_dataset (imported on demand)
 """
 
@@ -33,9 +35,13 @@ from mbq.env.wall import (
 )
 
 ENV_ID = "mbq/Wall-v0"
+PUSHT_ENV_ID = "mbq/PushT-v0"
 
 if ENV_ID not in _gym.registry:
     _gym.register(id=ENV_ID, entry_point="mbq.env.wall:WallEnv")
+if PUSHT_ENV_ID not in _gym.registry:
+    # 300 steps: what the original's gym id declares; planning steps mbq.env.pusht directly, without it
+    _gym.register(id=PUSHT_ENV_ID, entry_point="mbq.env.pusht:PushTEnv", max_episode_steps=300)
 
 __all__ = [
     "CANVAS",
@@ -43,6 +49,7 @@ __all__ = [
     "DEFAULT_LAYOUT",
     "DOT_SIGMA",
     "ENV_ID",
+    "PUSHT_ENV_ID",
     "SUCCESS_RADIUS",
     "Layout",
     "WallEnv",
