@@ -10,10 +10,13 @@ Public API:
     WallEnv, registered with Gymnasium as "mbq/Wall-v0"
     mbq.env.pusht: the PushT world (PushTWorlds, rollout_batch, render_batch, is_success, PushTEnv
         registered as "mbq/PushT-v0"; imported on demand, it needs pymunk)
+    Task, get_task(name), task_names(): every world behind one protocol (mbq.env.base); "wall", "pusht"
     mbq.env.data: generate_dataset, save_dataset, load_dataset (imported on demand)
 """
 
 import gymnasium as _gym
+
+from mbq.env.base import BatchSim, Task, get_task, register_task, task_names
 
 from mbq.env.wall import (
     CANVAS,
@@ -44,6 +47,11 @@ if PUSHT_ENV_ID not in _gym.registry:
     _gym.register(id=PUSHT_ENV_ID, entry_point="mbq.env.pusht:PushTEnv", max_episode_steps=300)
 
 __all__ = [
+    "BatchSim",
+    "Task",
+    "get_task",
+    "register_task",
+    "task_names",
     "CANVAS",
     "DEFAULT_IMG_SIZE",
     "DEFAULT_LAYOUT",

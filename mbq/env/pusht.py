@@ -604,12 +604,88 @@ class PushTEnv(gym.Env):
         return None
 
 
+# ---- PushT as a Task (mbq.env.base)
+
+
+def _draw_state_rng(rng: np.random.Generator) -> np.ndarray:
+    """A reset state in the original's ranges drawn from a numpy Generator (same order as _draw_state)."""
+    return np.array(
+        [
+            rng.integers(50, 450),
+            rng.integers(50, 450),
+            rng.integers(100, 400),
+            rng.integers(100, 400),
+            rng.standard_normal() * 2 * np.pi - np.pi,
+            0.0,
+            0.0,
+        ],
+        dtype=np.float64,
+    )
+
+
+class PushTTask:
+    """PushT behind mbq.env.base.Task. No task parameters (None). `simulate` opens one pymunk world per
+    episode (`PushTWorlds`): its `states` are the starts after the original's one applying substep."""
+
+    name = "pusht"
+    state_names = STATE_NAMES
+    proprio_index = PROPRIO_INDEX
+    action_dim = 2
+    default_img_size = DEFAULT_IMG_SIZE
+
+    @staticmethod
+    def _no_params(params: Any) -> None:
+        if isinstance(params, list):
+            if any(p is not None for p in params):
+                raise InputError("PushT takes no task parameters")
+        elif params is not None:
+            raise InputError(f"PushT takes no task parameters, got {params!r}")
+
+    def default_params(self) -> None:
+        return None
+
+    def sample_params(self, rng: np.random.Generator) -> None:
+        return None
+
+    def sample_start_goal(self, rng: np.random.Generator, params: Any = None) -> tuple[np.ndarray, np.ndarray]:
+        """The `random_state` goal source's ranges (start, then goal) drawn from `rng`; the faithful
+        RandomState(seed) version is `sample_start_goal(seed)` of this module."""
+        self._no_params(params)
+        return _draw_state_rng(rng), _draw_state_rng(rng)
+
+    def check_states(self, states: Any, params: Any = None) -> np.ndarray:
+        self._no_params(params)
+        return check_states(states)
+
+    def simulate(self, starts: Any, params: Any = None) -> PushTWorlds:
+        self._no_params(params)
+        return PushTWorlds(starts)
+
+    def step_batch(self, states: Any, actions: Any, params: Any = None) -> np.ndarray:
+        self._no_params(params)
+        return step_batch(states, actions)
+
+    def render_batch(self, states: Any, img_size: int = DEFAULT_IMG_SIZE, params: Any = None) -> np.ndarray:
+        self._no_params(params)
+        return render_batch(states, img_size)
+
+    def is_success(self, states: Any, goals: Any) -> np.ndarray:
+        return is_success(states, goals)
+
+    def distance(self, states: Any, goals: Any) -> np.ndarray:
+        return state_dist(states, goals)
+
+    def proprio(self, states: Any) -> np.ndarray:
+        return proprio(states)
+
+
 __all__ = [
     "DEFAULT_IMG_SIZE",
     "PROPRIO_INDEX",
     "STATE_DIM",
     "STATE_NAMES",
     "PushTEnv",
+    "PushTTask",
     "PushTWorlds",
     "apply_states",
     "check_states",

@@ -579,3 +579,88 @@ class WallEnv(gym.Env):
         if self.render_mode == "rgb_array":
             return self._visual.copy() if self._visual is not None else self._obs()["visual"].copy()
         return None
+
+
+# ---- the Wall as a Task (mbq.env.base): the functions above, unchanged, behind the protocol
+
+
+class _WallSim:
+    """A BatchSim over step_batch: the Wall's state is the dot's position, nothing else carries over."""
+
+    def __init__(self, starts: np.ndarray, wall_x: np.ndarray, door_y: np.ndarray):
+        self._s = starts.astype(np.float64, copy=True)
+        self._w, self._d = wall_x, door_y
+
+    @property
+    def states(self) -> np.ndarray:
+        return self._s.copy()
+
+    def step(self, actions: Any, mask: Any = None) -> np.ndarray:
+        live = np.arange(len(self._s)) if mask is None else np.flatnonzero(np.asarray(mask, dtype=bool))
+        a = _as_points(actions, "actions")
+        if a.shape != self._s.shape:
+            raise InputError(f"actions must have shape {self._s.shape}, got {a.shape}")
+        if live.size:
+            self._s[live] = step_batch(self._s[live], a[live], self._w[live], self._d[live])
+        return self.states
+
+
+class WallTask:
+    """The Wall world behind mbq.env.base.Task. Task parameters: a `Layout` (or anything Layout.parse
+    takes) per episode or one for all. State = proprio = the dot's (x, y)."""
+
+    name = "wall"
+    state_names = ("x", "y")
+    proprio_index = (0, 1)
+    action_dim = 2
+    default_img_size = DEFAULT_IMG_SIZE
+
+    @staticmethod
+    def _layouts(params: Any, n: int) -> tuple[np.ndarray, np.ndarray]:
+        from mbq.env.base import per_episode
+
+        lays = [Layout.parse(p) for p in per_episode(params, n)]
+        return (np.array([l.wall_x for l in lays], dtype=np.int64), np.array([l.door_y for l in lays], dtype=np.int64))
+
+    def default_params(self) -> Layout:
+        return DEFAULT_LAYOUT
+
+    def sample_params(self, rng: np.random.Generator) -> Layout:
+        return sample_layout(rng)
+
+    def sample_start_goal(self, rng: np.random.Generator, params: Any = None) -> tuple[np.ndarray, np.ndarray]:
+        return sample_start_goal(rng, params)
+
+    def check_states(self, states: Any, params: Any = None) -> np.ndarray:
+        s = _as_points(states, "a state")
+        if isinstance(params, list):
+            flat = s.reshape(-1, 2)
+            w, d = self._layouts(params, flat.shape[0])
+            for i in range(flat.shape[0]):
+                check_states(flat[i], (int(w[i]), int(d[i])))
+            return s
+        return check_states(s, params)
+
+    def simulate(self, starts: Any, params: Any = None) -> _WallSim:
+        s = _as_points(starts, "states").reshape(-1, 2)
+        w, d = self._layouts(params, s.shape[0])
+        return _WallSim(s, w, d)
+
+    def step_batch(self, states: Any, actions: Any, params: Any = None) -> np.ndarray:
+        s = _as_points(states, "states")
+        w, d = self._layouts(params, s.reshape(-1, 2).shape[0])
+        return step_batch(s, actions, w, d)
+
+    def render_batch(self, states: Any, img_size: int = DEFAULT_IMG_SIZE, params: Any = None) -> np.ndarray:
+        s = _as_points(states, "states").reshape(-1, 2)
+        w, d = self._layouts(params, s.shape[0])
+        return render_batch(s, img_size, w, d)
+
+    def is_success(self, states: Any, goals: Any) -> np.ndarray:
+        return is_success(states, goals)
+
+    def distance(self, states: Any, goals: Any) -> np.ndarray:
+        return distance(states, goals)
+
+    def proprio(self, states: Any) -> np.ndarray:
+        return np.asarray(states)[..., list(self.proprio_index)]

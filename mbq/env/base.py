@@ -1,0 +1,129 @@
+"""What a world is to the rest of mbq: the `Task` protocol and the task registry `get_task(name)`.
+
+A Task bundles one world's rules behind one interface (the shape issue #17 asks for): drawing start
+and goal states from an explicit rng and the task's parameters, checking user-given states, stepping
+and rendering batches of episodes, the success test, and the layout of its state and proprio vectors.
+The planner, the oracle, data generation and goals can then reach a world only through a Task.
+
+Task parameters are per episode and task-specific (the Wall's door layout, `Layout`; PushT has none:
+None). Batch functions take `params` as one value for all episodes or a sequence with one per episode.
+
+Tasks are registered by name with a "module:attribute" entry point and imported on first use, so the
+Wall never pays for PushT's pymunk import.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any, Protocol, Sequence, runtime_checkable
+
+import numpy as np
+
+from mbq.errors import InputError, UnknownNameError
+
+
+@runtime_checkable
+class BatchSim(Protocol):
+    """N episodes of one world executing together (the world's own state, e.g. pymunk's contact cache,
+    carries over between steps).
+
+    states: (N, state_dim) the current states; step(actions (N, action_dim), mask=None (N,) bool) steps
+    the masked episodes (all by default) by one env step and returns the new (N, state_dim) states.
+    """
+
+    @property
+    def states(self) -> np.ndarray: ...
+
+    def step(self, actions: Any, mask: Any = None) -> np.ndarray: ...
+
+
+@runtime_checkable
+class Task(Protocol):
+    """One world, as the planner, the data generators and the goal sampler see it.
+
+    Attributes:
+        name: the registry name ("wall", "pusht").
+        state_names: the names of the state vector's entries (state_dim = len(state_names)).
+        proprio_index: which state entries form the proprio vector.
+        action_dim: raw env action width.
+        default_img_size: the model resolution images are rendered at by default.
+    """
+
+    name: str
+    state_names: tuple[str, ...]
+    proprio_index: tuple[int, ...]
+    action_dim: int
+    default_img_size: int
+
+    def default_params(self) -> Any:
+        """The task parameters of the fixed setting (Wall: the default layout; PushT: None)."""
+
+    def sample_params(self, rng: np.random.Generator) -> Any:
+        """Randomised task parameters drawn from `rng` (the Wall's random layouts; PushT: None)."""
+
+    def sample_start_goal(self, rng: np.random.Generator, params: Any = None) -> tuple[np.ndarray, np.ndarray]:
+        """One (start, goal) pair of (state_dim,) float64 states, drawn from `rng` under `params`."""
+
+    def check_states(self, states: Any, params: Any = None) -> np.ndarray:
+        """Validate user-given (..., state_dim) states; raises mbq.errors.InputError; returns float64."""
+
+    def simulate(self, starts: Any, params: Any = None) -> BatchSim:
+        """A BatchSim of N episodes starting from (N, state_dim) `starts` under per-episode `params`."""
+
+    def step_batch(self, states: Any, actions: Any, params: Any = None) -> np.ndarray:
+        """One env step from each of N states (N, state_dim) under (N, action_dim) actions."""
+
+    def render_batch(self, states: Any, img_size: int, params: Any = None) -> np.ndarray:
+        """(N, state_dim) states -> uint8 images (N, img_size, img_size, 3)."""
+
+    def is_success(self, states: Any, goals: Any) -> np.ndarray:
+        """(..., state_dim) states against goals -> (...,) bool."""
+
+    def distance(self, states: Any, goals: Any) -> np.ndarray:
+        """(..., state_dim) -> (...,) float64: the task's distance between states (for diagnostics)."""
+
+    def proprio(self, states: Any) -> np.ndarray:
+        """(..., state_dim) -> (..., len(proprio_index)) the proprio part of the states."""
+
+
+_REGISTRY: dict[str, str] = {
+    "wall": "mbq.env.wall:WallTask",
+    "pusht": "mbq.env.pusht:PushTTask",
+}
+_INSTANCES: dict[str, Task] = {}
+
+
+def register_task(name: str, entry_point: str) -> None:
+    """Register a Task class by name, as "module:ClassName" (imported and instantiated on first use)."""
+    if not isinstance(name, str) or not name or ":" not in entry_point:
+        raise ValueError("register_task needs a name and an entry point 'module:ClassName'")
+    _REGISTRY[name] = entry_point
+    _INSTANCES.pop(name, None)
+
+
+def task_names() -> list[str]:
+    """The registered task names, sorted."""
+    return sorted(_REGISTRY)
+
+
+def get_task(name: str) -> Task:
+    """The registered Task called `name`; raises UnknownNameError listing the valid names."""
+    if name not in _REGISTRY:
+        raise UnknownNameError("environment", str(name), task_names())
+    if name not in _INSTANCES:
+        module, attr = _REGISTRY[name].split(":")
+        _INSTANCES[name] = getattr(importlib.import_module(module), attr)()
+    return _INSTANCES[name]
+
+
+def per_episode(params: Any, n: int) -> list[Any]:
+    """`params` as a list of n per-episode values: a list must hold exactly n; anything else (None, a
+    Layout, a tuple) is one value for every episode."""
+    if isinstance(params, list):
+        if len(params) != n:
+            raise InputError(f"task parameters: got {len(params)} for {n} episodes")
+        return list(params)
+    return [params] * n
+
+
+__all__ = ["BatchSim", "Task", "get_task", "per_episode", "register_task", "task_names"]
