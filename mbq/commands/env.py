@@ -1,4 +1,4 @@
-"""`mbq env render` (a PNG of a start/goal pair and a trajectory) and `mbq data wall` (a dataset).
+"""`mbq env render` (a PNG of a start/goal pair and a trajectory), `mbq data wall` and `mbq data pusht` (datasets).
 
 The core (mbq.env) is imported inside the commands so that `mbq --help` stays fast; matplotlib is
 used here only, never by the core.
@@ -168,6 +168,57 @@ def data_wall(
         f"door episodes {m['door_episodes']} (crossing {m['door_crossed']}); episodes visiting both rooms {m['crossed']}\n"
         f"action mean {_pair(st.action_mean)} std {_pair(st.action_std)}; "
         f"proprio mean {_pair(st.proprio_mean)} std {_pair(st.proprio_std)}\n"
+        f"content hash {digest}",
+        highlight=False,
+        soft_wrap=True,
+    )
+
+
+@data_app.command("pusht")
+def data_pusht(
+    episodes: Annotated[int, typer.Option("--episodes", "-n", min=1, max=1_000_000, help="Number of episodes.")] = 400,
+    length: Annotated[int, typer.Option("--length", "-T", min=1, max=10_000, help="Actions per episode (T + 1 frames).")] = 50,
+    seed: Annotated[int, typer.Option("--seed", min=0, help="Seed of the whole dataset.")] = 0,
+    out: Annotated[Path, typer.Option("--out", "-o", dir_okay=False, help="safetensors file to write.")] = Path(
+        "pusht-data.safetensors"
+    ),
+    img_size: Annotated[int, typer.Option("--img-size", min=8, max=512, help="Image side.")] = 64,
+    scripted_share: Annotated[
+        float,
+        typer.Option("--scripted-share", min=0.0, max=1.0, help="Share of episodes from the scripted pushing policy (the rest: random actions)."),
+    ] = 0.7,
+) -> None:
+    """Generate PushT trajectories (random actions and a scripted policy that pushes the block) with images and statistics."""
+    from mbq.env.pusht_data import generate_dataset, save_dataset
+
+    frames = episodes * (length + 1)
+    est = frames * img_size * img_size * 3
+    if est > 8 * 2**30:
+        raise InputError(f"{episodes} x {length + 1} frames at {img_size}px would need {est / 2**30:.1f} GiB; ask for fewer")
+    t0 = time.perf_counter()
+    columns = (
+        TextColumn("{task.description:<9}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), TimeRemainingColumn()
+    )
+    with Progress(*columns, console=console, transient=False) as progress:
+        tasks: dict[str, int] = {}
+
+        def report(stage: str, done: int, total: int) -> None:
+            if stage not in tasks:
+                tasks[stage] = progress.add_task(stage, total=total)
+            progress.update(tasks[stage], completed=done)
+
+        ds = generate_dataset(episodes, length, seed, img_size=img_size, scripted_share=scripted_share, progress=report)
+        digest = save_dataset(ds, out)
+    m, st = ds.meta, ds.stats
+    n_s, n_r = int(m["scripted"]), episodes - int(m["scripted"])
+    console.print(
+        f"wrote {out} ({out.stat().st_size / 2**20:.1f} MiB) in {time.perf_counter() - t0:.1f} s: {episodes} episodes x "
+        f"{length + 1} frames at {img_size}x{img_size} (pymunk {m['pymunk_version']})\n"
+        f"episodes that move the block: {int(m['moved'])}/{episodes} ({int(m['moved']) / episodes:.0%}); scripted "
+        f"{m['moved_scripted']}/{n_s}, random {m['moved_random']}/{n_r}\n"
+        f"action mean {_pair(st.action_mean)} std {_pair(st.action_std)} (units of 100 px)\n"
+        f"proprio mean {_pair(st.proprio_mean)} std {_pair(st.proprio_std)}\n"
+        f"state mean {_pair(st.state_mean)} std {_pair(st.state_std)}\n"
         f"content hash {digest}",
         highlight=False,
         soft_wrap=True,

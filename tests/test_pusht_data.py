@@ -1,0 +1,89 @@
+"""PushT data (mbq.env.pusht_data) and `mbq data pusht`: replayable, seeded, hashed, pushes the block."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from mbq.cli import app
+from mbq.env import pusht as P
+from mbq.env import pusht_data as D
+from mbq.errors import IntegrityError, InputError
+
+
+@pytest.fixture(scope="module")
+def small() -> D.PushTDataset:
+    return D.generate_dataset(12, 20, seed=3, img_size=16, scripted_share=0.5)
+
+
+def test_states_are_the_stored_actions_replayed(small):
+    assert small.states.shape == (12, 21, 7) and small.actions.shape == (12, 20, 2) and small.visual.shape == (12, 21, 16, 16, 3)
+    # the stored start is the applied one; replaying from it adds one more substep, so rebuild from the
+    # pre-apply starts: the generator draws them first from the seeded Generator
+    rng = np.random.default_rng(3)
+    rng.permutation(12)
+    starts = D._draw_starts(rng, 12)
+    np.testing.assert_array_equal(P.rollout_batch(starts, small.actions.astype(np.float64)), small.states)
+    np.testing.assert_array_equal(small.visual[:, 4], P.render_batch(small.states[:, 4], 16))
+    assert small.proprio.shape == (12, 21, 4)
+
+
+def test_seeded_and_scripted_pushes_move_the_block(small):
+    again = D.generate_dataset(12, 20, seed=3, img_size=16, scripted_share=0.5)
+    assert again.content_hash == small.content_hash
+    assert D.generate_dataset(12, 20, seed=4, img_size=16, scripted_share=0.5).content_hash != small.content_hash
+    assert int(small.scripted.sum()) == 6
+    moved = small.moved.astype(bool)
+    assert moved.tolist() == D.moved_block(small.states).tolist()
+    assert moved[small.scripted.astype(bool)].mean() > moved[~small.scripted.astype(bool)].mean()
+    st = small.stats
+    np.testing.assert_allclose(st.state_mean, small.states.reshape(-1, 7).mean(axis=0), rtol=1e-5)
+    assert st.proprio_mean.tolist() == st.state_mean[[0, 1, 5, 6]].tolist()
+
+
+def test_moved_block_detects_pose_changes():
+    s = np.zeros((3, 4, 7))
+    s[:, :, 2:4] = 200.0
+    s[1, 2, 2] += 1.5
+    s[2, 3, 4] = 2 * np.pi - 0.005  # wraps: 0.005 rad, not moved
+    assert D.moved_block(s).tolist() == [False, True, False]
+
+
+def test_save_load_and_damage(small, tmp_path):
+    path = tmp_path / "d.safetensors"
+    digest = D.save_dataset(small, path)
+    back = D.load_dataset(path)
+    assert back.content_hash == digest == small.content_hash and back.meta["pymunk_version"]
+    raw = bytearray(path.read_bytes())
+    raw[-5] ^= 0xFF
+    path.write_bytes(bytes(raw))
+    with pytest.raises(IntegrityError, match="content hash"):
+        D.load_dataset(path)
+    with pytest.raises(InputError, match="does not exist"):
+        D.load_dataset(tmp_path / "none.safetensors")
+
+
+def test_goals_are_25_steps_along_a_held_out_trajectory():
+    g = D.draw_goal(1, 0)
+    again = D.draw_goal(1, 0)
+    assert g["start"].tolist() == again["start"].tolist() and g["goal"].tolist() == again["goal"].tolist()
+    assert D.draw_goal(1, 1)["start"].tolist() != g["start"].tolist()
+    assert 0 <= g["offset"] <= D.GOAL_TRAJ_LENGTH - 25
+    # the goal is reachable: the trajectory's own 25 actions lead there from the start
+    rng = np.random.default_rng([1, 0, D._GOAL_KEY])
+    states, actions = D.simulate(rng, np.ones(1, bool), D.GOAL_TRAJ_LENGTH)
+    assert states[0, g["offset"]].tolist() == g["start"].astype(np.float32).tolist()
+    replay = P.rollout_batch(g["start"][None], actions[:, g["offset"] : g["offset"] + 25].astype(np.float64))
+    assert replay[0, -1].tolist() == g["goal"].astype(np.float32).tolist()
+    P.check_states(np.stack([g["start"], g["goal"]]))
+
+
+def test_cli_data_pusht(tmp_path):
+    out = tmp_path / "p.safetensors"
+    r = CliRunner().invoke(app, ["data", "pusht", "-n", "4", "-T", "6", "--img-size", "16", "-o", str(out)])
+    assert r.exit_code == 0, r.output
+    assert "episodes that move the block:" in r.output and out.is_file()
+    assert D.load_dataset(out).n_episodes == 4
+    bad = CliRunner().invoke(app, ["data", "pusht", "--scripted-share", "1.5"])
+    assert bad.exit_code != 0
