@@ -143,6 +143,10 @@ class GoalRow(SQLModel, table=True):
     goal_y: float
     layout_json: str = "{}"
     init_dist: float
+    # the full start and goal states as JSON lists, for worlds whose state is more than the Wall's (x, y)
+    # (migration 3, "goal_states_json"); NULL on Wall goals, whose states are (start_x, start_y) etc.
+    start_json: str | None = None
+    goal_json: str | None = None
 
 
 class BudgetRow(SQLModel, table=True):
@@ -428,10 +432,16 @@ CREATE TABLE external_episodes (
 );
 """
 
+_M3_GOAL_STATES_JSON = """
+ALTER TABLE goals ADD COLUMN start_json TEXT;
+ALTER TABLE goals ADD COLUMN goal_json TEXT
+"""
+
 # (version, name, SQL script). Version i is reached by applying migrations 1..i in order.
 MIGRATIONS: tuple[tuple[int, str, str], ...] = (
     (1, "initial", _M1_INITIAL),
     (2, "run_signals_and_external_sources", _M2_RUN_SIGNALS_AND_EXTERNAL),
+    (3, "goal_states_json", _M3_GOAL_STATES_JSON),
 )
 SCHEMA_VERSION = MIGRATIONS[-1][0]
 
@@ -875,7 +885,8 @@ class Registry:
     ) -> tuple[int, int]:
         """Store goals of a goal set (created if new), keeping every goal already stored unchanged.
 
-        goals: dicts with seed, episode, start_x, start_y, goal_x, goal_y, layout, init_dist.
+        goals: dicts with seed, episode, start_x, start_y, goal_x, goal_y, layout, init_dist, and for
+        worlds with longer states optionally start_state and goal_state (sequences of floats).
         Returns (added, already_there).
         """
         added = existing = 0
@@ -906,6 +917,8 @@ class Registry:
                         goal_y=g["goal_y"],
                         layout_json=_json(g.get("layout", layout)),
                         init_dist=g["init_dist"],
+                        start_json=None if g.get("start_state") is None else _json([float(v) for v in g["start_state"]]),
+                        goal_json=None if g.get("goal_state") is None else _json([float(v) for v in g["goal_state"]]),
                     )
                 )
                 have.add((g["seed"], g["episode"]))

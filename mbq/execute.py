@@ -48,6 +48,8 @@ from mbq.errors import InputError, Interrupted, RegistryError, UnknownNameError
 
 DEFAULT_GOAL_SET = "wall"
 GOAL_SAMPLER = "mbq.env.sample_start_goal(numpy.random.default_rng([seed, episode]), layout)"
+PUSHT_GOAL_SAMPLER = "mbq.env.pusht_data.draw_goal(seed, episode): 25 steps along a held-out scripted trajectory"
+GOAL_ENVS = ("pusht", "wall")
 HEARTBEAT_S = 20.0  # how often a running process refreshes its runs' heartbeat
 GRACE_S = 300.0  # a `running` run whose heartbeat is older than this is taken as abandoned
 MAX_BATCH = 64  # episodes per planner call (all their samples go through the model together)
@@ -121,17 +123,58 @@ def draw_goals(seeds: Iterable[int], episodes: Iterable[int], layout: Any = None
     return out
 
 
+def draw_pusht_goals(seeds: Iterable[int], episodes: Iterable[int]) -> list[dict[str, Any]]:
+    """PushT start and goal states for every (seed, episode) (mbq.env.pusht_data.draw_goal).
+
+    Returns dicts as `draw_goals` does, with start_x, start_y, goal_x, goal_y = the agent's position,
+    the full 7-number states as start_state and goal_state, layout {} and init_dist = the 7-number
+    state distance (the original's state_dist).
+    """
+    from mbq.env.pusht import state_dist
+    from mbq.env.pusht_data import draw_goal
+
+    out = []
+    for s in seeds:
+        for e in episodes:
+            g = draw_goal(int(s), int(e))
+            start, goal = g["start"], g["goal"]
+            out.append(
+                dict(
+                    seed=int(s), episode=int(e), start_x=float(start[0]), start_y=float(start[1]),
+                    goal_x=float(goal[0]), goal_y=float(goal[1]), layout={}, init_dist=float(state_dist(start, goal)),
+                    start_state=[float(v) for v in start], goal_state=[float(v) for v in goal],
+                )
+            )
+    return out
+
+
 def ensure_goals(
     reg: Registry, name: str, seeds: Sequence[int], n_episodes: int, env: str = "wall", layout: dict | None = None
 ) -> tuple[int, int]:
     """Make sure goal set `name` has episodes 0..n_episodes-1 for every seed; returns (added, existing).
 
-    A new goal set takes `layout` (default: the fixed Wall layout); an existing one keeps its own.
+    A new Wall goal set takes `layout` (default: the fixed Wall layout); an existing one keeps its own.
+    PushT goal sets have no layout.
     """
-    if env != "wall":
-        raise UnknownNameError("env", env, ["wall"])
+    if env not in GOAL_ENVS:
+        raise UnknownNameError("env", env, list(GOAL_ENVS))
     if n_episodes < 1:
         raise InputError(f"--episodes must be at least 1 (got {n_episodes})")
+    known = reg.goal_set(name)
+    if known is not None and known.env != env:
+        raise InputError(
+            f"goal set {name!r} holds {known.env} goals, not {env} ones"
+            + ("; `mbq plan` and `mbq study run` plan Wall goal sets only so far" if env == "wall" else "")
+        )
+    if env == "pusht":
+        if layout is not None:
+            raise InputError("PushT has no layout; drop --layout")
+        gs = reg.goal_set(name)
+        have = {(g.seed, g.episode) for g in reg.goals(name)} if gs is not None else set()
+        missing = [(s, e) for s in seeds for e in range(n_episodes) if (s, e) not in have]
+        rows = [g for s, e in missing for g in draw_pusht_goals([s], [e])]
+        added, _ = reg.add_goals(name, env, {}, PUSHT_GOAL_SAMPLER, rows)
+        return added, len(seeds) * n_episodes - added
     gs = reg.goal_set(name)
     if gs is not None:
         stored = json.loads(gs.layout_json)

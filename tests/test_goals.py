@@ -69,7 +69,7 @@ def test_cli_goals_named_set_with_layout(tmp_path):
 
 def test_cli_goals_bad_input(tmp_path):
     r = runner.invoke(app, ["goals", "--env", "maze"])
-    assert r.exit_code == 1 and "unknown env 'maze'; valid: wall" in r.output
+    assert r.exit_code == 1 and "unknown env 'maze'; valid: pusht, wall" in r.output
     r = runner.invoke(app, ["goals", "--episodes", "0"])
     assert r.exit_code == 1 and "--episodes" in r.output
     r = runner.invoke(app, ["goals", "--layout", "99,30"])

@@ -38,7 +38,7 @@ def seed_list(seeds: int | None, seed: list[int] | None, default: int = 3) -> li
 @goals_app.callback()
 def goals(
     ctx: typer.Context,
-    env: Annotated[str, typer.Option("--env", help="Environment (only 'wall' for now).")] = "wall",
+    env: Annotated[str, typer.Option("--env", help="Environment: 'wall' or 'pusht'.")] = "wall",
     seeds: SeedsOption = 3,
     seed: Annotated[Optional[list[int]], typer.Option("--seed", help="Explicit seed (repeatable); overrides --seeds.")] = None,
     episodes: EpisodesOption = 10,
@@ -53,10 +53,14 @@ def goals(
         return
     from mbq.db import open_registry
     from mbq.errors import UnknownNameError
-    from mbq.execute import layout_dict, ensure_goals
+    from mbq.execute import GOAL_ENVS, layout_dict, ensure_goals
 
-    if env != "wall":
-        raise UnknownNameError("env", env, ["wall"])
+    if env not in GOAL_ENVS:
+        raise UnknownNameError("env", env, list(GOAL_ENVS))
+    if env == "pusht" and layout is not None:
+        raise typer.BadParameter("PushT has no layout", param_hint="--layout")
+    if not name and env == "pusht":
+        name = env
     if not name:
         lay = layout_dict(layout)
         name = env if lay == layout_dict(None) else f"{env}-W{lay['W']}-D{lay['D']}"
@@ -83,19 +87,26 @@ def show(
         gs = reg.goal_set(name)
         rows = reg.goals(name, seeds=seed or None)
     layout = json.loads(gs.layout_json) if gs else {}
-    t = Table(title=f"goal set {name} (env {gs.env if gs else '?'}, layout {layout})")
-    for col in ("seed", "episode", "start (x, y)", "goal (x, y)", "start-goal dist"):
+    full = gs is not None and gs.env != "wall"
+    t = Table(title=f"goal set {name} (env {gs.env if gs else '?'}" + (")" if full else f", layout {layout})"))
+    cols = ("start state", "goal state") if full else ("start (x, y)", "goal (x, y)")
+    for col in ("seed", "episode", *cols, "start-goal dist"):
         t.add_column(col, justify="right")
     per_seed: dict[int, list[float]] = defaultdict(list)
+
+    def state(js: str | None, x: float, y: float) -> str:
+        vals = json.loads(js) if js else [x, y]
+        return "(" + ", ".join(f"{v:.2f}" for v in vals) + ")"
+
     for g in rows:
         t.add_row(
-            str(g.seed), str(g.episode), f"({g.start_x:.2f}, {g.start_y:.2f})", f"({g.goal_x:.2f}, {g.goal_y:.2f})",
+            str(g.seed), str(g.episode), state(g.start_json, g.start_x, g.start_y), state(g.goal_json, g.goal_x, g.goal_y),
             f"{g.init_dist:.2f}",
         )
         per_seed[g.seed].append(g.init_dist)
     console.print(t)
     for s, d in sorted(per_seed.items()):
-        console.print(f"seed {s}: {len(d)} episodes, mean start-goal distance {sum(d) / len(d):.2f} px")
+        console.print(f"seed {s}: {len(d)} episodes, mean start-goal distance {sum(d) / len(d):.2f}" + ("" if full else " px"))
 
 
 def _ranges(xs: list[int]) -> str:
