@@ -12,13 +12,15 @@ from mbq.plan import BUILTIN_BUDGETS, Budget, get_budget, load_budgets, parse_bu
 
 
 def test_builtins_match_the_protocol():
-    want = {"bA": (9, 2, 2), "bB": (12, 3, 3), "bB_light": (12, 2, 2), "dinowm": (5, 10, 10)}
+    want = {"bA": (9, 2, 2), "bB": (12, 3, 3), "bB_light": (12, 2, 2), "dinowm": (5, 10, 10), "pusht": (5, 30, 10),
+            "pusht_study": (5, 10, 6)}
     assert set(BUILTIN_BUDGETS) == set(want)
     for name, (h, opt, it) in want.items():
         b = get_budget(name)
         assert (b.name, b.goal_H, b.opt_steps, b.max_iter) == (name, h, opt, it)
-        assert (b.samples, b.topk, b.var_scale, b.alpha, b.oracle_stop, b.frameskip) == (300, 30, 1.0, 1.0, True, 5)
-    assert len({b.content_hash for b in BUILTIN_BUDGETS.values()}) == 4
+        samples, topk = (100, 10) if name == "pusht_study" else (300, 30)
+        assert (b.samples, b.topk, b.var_scale, b.alpha, b.oracle_stop, b.frameskip) == (samples, topk, 1.0, 1.0, True, 5)
+    assert len({b.content_hash for b in BUILTIN_BUDGETS.values()}) == 6
 
 
 def test_content_hash_ignores_the_name_and_int_vs_float():
@@ -102,8 +104,8 @@ def test_unreadable_file(tmp_path):
 def test_unknown_budget_lists_valid_names():
     with pytest.raises(UnknownNameError) as ei:
         get_budget("bC", extra={"mine": Budget("mine", goal_H=1, opt_steps=1, max_iter=1)})
-    assert ei.value.valid == ["bA", "bB", "bB_light", "dinowm", "mine"]
-    assert "bA, bB, bB_light, dinowm, mine" in str(ei.value)
+    assert ei.value.valid == ["bA", "bB", "bB_light", "dinowm", "pusht", "pusht_study", "mine"]
+    assert "bA, bB, bB_light, dinowm, pusht, pusht_study, mine" in str(ei.value)
 
 
 def test_user_budget_may_not_redefine_a_builtin():

@@ -198,7 +198,7 @@ def test_ctrl_c_from_the_cli_is_one_line_and_exit_1(tiny, tmp_path, monkeypatch)
 def test_bad_input_is_one_line_and_writes_nothing(tiny, tmp_path):
     cases = [
         (["--variant", "e9p4"], "unknown variant 'e9p4'"),
-        (["--variant", "fp32", "--budget", "bZ"], "unknown budget 'bZ'; valid: bA, bB, bB_light, dinowm, tiny"),
+        (["--variant", "fp32", "--budget", "bZ"], "unknown budget 'bZ'; valid: bA, bB, bB_light, dinowm, pusht, pusht_study, tiny"),
         (["--variant", "fp32", "--model", "nosuchmodel"], "unknown model 'nosuchmodel'; valid: default"),
         (["--variant", "fp32", "--episodes", "0"], "--episodes"),
     ]

@@ -1,8 +1,8 @@
 """Planner budgets as data: named, frozen, validated, content-hashed.
 
 A budget holds every planner setting that is kept fixed within a comparison. The built-in budgets
-are the study's bA and bB, the strict replication's lighter bB (`bB_light`) and DINO-WM's own Wall
-defaults (`dinowm`). Users add budgets in TOML, in the same form a study file uses::
+are the study's bA and bB, the strict replication's lighter bB (`bB_light`), DINO-WM's own Wall
+defaults (`dinowm`), DINO-WM's PushT settings (`pusht`) and a cheaper PushT study budget (`pusht_study`). Users add budgets in TOML, in the same form a study file uses::
 
     [budgets.tiny]        # one table per budget; the table name is the budget name
     goal_H = 2            # planning horizon in model steps (required)
@@ -155,6 +155,12 @@ BUILTIN_BUDGETS: dict[str, Budget] = {
         Budget("bB_light", goal_H=12, opt_steps=2, max_iter=2),
         # DINO-WM's own Wall defaults (horizon 5, 10 CEM steps), with max_iter capped at 10.
         Budget("dinowm", goal_H=5, opt_steps=10, max_iter=10),
+        # DINO-WM's PushT settings (conf/plan_pusht.yaml: 300 samples, top 30, horizon 5, 30 CEM steps,
+        # var_scale 1, alpha 1, oracle stop); its max_iter is unbounded, capped here at 10 MPC rounds
+        # (250 env steps, under the 300 its gym id declares).
+        Budget("pusht", goal_H=5, opt_steps=30, max_iter=10),
+        # A cheaper PushT study budget: a third of the samples and CEM steps, 6 rounds (150 env steps).
+        Budget("pusht_study", goal_H=5, opt_steps=10, max_iter=6, samples=100, topk=10),
     )
 }
 
