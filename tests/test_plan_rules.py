@@ -47,7 +47,7 @@ def test_success_at_an_iteration_end_holds_the_episode_still():
 def _spy(monkeypatch):
     """Record what plan_episodes hands CEM and how often it runs the real environment's success test."""
     seen = {"oracles": [], "groups": [], "simulate": 0}
-    real_cem, real_sim = mpc.cem_plan, mpc._simulate
+    real_cem, real_sim = mpc.cem_plan, mpc._execute
 
     def cem_spy(*a, **k):
         seen["oracles"].append(k.get("oracle"))
@@ -59,7 +59,7 @@ def _spy(monkeypatch):
         return real_sim(*a, **k)
 
     monkeypatch.setattr(mpc, "cem_plan", cem_spy)
-    monkeypatch.setattr(mpc, "_simulate", sim_spy)
+    monkeypatch.setattr(mpc, "_execute", sim_spy)
     return seen
 
 

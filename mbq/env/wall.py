@@ -656,11 +656,13 @@ class WallTask:
         w, d = self._layouts(params, s.shape[0])
         return render_batch(s, img_size, w, d)
 
+    # The planner's own arithmetic (np.linalg.norm), so planning through the Task is bit for bit what it
+    # was before Tasks; `distance` / `is_success` above agree to the last bit or so.
     def is_success(self, states: Any, goals: Any) -> np.ndarray:
-        return is_success(states, goals)
+        return self.distance(states, goals) < SUCCESS_RADIUS
 
     def distance(self, states: Any, goals: Any) -> np.ndarray:
-        return distance(states, goals)
+        return np.linalg.norm(np.asarray(states, np.float64) - np.asarray(goals, np.float64), axis=-1)
 
     def proprio(self, states: Any) -> np.ndarray:
         return np.asarray(states)[..., list(self.proprio_index)]

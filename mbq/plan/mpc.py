@@ -1,8 +1,11 @@
-"""Batched model-predictive control over the Wall environment: `plan_episodes`.
+"""Batched model-predictive control over a world (a `mbq.env.Task`: the Wall, PushT): `plan_episodes`.
 
 All episodes of a call are planned together: each MPC iteration runs one batched CEM (all episodes
 and all their candidates through the world model at once) and steps the environment for all episodes
-through `mbq.env.step_batch`. The planner is a pure function: it holds no logger, file or database;
+through the task's batch simulator (`Task.simulate`: for the Wall `mbq.env.step_batch`; for PushT one
+pymunk world per episode, kept from the start across iterations, as the original replays all actions
+so far from the start state). The world is reached only through the Task of the episodes' `task` name
+(rendering, proprio, stepping, success test, distance); all episodes of a call share one task. The planner is a pure function: it holds no logger, file or database;
 it returns one `EpisodeResult` per episode and, if asked, hands each result to a callback as soon as
 the episode is finished (so a caller can commit it).
 
@@ -53,7 +56,8 @@ from typing import Callable, Hashable, Sequence
 import numpy as np
 import torch
 
-from mbq.env import SUCCESS_RADIUS, check_states, render_batch, step_batch
+from mbq.env import SUCCESS_RADIUS, check_states, get_task  # SUCCESS_RADIUS: the Wall's, re-exported
+from mbq.env.base import BatchSim, Task
 from mbq.errors import ConfigError, InputError
 from mbq.plan.budgets import Budget
 from mbq.plan.cem import MIN_BATCH, cem_plan
@@ -82,8 +86,9 @@ def episode_noise_seed(goal_set_id: str, seed: int, episode: int) -> int:
 class EpisodeSpec:
     """One episode to plan.
 
-    start, goal: (2,) float (x, y) canvas pixels; wall_x, door_y: the layout; noise_seed: seeds the
-    episode's own CEM noise generator (use `episode_noise_seed`).
+    start, goal: the task's states ((2,) (x, y) canvas pixels for the Wall; (7,) for PushT); wall_x,
+    door_y: the Wall's layout (0 for other worlds, which take no layout); noise_seed: seeds the
+    episode's own CEM noise generator (use `episode_noise_seed`); task: the world's registered name.
     """
 
     start: np.ndarray
@@ -91,12 +96,35 @@ class EpisodeSpec:
     wall_x: int
     door_y: int
     noise_seed: int
+    task: str = "wall"
+
+    @classmethod
+    def of_task(cls, task: str, start, goal, noise_seed: int, params=None) -> "EpisodeSpec":
+        """An episode of any registered world; params: the Wall's Layout (None = default), else None."""
+        if task == "wall":
+            from mbq.env import Layout
+
+            lay = Layout.parse(params)
+            return cls(start, goal, lay.wall_x, lay.door_y, noise_seed)
+        return cls(start, goal, 0, 0, noise_seed, task=task)
+
+    @property
+    def params(self):
+        """The episode's task parameters: the Wall's Layout, None for worlds without any."""
+        if self.task == "wall":
+            from mbq.env import Layout
+
+            return Layout(self.wall_x, self.door_y)
+        return None
 
     def __post_init__(self) -> None:
+        task = get_task(self.task)
+        dim = len(task.state_names)
         for name in ("start", "goal"):
             v = np.array(getattr(self, name), dtype=np.float64).reshape(-1)
-            if v.shape != (2,) or not np.all(np.isfinite(v)):
-                raise InputError(f"episode {name} must be two finite numbers (x, y), got {getattr(self, name)!r}")
+            if v.shape != (dim,) or not np.all(np.isfinite(v)):
+                what = "two finite numbers (x, y)" if dim == 2 else f"{dim} finite numbers {list(task.state_names)}"
+                raise InputError(f"episode {name} must be {what}, got {getattr(self, name)!r}")
             v.setflags(write=False)
             object.__setattr__(self, name, v)
         for name in ("wall_x", "door_y", "noise_seed"):
@@ -106,12 +134,15 @@ class EpisodeSpec:
             object.__setattr__(self, name, int(v))
         if not 0 <= self.noise_seed < 2**64:
             raise InputError(f"noise_seed must be in [0, 2**64), got {self.noise_seed}")
-        # Raises InputError for states outside the arena or inside the wall, and for bad layouts.
-        check_states(np.stack([self.start, self.goal]), (self.wall_x, self.door_y))
+        if self.task == "wall":
+            # Raises InputError for states outside the arena or inside the wall, and for bad layouts.
+            check_states(np.stack([self.start, self.goal]), (self.wall_x, self.door_y))
+        else:
+            task.check_states(np.stack([self.start, self.goal]), None)
 
     @property
     def init_dist(self) -> float:
-        return float(np.linalg.norm(self.goal - self.start))
+        return float(get_task(self.task).distance(self.start, self.goal))
 
 
 @dataclass(frozen=True)
@@ -131,7 +162,8 @@ class EpisodeResult:
     forward_passes: predictor forward passes spent on this episode, counted per candidate and
         predicted frame (samples x goal_H per CEM step run).
     cem_steps: CEM optimisation steps run in total (smaller than mpc_iters * opt_steps after oracle stops).
-    final_state: (x, y) of the final state.
+    final_state: (x, y) of the final state (its first two numbers: the agent's position on PushT).
+    final_state_full: the whole final state (the task's state vector).
     signals: dict with the keys of mbq.records.SIGNALS (NaN where not measurable):
         div_visual_emb: L2 norm of encoder(real final obs).visual - predicted final latent visual, the
             prediction being the open-loop rollout of all executed actions from the initial observation;
@@ -156,11 +188,13 @@ class EpisodeResult:
     div_proprio_sq: float = math.nan
     success_step: int | None = None
     cem_steps: int = 0
+    final_state_full: tuple[float, ...] = ()
 
     def to_dict(self) -> dict:
         """JSON-ready dict (NaN signals stay NaN floats; json.dumps writes them as NaN)."""
         d = dataclasses.asdict(self)
         d["final_state"] = list(self.final_state)
+        d["final_state_full"] = list(self.final_state_full)
         return d
 
 
@@ -313,22 +347,23 @@ class _MPCRun:
         self.device = _model_device(model)
         self.e = e = len(specs)
         self.img = int(model.img_size)
-        self.starts = np.stack([s.start for s in specs])
+        self.task = _task_of(specs)
+        self.params = [s.params for s in specs]
+        # the executing worlds, kept for the whole call; their states are the starts as applied (PushT
+        # adds the original's one substep)
+        self.sim = self.task.simulate(np.stack([s.start for s in specs]), self.params)
+        self.starts = np.asarray(self.sim.states, dtype=np.float64)
         self.goals = np.stack([s.goal for s in specs])
-        self.wall_x = np.array([s.wall_x for s in specs], dtype=np.int64)
-        self.door_y = np.array([s.door_y for s in specs], dtype=np.int64)
         self.results: list[EpisodeResult | None] = [None] * e
         self.wall_time = np.zeros(e)
-        self.goal_img = render_batch(self.goals, self.img, self.wall_x, self.door_y)
-        self.z_goal = _encode_blocked(model, self.goal_img, self.goals, self.device)
-        self.z_init = _encode_blocked(
-            model, render_batch(self.starts, self.img, self.wall_x, self.door_y), self.starts, self.device
-        )
+        self.goal_img = self._render(self.goals, np.arange(e))
+        self.z_goal = _encode_blocked(model, self.goal_img, self._proprio(self.goals), self.device)
+        self.z_init = _encode_blocked(model, self._render(self.starts, np.arange(e)), self._proprio(self.starts), self.device)
         self.dtype = self.z_init.visual.dtype
         self.amap = _ActionMap(model, self.device, self.dtype)
         self.gens = [torch.Generator(device="cpu").manual_seed(s.noise_seed) for s in specs]
         self.state = self.starts.copy()
-        self.succeeded = np.linalg.norm(self.state - self.goals, axis=1) < SUCCESS_RADIUS
+        self.succeeded = np.asarray(self.task.is_success(self.state, self.goals), dtype=bool)
         self.success_step = np.where(self.succeeded, 0, -1)
         self.env_steps = np.zeros(e, dtype=np.int64)
         self.mpc_iters = np.zeros(e, dtype=np.int64)
@@ -338,13 +373,23 @@ class _MPCRun:
         self.executed = torch.empty((e, budget.max_iter * budget.goal_H, self.amap.width), dtype=self.dtype, device=self.device)
         self.wall_time += (time.perf_counter() - t_start) / e
 
+    def _render(self, states: np.ndarray, rows: np.ndarray) -> np.ndarray:
+        return self.task.render_batch(states, self.img, [self.params[i] for i in rows])
+
+    def _proprio(self, states: np.ndarray) -> np.ndarray:
+        """What `model.encode` gets as proprio: the task's proprio, or the whole state for a model that
+        declares `encodes_state = True` (the true-dynamics models, which need the block's pose too)."""
+        return np.asarray(states) if getattr(self.model, "encodes_state", False) else self.task.proprio(states)
+
     def _oracle_for(self, rows: np.ndarray):
         every = self._judge_every
 
         def oracle(plans: torch.Tensor, idx: np.ndarray) -> np.ndarray:
             ep = rows[idx]
             raw = self.amap.to_raw(self.model, plans)
-            return _simulate(self.state[ep], raw, self.goals[ep], self.wall_x[ep], self.door_y[ep], every)[0]
+            # a fresh world from the current state, as the original's evaluator replays a plan
+            sim = self.task.simulate(self.state[ep], [self.params[i] for i in ep])
+            return _execute(self.task, sim, raw, self.goals[ep], every)[0]
 
         return oracle
 
@@ -364,8 +409,8 @@ class _MPCRun:
             if it == 0:
                 z_cur = Latent(self.z_init.visual[act], self.z_init.proprio[act])
             else:
-                obs = render_batch(self.state[act], self.img, self.wall_x[act], self.door_y[act])
-                z_cur = _encode_blocked(model, obs, self.state[act], self.device)
+                obs = self._render(self.state[act], act)
+                z_cur = _encode_blocked(model, obs, self._proprio(self.state[act]), self.device)
             out = cem_plan(
                 model,
                 z_cur,
@@ -378,9 +423,7 @@ class _MPCRun:
             )
             self.cem_steps[act] += out.steps_run
             raw = self.amap.to_raw(model, out.actions)  # (Ea, H*fs, 2)
-            ok, step_at, new_state = _simulate(
-                self.state[act], raw, self.goals[act], self.wall_x[act], self.door_y[act], self._judge_every
-            )
+            ok, step_at, new_state = _execute(self.task, self.sim, raw, self.goals[act], self._judge_every, rows=act)
             n_exec = np.where(ok, step_at, h * fs)  # env steps really executed this iteration
             # Steps after success executed the zero action: record them as normalize(0).
             held = torch.arange(h * fs, device=self.device)[None, :] >= torch.from_numpy(n_exec).to(self.device)[:, None]
@@ -401,8 +444,8 @@ class _MPCRun:
         """Measure the divergence signals of the finished episodes (batched) and emit their results."""
         t0 = time.perf_counter()
         model, b = self.model, self.budget
-        fin_img = render_batch(self.state[done], self.img, self.wall_x[done], self.door_y[done])
-        z_fin = _encode_blocked(model, fin_img, self.state[done], self.device)
+        fin_img = self._render(self.state[done], done)
+        z_fin = _encode_blocked(model, fin_img, self._proprio(self.state[done]), self.device)
         n_act = int(self.mpc_iters[done[0]]) * b.goal_H
         if np.any(self.mpc_iters[done] * b.goal_H != n_act):
             raise RuntimeError("episodes finishing together must have executed the same number of actions")
@@ -415,25 +458,26 @@ class _MPCRun:
         sq_p = dp.square().sum(dim=1).cpu().numpy()
         fpenc = np.full(done.size, np.nan)
         if self.reference_model is not None:
-            z_ref = _encode_blocked(self.reference_model, fin_img, self.state[done], _model_device(self.reference_model))
+            z_ref = _encode_blocked(self.reference_model, fin_img, self.task.proprio(self.state[done]), _model_device(self.reference_model))
             if z_ref.visual.shape[1:] != z_fin.visual.shape[1:]:
                 raise ConfigError("the reference model's latent shape differs from the planning model's")
             d = z_ref.visual[:, -1].to(device=self.device, dtype=pred.visual.dtype) - pred.visual[:, -1]
             fpenc = d.double().flatten(1).norm(dim=1).cpu().numpy()
         vis_dist = np.abs(fin_img.astype(np.float64) - self.goal_img[done]).reshape(done.size, -1).mean(axis=1)
-        final_dist = np.linalg.norm(self.state[done] - self.goals[done], axis=1)
+        final_dist = _distance(self.task, self.state[done], self.goals[done])
         self.wall_time[done] += (time.perf_counter() - t0) / done.size
         for j, i in enumerate(done):
             ok = bool(self.success_step[i] >= 0)
             r = EpisodeResult(
                 success=ok,
                 final_dist=float(final_dist[j]),
-                init_dist=float(np.linalg.norm(self.goals[i] - self.starts[i])),
+                init_dist=float(_distance(self.task, self.starts[i][None], self.goals[i][None])[0]),
                 mpc_iters=int(self.mpc_iters[i]),
                 env_steps=int(self.env_steps[i]),
                 wall_time_s=float(self.wall_time[i]),
                 forward_passes=int(self.cem_steps[i]) * b.samples * b.goal_H,
                 final_state=(float(self.state[i, 0]), float(self.state[i, 1])),
+                final_state_full=tuple(float(v) for v in self.state[i]),
                 signals={
                     "div_visual_emb": float(math.sqrt(sq_v[j])),
                     "div_proprio_emb": float(math.sqrt(sq_p[j])),
@@ -450,32 +494,60 @@ class _MPCRun:
                 self.callback(int(i), r)
 
 
-def _simulate(
-    state: np.ndarray, raw: np.ndarray, goals: np.ndarray, wall_x: np.ndarray, door_y: np.ndarray, judge_every: int = 1
-):
-    """Execute raw action sequences in the real environment, testing success every `judge_every` steps.
+def _task_of(specs: Sequence[EpisodeSpec]) -> Task:
+    names = sorted({s.task for s in specs})
+    if len(names) != 1:
+        raise InputError(f"one planner call plans one world; got episodes of {', '.join(names)}")
+    return get_task(names[0])
 
-    state: (N, 2); raw: (N, T, 2); goals: (N, 2); wall_x, door_y: (N,). Success is tested after env
-    steps judge_every, 2*judge_every, ... (1 = every step, "any_step"; goal_H*frameskip = at each MPC
-    iteration's end) and on no other step: a state that passes within SUCCESS_RADIUS between two tests
-    does not count. From a successful test on, the episode holds still. Returns (success (N,) bool,
-    1-based step of success (N,) int (T where none), final states (N, 2)).
+
+def _distance(task: Task, states: np.ndarray, goals: np.ndarray) -> np.ndarray:
+    """The reported distances (the Wall's: np.linalg.norm, as before Tasks, bit for bit)."""
+    return np.asarray(task.distance(states, goals), dtype=np.float64)
+
+
+def _execute(task: Task, sim: BatchSim, raw: np.ndarray, goals: np.ndarray, judge_every: int = 1, rows=None):
+    """Execute raw action sequences in the task's worlds, testing success every `judge_every` steps.
+
+    sim: the BatchSim holding the episodes (rows: which of its episodes the N sequences drive; all by
+    default); raw: (N, T, action_dim); goals: (N, state_dim). Success (task.is_success) is tested after
+    env steps judge_every, 2*judge_every, ... (1 = every step, "any_step"; goal_H*frameskip = at each MPC
+    iteration's end) and on no other step: a state that passes the test between two tests does not
+    count. From a successful test on, the episode is no longer stepped (it holds the judged state).
+    Returns (success (N,) bool, 1-based step of success (N,) int (T where none), final states (N, D)).
     """
     n, t_total = raw.shape[0], raw.shape[1]
-    s = state.astype(np.float64, copy=True)
+    total = len(np.asarray(sim.states))
+    rows = np.arange(total) if rows is None else np.asarray(rows)
+    s = np.asarray(sim.states, dtype=np.float64)[rows].copy()
     ok = np.zeros(n, dtype=bool)
     step_at = np.full(n, t_total, dtype=np.int64)
     for t in range(t_total):
         live = np.flatnonzero(~ok)
         if live.size == 0:
             break
-        s[live] = step_batch(s[live], raw[live, t], wall_x[live], door_y[live])
+        full = np.zeros((total, raw.shape[2]))
+        full[rows[live]] = raw[live, t]
+        mask = np.zeros(total, dtype=bool)
+        mask[rows[live]] = True
+        s[live] = np.asarray(sim.step(full, mask=mask), dtype=np.float64)[rows[live]]
         if (t + 1) % judge_every:
             continue
-        hit = np.linalg.norm(s[live] - goals[live], axis=1) < SUCCESS_RADIUS
+        hit = np.asarray(task.is_success(s[live], goals[live]), dtype=bool)
         ok[live[hit]] = True
         step_at[live[hit]] = t + 1
     return ok, step_at, s
+
+
+def _simulate(
+    state: np.ndarray, raw: np.ndarray, goals: np.ndarray, wall_x: np.ndarray, door_y: np.ndarray, judge_every: int = 1
+):
+    """The Wall's `_execute` from (N, 2) states under per-episode layouts wall_x, door_y (N,)."""
+    from mbq.env import Layout
+
+    task = get_task("wall")
+    params = [Layout(int(w), int(d)) for w, d in zip(wall_x, door_y)]
+    return _execute(task, task.simulate(state, params), raw, goals, judge_every)
 
 
 def random_policy_episodes(model: WorldModel, specs: Sequence[EpisodeSpec], budget: Budget) -> list[EpisodeResult]:
@@ -502,27 +574,29 @@ def random_policy_episodes(model: WorldModel, specs: Sequence[EpisodeSpec], budg
             [torch.randn((n_act, width), generator=torch.Generator().manual_seed(s.noise_seed)) for s in specs]
         )
         raw = model.denormalize_actions((noise * budget.var_scale).to(device)).double().cpu().numpy()
-    starts = np.stack([s.start for s in specs])
+    task = _task_of(specs)
+    params = [s.params for s in specs]
+    sim = task.simulate(np.stack([s.start for s in specs]), params)
     goals = np.stack([s.goal for s in specs])
-    wx = np.array([s.wall_x for s in specs], dtype=np.int64)
-    dy = np.array([s.door_y for s in specs], dtype=np.int64)
-    ok, step_at, final = _simulate(starts, raw, goals, wx, dy, 1 if budget.success_at == "any_step" else per_iter)
+    ok, step_at, final = _execute(task, sim, raw, goals, 1 if budget.success_at == "any_step" else per_iter)
     img = int(model.img_size)
     vis = np.abs(
-        render_batch(final, img, wx, dy).astype(np.float64) - render_batch(goals, img, wx, dy).astype(np.float64)
+        task.render_batch(final, img, params).astype(np.float64) - task.render_batch(goals, img, params).astype(np.float64)
     ).reshape(len(specs), -1).mean(axis=1)
+    final_dist = _distance(task, final, goals)
     share = (time.perf_counter() - t0) / len(specs)
     nan = math.nan
     return [
         EpisodeResult(
             success=bool(ok[i]),
-            final_dist=float(np.linalg.norm(final[i] - goals[i])),
+            final_dist=float(final_dist[i]),
             init_dist=specs[i].init_dist,
             mpc_iters=int(-(-int(step_at[i]) // per_iter)),
             env_steps=int(step_at[i]),
             wall_time_s=share,
             forward_passes=0,
             final_state=(float(final[i, 0]), float(final[i, 1])),
+            final_state_full=tuple(float(v) for v in final[i]),
             signals={"div_visual_emb": nan, "div_proprio_emb": nan, "visual_dist": float(vis[i]), "div_visual_emb_fpenc": nan},
             success_step=int(step_at[i]) if ok[i] else None,
         )
