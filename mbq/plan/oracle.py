@@ -66,4 +66,76 @@ class TrueDynamicsModel:
         return Latent(xy.new_zeros(*xy.shape[:2], 1, 1), xy)
 
 
-__all__ = ["TrueDynamicsModel"]
+class PushTTrueDynamicsModel:
+    """PushT's real dynamics behind the WorldModel protocol: the PushT planner's ceiling.
+
+    Latent: visual an empty (B, T, 1, 1) part; proprio the block-and-agent features
+    (agent x, agent y, block x, block y, 60 cos angle, 60 sin angle) in pixels, float64, so the
+    last-frame cost is alpha x the mean squared error of the four positions and of the block's angle
+    as the displacement of a point 60 px (the bar's half length) from its origin; velocities, which
+    success ignores, do not enter the cost. `encodes_state = True` asks the planner to pass the whole
+    7-number state to `encode` (the proprio of a learned PushT model lacks the block's pose); the exact
+    states behind encoded latents are kept in a table keyed by their features, from which `rollout`
+    starts its worlds. A rollout builds one fresh world per sequence from its state (the original's
+    one applying substep, as its evaluator replays a plan) and executes the denormalised plan.
+
+    Actions: normalised with `action_mean` / `action_std` (env units; default the original's fixed
+    statistics, mbq.env.pusht.ORIGINAL_ACTION_*), time-major within each model action of `frameskip`.
+    """
+
+    encodes_state = True
+    ANGLE_RADIUS = 60.0
+
+    def __init__(self, action_mean: Any = None, action_std: Any = None, frameskip: int = 5, img_size: int = 64):
+        from mbq.env import pusht
+
+        self.frameskip, self.action_dim, self.img_size = int(frameskip), 2, int(img_size)
+        mean = pusht.ORIGINAL_ACTION_MEAN if action_mean is None else action_mean
+        std = pusht.ORIGINAL_ACTION_STD if action_std is None else action_std
+        self._mean = torch.tensor(np.asarray(mean, dtype=np.float64))
+        self._std = torch.tensor(np.asarray(std, dtype=np.float64))
+        if self._mean.shape != (2,) or self._std.shape != (2,) or bool(torch.any(self._std <= 0)):
+            raise InputError("PushT action statistics must be two means and two positive standard deviations")
+        self._states: dict[bytes, np.ndarray] = {}
+
+    def denormalize_actions(self, actions: torch.Tensor) -> torch.Tensor:
+        b, h, a = actions.shape
+        raw = actions.reshape(b, h * self.frameskip, self.action_dim)
+        return raw * self._std.to(raw) + self._mean.to(raw)
+
+    def _features(self, states: np.ndarray) -> np.ndarray:
+        s = np.asarray(states, dtype=np.float64)
+        r = self.ANGLE_RADIUS
+        return np.concatenate([s[..., 0:4], r * np.cos(s[..., 4:5]), r * np.sin(s[..., 4:5])], axis=-1)
+
+    def encode(self, images: torch.Tensor, proprio: torch.Tensor) -> Latent:
+        from mbq.env import pusht
+
+        states = proprio.detach().double().cpu().numpy().reshape(-1, pusht.STATE_DIM)
+        expected = pusht.render_batch(states, self.img_size)
+        if not np.array_equal(np.asarray(images.cpu()), expected):
+            raise InputError("an image does not show the PushT state given with it")
+        feats = self._features(states)
+        for f, s in zip(feats, states):
+            self._states[f.tobytes()] = s.copy()
+        return self._latent(torch.from_numpy(feats)[:, None])
+
+    def rollout(self, z0: Latent, actions: torch.Tensor) -> Latent:
+        from mbq.env import pusht
+
+        feats = z0.proprio[:, -1].double().cpu().numpy()
+        try:
+            starts = np.stack([self._states[f.tobytes()] for f in feats])
+        except KeyError:
+            raise InputError("PushTTrueDynamicsModel.rollout starts only from latents it encoded") from None
+        raw = self.denormalize_actions(actions.double()).cpu().numpy()
+        traj = pusht.rollout_batch(starts, raw)[:, :: self.frameskip]
+        return self._latent(torch.from_numpy(self._features(traj)))
+
+    @staticmethod
+    def _latent(feats: torch.Tensor) -> Latent:
+        feats = feats.double()
+        return Latent(feats.new_zeros(*feats.shape[:2], 1, 1), feats)
+
+
+__all__ = ["PushTTrueDynamicsModel", "TrueDynamicsModel"]
