@@ -87,3 +87,20 @@ def test_cli_data_pusht(tmp_path):
     assert D.load_dataset(out).n_episodes == 4
     bad = CliRunner().invoke(app, ["data", "pusht", "--scripted-share", "1.5"])
     assert bad.exit_code != 0
+
+
+def test_cli_env_render_pusht(tmp_path):
+    acts = tmp_path / "a.json"
+    acts.write_text("[[0, -0.3], [0, -0.3], [0.05, -0.3]]")
+    out = tmp_path / "p.png"
+    args = ["env", "render", "--env", "pusht", "--start", "250,440,250,300,0", "--goal", "250,300,250,200,0"]
+    r = CliRunner().invoke(app, [*args, "--actions", str(acts), "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and "after 3 actions" in r.output
+    # the printed final state is the module's rollout
+    want = P.rollout_batch(np.array([[250, 440, 250, 300, 0, 0, 0.0]]), np.array([[[0, -0.3], [0, -0.3], [0.05, -0.3]]]))[0, -1]
+    assert f"({want[0]:.2f}, {want[1]:.2f}, {want[2]:.2f}, {want[3]:.2f}" in r.output
+    for bad, msg in ((["--start", "1,2"], "5 or 7 numbers"), (["--start", "250,440,2,300,0"], "outside the walls"),
+                     (["--layout", "32,30"], "no layout")):
+        r = CliRunner().invoke(app, [*args, *bad, "--out", str(tmp_path / "x.png")])
+        assert r.exit_code == 1 and msg in r.output, r.output

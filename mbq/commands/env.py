@@ -17,7 +17,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from mbq.commands.common import console
 from mbq.errors import InputError
 
-env_app = typer.Typer(name="env", help="Look at the Wall environment.", no_args_is_help=True)
+env_app = typer.Typer(name="env", help="Look at the environments (Wall, PushT).", no_args_is_help=True)
 data_app = typer.Typer(name="data", help="Generate training data.", no_args_is_help=True)
 
 
@@ -52,20 +52,32 @@ def read_actions(path: Path) -> list[tuple[float, float]]:
 
 @env_app.command("render")
 def render(
-    start: Annotated[str, typer.Option("--start", help="Start state X,Y in canvas pixels.")],
-    goal: Annotated[str, typer.Option("--goal", help="Goal state X,Y in canvas pixels.")],
+    start: Annotated[str, typer.Option("--start", help="Start state: X,Y canvas pixels (Wall); PushT: agent x,y, block x,y, angle[, vx, vy].")],
+    goal: Annotated[str, typer.Option("--goal", help="Goal state, in the form of --start.")],
     layout: Annotated[Optional[str], typer.Option("--layout", help="Wall layout W,D (default 32,30).")] = None,
-    img_size: Annotated[int, typer.Option("--img-size", min=8, max=512, help="Side of the model's view.")] = 32,
+    img_size: Annotated[Optional[int], typer.Option("--img-size", min=8, max=512, help="Side of the model's view (default: Wall 32, PushT 64).")] = None,
     actions: Annotated[
         Optional[Path],
-        typer.Option("--actions", exists=True, dir_okay=False, help="JSON file: a list of (ax, ay) pairs, executed from the start."),
+        typer.Option("--actions", exists=True, dir_okay=False, help="JSON file: a list of (ax, ay) pairs, executed from the start (PushT: relative, units of 100 px)."),
     ] = None,
-    out: Annotated[Path, typer.Option("--out", "-o", dir_okay=False, help="PNG file to write.")] = Path("wall.png"),
+    out: Annotated[Optional[Path], typer.Option("--out", "-o", dir_okay=False, help="PNG file to write (default ENV.png).")] = None,
+    env: Annotated[str, typer.Option("--env", help="Environment: 'wall' or 'pusht'.")] = "wall",
 ) -> None:
     """Write a PNG of the world: the canvas with start, goal and trajectory, and the model's views."""
     import numpy as np
 
     from mbq.env import CANVAS, Layout, check_states, distance, render_batch, rollout_batch
+    from mbq.errors import UnknownNameError
+
+    if env not in ("wall", "pusht"):
+        raise UnknownNameError("env", env, ["pusht", "wall"])
+    out = out if out is not None else Path(f"{env}.png")
+    if env == "pusht":
+        if layout is not None:
+            raise InputError("PushT has no layout; drop --layout")
+        _render_pusht(start, goal, img_size or 64, actions, out)
+        return
+    img_size = img_size or 32
 
     lay = Layout.parse(layout)
     s = check_states(parse_point(start, "--start"), lay)
@@ -84,6 +96,80 @@ def render(
             f"{'success' if d_final < 4.5 else 'no success'}"
         )
     console.print(msg, highlight=False, soft_wrap=True)
+
+
+def _parse_pusht_state(text: str, option: str):
+    import numpy as np
+
+    from mbq.env.pusht import check_states
+
+    try:
+        vals = [float(p) for p in text.replace(" ", "").split(",")]
+    except ValueError:
+        vals = []
+    if len(vals) not in (5, 7):
+        raise InputError(
+            f"{option} takes a PushT state: agent x,y, block x,y, angle[, agent vx, vy] (5 or 7 numbers), got {text!r}"
+        )
+    return check_states(np.array(vals + [0.0, 0.0] if len(vals) == 5 else vals))
+
+
+def _render_pusht(start: str, goal: str, img_size: int, actions: Optional[Path], out: Path) -> None:
+    """`mbq env render --env pusht`: the 512-px world with the agent's and the block's paths."""
+    import numpy as np
+
+    from mbq.env import pusht
+
+    s = _parse_pusht_state(start, "--start")
+    g = _parse_pusht_state(goal, "--goal")
+    acts = read_actions(actions) if actions is not None else []
+    traj = pusht.rollout_batch(s[None], np.array(acts, dtype=np.float64).reshape(1, -1, 2))[0].astype(np.float64)
+    final = traj[-1]
+    canvas = pusht.render_batch(final[None], 256)[0]
+    views = pusht.render_batch(np.stack([traj[0], g, final]), img_size)
+    ok = bool(pusht.is_success(final, g))
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n_views = 3 if acts else 2
+    fig, axes = plt.subplots(
+        1, 1 + n_views, figsize=(4.2 + 2.6 * n_views, 4.9), gridspec_kw={"width_ratios": [1.6] + [1] * n_views},
+        layout="constrained",
+    )
+    ax = axes[0]
+    ax.imshow(canvas, extent=(0, 512, 512, 0))
+    if len(traj) > 1:
+        ax.plot(traj[:, 0], traj[:, 1], "-", color="tab:blue", lw=1.2, marker=".", ms=3, label="agent")
+        ax.plot(traj[:, 2], traj[:, 3], "-", color="tab:gray", lw=1.2, marker=".", ms=3, label="block origin")
+    ax.plot(*traj[0, :2], "o", mfc="none", mec="tab:red", ms=10, mew=1.5, label="agent start")
+    ax.plot(*g[:2], "x", color="tab:green", ms=10, mew=2.5, label="agent goal")
+    gx, gy = pusht.block_polygons(g[2], g[3], g[4])[0], pusht.block_polygons(g[2], g[3], g[4])[1]
+    for poly in (gx, gy):
+        ax.add_patch(plt.Polygon(poly, closed=True, fill=False, ec="tab:green", ls="--", lw=1.2))
+    title = "PushT world 512x512 (goal block dashed)"
+    if acts:
+        title += f"\n{len(acts)} steps, state_dist {float(pusht.state_dist(final, g)):.1f}, {'success' if ok else 'no success'}"
+    ax.set_title(title, fontsize=9)
+    ax.legend(loc="lower left", fontsize=7, framealpha=0.9)
+    for a, img, name in zip(axes[1:], views, ["start", "goal", "final"][:n_views]):
+        a.imshow(img, interpolation="nearest")
+        a.set_title(f"{name}, as the model sees it ({img_size}x{img_size})", fontsize=8)
+        a.set_xticks([])
+        a.set_yticks([])
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    msg = f"wrote {out}: PushT start {_state(traj[0])}, goal {_state(g)}"
+    if acts:
+        msg += f"; after {len(acts)} actions {_state(final)}, {'success' if ok else 'no success'}"
+    console.print(msg, highlight=False, soft_wrap=True)
+
+
+def _state(v) -> str:
+    return "(" + ", ".join(f"{float(x):.2f}" for x in v) + ")"
 
 
 def _figure(canvas, views, traj, goal, lay, img_size: int, d_final: float, with_actions: bool, out: Path) -> None:
