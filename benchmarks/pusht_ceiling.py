@@ -26,6 +26,7 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--episodes", type=int, default=4)
     ap.add_argument("--first", type=int, default=0)
+    ap.add_argument("--floor-episodes", type=int, default=0, help="also the random floor over this many episodes")
     args = ap.parse_args()
     torch.set_num_threads(1)
     budget = get_budget(args.budget)
@@ -45,6 +46,13 @@ def main() -> None:
     n = len(specs)
     print(f"ceiling (true dynamics) success {sum(r.success for r in res)}/{n}; random floor {sum(f.success for f in floor)}/{n}; "
           f"planning wall time {t_plan:.1f} s")
+    if args.floor_episodes:
+        more = [draw_goal(args.seed, e) for e in range(args.floor_episodes)]
+        fspecs = [EpisodeSpec.of_task("pusht", g["start"], g["goal"], episode_noise_seed("pusht", args.seed, e))
+                  for e, g in enumerate(more)]
+        fl = random_policy_episodes(model, fspecs, budget)
+        print(f"random floor over episodes 0..{args.floor_episodes - 1}: {sum(f.success for f in fl)}/{args.floor_episodes}; "
+              f"goals whose 25-step replay moves the block: {sum(g['moved'] for g in more)}/{args.floor_episodes}")
 
 
 if __name__ == "__main__":
