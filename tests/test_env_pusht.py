@@ -300,3 +300,13 @@ def test_render_windows_match_a_whole_canvas_draw():
             layer[mask] = v
         want = np.rint(P._PALETTE[layer].reshape(size, k, size, k, 3).mean(axis=(1, 3))).astype(np.uint8)
         np.testing.assert_array_equal(img, want)
+
+
+def test_pusht_core_imports_stay_lean():
+    code = (
+        "import sys, mbq.env.pusht, mbq.env.pusht_data, mbq.env.base; "
+        "bad = [m for m in ('typer', 'rich', 'matplotlib', 'sqlmodel', 'mbq.db', 'torch') if m in sys.modules]; "
+        "print(','.join(bad))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip()
+    assert out == ""

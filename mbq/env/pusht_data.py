@@ -27,6 +27,8 @@ Goals (`draw_goal`) follow the original's dset goal source: a held-out trajector
 drawn from a Generator keyed by (seed, episode), a stream no dataset seed uses), an offset uniform in
 [0, T - 25], start = its state there, and the goal = the state after replaying its next 25 actions
 (goal_H 5 x frameskip 5) in a fresh world from that start, as the original replays dataset actions.
+A draw whose start or goal fails `check_states` (a block squeezed against a wall can push its origin
+past it for a moment) is replaced by the next draw from the same Generator.
 """
 
 from __future__ import annotations
@@ -62,6 +64,7 @@ MOVE_EPS_POS, MOVE_EPS_ANGLE = 1.0, 0.01
 GOAL_STEPS = 25  # goal_H 5 x frameskip 5
 GOAL_TRAJ_LENGTH = 50
 _GOAL_KEY = 0x9057  # keeps goal trajectories off every dataset's stream
+_GOAL_TRIES = 20
 
 ProgressFn = Callable[[str, int, int], None]
 
@@ -367,12 +370,18 @@ def draw_goal(seed: int, episode: int, goal_steps: int = GOAL_STEPS, length: int
     if not 1 <= goal_steps <= length:
         raise InputError(f"goal_steps must be in [1, {length}], got {goal_steps}")
     rng = np.random.default_rng([int(seed), int(episode), _GOAL_KEY])
-    states, actions = simulate(rng, np.ones(1, dtype=bool), length)
-    offset = int(rng.integers(0, length - goal_steps + 1))
-    start = states[0, offset].astype(np.float64)
-    replay = P.rollout_batch(start[None], actions[:, offset : offset + goal_steps].astype(np.float64))
-    goal = replay[0, -1].astype(np.float64)
-    return {"start": start, "goal": goal, "offset": offset, "moved": bool(moved_block(replay)[0])}
+    for _ in range(_GOAL_TRIES):
+        states, actions = simulate(rng, np.ones(1, dtype=bool), length)
+        offset = int(rng.integers(0, length - goal_steps + 1))
+        start = states[0, offset].astype(np.float64)
+        replay = P.rollout_batch(start[None], actions[:, offset : offset + goal_steps].astype(np.float64))
+        goal = replay[0, -1].astype(np.float64)
+        try:  # a block squeezed against a wall can poke its origin past it for a moment: draw again
+            P.check_states(np.stack([start, goal]))
+        except InputError:
+            continue
+        return {"start": start, "goal": goal, "offset": offset, "moved": bool(moved_block(replay)[0])}
+    raise InputError(f"no valid PushT goal for seed {seed}, episode {episode} in {_GOAL_TRIES} draws")
 
 
 __all__ = [
