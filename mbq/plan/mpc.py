@@ -5,13 +5,14 @@ and all their candidates through the world model at once) and steps the environm
 through the task's batch simulator (`Task.simulate`: for the Wall `mbq.env.step_batch`; for PushT one
 pymunk world per episode, kept from the start across iterations, as the original replays all actions
 so far from the start state). The world is reached only through the Task of the episodes' `task` name
-(rendering, proprio, stepping, success test, distance); all episodes of a call share one task. The planner is a pure function: it holds no logger, file or database;
+(rendering, proprio, stepping, success test, distance); all episodes of a call share one task.
+The planner is a pure function: it holds no logger, file or database;
 it returns one `EpisodeResult` per episode and, if asked, hands each result to a callback as soon as
 the episode is finished (so a caller can commit it).
 
 MPC (reference: dino-wm.md section 3), per iteration:
 1. encode the current observation, plan goal_H model actions with a fresh CEM (mean 0);
-2. execute ALL of them (goal_H * frameskip env steps through step_batch);
+2. execute ALL of them (goal_H * frameskip env steps in the task's worlds);
 3. judge success by the budget's `success_at`: "iteration_end" (the original's rule) on the state
    reached at the end of the iteration; "any_step" at the first env step within 4.5 pixels of the
    goal, from which step on the episode holds still (zero action);
