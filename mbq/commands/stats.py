@@ -11,12 +11,13 @@ import typer
 from rich.markup import escape
 from rich.table import Table
 
-from mbq.commands.common import DEFAULT_DB, DbOption, console
+from mbq.commands.common import DEFAULT_DB, DbOption, console, known_budget, known_variant, no_results
 from mbq.errors import InputError, UnknownNameError
 
 stats_app = typer.Typer(
     name="stats",
-    help="Paired statistics: deltas with bootstrap CIs and sign tests, matchups, difficulty bins, mechanism, power.",
+    help="Paired statistics: deltas with score and bootstrap CIs and sign tests, matchups, difficulty bins, "
+         "mechanism, the noise split, power.",
     no_args_is_help=True,
 )
 
@@ -31,6 +32,10 @@ SourceOpt = Annotated[
 ]
 SeedOpt = Annotated[int, typer.Option("--seed", help="Seed of the bootstrap (recorded in the output).")]
 ResamplesOpt = Annotated[int, typer.Option("--resamples", min=1, help="Bootstrap resamples.")]
+LevelOpt = Annotated[
+    float,
+    typer.Option("--level", min=0.5, max=0.999, help="Confidence level of every interval (e.g. 0.9, 0.95, 0.99)."),
+]
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print machine-readable JSON instead of tables.")]
 ModelSel = Annotated[
     str | None, typer.Option("--model", "-m", help="This registry's runs of one model (name or weight hash), if it has several.")
@@ -83,7 +88,8 @@ def _one_of(kind: str, option: str, found: set[str], wanted: str | None) -> None
 
 
 def _load(
-    db, source: str | None, budget: str, *, runs: bool = False, model: str | None = None, goals: str | None = None
+    db, source: str | None, budget: str, *, runs: bool = False, model: str | None = None, goals: str | None = None,
+    all_reps: bool = False,
 ) -> _Data:
     from mbq.db import open_registry
     from mbq.stats import VariantIndex, budgets_of
@@ -101,7 +107,7 @@ def _load(
             filters.update(model=model, goal_set=goals)
         elif model is not None or goals is not None:
             raise InputError("--model and --goals select among this registry's own runs (--source mbq)")
-        eps = reg.episode_records(**filters)
+        eps = reg.episode_records(**filters, noise_rep=None if all_reps else 0)
         rr = reg.run_records(**filters) if runs else None
         infos = reg.variant_infos(model=model) if src == "mbq" else reg.variant_infos(source=src)
     finally:
@@ -113,9 +119,22 @@ def _load(
     budgets = sorted(set(budgets_of(eps)) | {r.budget for r in (rr or [])})
     if budget != "all":
         if budget not in budgets:
+            if known_budget(budget):
+                raise no_results("budget", budget, src, budgets, f"mbq plan --variant fp32 --budget {budget}")
             raise UnknownNameError("budget", budget, ["all", *budgets], hint=f"budgets with results in {src}")
         budgets = [budget]
     return _Data(src, eps, rr, index, budgets)
+
+
+def _variant(d: _Data, name: str):
+    """The variant with results called `name`; a known variant without results says how to plan it."""
+    try:
+        return d.index.resolve(name)
+    except UnknownNameError:
+        if known_variant(name):
+            b = d.budgets[0] if len(d.budgets) == 1 else "bA"
+            raise no_results("variant", name, d.source, d.index.names(), f"mbq plan --variant {name} --budget {b}") from None
+        raise
 
 
 # --------------------------------------------------------------------------------------------------
@@ -140,36 +159,47 @@ def _emit_json(payload: dict) -> None:
     typer.echo(json.dumps(payload, indent=2, sort_keys=False))
 
 
-def _paired_table(title: str, results, a_label: str = "A", b_label: str = "B") -> Table:
+def _lv(level: float) -> str:
+    return f"{100 * level:g}%"
+
+
+def _paired_table(title: str, results, level: float, a_label: str = "A", b_label: str = "B") -> Table:
     t = Table(title=title)
     for c, j in (
-        ("budget", "left"), ("n", "right"), (f"success {a_label}", "right"), (f"success {b_label}", "right"),
-        ("delta", "right"), ("95% CI", "right"), ("sign p", "right"), ("A-only", "right"), ("B-only", "right"),
-        ("both", "right"), ("neither", "right"),
+        ("budget", "left"), ("pairs", "right"), (f"success {a_label}", "right"), (f"success {b_label}", "right"),
+        ("delta", "right"), (f"{_lv(level)} CI (score)", "right"), ("bootstrap CI", "right"), ("sign p", "right"),
+        ("A-only", "right"), ("B-only", "right"), ("both", "right"), ("neither", "right"),
     ):
         t.add_column(c, justify=j)
     for r in results:
         s = r.stats
         t.add_row(
             escape(r.budget), str(s.n_units), _f(s.success_a), _f(s.success_b),
-            "-" if s.delta is None else f"{s.delta:+.3f}", _ci(s.ci_low, s.ci_high), _p(s.p_sign),
-            str(s.a_only), str(s.b_only), str(s.both), str(s.neither),
+            "-" if s.delta is None else f"{s.delta:+.3f}", _ci(s.ci_low, s.ci_high), _ci(s.boot_low, s.boot_high),
+            _p(s.p_sign), str(s.a_only), str(s.b_only), str(s.both), str(s.neither),
             style="bold" if r.budget == "pooled" else None,
         )
     return t
 
 
-def _meta(d: _Data, seed: int | None = None, resamples: int | None = None) -> dict:
+def _meta(d: _Data, seed: int | None = None, resamples: int | None = None, level: float | None = None) -> dict:
     from mbq.stats import DUPLICATE_RULE
 
     m: dict[str, Any] = {"source": d.source, "budgets": d.budgets, "duplicate_rule": DUPLICATE_RULE}
+    if level is not None:
+        m["level"] = level
     if seed is not None:
-        m["bootstrap"] = {"seed": seed, "resamples": resamples, "method": "percentile", "level": 0.95}
+        m["bootstrap"] = {"seed": seed, "resamples": resamples, "method": "percentile", "level": level}
     return m
 
 
-def _boot_note(seed: int, resamples: int) -> str:
-    return f"95% percentile bootstrap over paired units, {resamples} resamples, seed {seed}; sign test: exact two-sided binomial on discordant pairs"
+def _boot_note(seed: int, resamples: int, level: float) -> str:
+    from mbq.stats import PAIRED_BOOT, PAIRED_SCORE
+
+    return (f"pairs: the (seed, episode) units both variants have (only those are compared); "
+            f"CI: {_lv(level)} {PAIRED_SCORE} (keeps its coverage with few discordant pairs); "
+            f"bootstrap CI: {PAIRED_BOOT}, {resamples} resamples, seed {seed}; "
+            "sign test: exact two-sided binomial on discordant pairs")
 
 
 # --------------------------------------------------------------------------------------------------
@@ -186,22 +216,24 @@ def paired(
     goals: GoalsSel = None,
     seed: SeedOpt = 0,
     resamples: ResamplesOpt = 4000,
+    level: LevelOpt = 0.95,
     as_json: JsonOpt = False,
     db: DbOption = DEFAULT_DB,
 ) -> None:
-    """Paired delta A - B with a bootstrap CI and the exact sign test, per budget and pooled."""
+    """Paired delta A - B with a score CI, a bootstrap CI and the exact sign test, per budget and pooled."""
     from mbq.stats import compare_paired
 
     d = _load(db, source, budget, model=model, goals=goals)
-    a, b = d.index.resolve(variant_a), d.index.resolve(variant_b)
+    a, b = _variant(d, variant_a), _variant(d, variant_b)
     if a.content_hash == b.content_hash:
         raise InputError(f"{variant_a} and {variant_b} are one configuration (content hash {a.content_hash[:12]})")
-    comp = compare_paired(d.episodes, a, b, budgets=d.budgets, pooled=len(d.budgets) > 1, seed=seed, n_resamples=resamples)
+    comp = compare_paired(d.episodes, a, b, budgets=d.budgets, pooled=len(d.budgets) > 1, seed=seed,
+                          n_resamples=resamples, level=level)
     if as_json:
-        _emit_json({**_meta(d, seed, resamples), **comp.to_dict()})
+        _emit_json({**_meta(d, seed, resamples, level), **comp.to_dict()})
         return
-    console.print(_paired_table(escape(f"{a.name} (A) vs {b.name} (B)  [{d.source}]"), comp.results))
-    console.print(_boot_note(seed, resamples))
+    console.print(_paired_table(escape(f"{a.name} (A) vs {b.name} (B)  [{d.source}]"), comp.results, level))
+    console.print(_boot_note(seed, resamples, level))
     _unpaired_notes(comp.results)
     _rules_note(d.episodes, [r.budget for r in comp.per_budget])
 
@@ -242,7 +274,7 @@ def matchups_cmd(
     from mbq.stats import matchups
 
     d = _load(db, source, budget, model=model, goals=goals)
-    a, b = d.index.resolve(variant_a), d.index.resolve(variant_b)
+    a, b = _variant(d, variant_a), _variant(d, variant_b)
     if a.content_hash == b.content_hash:
         raise InputError(f"{variant_a} and {variant_b} are one configuration (content hash {a.content_hash[:12]})")
     tab = matchups(d.episodes, a, b, budgets=d.budgets)
@@ -279,7 +311,7 @@ def bins_cmd(
     d = _load(db, source, budget, model=model, goals=goals)
     infos = []
     for v in variants:
-        info = d.index.resolve(v)
+        info = _variant(d, v)
         if info.content_hash not in {i.content_hash for i in infos}:
             infos.append(info)
     n = {BinsChoice.auto: None, BinsChoice.tertiles: 3, BinsChoice.halves: 2}[bins]
@@ -311,26 +343,35 @@ def mech_cmd(
     goals: GoalsSel = None,
     seed: SeedOpt = 0,
     resamples: ResamplesOpt = 4000,
+    level: LevelOpt = 0.95,
     as_json: JsonOpt = False,
     db: DbOption = DEFAULT_DB,
 ) -> None:
-    """Spearman rho between run-level success and each run-level divergence signal, with bootstrap CIs."""
+    """Spearman rho between success and each divergence signal: over runs, and over episodes with a cluster bootstrap over seeds."""
     from mbq.stats import mechanistic
 
     d = _load(db, source, budget, runs=True, model=model, goals=goals)
-    res = mechanistic(d.runs or [], budgets=d.budgets, seed=seed, n_resamples=resamples)
+    res = mechanistic(d.runs or [], d.episodes, budgets=d.budgets, seed=seed, n_resamples=resamples, level=level)
     if as_json:
-        _emit_json({**_meta(d, seed, resamples), **res.to_dict()})
+        _emit_json({**_meta(d, seed, resamples, level), **res.to_dict()})
         return
-    t = Table(title=escape(f"success vs divergence over {res.n_points} (variant, budget, seed) points at {', '.join(res.budgets)}  [{d.source}]"))
-    for c in ("signal", "points", "Spearman rho", "95% CI", "p"):
+    lv = _lv(level)
+    t = Table(title=escape(f"success vs divergence at {', '.join(d.budgets)}  [{d.source}]"))
+    for c in ("signal", "runs", "run-level rho", f"{lv} CI", "p", "episodes", "seeds", "episode rho",
+              f"{lv} CI (seeds)"):
         t.add_column(c, justify="left" if c == "signal" else "right")
     for r in res.rows:
-        t.add_row(r.signal, str(r.n_points), _f(r.rho), _ci(r.ci_low, r.ci_high), _p(r.p_value))
+        name = f"{r.signal} (definitional)" if r.definitional else r.signal
+        t.add_row(name, str(r.n_points), _f(r.rho), _ci(r.ci_low, r.ci_high), _p(r.p_value), str(r.n_episodes),
+                  str(r.n_clusters), _f(r.ep_rho), _ci(r.ep_ci_low, r.ep_ci_high),
+                  style="dim" if r.definitional else None)
     console.print(t)
     console.print(
-        f"identical configurations count once ({res.n_duplicates_dropped} duplicate points dropped); "
-        f"CI: percentile bootstrap over points, {resamples} resamples, seed {seed}"
+        f"runs: (variant, budget, seed) points, identical configurations once ({res.n_duplicates_dropped} duplicate "
+        f"points dropped), CI a percentile bootstrap over points; episode rho: over every episode (success 0/1), CI a "
+        f"cluster bootstrap over seeds (whole seeds resampled); {resamples} resamples, seed {seed}. "
+        "definitional: success is defined from this signal (final distance below the success radius), so its "
+        "correlation is guaranteed and says nothing about a mechanism."
     )
 
 
@@ -342,6 +383,7 @@ def all_cmd(
     goals: GoalsSel = None,
     seed: SeedOpt = 0,
     resamples: ResamplesOpt = 4000,
+    level: LevelOpt = 0.95,
     as_json: JsonOpt = False,
     db: DbOption = DEFAULT_DB,
 ) -> None:
@@ -349,22 +391,69 @@ def all_cmd(
     from mbq.stats import study_table
 
     d = _load(db, source, budget, model=model, goals=goals)
-    tab = study_table(d.episodes, d.index, budgets=d.budgets, seed=seed, n_resamples=resamples)
+    tab = study_table(d.episodes, d.index, budgets=d.budgets, seed=seed, n_resamples=resamples, level=level)
     if as_json:
-        _emit_json({**_meta(d, seed, resamples), **tab.to_dict()})
+        _emit_json({**_meta(d, seed, resamples, level), **tab.to_dict()})
         return
     if not tab.rows:
         console.print("no default comparison is possible: need mixed_intB with uniform_intB, or eEpP with uniform_int4/mixed_int4, at one budget")
         return
     t = Table(title=escape(f"default comparisons  [{d.source}]"))
-    for c in ("A", "B", "budget", "n", "success A", "success B", "delta", "95% CI", "sign p", "Holm p"):
+    for c in ("A", "B", "budget", "pairs", "success A", "success B", "delta", f"{_lv(level)} CI (score)", "sign p", "Holm p"):
         t.add_column(c, justify="left" if c in ("A", "B", "budget") else "right")
     for row in tab.rows:
         r, s = row.result, row.result.stats
         t.add_row(escape(r.variant_a), escape(r.variant_b), escape(r.budget), str(s.n_units), _f(s.success_a), _f(s.success_b),
                   "-" if s.delta is None else f"{s.delta:+.3f}", _ci(s.ci_low, s.ci_high), _p(s.p_sign), _p(row.p_holm))
     console.print(t)
-    console.print(_boot_note(seed, resamples) + f"; Holm adjustment over the {len(tab.rows)} rows")
+    console.print(_boot_note(seed, resamples, level) + f"; Holm adjustment over the {len(tab.rows)} rows")
+
+
+@stats_app.command("variance")
+def variance_cmd(
+    variant: Annotated[str, typer.Argument(metavar="A", help="The variant (name, alias or content hash).")],
+    budget: BudgetOpt = "all",
+    source: SourceOpt = None,
+    model: ModelSel = None,
+    goals: GoalsSel = None,
+    n_floor: Annotated[int, typer.Option("--at", min=1, help="Episodes at which to quote the sds of a success rate.")] = 50,
+    seed: SeedOpt = 0,
+    resamples: ResamplesOpt = 4000,
+    level: LevelOpt = 0.95,
+    as_json: JsonOpt = False,
+    db: DbOption = DEFAULT_DB,
+) -> None:
+    """Split the variance of A's success into goal sampling and planner noise (needs `mbq plan --noise-reps K`)."""
+    from mbq.stats import variance_split
+
+    d = _load(db, source, budget, model=model, goals=goals, all_reps=True)
+    a = d.index.resolve(variant)
+    budgets = [b for b in d.budgets if any(r.budget == b and r.variant_hash == a.content_hash for r in d.episodes)]
+    if not budgets:
+        raise InputError(f"{variant} has no episodes at {', '.join(d.budgets)}")
+    res = [variance_split(d.episodes, a.content_hash, b, n_floor=n_floor, seed=seed, n_resamples=resamples,
+                          level=level) for b in budgets]
+    if as_json:
+        _emit_json({**_meta(d, seed, resamples, level), "splits": [r.to_dict() for r in res]})
+        return
+    lv = _lv(level)
+    t = Table(title=escape(f"variance of success of {a.name}: goal sampling vs planner noise  [{d.source}]"))
+    for c in ("budget", "goals", "reps", "success", "var goal", "var noise", "noise share", f"{lv} CI",
+              f"noise sd at {n_floor}", f"total sd at {n_floor}"):
+        t.add_column(c, justify="left" if c == "budget" else "right")
+    for r in res:
+        t.add_row(escape(r.budget), str(r.n_goals), str(r.n_reps), _f(r.success), _f(r.var_goal, 4), _f(r.var_noise, 4),
+                  _f(r.share_noise, 2), _ci(r.share_noise_low, r.share_noise_high), _f(r.noise_sd_at_n),
+                  _f(r.total_sd_at_n))
+    console.print(t)
+    console.print(
+        "one-way random-effects ANOVA over the goals planned with every rep: var noise = within-goal mean square "
+        "(the planner's noise with the goal fixed), var goal = (between - within) / reps; sd at n: of a success "
+        f"rate over n episodes, one rep each; CI: bootstrap over goals, {resamples} resamples, seed {seed}"
+    )
+    for r in res:
+        if r.n_goals_left_out:
+            console.print(escape(f"{r.budget}: {r.n_goals_left_out} goals with fewer than {r.n_reps} reps left out"))
 
 
 @stats_app.command("power")

@@ -4,8 +4,27 @@ Never imports typer, rich, sqlmodel or mbq.db. What a paired unit is and how dup
 is decided in one place, mbq.stats.units.
 """
 
+from mbq.stats.intervals import (
+    PAIRED_BOOT,
+    PAIRED_SCORE,
+    SEED_T,
+    WILSON,
+    check_level,
+    paired_score_interval,
+    seed_t_interval,
+    wilson_interval,
+)
 from mbq.stats.bins import BinCell, BinsResult, default_n_bins, difficulty_bins, difficulty_bins_all, quantile_edges
-from mbq.stats.mech import MECH_SIGNALS, MechResult, MechRow, mechanistic, spearman_bootstrap_ci
+from mbq.stats.mech import (
+    DEFINITIONAL,
+    MECH_SIGNALS,
+    MechResult,
+    MechRow,
+    episode_signal,
+    mechanistic,
+    spearman_bootstrap_ci,
+    spearman_cluster_ci,
+)
 from mbq.stats.multiple import holm
 from mbq.stats.paired import (
     DEFAULT_LEVEL,
@@ -25,6 +44,7 @@ from mbq.stats.paired import (
 )
 from mbq.stats.power import PowerResult, required_units, sign_test_power
 from mbq.stats.runlevel import RunLevelCI, run_level_ci, run_level_summary
+from mbq.stats.variance import VarianceSplit, has_noise_reps, variance_components, variance_split
 from mbq.stats.study import StudyRow, StudyTable, default_comparisons, study_table
 from mbq.stats.units import (
     DUPLICATE_RULE,
@@ -43,7 +63,22 @@ from mbq.stats.units import (
 )
 
 __all__ = [
+    "PAIRED_BOOT",
+    "PAIRED_SCORE",
+    "SEED_T",
+    "WILSON",
+    "check_level",
+    "paired_score_interval",
+    "seed_t_interval",
+    "wilson_interval",
     "DEFAULT_LEVEL",
+    "DEFINITIONAL",
+    "VarianceSplit",
+    "has_noise_reps",
+    "variance_components",
+    "variance_split",
+    "episode_signal",
+    "spearman_cluster_ci",
     "DEFAULT_RESAMPLES",
     "DEFAULT_SEED",
     "DUPLICATE_RULE",
