@@ -144,6 +144,10 @@ class GoalRow(SQLModel, table=True):
     goal_y: float
     layout_json: str = "{}"
     init_dist: float
+    # the full start and goal states as JSON lists, for worlds whose state is more than the Wall's (x, y)
+    # (migration 6, "goal_states_json"); NULL on Wall goals, whose states are (start_x, start_y) etc.
+    start_json: str | None = None
+    goal_json: str | None = None
 
 
 class BudgetRow(SQLModel, table=True):
@@ -547,6 +551,11 @@ ALTER TABLE episodes ADD COLUMN noise_seed INTEGER
 """
 
 
+_M6_GOAL_STATES_JSON = """
+ALTER TABLE goals ADD COLUMN start_json TEXT;
+ALTER TABLE goals ADD COLUMN goal_json TEXT
+"""
+
 # (version, name, SQL script or a function of the raw connection). Version i is reached by applying
 # migrations 1..i in order, all pending ones in one transaction.
 MIGRATIONS: tuple[tuple[int, str, Any], ...] = (
@@ -555,6 +564,7 @@ MIGRATIONS: tuple[tuple[int, str, Any], ...] = (
     (3, "budget_rules", _m3_budget_rules),
     (4, "run_noise_rep", _m4_run_noise_rep),
     (5, "episode_actions", _M5_EPISODE_ACTIONS),
+    (6, "goal_states_json", _M6_GOAL_STATES_JSON),
 )
 SCHEMA_VERSION = MIGRATIONS[-1][0]
 
@@ -1019,7 +1029,8 @@ class Registry:
     ) -> tuple[int, int]:
         """Store goals of a goal set (created if new), keeping every goal already stored unchanged.
 
-        goals: dicts with seed, episode, start_x, start_y, goal_x, goal_y, layout, init_dist.
+        goals: dicts with seed, episode, start_x, start_y, goal_x, goal_y, layout, init_dist, and for
+        worlds with longer states optionally start_state and goal_state (sequences of floats).
         Returns (added, already_there).
         """
         added = existing = 0
@@ -1050,6 +1061,8 @@ class Registry:
                         goal_y=g["goal_y"],
                         layout_json=_json(g.get("layout", layout)),
                         init_dist=g["init_dist"],
+                        start_json=None if g.get("start_state") is None else _json([float(v) for v in g["start_state"]]),
+                        goal_json=None if g.get("goal_state") is None else _json([float(v) for v in g["goal_state"]]),
                     )
                 )
                 have.add((g["seed"], g["episode"]))
