@@ -18,6 +18,12 @@ from mbq.quant.variants import (
     resolve_variant,
 )
 from mbq.quant.w8a8 import W8A8Linear  # registers the `w8a8` method
+from mbq.quant.awq import AWQ
+from mbq.quant.gptq import GPTQ
+from mbq.quant.hqq import HQQ
+
+for _m in (GPTQ(), AWQ(), HQQ()):
+    register_method(_m)
 
 __all__ = [
     "ArtifactInfo",

@@ -16,6 +16,7 @@ import torch
 from torch import nn
 
 from mbq.errors import ConfigError
+from mbq.model.rowblocks import single_threaded
 from mbq.quant.groups import all_linears, quantizable_linears
 from mbq.quant.methods import INT_BITS, QuantizedWeight, dequantize, get_method
 from mbq.quant.variants import ResolvedVariant
@@ -45,6 +46,9 @@ def quantize_layers(
     """
     linears = _check_layers(model, resolved)
     method = get_method(resolved.method)
+    if (getattr(method, "quantize_model", None) is not None and calib is None
+            and any(b in INT_BITS for b in resolved.bitmap.values())):
+        return dict(quantize_with_overrides(model, resolved)[0])
     out = {}
     for name, bits in resolved.bitmap.items():
         if bits in INT_BITS:
@@ -52,8 +56,32 @@ def quantize_layers(
             if w.is_meta:
                 raise ConfigError("cannot quantize the weights of a meta-device model; load real weights first")
             extra = None if calib is None else calib.get(name)
-            out[name] = method.quantize(w.detach(), bits, resolved.options, calib=extra)
+            if resolved.method == "hqq":  # many small element-wise passes: one thread (OpenMP barriers)
+                with single_threaded():
+                    out[name] = method.quantize(w.detach(), bits, resolved.options, calib=extra)
+            else:
+                out[name] = method.quantize(w.detach(), bits, resolved.options, calib=extra)
     return out
+
+
+def quantize_with_overrides(
+    model: nn.Module, resolved: ResolvedVariant, calib: Mapping[str, Any] | None = None
+) -> tuple[dict[str, QuantizedWeight], dict[str, torch.Tensor]]:
+    """(QuantizedWeight by layer name, float tensors the method changed by state-dict key).
+
+    A calibrated method (GPTQ, AWQ) quantizes the whole model at once through its `quantize_model`
+    hook (mbq.quant.calibrated: sequential, from its recorded calibration recipe); AWQ also returns
+    the LayerNorm parameters it folded its input scales into. Other methods go layer by layer.
+    """
+    hook = getattr(get_method(resolved.method), "quantize_model", None)
+    if hook is None or not any(b in INT_BITS for b in resolved.bitmap.values()):
+        return quantize_layers(model, resolved, calib), {}
+    _check_layers(model, resolved)
+    if any(p.is_meta for p in model.parameters()):
+        raise ConfigError("cannot quantize the weights of a meta-device model; load real weights first")
+    with single_threaded():
+        mq = hook(model, resolved)
+    return mq.qweights, mq.overrides
 
 
 def _through_half(t: torch.Tensor) -> torch.Tensor:
@@ -82,7 +110,7 @@ def apply_variant(
     calib: per-layer calibration data for calibrated methods (see `quantize_layers`).
     Returns the copy in eval mode; its forward is the original's.
     """
-    qweights = quantize_layers(model, resolved, calib)
+    qweights, overrides = quantize_with_overrides(model, resolved, calib)
     out = copy.deepcopy(model)
     linears = dict(out.named_modules())
     for name, qw in qweights.items():
@@ -94,6 +122,8 @@ def apply_variant(
         if key in quantized or id(t) in seen or not t.is_floating_point():
             continue
         seen.add(id(t))
+        if key in overrides:
+            t.data.copy_(overrides[key].to(t.dtype))
         if float_width(key, resolved) == 16:
             t.data.copy_(_through_half(t.data))
     return finalize(out, resolved, qweights)

@@ -28,7 +28,7 @@ from safetensors.torch import save as st_save
 from torch import nn
 
 from mbq.errors import ConfigError, IntegrityError, InputError
-from mbq.quant.apply import _check_layers, finalize, float_width, quantize_layers
+from mbq.quant.apply import _check_layers, finalize, float_width, quantize_with_overrides
 from mbq.quant.methods import QuantizedWeight, apply_affine, get_method, n_groups, qmax_of
 from mbq.quant.pack import pack_codes, unpack_codes, unpack_levels
 from mbq.quant.size import SizeReport, size_report
@@ -76,7 +76,7 @@ def write_artifact(
     calib: per-layer calibration data for calibrated methods (see `quantize_layers`).
     """
     folder = Path(folder)
-    qweights = quantize_layers(model, resolved, calib)
+    qweights, overrides = quantize_with_overrides(model, resolved, calib)
     tensors: dict[str, torch.Tensor] = {}
     layers: dict[str, dict[str, Any]] = {}
     for name, qw in qweights.items():
@@ -101,7 +101,7 @@ def write_artifact(
         dtypes[key] = _dtype_name(t.dtype)
         if key in quantized:
             continue
-        data = t.detach()
+        data = overrides[key] if key in overrides else t.detach()
         if data.is_floating_point() and float_width(key, resolved) == 16:
             data = data.to(torch.float16)
         tensors[key] = data.contiguous().clone()

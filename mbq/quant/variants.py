@@ -16,8 +16,9 @@ Names (the grammar `resolve_variant` accepts; `list_variant_names` lists the stu
 - `ret{pct}_{tail|head}` (pct in 0..100): predictor INT4, encoder INT4 except round(pct% of blocks)
   kept at fp32, the deepest first (tail) or block 0 first (head);
 - `encfp16_{pct}`: the original study's name of `ret{pct}_tail` (its kept blocks were fp32 too);
-- any of the quantized names with the suffixes `_asym` (asymmetric min-max) and/or `_g32|_g64|_g128`
-  (per-group scales), in that order: `uniform_int4_asym_g128`.
+- any of the quantized names with the suffixes `_gptq|_awq|_hqq` (the calibrated methods GPTQ and
+  AWQ with the default calibration recipe, or HQQ; default RTN), `_asym` (asymmetric min-max) and/or
+  `_g32|_g64|_g128` (per-group scales), in that order: `uniform_int4_gptq_asym_g128`.
 The original study's `fp16` is NOT mbq's `fp16`: the original stored fp32, which is mbq's `fp32`.
 
 Bit-map files (TOML or JSON), first matching pattern wins, patterns are fnmatch globs over module
@@ -39,6 +40,7 @@ JSON takes the same keys; `bits` may also be a list of [pattern, bits] pairs.
 
 from __future__ import annotations
 
+import dataclasses
 import fnmatch
 import hashlib
 import json
@@ -262,7 +264,7 @@ class NamedSpec:
 
 _NAME_RE = re.compile(
     r"^(?P<base>fp32|fp16|w8a8|uniform_int\d+|mixed_int\d+|e\d+p\d+|ret\d+_(?:tail|head)|encfp16_\d+)"
-    r"(?P<asym>_asym)?(?:_g(?P<g>\d+))?$",
+    r"(?:_(?P<meth>gptq|awq|hqq))?(?P<asym>_asym)?(?:_g(?P<g>\d+))?$",
     re.ASCII,
 )
 
@@ -279,7 +281,8 @@ def list_variant_names() -> list[str]:
     return names
 
 
-_HINT = "also eEpP for E, P in 2..8/16/32, ret<pct>_tail|head, suffixes _asym and _g32|_g64|_g128, or a .toml/.json bit map"
+_HINT = ("also eEpP for E, P in 2..8/16/32, ret<pct>_tail|head, suffixes _gptq|_awq|_hqq, _asym and "
+         "_g32|_g64|_g128 (in that order), or a .toml/.json bit map")
 
 
 def parse_variant_name(name: str) -> NamedSpec:
@@ -289,6 +292,7 @@ def parse_variant_name(name: str) -> NamedSpec:
         raise UnknownNameError("variant", str(name), list_variant_names(), _HINT)
     name = name.strip()
     base, asym, g = m.group("base"), bool(m.group("asym")), m.group("g")
+    meth = m.group("meth") or "rtn"
     options: dict[str, Any] = {}
     if asym:
         options["symmetric"] = False
@@ -313,6 +317,13 @@ def parse_variant_name(name: str) -> NamedSpec:
             raise bad(f"{b} bits: widths are 2..8, 16 or 32")
         return b
 
+    if meth != "rtn":
+        if base in ("w8a8", "fp32", "fp16"):
+            raise bad(f"{base} takes no _{meth} suffix (it has its own method or quantizes nothing)")
+        spec = parse_variant_name(name.replace(f"_{meth}", "", 1))
+        if spec.encoder not in INT_BITS and spec.predictor not in INT_BITS:
+            raise bad(f"nothing is quantized, so _{meth} does not apply")
+        return dataclasses.replace(spec, name=name, method=meth, alias_of=None)
     if base == "w8a8":
         if options:
             raise bad("w8a8 is symmetric per channel by definition, so _asym/_g suffixes do not apply")
@@ -570,6 +581,8 @@ def describe_name(name: str) -> str:
     txt = f"encoder {_bits_str(s.encoder)}, predictor {_bits_str(s.predictor)}"
     if s.method == "w8a8":
         txt += ", activations int8 per token, int8 matrix products (method w8a8)"
+    elif s.method != "rtn":
+        txt += f", method {s.method}"
     if s.options:
         txt += ", " + ", ".join(f"{k}={v}" for k, v in s.options.items())
     return txt
