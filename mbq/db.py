@@ -261,6 +261,20 @@ class ExternalEpisodeRow(SQLModel, table=True):
     signals_json: str = "{}"
 
 
+class SensitivityRow(SQLModel, table=True):
+    """One `mbq sensitivity` measurement: model x settings (key_hash), every unit x width in result_json."""
+
+    __tablename__ = "sensitivities"
+    id: int | None = Field(default=None, primary_key=True)
+    model_id: int = Field(foreign_key="models.id")
+    key_hash: str = Field(unique=True)
+    settings_json: str = "{}"
+    result_json: str = "{}"
+    seconds: float | None = None
+    code_version: str | None = None
+    created_at: str = Field(default_factory=utcnow)
+
+
 # ----------------------------------------------------------------------------------------------------
 # Migrations: named, ordered, frozen. Append new ones; never edit a released one.
 # ----------------------------------------------------------------------------------------------------
@@ -428,10 +442,24 @@ CREATE TABLE external_episodes (
 );
 """
 
+_M3_SENSITIVITIES = """
+CREATE TABLE sensitivities (
+    id INTEGER PRIMARY KEY,
+    model_id INTEGER NOT NULL REFERENCES models(id),
+    key_hash TEXT NOT NULL UNIQUE,
+    settings_json TEXT NOT NULL DEFAULT '{}',
+    result_json TEXT NOT NULL DEFAULT '{}',
+    seconds REAL,
+    code_version TEXT,
+    created_at TEXT NOT NULL
+);
+"""
+
 # (version, name, SQL script). Version i is reached by applying migrations 1..i in order.
 MIGRATIONS: tuple[tuple[int, str, str], ...] = (
     (1, "initial", _M1_INITIAL),
     (2, "run_signals_and_external_sources", _M2_RUN_SIGNALS_AND_EXTERNAL),
+    (3, "sensitivities", _M3_SENSITIVITIES),
 )
 SCHEMA_VERSION = MIGRATIONS[-1][0]
 
@@ -784,6 +812,24 @@ class Registry:
                 row.aliases_json = _json(sorted(set(row.aliases) | {name}))
                 s.add(row)
             return row.id
+
+    def store_sensitivity(self, model_id: int, key_hash: str, settings: dict, result: dict,
+                          seconds: float | None = None) -> int:
+        """Record a sensitivity measurement (model x settings); an existing one with the key is kept."""
+        with self.session() as s:
+            row = s.exec(select(SensitivityRow).where(SensitivityRow.key_hash == key_hash)).first()
+            if row is None:
+                row = SensitivityRow(model_id=model_id, key_hash=key_hash, settings_json=_json(settings),
+                                     result_json=_json(result), seconds=seconds, code_version=__version__)
+                s.add(row)
+                s.flush()
+            return row.id
+
+    def find_sensitivity(self, key_hash: str) -> dict | None:
+        """The stored result JSON of the sensitivity measurement with this key, or None."""
+        with self.read() as s:
+            row = s.exec(select(SensitivityRow).where(SensitivityRow.key_hash == key_hash)).first()
+            return None if row is None else json.loads(row.result_json)
 
     def set_variant_size(
         self,

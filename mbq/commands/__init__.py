@@ -8,6 +8,7 @@ COMMAND_MODULES: list[str] = [
     "env",
     "train",
     "quantize",
+    "sensitivity",
     "goals",
     "plan",
     "stats",

@@ -1,0 +1,275 @@
+"""Where bits matter, measured: the sensitivity of every quantizable Linear and every block, per width.
+
+For each unit (one Linear layer, or one block: `encoder.blocks.K` / `predictor.transformer.layers.K`,
+all its Linear layers together) and each width b, only that unit is quantized (RTN, symmetric per
+output channel, the study's method; width 16 rounds through half precision) and the rest of the
+model stays at full precision. Measured, against the full-precision model:
+
+- weight_err: relative Frobenius error ||W - W~|| / ||W|| over the unit's weights;
+- output_err: relative output error of the unit's layers on the calibration data (mbq.quant.calib,
+  recipe `calib`), sum tr(D H D^T) / sum tr(W H W^T), with each layer's inputs taken from the
+  full-precision model;
+- latent_err: relative squared error of the predicted latents (every predicted frame, visual
+  patches) of the rollouts below, ||z~ - z||^2 / ||z||^2;
+- planning sensitivity, on `problems` sampled planning problems (start/goal pairs of the Wall
+  sampler from `seed`), each with one fixed set of `samples` action sequences of the budget's
+  horizon drawn as CEM's first step draws them (candidate 0 the mean 0, the others N(0, var_scale)):
+  rank_rho / rank_tau, Spearman's rho and Kendall's tau (scipy.stats) between the quantized and the
+  full-precision model's CEM costs of those samples (the last-frame objective of mbq.plan.cem);
+  elite_overlap, the share of the full-precision model's top-k samples (k = the budget's topk
+  share of the samples, at least 2) that stay in the quantized model's top k; action_shift, the
+  Euclidean distance between the first action of the two elite means (the CEM's first planned
+  action, normalised action space); all averaged over the problems.
+  `planning` = 1 - rank_rho, the scalar `mbq allocate --objective planning` minimises (0 when the
+  ranking is untouched). No episode is run.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from mbq.errors import ConfigError
+from mbq.quant.calib import CalibRecipe, capture_stats, collect, encode_calib
+from mbq.quant.groups import group_of, quantizable_linears
+from mbq.quant.methods import INT_BITS, RTN, dequantize
+
+SENS_WIDTHS: tuple[int, ...] = INT_BITS + (16,)
+DEFAULT_BITS: tuple[int, ...] = (2, 3, 4, 6, 8)
+METRICS: tuple[str, ...] = ("weight_err", "output_err", "latent_err", "rank_rho", "rank_tau", "elite_overlap",
+                            "action_shift", "planning")
+
+
+def block_of(name: str) -> str:
+    """The block a Linear belongs to: 'encoder.blocks.3.attn.qkv' -> 'encoder.blocks.3',
+    'predictor.transformer.layers.2.1.net.1' -> 'predictor.transformer.layers.2'; else the name."""
+    parts = name.split(".")
+    for i, p in enumerate(parts[:-1]):
+        if p in ("blocks", "layers") and parts[i + 1].isdigit():
+            return ".".join(parts[: i + 2])
+    return name
+
+
+@dataclass(frozen=True)
+class SensitivitySettings:
+    """What a sensitivity measurement depends on (besides the model); part of its registry key."""
+
+    bits: tuple[int, ...] = DEFAULT_BITS
+    problems: int = 4
+    samples: int = 32
+    horizon: int = 5
+    topk: int = 4
+    var_scale: float = 1.0
+    alpha: float = 1.0
+    seed: int = 0
+    calib_episodes: int = 8
+    calib_seed: int = 0
+    method: str = "rtn"
+
+    def __post_init__(self) -> None:
+        bits = tuple(sorted(set(int(b) for b in self.bits)))
+        if not bits or any(b not in SENS_WIDTHS for b in bits):
+            raise ConfigError(f"sensitivity widths must be among {', '.join(map(str, SENS_WIDTHS))}, got {self.bits!r}")
+        object.__setattr__(self, "bits", bits)
+        for k, lo in (("problems", 1), ("samples", 4), ("horizon", 1), ("topk", 2)):
+            if int(getattr(self, k)) < lo:
+                raise ConfigError(f"sensitivity {k} must be >= {lo}, got {getattr(self, k)!r}")
+        if self.topk > self.samples:
+            raise ConfigError(f"sensitivity topk {self.topk} exceeds samples {self.samples}")
+        CalibRecipe(self.calib_episodes, self.calib_seed)
+        if self.method != "rtn":
+            raise ConfigError("sensitivity is measured with rtn (the study's method)")
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["bits"] = list(self.bits)
+        return d
+
+
+@dataclass(frozen=True)
+class SensitivityRow:
+    """One unit at one width. unit: layer or block name; kind: 'layer' or 'block'; group:
+    encoder/predictor; n_weights: Linear weights in the unit; the metrics: see the module docstring."""
+
+    unit: str
+    kind: str
+    group: str
+    bits: int
+    n_weights: int
+    weight_err: float
+    output_err: float
+    latent_err: float
+    rank_rho: float
+    rank_tau: float
+    elite_overlap: float
+    action_shift: float
+    planning: float
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class SensitivityResult:
+    """Every unit x width; seconds: wall time of the measurement."""
+
+    settings: SensitivitySettings
+    rows: tuple[SensitivityRow, ...]
+    seconds: float = 0.0
+    layers: dict[str, str] = field(default_factory=dict)  # layer -> block
+
+    def table(self, metric: str, kind: str = "block") -> tuple[list[str], list[int], np.ndarray]:
+        """(units, widths, values (units x widths)) of one metric."""
+        if metric not in METRICS:
+            raise ConfigError(f"unknown sensitivity metric {metric!r}; valid: {', '.join(METRICS)}")
+        rows = [r for r in self.rows if r.kind == kind]
+        units = list(dict.fromkeys(r.unit for r in rows))
+        widths = sorted({r.bits for r in rows})
+        vals = np.full((len(units), len(widths)), np.nan)
+        ui = {u: i for i, u in enumerate(units)}
+        wi = {w: j for j, w in enumerate(widths)}
+        for r in rows:
+            vals[ui[r.unit], wi[r.bits]] = getattr(r, metric)
+        return units, widths, vals
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"settings": self.settings.to_dict(), "seconds": self.seconds, "rows": [r.to_dict() for r in self.rows]}
+
+
+def _problems(model: nn.Module, s: SensitivitySettings):
+    from mbq.env import DEFAULT_LAYOUT, render_batch, sample_start_goal  # noqa: PLC0415
+
+    rng = np.random.default_rng(s.seed)
+    pairs = [sample_start_goal(rng, DEFAULT_LAYOUT) for _ in range(s.problems)]
+    starts = np.stack([p[0] for p in pairs])
+    goals = np.stack([p[1] for p in pairs])
+    img = lambda st: torch.from_numpy(render_batch(st, int(model.img_size)))  # noqa: E731
+    a_dim = int(model.frameskip) * int(model.action_dim)
+    g = torch.Generator().manual_seed(s.seed)
+    noise = torch.randn((s.problems, s.samples - 1, s.horizon, a_dim), generator=g) * s.var_scale
+    cand = torch.cat([torch.zeros((s.problems, 1, s.horizon, a_dim)), noise], dim=1)
+    return (img(starts), torch.from_numpy(starts).float(), img(goals), torch.from_numpy(goals).float(), cand)
+
+
+class _Planner:
+    """CEM's first step on fixed problems and samples: costs, elites, first action, latents."""
+
+    def __init__(self, model: nn.Module, s: SensitivitySettings):
+        self.s = s
+        self.start_img, self.start_p, self.goal_img, self.goal_p, self.cand = _problems(model, s)
+
+    @torch.no_grad()
+    def run(self, model: nn.Module):
+        from mbq.plan.cem import last_frame_cost  # noqa: PLC0415
+        from mbq.plan.protocol import Latent  # noqa: PLC0415
+
+        s = self.s
+        z0 = model.encode(self.start_img, self.start_p)
+        zg = model.encode(self.goal_img, self.goal_p)
+        pred = model.rollout(z0.expand_batch(s.samples), self.cand.reshape(-1, s.horizon, self.cand.shape[-1]))
+        cost = last_frame_cost(pred, Latent(zg.visual, zg.proprio), s.alpha, s.samples)  # (P, S)
+        elite = torch.topk(cost, s.topk, dim=1, largest=False, sorted=True).indices
+        first = torch.stack([self.cand[p, elite[p], 0].mean(dim=0) for p in range(s.problems)])
+        return cost.double().numpy(), elite.numpy(), first.double().numpy(), pred.visual[:, 1:].double()
+
+
+def _rank_stats(c_ref: np.ndarray, c: np.ndarray) -> tuple[float, float]:
+    from scipy.stats import kendalltau, spearmanr  # noqa: PLC0415
+
+    rhos, taus = [], []
+    for a, b in zip(c_ref, c):
+        if np.array_equal(a, b):
+            rhos.append(1.0)
+            taus.append(1.0)
+            continue
+        rho = spearmanr(a, b).statistic
+        tau = kendalltau(a, b).statistic
+        rhos.append(0.0 if not math.isfinite(rho) else float(rho))
+        taus.append(0.0 if not math.isfinite(tau) else float(tau))
+    return float(np.mean(rhos)), float(np.mean(taus))
+
+
+@torch.no_grad()
+def measure_sensitivity(model: nn.Module, settings: SensitivitySettings | None = None, *,
+                        progress: Callable[[str], None] | None = None) -> SensitivityResult:
+    """Sensitivity of every quantizable Linear and block of `model` (a WorldModelNet, real device)
+    at every width of `settings`; see the module docstring. The model is restored on return."""
+    s = settings or SensitivitySettings()
+    t0 = time.perf_counter()
+    model = model.eval()
+    linears = quantizable_linears(model)
+    if not linears:
+        raise ConfigError("the model has no Linear layer under 'encoder.' or 'predictor.' to measure")
+    data = collect(model, CalibRecipe(s.calib_episodes, s.calib_seed))
+    enc = [n for n in linears if group_of(n) == "encoder"]
+    pred = [n for n in linears if group_of(n) == "predictor"]
+    stats = capture_stats(model, data, enc, "encoder") if enc else {}
+    if pred:
+        stats.update(capture_stats(model, data, pred, "predictor", encode_calib(model, data)))
+    planner = _Planner(model, s)
+    c_ref, e_ref, a_ref, z_ref = planner.run(model)
+    z_norm = float(z_ref.pow(2).sum())
+    rtn = RTN()
+    blocks: dict[str, list[str]] = {}
+    for n in linears:
+        blocks.setdefault(block_of(n), []).append(n)
+    units = [(n, "layer", [n]) for n in linears] + [(b, "block", ls) for b, ls in blocks.items()]
+    originals = {n: linears[n].weight.detach().clone() for n in linears}
+    w_norm = {n: float(originals[n].double().pow(2).sum()) for n in linears}
+    out_norm = {n: stats[n].output_sq_error(originals[n], torch.zeros_like(originals[n])) for n in linears}
+    deq: dict[tuple[str, int], torch.Tensor] = {}
+    for n in linears:
+        for b in s.bits:
+            w = originals[n]
+            deq[(n, b)] = w.half().float() if b == 16 else dequantize(rtn.quantize(w, b, {}))
+    rows: list[SensitivityRow] = []
+    try:
+        for ui, (unit, kind, names) in enumerate(units):
+            for b in s.bits:
+                for n in names:
+                    linears[n].weight.copy_(deq[(n, b)])
+                c, e, a, z = planner.run(model)
+                for n in names:
+                    linears[n].weight.copy_(originals[n])
+                werr = sum(float((originals[n].double() - deq[(n, b)].double()).pow(2).sum()) for n in names)
+                oerr = sum(stats[n].output_sq_error(originals[n], deq[(n, b)]) for n in names)
+                rho, tau = _rank_stats(c_ref, c)
+                overlap = float(np.mean([len(set(x) & set(y)) / s.topk for x, y in zip(e_ref, e)]))
+                rows.append(SensitivityRow(
+                    unit=unit, kind=kind, group=group_of(unit), bits=b,
+                    n_weights=sum(originals[n].numel() for n in names),
+                    weight_err=math.sqrt(werr / max(sum(w_norm[n] for n in names), 1e-30)),
+                    output_err=oerr / max(sum(out_norm[n] for n in names), 1e-30),
+                    latent_err=float((z - z_ref).pow(2).sum()) / max(z_norm, 1e-30),
+                    rank_rho=rho, rank_tau=tau, elite_overlap=overlap,
+                    action_shift=float(np.linalg.norm(a - a_ref, axis=1).mean()),
+                    planning=1.0 - rho,
+                ))
+            if progress is not None:
+                progress(f"{ui + 1}/{len(units)} {unit}")
+    finally:
+        for n in linears:
+            linears[n].weight.copy_(originals[n])
+    return SensitivityResult(settings=s, rows=tuple(rows), seconds=time.perf_counter() - t0,
+                             layers={n: block_of(n) for n in linears})
+
+
+def result_from_dict(d: dict[str, Any]) -> SensitivityResult:
+    """Inverse of SensitivityResult.to_dict (the registry's JSON)."""
+    st = dict(d["settings"])
+    st["bits"] = tuple(st["bits"])
+    rows = tuple(SensitivityRow(**r) for r in d["rows"])
+    s = SensitivitySettings(**st)
+    layers = {r.unit: block_of(r.unit) for r in rows if r.kind == "layer"}
+    return SensitivityResult(settings=s, rows=rows, seconds=float(d.get("seconds", 0.0)), layers=layers)
+
+
+def units_of(result: SensitivityResult, kind: str) -> Sequence[str]:
+    return list(dict.fromkeys(r.unit for r in result.rows if r.kind == kind))
