@@ -100,6 +100,6 @@ def resolve_allocation_name(name: str, model: Any, reg: Any, folder: Path, *, mo
     budget = size_report(model, target).paper_bytes
     settings = settings or SensitivitySettings(bits=(2, 3, 4, 6, 8, 16))
     sens, _ = sensitivity_for(reg, model, model_name, model_path, settings, progress=progress)
-    alloc = allocate(model, sens, size_bytes=budget, objective=m.group("objective"))
+    alloc = allocate(model, sens, size_bytes=budget, objective=m.group("objective"), widths=settings.bits)
     _, path = write_allocation(folder, model, alloc, name)
     return path

@@ -120,10 +120,19 @@ def allocate_cmd(
                                              help="Folder of the bit-map files (default <registry stem>-artifacts/allocations).")] = None,
     model: ModelOption = "default",
     budget: Annotated[str, typer.Option("--budget", "-b", help="Budget of the sensitivity measurement (see mbq sensitivity).")] = "bA",
+    problems: Annotated[int, typer.Option("--problems", min=1, max=64, help="Sensitivity: sampled planning problems.")] = 4,
+    samples: Annotated[int, typer.Option("--samples", min=4, max=1000, help="Sensitivity: action samples per problem.")] = 32,
+    seed: Annotated[int, typer.Option("--seed", min=0, help="Sensitivity: seed of the problems and samples.")] = 0,
+    calib_episodes: Annotated[int, typer.Option("--calib-episodes", min=1, max=256,
+                                                help="Sensitivity: calibration episodes for the output error.")] = 8,
     as_json: Annotated[bool, typer.Option("--json", help="Print the allocations as JSON.")] = False,
     db: DbOption = DEFAULT_DB,
 ) -> None:
-    """Choose a width per block minimising summed sensitivity under a size budget (MILP); writes a named custom variant."""
+    """Choose a width per block minimising summed sensitivity under a size budget (MILP); writes a named custom variant.
+
+    The sensitivity it minimises is read from the registry when `mbq sensitivity` stored one with the
+    same settings (widths = --widths without 32), else measured and stored first.
+    """
     from mbq.allocation import register_variant, sensitivity_for, write_allocation
     from mbq.execute import resolve_model
     from mbq.quant.allocate import allocate, frontier_sizes
@@ -137,7 +146,7 @@ def allocate_cmd(
     if name is not None and not name.replace("-", "").replace("_", "").isalnum():
         raise InputError(f"--name must be letters, digits, '-' and '_', not {name!r}")
     measured = tuple(sorted({w for w in ws if w != 32}))
-    st = _settings(",".join(map(str, measured)) or "8", budget, 4, 32, 0, 8)
+    st = _settings(",".join(map(str, measured)) or "8", budget, problems, samples, seed, calib_episodes)
     with _open(db) as reg:
         net, mname, mpath = resolve_model(reg, model)
         if frontier is not None:

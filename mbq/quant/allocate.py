@@ -3,8 +3,9 @@ budget, as a mixed-integer program (scipy.optimize.milp).
 
 Variables x[u, w] in {0, 1}: unit u (a block or a Linear; see mbq.quant.sensitivity) at width w.
 Each unit takes exactly one width. Objective: sum of the measured sensitivity of u at w (`planning`
-or `output_err`), width 32 costing 0; ties are broken towards the larger allocation (a 1e-9
-relative term), since the sum is indifferent between widths of equal measured sensitivity.
+or `output_err`), width 32 costing 0. A second program then picks, among the allocations whose
+objective is within 1e-9 of the optimum, the largest one under the budget, since the sum is
+indifferent between widths of equal measured sensitivity (for instance every width where it is 0).
 Summing assumes the units' effects add up, which the per-unit measurement cannot check; the paired
 planning study (`mbq study run allocate`) is the test of the result.
 
@@ -123,7 +124,6 @@ def allocate(model: nn.Module, sens: SensitivityResult, *, size_bytes: int | Non
         raise ConfigError("the sensitivity holds non-finite values; measure again")
     size = np.array([sum(layer_bytes(lins[n], w, opts) for n in units[u]) for u, w in var], dtype=np.float64)
     numel = np.array([sum(lins[n].weight.numel() for n in units[u]) for u, w in var], dtype=np.float64)
-    cost = cost - 1e-9 * (size / size.sum()) * max(1.0, float(np.abs(cost).max()))
     one_hot = np.zeros((len(names), len(var)))
     for j, (u, _) in enumerate(var):
         one_hot[names.index(u), j] = 1.0
@@ -143,9 +143,18 @@ def allocate(model: nn.Module, sens: SensitivityResult, *, size_bytes: int | Non
         cons.append(LinearConstraint((numel * wv)[None, :], -np.inf, avg_bits * total))
         if min(widths) > avg_bits:
             raise ConfigError(f"no allocation has a mean width <= {avg_bits}: the smallest width is {min(widths)}")
-    res = milp(cost, constraints=cons, integrality=np.ones(len(var)), bounds=Bounds(0, 1))
+    integ, box = np.ones(len(var)), Bounds(0, 1)
+    res = milp(cost, constraints=cons, integrality=integ, bounds=box, options={"mip_rel_gap": 0.0})
     if res.x is None:
         raise ConfigError(f"the allocation program has no solution ({res.message})")
+    # second stage: among the allocations as good as the optimum, the largest (the sum is indifferent
+    # between widths of equal measured sensitivity, e.g. all the widths where it is 0)
+    best = float(cost @ np.round(res.x))
+    tol = 1e-9 + 1e-9 * abs(best)
+    res2 = milp(-size / size.sum(), constraints=cons + [LinearConstraint(cost[None, :], -np.inf, best + tol)],
+                integrality=integ, bounds=box, options={"mip_rel_gap": 0.0})
+    if res2.x is not None:
+        res = res2
     x = np.round(res.x).astype(int)
     unit_bits = {u: w for (u, w), xi in zip(var, x) if xi == 1}
     layer_bits = {n: unit_bits[u] for u in names for n in units[u]}

@@ -99,10 +99,14 @@ def paired_effects_table(study_rows: Sequence[Any], extra: Sequence[Any] = ()) -
 
     Args:
         study_rows: mbq.stats.study.StudyRow objects (the study's default comparisons, Holm over all).
-        extra: further mbq.stats.paired.PairedResult objects (declared comparisons), shown without Holm.
+        extra: further mbq.stats.paired.PairedResult objects (declared comparisons), Holm over them.
     """
+    from mbq.stats.multiple import holm  # noqa: PLC0415
+
     rows, rules = [], set()
-    entries = [(r.result, r.p_holm) for r in study_rows] + [(r, None) for r in extra]
+    # the declared comparisons are their own family: Holm over them together
+    extra_holm = holm([r.stats.p_sign for r in extra]) if extra else []
+    entries = [(r.result, r.p_holm) for r in study_rows] + list(zip(extra, extra_holm))
     for i, (res, p_holm) in enumerate(entries):
         s = res.stats
         rows.append([
@@ -121,7 +125,8 @@ def paired_effects_table(study_rows: Sequence[Any], extra: Sequence[Any] = ()) -
         "Holm: adjusted over all default comparisons together.",
     ]
     if extra:
-        notes.append("Rows without a Holm value are comparisons declared by the study, outside the default family.")
+        notes.append("Comparisons declared by the study (after the default ones) are a family of their own: "
+                     "their Holm values are adjusted over the declared comparisons together.")
     return Table(
         key="paired-effects",
         title="Paired effects",

@@ -133,8 +133,15 @@ def resolve_study(spec: StudySpec, reg: Any = None) -> ResolvedStudy:
     user = budgets_from_tables(spec.budgets, source=spec.source or spec.name)
     budgets = {b: get_budget(b, user) for b in spec.budget_names}
     refs: dict[str, str] = {}
+    from mbq.allocation import ALLOC_NAME_RE  # noqa: PLC0415
+
+    allocs: list[str] = []
     for name in spec.variants:
-        if _looks_like_path(name):
+        m_alloc = ALLOC_NAME_RE.match(name)
+        if m_alloc:  # an allocation at a named variant's size: computed below, once the model is loaded
+            parse_variant_name(m_alloc.group("target"))
+            allocs.append(name)
+        elif _looks_like_path(name):
             refs[name] = _relative_to_study(name, spec)
         else:
             parse_variant_name(name)
@@ -152,7 +159,14 @@ def resolve_study(spec: StudySpec, reg: Any = None) -> ResolvedStudy:
     recorded = (getattr(model, "info", None) or {}).get("weight_hash")
     if recorded and recorded != whash:
         raise IntegrityError(f"the checkpoint at {path} records weight hash {recorded[:12]} but its weights hash to {whash[:12]}")
-    resolved = {name: resolve_variant(r, model) for name, r in refs.items()}
+    if allocs:
+        from mbq.allocation import resolve_allocation_name  # noqa: PLC0415
+
+        folder = (reg.artifacts_dir if reg is not None else Path.cwd() / "mbq-artifacts") / "allocations"
+        for name in allocs:
+            refs[name] = str(resolve_allocation_name(name, model, reg, folder, model_name=spec.model,
+                                                     model_path=path))
+    resolved = {name: resolve_variant(refs[name], model) for name in spec.variants}
 
     cells: dict[tuple[str, str, int], StudyCell] = {}
     n_declared = 0
@@ -614,6 +628,7 @@ def _analyse(reg, rs, out_dir: Path, formats, outcome: StudyOutcome, say, report
         if res.main is not None:
             outcome.report_main.append(res.main)
         outcome.skipped_pieces += [s for s in res.skipped if s not in outcome.skipped_pieces]
+    _sensitivity_figure(reg, rs, report_dir, outcome)
     outcome.step_s["report"] = time.perf_counter() - t
 
     state = {
@@ -629,6 +644,26 @@ def _analyse(reg, rs, out_dir: Path, formats, outcome: StudyOutcome, say, report
         "written_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     }
     (out_dir / STATE_FILE).write_text(json.dumps(state, indent=1) + "\n")
+
+
+def _sensitivity_figure(reg: Any, rs: ResolvedStudy, report_dir: Path, outcome: StudyOutcome) -> None:
+    """For a study with allocations: the heat map of the planning sensitivity they were solved from."""
+    from mbq.allocation import ALLOC_NAME_RE, sensitivity_key  # noqa: PLC0415
+
+    if not any(ALLOC_NAME_RE.match(v) for v in rs.spec.variants):
+        return
+    from mbq.quant.sensitivity import SensitivitySettings, result_from_dict  # noqa: PLC0415
+    from mbq.report.build import save_figure  # noqa: PLC0415
+    from mbq.report.sensitivity import sensitivity_heatmap  # noqa: PLC0415
+
+    stored = reg.find_sensitivity(sensitivity_key(rs.weight_hash, SensitivitySettings(bits=(2, 3, 4, 6, 8, 16))))
+    if stored is None:
+        return
+    res = result_from_dict(stored)
+    for metric in ("planning", "output_err"):
+        units, widths, vals = res.table(metric)
+        outcome.report_files += save_figure(sensitivity_heatmap(units, widths, vals, metric),
+                                            report_dir / f"sensitivity-{metric}", ("png",))
 
 
 def check_formats(formats: Sequence[str]) -> list[str]:
