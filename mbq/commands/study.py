@@ -18,7 +18,7 @@ study_app = typer.Typer(
     no_args_is_help=True,
 )
 
-StudyArg = Annotated[str, typer.Argument(help="A shipped study (demo, paper, strict) or a path to a study .toml file.")]
+StudyArg = Annotated[str, typer.Argument(help="A shipped study (allocate, demo, paper, strict) or a path to a study .toml file.")]
 OutOpt = Annotated[
     Optional[Path],
     typer.Option("--out", "-o", file_okay=False, help="Output folder for stats, frontier and report (default ./study-NAME)."),
