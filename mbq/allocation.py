@@ -20,6 +20,12 @@ from typing import Any, Callable
 
 from mbq.errors import ConfigError
 
+def _study_settings() -> Any:
+    from mbq.quant.sensitivity import SensitivitySettings  # noqa: PLC0415
+
+    return SensitivitySettings(bits=(2, 3, 4, 6, 8, 16), units="block")
+
+
 ALLOC_NAME_RE = re.compile(r"^alloc_(?P<objective>planning|output)_at_(?P<target>[A-Za-z0-9_]+)$")
 
 
@@ -98,7 +104,7 @@ def resolve_allocation_name(name: str, model: Any, reg: Any, folder: Path, *, mo
         raise ConfigError(f"{name!r} is not an allocation name (alloc_planning_at_<variant> or alloc_output_at_<variant>)")
     target = resolve_variant(m.group("target"), model)
     budget = size_report(model, target).paper_bytes
-    settings = settings or SensitivitySettings(bits=(2, 3, 4, 6, 8, 16))
+    settings = settings or _study_settings()
     sens, _ = sensitivity_for(reg, model, model_name, model_path, settings, progress=progress)
     alloc = allocate(model, sens, size_bytes=budget, objective=m.group("objective"), widths=settings.bits)
     _, path = write_allocation(folder, model, alloc, name)

@@ -72,8 +72,11 @@ class SensitivitySettings:
     calib_episodes: int = 8
     calib_seed: int = 0
     method: str = "rtn"
+    units: str = "both"  # "layer", "block" or "both"
 
     def __post_init__(self) -> None:
+        if self.units not in ("layer", "block", "both"):
+            raise ConfigError(f"sensitivity units must be layer, block or both, not {self.units!r}")
         bits = tuple(sorted(set(int(b) for b in self.bits)))
         if not bits or any(b not in SENS_WIDTHS for b in bits):
             raise ConfigError(f"sensitivity widths must be among {', '.join(map(str, SENS_WIDTHS))}, got {self.bits!r}")
@@ -220,7 +223,8 @@ def measure_sensitivity(model: nn.Module, settings: SensitivitySettings | None =
     blocks: dict[str, list[str]] = {}
     for n in linears:
         blocks.setdefault(block_of(n), []).append(n)
-    units = [(n, "layer", [n]) for n in linears] + [(b, "block", ls) for b, ls in blocks.items()]
+    units = ([(n, "layer", [n]) for n in linears] if s.units != "block" else []) + (
+        [(b, "block", ls) for b, ls in blocks.items()] if s.units != "layer" else [])
     originals = {n: linears[n].weight.detach().clone() for n in linears}
     w_norm = {n: float(originals[n].double().pow(2).sum()) for n in linears}
     out_norm = {n: stats[n].output_sq_error(originals[n], torch.zeros_like(originals[n])) for n in linears}

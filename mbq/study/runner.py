@@ -650,15 +650,15 @@ def _analyse(reg, rs, out_dir: Path, formats, outcome: StudyOutcome, say, report
 
 def _sensitivity_figure(reg: Any, rs: ResolvedStudy, report_dir: Path, outcome: StudyOutcome) -> None:
     """For a study with allocations: the heat map of the planning sensitivity they were solved from."""
-    from mbq.allocation import ALLOC_NAME_RE, sensitivity_key  # noqa: PLC0415
+    from mbq.allocation import ALLOC_NAME_RE, _study_settings, sensitivity_key  # noqa: PLC0415
 
     if not any(ALLOC_NAME_RE.match(v) for v in rs.spec.variants):
         return
-    from mbq.quant.sensitivity import SensitivitySettings, result_from_dict  # noqa: PLC0415
+    from mbq.quant.sensitivity import result_from_dict  # noqa: PLC0415
     from mbq.report.build import save_figure  # noqa: PLC0415
     from mbq.report.sensitivity import sensitivity_heatmap  # noqa: PLC0415
 
-    stored = reg.find_sensitivity(sensitivity_key(rs.weight_hash, SensitivitySettings(bits=(2, 3, 4, 6, 8, 16))))
+    stored = reg.find_sensitivity(sensitivity_key(rs.weight_hash, _study_settings()))
     if stored is None:
         return
     res = result_from_dict(stored)
