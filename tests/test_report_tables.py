@@ -144,7 +144,8 @@ def test_declared_comparisons_drive_matchups_and_extend_paired_effects():
     # mixed_int4 vs uniform_int4 is a default comparison already: only the retention pair is added
     assert [(r.variant_a, r.variant_b, r.budget) for r in d.declared] == [("ret50_tail", "ret50_head", "bA")]
     t = T.paired_effects_table(d.study.rows, d.declared)
-    assert t.rows[-1][1:3] == ["ret50_tail", "ret50_head"] and t.rows[-1][-1] is None  # outside the Holm family
+    # the declared comparisons are a Holm family of their own (one here: Holm = raw p)
+    assert t.rows[-1][1:3] == ["ret50_tail", "ret50_head"] and t.rows[-1][-1].value == d.declared[-1].stats.p_sign
     from mbq.report.data import Missing
 
     none = ReportData(ReportInputs(episodes=S.episodes(n_episodes=2), variants=S.variant_infos(),
