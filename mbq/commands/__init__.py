@@ -16,6 +16,7 @@ COMMAND_MODULES: list[str] = [
     "dinowm",
     "frontier",
     "report",
+    "export",
     "study",
     "bench",
 ]

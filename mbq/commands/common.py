@@ -2,11 +2,16 @@
 
 from __future__ import annotations
 
+import os
+import tempfile
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
-from rich.console import Console
+from rich.console import Console, ConsoleDimensions
+
+from mbq.errors import InputError
 
 DEFAULT_DB = Path("mbq.db")
 
@@ -25,5 +30,160 @@ ModelOption = Annotated[
     typer.Option("--model", "-m", envvar="MBQ_MODEL", help="Model name in the registry, a checkpoint path, or 'default'."),
 ]
 
-console = Console()
-err_console = Console(stderr=True)
+PIPE_WIDTH = 10_000  # piped or redirected output: wide enough that no table cuts a number or a header
+
+
+class _Console(Console):
+    """A rich console that, when its output is not a terminal, never narrows tables to 80 columns
+    (rich's default then, or $COLUMNS): a file or a pipe gets every number and header whole."""
+
+    @property
+    def size(self) -> ConsoleDimensions:
+        if not self.is_terminal:
+            return ConsoleDimensions(PIPE_WIDTH, super().size.height)
+        return super().size
+
+    @size.setter
+    def size(self, new_size) -> None:
+        Console.size.fset(self, new_size)
+
+
+JsonFlag = Annotated[bool, typer.Option("--json", help="Print one JSON document instead of tables.")]
+
+
+def emit_json(doc) -> None:
+    """Print `doc` as JSON on stdout (non-finite floats as null, so any JSON reader takes it)."""
+    import json
+    import math
+
+    def clean(x):
+        if isinstance(x, float) and not math.isfinite(x):
+            return None
+        if isinstance(x, dict):
+            return {str(k): clean(v) for k, v in x.items()}
+        if isinstance(x, (list, tuple)):
+            return [clean(v) for v in x]
+        return x
+
+    typer.echo(json.dumps(clean(doc), indent=2, default=str, allow_nan=False))
+
+
+console = _Console()
+err_console = _Console(stderr=True)
+
+
+@dataclass(frozen=True)
+class StoredEpisode:
+    """One stored episode with what it takes to replay it (read by `runs show --episode`, `env render --run`)."""
+
+    run_ref: str  # e.g. "3 (fp32/bA/1)"
+    episode: int
+    success: bool
+    start: tuple[float, float]
+    goal: tuple[float, float]
+    layout: dict  # {"W": ..., "D": ...}
+    final: tuple[float, float] | None
+    actions: Any  # (T, 2) float64 raw env actions, or None: stored before mbq recorded them
+    row: Any  # the EpisodeRow
+    signals: dict
+
+
+def stored_episode(db: Path, run: str, episode: int) -> StoredEpisode:
+    """Episode `episode` of run `run` (id or variant/budget/seed); one clear error when it is not stored."""
+    import json
+
+    from mbq.db import open_registry, unpack_actions
+
+    with open_registry(db, readonly=True) as reg:
+        r = reg.find_run(run)
+        rows = {e.episode: (e, sig) for e, sig in reg.episode_rows(r.run.id)}
+        if episode not in rows:
+            have = sorted(rows)
+            shown = f"{have[0]}..{have[-1]}" if have and have == list(range(have[0], have[-1] + 1)) else ", ".join(map(str, have))
+            raise InputError(f"run {r.run.id} ({r.ref}) has no stored episode {episode}; stored: {shown or 'none'}")
+        e, sig = rows[episode]
+        (g,) = [g for g in reg.goals(r.goal_set, seeds=[r.run.seed]) if g.id == e.goal_id]
+        gs = reg.goal_set(r.goal_set)
+    layout = json.loads(g.layout_json or "{}") or json.loads(gs.layout_json or "{}")  # early goals left theirs empty
+    return StoredEpisode(
+        run_ref=f"{r.run.id} ({r.ref})", episode=episode, success=bool(e.success), start=(g.start_x, g.start_y),
+        goal=(g.goal_x, g.goal_y), layout=layout,
+        final=None if e.final_x is None else (e.final_x, e.final_y), actions=unpack_actions(e.actions), row=e,
+        signals=sig,
+    )
+
+
+def known_budget(name: str) -> bool:
+    """True if `name` is a built-in budget or one of the user budgets file ($MBQ_BUDGETS)."""
+    from mbq.errors import MbqError
+    from mbq.plan import get_budget, load_budgets
+
+    try:
+        extra = load_budgets(Path(os.environ["MBQ_BUDGETS"])) if os.environ.get("MBQ_BUDGETS") else None
+        get_budget(name, extra)
+    except (MbqError, OSError):
+        return False
+    return True
+
+
+def known_variant(name: str) -> bool:
+    """True if `name` follows the variant naming grammar (a file path is not a name)."""
+    from mbq.errors import MbqError
+    from mbq.quant.variants import _looks_like_path, parse_variant_name
+
+    if _looks_like_path(name):
+        return False
+    try:
+        parse_variant_name(name)
+    except MbqError:
+        return False
+    return True
+
+
+def no_results(kind: str, name: str, source: str, have: list[str], plan_hint: str) -> InputError:
+    """The error for a known variant or budget that has no results yet (not a typo: says how to get them)."""
+    msg = f"{kind} {name!r} is known but has no results in {source}"
+    msg += f" ({kind}s with results: {', '.join(have) or 'none'})"
+    if source == "mbq":
+        msg += f"; plan it with `{plan_hint}`"
+    return InputError(msg)
+
+
+def plural(n: int, word: str, many: str | None = None) -> str:
+    """'1 run', '2 runs', '1,000 goals'."""
+    return f"{n:,} {word if n == 1 else (many or word + 's')}"
+
+
+def check_writable_dir(folder: Path, option: str = "--out", shown: Path | None = None) -> None:
+    """Fail with one clear line, before any work, when `folder` cannot be created or written to.
+
+    Probes with a real temporary entry (permissions, read-only file systems and /proc all answer
+    honestly that way), and leaves nothing behind: a folder that does not exist yet is not made here.
+    """
+    folder = Path(folder)
+    shown = folder if shown is None else shown
+    probe_in = folder
+    while not probe_in.exists():
+        if probe_in.parent == probe_in:
+            break
+        probe_in = probe_in.parent
+    if probe_in.exists() and not probe_in.is_dir():
+        what = "is not a folder" if probe_in == shown else f"cannot be written: {probe_in} is not a folder"
+        raise InputError(f"{option} {shown} {what}; choose another {option}")
+    try:
+        if probe_in == folder:
+            with tempfile.TemporaryFile(dir=folder):
+                pass
+        else:
+            os.rmdir(tempfile.mkdtemp(prefix=".mbq-probe-", dir=probe_in))
+    except OSError as e:
+        reason = e.strerror or type(e).__name__
+        raise InputError(f"{option} {shown} cannot be written ({reason} in {probe_in}); choose another {option}") from None
+
+
+def check_writable_file(path: Path, option: str = "--out") -> None:
+    """Like `check_writable_dir` for a file to write: its folder must be writable, and it not a folder."""
+    path = Path(path)
+    if path.is_dir():
+        raise InputError(f"{option} {path} is a folder; give a file name")
+    check_writable_dir(path.parent, option, shown=path)
