@@ -2,7 +2,16 @@
 
 Three phases, as DINO-WM with its frozen DINOv2 encoder:
 
-1. Encoder pretraining, self-supervised, on single Wall frames: **masked patch reconstruction**
+1. Encoder pretraining, self-supervised. Two objectives (``TrainConfig.enc_objective``):
+
+   ``dino`` (the shipped default's, preset wall-dino): DINOv2's self-distillation (DINO on the CLS
+   token over multi-crop views, iBOT on masked patches, Sinkhorn-Knopp centring, KoLeo; see
+   mbq.model.pretrain) on a generic corpus of drawn pictures (mbq.model.corpus: Wall frames at random
+   layouts, colours and dot sizes, shapes, textures, noise), not on the training trajectories, as
+   DINOv2 never saw the task. The EMA teacher's encoder is kept, and the share of its output that
+   its blocks make on held-out task frames is recorded (``encoder_block_share``).
+
+   ``masked_pixels`` (the previous default's, preset wall-small), on single Wall frames: **masked patch reconstruction**
    (half of the patches replaced by DINOv2's ``mask_token``; a linear head, discarded afterwards,
    reconstructs the pixels of every patch from its output token; pixels that differ from the mean
    training frame weigh more, since the dot covers a few pixels of a static picture). Why this
@@ -12,7 +21,10 @@ Three phases, as DINO-WM with its frozen DINOv2 encoder:
    masked patches forces every token to carry where the dot is (not only the token whose patch holds
    it), which gives the planner's visual cost a smooth shape; and it needs no augmentations, no
    teacher and no large batches, so it trains in minutes on 2 cores. Contrastive or self-distillation
-   objectives (DINO) need augmentations that the Wall's single-dot frames do not support well.
+   objectives (DINO) need augmentations that the Wall's single-dot frames do not support well (the
+   wall-dino recipe meets this with its generic corpus, whose pictures do). Its drawback, measured by
+   ``mbq models inspect``: the blocks made about 12 % of the encoder's output (the patch embedding
+   the rest), so the encoder was close to a linear patch projection and its bits barely mattered.
 2. The encoder is frozen and every frame encoded once (cached). The predictor and the proprio/action
    encoders train with DINO-WM's loss: MSE between predicted and target next-frame tokens over the
    visual and proprio features (action features excluded, targets detached), frameskip model steps,
@@ -20,7 +32,7 @@ Three phases, as DINO-WM with its frozen DINOv2 encoder:
    decaying rate gets more out of the few epochs a CPU affords).
    Option (off by default, not DINO-WM's): ``rollout_steps`` k > 1 applies the same loss along a
    k-step open-loop rollout (predicted frames fed back with the next action's embedding).
-   Then, for wall-small (``tune_epochs`` > 0; not DINO-WM's either), a short second pass at a lower
+   Then, for wall-small and wall-dino (``tune_epochs`` > 0; not DINO-WM's either), a short second pass at a lower
    rate applies that loss along ``tune_steps``-step rollouts, starting from the one-step model: the
    planner rolls 5 to 12 steps open loop, and this pass cuts the held-out position error after six
    steps by about a quarter. In a probe on the previous default model (already trained further on
@@ -53,6 +65,8 @@ from torch import nn
 from mbq.errors import ConfigError, InputError
 from mbq.model.checkpoint import build_model
 from mbq.model.config import ModelConfig, get_preset
+from mbq.model.corpus import CorpusSpec, generic_corpus
+from mbq.model.pretrain import DinoSpec, DinoTrainer
 from mbq.model.world import Normalization, WorldModelNet
 
 # progress(phase, done, total, metrics): phase in {"data", "encoder", "encode", "predictor", "tune", "eval"}.
@@ -70,6 +84,9 @@ class DataSpec:
     near_door: int = 1500  # extra random walks started near the door (see near_door_trajectories)
 
 
+ENC_OBJECTIVES = ("masked_pixels", "dino")
+
+
 @dataclass(frozen=True)
 class TrainConfig:
     """Training hyper-parameters. Epochs count passes over the training frames (encoder) or over
@@ -77,6 +94,12 @@ class TrainConfig:
 
     data: DataSpec = field(default_factory=DataSpec)
     val_frac: float = 0.1
+    # "masked_pixels": masked patch reconstruction on the training frames (the previous default);
+    # "dino": self-distillation (DINO + iBOT, mbq.model.pretrain) on the generic corpus
+    enc_objective: str = "masked_pixels"
+    corpus: CorpusSpec = field(default_factory=CorpusSpec)
+    dino: DinoSpec = field(default_factory=DinoSpec)
+    enc_weight_decay: float = 0.04
     enc_epochs: float = 2.0
     enc_batch: int = 256
     enc_lr: float = 1e-3
@@ -104,6 +127,8 @@ class TrainConfig:
             raise ConfigError("tune_steps must be at least 2 (the first pass already trains one step)")
         if not 0.0 < self.mask_ratio < 1.0:
             raise ConfigError("mask_ratio must be in (0, 1)")
+        if self.enc_objective not in ENC_OBJECTIVES:
+            raise ConfigError(f"enc_objective must be one of {', '.join(ENC_OBJECTIVES)}, not {self.enc_objective!r}")
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -116,6 +141,13 @@ TRAIN_PRESETS: dict[str, TrainConfig] = {
         tune_epochs=1, tune_steps=2,
     ),
     "wall-small": TrainConfig(enc_epochs=1.0, pred_epochs=6.0, tune_epochs=0.6),
+    # Sized for about half an hour on the 2-core machine (one thread; see the README's trade-off):
+    # ~490 self-distillation steps of 64 images, then 1.5 predictor epochs of 128 transitions.
+    "wall-dino": TrainConfig(
+        enc_objective="dino", corpus=CorpusSpec(size=32000, seed=0), dino=DinoSpec(ema_start=0.98),
+        enc_epochs=1.0, enc_batch=64, enc_lr=2e-3, pred_epochs=1.5, pred_batch=128, dec_batch=32,
+        tune_epochs=0.15,
+    ),
     "dinowm": TrainConfig(pred_batch=32, enc_epochs=0),
 }
 
@@ -334,6 +366,62 @@ def _pretrain_encoder(
     return {
         "encoder_train_loss": float(loss.detach()), "encoder_val_loss": vloss, "encoder_steps": total,
         "encoder_loss_curve": curve.means(),
+    }
+
+
+def _pretrain_dino(
+    model: WorldModelNet, task_frames: torch.Tensor, tc: TrainConfig, gen: torch.Generator, progress: Progress,
+) -> dict[str, Any]:
+    """Self-distillation (DINO + iBOT) on the generic corpus; the EMA teacher's encoder is kept.
+
+    task_frames (M, H, W, 3) uint8 (held-out frames of the task) only measure the block share at
+    the end; the corpus holds no trajectory of the training data.
+    """
+    from mbq.model.inspect import block_share
+
+    enc = model.encoder
+    corpus = torch.from_numpy(generic_corpus(tc.corpus, model.config.img_size))
+    n_val = min(512, len(corpus) // 10)
+    val, train = corpus[:n_val], corpus[n_val:]
+    M = len(train)
+    steps_per_epoch = max(1, M // tc.enc_batch)
+    total = max(1, int(round(tc.enc_epochs * steps_per_epoch)))
+    trainer = DinoTrainer(enc, tc.dino, total, gen, lr=tc.enc_lr, weight_decay=tc.enc_weight_decay,
+                          warmup_frac=max(tc.warmup_frac, 0.1))
+    curve, ent = _Curve(total), _Curve(total)
+    step, perm, pos = 0, torch.randperm(M, generator=gen), 0
+    out: dict[str, float] = {}
+    while step < total:
+        if pos + tc.enc_batch > M:
+            perm, pos = torch.randperm(M, generator=gen), 0
+        idx = perm[pos : pos + tc.enc_batch]
+        pos += tc.enc_batch
+        out = trainer.step(model.preprocess(train[idx]))
+        curve.add(step, out["loss"])
+        ent.add(step, out["teacher_entropy"])
+        step += 1
+        if step % 10 == 0 or step == total:
+            progress("encoder", step, total, {"loss": out["loss"], "H": out["teacher_entropy"]})
+    # the teacher is the encoder kept, as DINOv2 releases its teacher
+    enc.load_state_dict(trainer.teacher_encoder.state_dict())
+    enc.eval()
+    vgen = torch.Generator().manual_seed(1234)
+    saved, trainer.gen = trainer.gen, vgen
+    with torch.no_grad():
+        v = trainer.losses(model.preprocess(val), train=False) if n_val else {}
+    trainer.gen = saved
+    share = block_share(enc, model.preprocess(task_frames)) if len(task_frames) else None
+    return {
+        "encoder_train_loss": out.get("loss", float("nan")),
+        "encoder_val_loss": float(v["loss"]) if v else float("nan"),
+        "encoder_val_dino": float(v["dino"]) if v else float("nan"),
+        "encoder_val_ibot": float(v["ibot"]) if v else float("nan"),
+        "encoder_steps": total,
+        "encoder_loss_curve": curve.means(),
+        "encoder_teacher_entropy_curve": ent.means(),
+        "encoder_block_share": None if share is None else round(share.share, 5),
+        "encoder_displacement": None if share is None else round(share.displacement, 5),
+        "corpus_size": len(corpus),
     }
 
 
@@ -556,7 +644,10 @@ def train_world_model(
     if tc.enc_epochs > 0:
         frames = train_d.images.reshape(-1, *data.images.shape[2:])
         val_frames = val_d.images[:, :: max(1, data.length // 4)].reshape(-1, *data.images.shape[2:])
-        metrics.update(_pretrain_encoder(model, frames, val_frames, tc, gen, progress))
+        if tc.enc_objective == "dino":
+            metrics.update(_pretrain_dino(model, val_frames, tc, gen, progress))
+        else:
+            metrics.update(_pretrain_encoder(model, frames, val_frames, tc, gen, progress))
     for p in model.encoder.parameters():
         p.requires_grad_(False)
     train_c = _Cached(model, train_d, _encode_all(model, train_d.images, progress))
