@@ -19,7 +19,8 @@ except ImportError:  # pragma: no cover
     from click import exceptions as _cexc
 
 from mbq import __version__, interrupt
-from mbq.errors import MbqError
+from mbq.entry import INTERRUPTED
+from mbq.errors import Interrupted, MbqError
 
 
 class MbqGroup(TyperGroup):
@@ -39,7 +40,12 @@ class MbqGroup(TyperGroup):
         except typer.Exit as e:
             sys.exit(e.exit_code)
         except (typer.Abort, KeyboardInterrupt):
-            _fail("interrupted; finished work is committed, rerun the same command to resume")
+            _fail(INTERRUPTED)
+        except OSError as e:
+            # a last guard: every output path is checked before work starts (common.check_writable_*),
+            # so this is a disk filling up or a folder removed meanwhile; still one line, not a traceback
+            where = f" {e.filename}" if e.filename else ""
+            _fail(f"cannot write{where}: {e.strerror or e}")
         except _cexc.NoArgsIsHelpError:
             sys.exit(0)
         except _cexc.ClickException as e:
@@ -56,6 +62,22 @@ class MbqGroup(TyperGroup):
         sys.exit(rv if isinstance(rv, int) else 0)
 
 
+    def make_context(self, *args, **kwargs):
+        try:  # parsing the root options may import pydantic (typer's coercion): seconds under load
+            return super().make_context(*args, **kwargs)
+        except KeyboardInterrupt:
+            raise Interrupted(INTERRUPTED) from None
+
+    def invoke(self, ctx):
+        try:
+            return super().invoke(ctx)
+        except KeyboardInterrupt:
+            # typer would turn a KeyboardInterrupt raised inside a command (say during its imports or
+            # the model load, before the planner's own handling) into exit code 130 with no message;
+            # mbq's contract is one line and exit code 1.
+            raise Interrupted(INTERRUPTED) from None
+
+
 def _install_sigint_handler():
     """Route Ctrl-C through `mbq.interrupt.on_sigint`; returns the handler to restore (None off the main thread)."""
     if threading.current_thread() is not threading.main_thread():
@@ -65,6 +87,35 @@ def _install_sigint_handler():
         return None  # someone (a test runner, an embedding program) handles Ctrl-C: leave it to them
     signal.signal(signal.SIGINT, interrupt.on_sigint)
     return previous
+
+
+def _help_conventions() -> None:
+    """Help in the usual notation: VARIANT for a required argument, [NAME] for an optional one (typer
+    0.29 writes {variant}), no value type after a flag, which takes none (typer writes <bool>), and
+    long choice lists that wrap between choices (typer's cut 'failed' into 'faile d' at 80 columns)."""
+    from typer.core import TyperArgument, TyperOption
+
+    def usage_name(self) -> str:
+        name = self.display_name_raw
+        name = name if self.metavar is not None else name.upper()
+        name = name if self.required else f"[{name}]"
+        return name + ("..." if self.nargs != 1 and not name.endswith("...") else "")
+
+    plain_type = TyperOption.display_type_rich
+
+    def option_type(self, ctx):
+        if self.is_flag and not self.count:
+            return None
+        shown = plain_type(self, ctx)
+        # spaces around the choices' bars let a narrow help wrap between choices, not inside a word
+        return shown.replace("|", " | ") if isinstance(shown, str) and len(shown) > 16 else shown
+
+    if hasattr(TyperArgument, "_usage_display_name"):
+        TyperArgument._usage_display_name = usage_name
+    TyperOption.display_type_rich = option_type
+
+
+_help_conventions()
 
 
 def _fail(message: str) -> None:
@@ -109,7 +160,7 @@ _register_commands()
 
 
 def main() -> None:
-    """Console entry point."""
+    """Console entry point of installs made before `mbq.entry` (which also guards the imports)."""
     app(keep_sigint=True)
 
 

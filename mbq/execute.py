@@ -48,8 +48,12 @@ from mbq.errors import InputError, Interrupted, RegistryError, UnknownNameError
 
 DEFAULT_GOAL_SET = "wall"
 GOAL_SAMPLER = "mbq.env.sample_start_goal(numpy.random.default_rng([seed, episode]), layout)"
+PUSHT_GOAL_SAMPLER = "mbq.env.pusht_data.draw_goal(seed, episode): 25 steps along a held-out scripted trajectory"
+GOAL_ENVS = ("pusht", "wall")
 HEARTBEAT_S = 20.0  # how often a running process refreshes its runs' heartbeat
 GRACE_S = 300.0  # a `running` run whose heartbeat is older than this is taken as abandoned
+MAX_GOALS = 100_000  # goals per request (seeds x episodes); the paper's study needs about 1,000
+GOAL_CHUNK = 2_000  # goals drawn and committed together (progress is reported per chunk)
 MAX_BATCH = 64  # episodes per planner call (all their samples go through the model together)
 
 
@@ -121,17 +125,74 @@ def draw_goals(seeds: Iterable[int], episodes: Iterable[int], layout: Any = None
     return out
 
 
+def draw_pusht_goals(seeds: Iterable[int], episodes: Iterable[int]) -> list[dict[str, Any]]:
+    """PushT start and goal states for every (seed, episode) (mbq.env.pusht_data.draw_goal).
+
+    Returns dicts as `draw_goals` does, with start_x, start_y, goal_x, goal_y = the agent's position,
+    the full 7-number states as start_state and goal_state, layout {} and init_dist = the 7-number
+    state distance (the original's state_dist).
+    """
+    from mbq.env.pusht import state_dist
+    from mbq.env.pusht_data import draw_goal
+
+    out = []
+    for s in seeds:
+        for e in episodes:
+            g = draw_goal(int(s), int(e))
+            start, goal = g["start"], g["goal"]
+            out.append(
+                dict(
+                    seed=int(s), episode=int(e), start_x=float(start[0]), start_y=float(start[1]),
+                    goal_x=float(goal[0]), goal_y=float(goal[1]), layout={}, init_dist=float(state_dist(start, goal)),
+                    start_state=[float(v) for v in start], goal_state=[float(v) for v in goal],
+                )
+            )
+    return out
+
+
 def ensure_goals(
-    reg: Registry, name: str, seeds: Sequence[int], n_episodes: int, env: str = "wall", layout: dict | None = None
+    reg: Registry,
+    name: str,
+    seeds: Sequence[int],
+    n_episodes: int,
+    env: str = "wall",
+    layout: dict | None = None,
+    progress: Callable[[int, int], None] | None = None,
 ) -> tuple[int, int]:
     """Make sure goal set `name` has episodes 0..n_episodes-1 for every seed; returns (added, existing).
 
-    A new goal set takes `layout` (default: the fixed Wall layout); an existing one keeps its own.
+    A new Wall goal set takes `layout` (default: the fixed Wall layout); an existing one keeps its own.
+    PushT goal sets have no layout.
+    At most MAX_GOALS goals per request (seeds x episodes), so a typo cannot fill the disk. New goals
+    are drawn and committed in chunks of GOAL_CHUNK, each chunk reported as progress(done, total).
     """
-    if env != "wall":
-        raise UnknownNameError("env", env, ["wall"])
+    if env not in GOAL_ENVS:
+        raise UnknownNameError("env", env, list(GOAL_ENVS))
     if n_episodes < 1:
         raise InputError(f"--episodes must be at least 1 (got {n_episodes})")
+    check_goal_count(len(seeds), n_episodes)
+    known = reg.goal_set(name)
+    if known is not None and known.env != env:
+        raise InputError(
+            f"goal set {name!r} holds {known.env} goals, not {env} ones"
+            + ("; `mbq plan` and `mbq study run` plan Wall goal sets only so far" if env == "wall" else "")
+        )
+    if env == "pusht":
+        if layout is not None:
+            raise InputError("PushT has no layout; drop --layout")
+        gs = reg.goal_set(name)
+        have = {(g.seed, g.episode) for g in reg.goals(name)} if gs is not None else set()
+        missing = [(s, e) for s in seeds for e in range(n_episodes) if (s, e) not in have]
+        added = 0
+        if progress is not None:
+            progress(0, len(missing))
+        for i in range(0, max(len(missing), 1), GOAL_CHUNK):
+            chunk = missing[i : i + GOAL_CHUNK]
+            n, _ = reg.add_goals(name, env, {}, PUSHT_GOAL_SAMPLER, [g for s, e in chunk for g in draw_pusht_goals([s], [e])])
+            added += n
+            if progress is not None:
+                progress(i + len(chunk), len(missing))
+        return added, len(seeds) * n_episodes - added
     gs = reg.goal_set(name)
     if gs is not None:
         stored = json.loads(gs.layout_json)
@@ -143,9 +204,31 @@ def ensure_goals(
     layout = layout_dict(layout)
     have = {(g.seed, g.episode) for g in reg.goals(name)} if gs is not None else set()
     missing = [(s, e) for s in seeds for e in range(n_episodes) if (s, e) not in have]
-    rows = [g for s, e in missing for g in draw_goals([s], [e], layout)]
-    added, _ = reg.add_goals(name, env, layout, GOAL_SAMPLER, rows)
+    added = 0
+    if progress is not None:
+        progress(0, len(missing))
+    for i in range(0, max(len(missing), 1), GOAL_CHUNK):
+        chunk = missing[i : i + GOAL_CHUNK]
+        rows = [g for s, e in chunk for g in draw_goals([s], [e], layout)]
+        n, _ = reg.add_goals(name, env, layout, GOAL_SAMPLER, rows)  # also creates the goal set when new
+        added += n
+        if progress is not None:
+            progress(i + len(chunk), len(missing))
     return added, len(seeds) * n_episodes - added
+
+
+def _n(n: int, word: str) -> str:
+    return f"{n} {word}{'' if n == 1 else 's'}"
+
+
+def check_goal_count(n_seeds: int, n_episodes: int) -> None:
+    """InputError when seeds x episodes is more than one request may make (MAX_GOALS)."""
+    n = n_seeds * n_episodes
+    if n > MAX_GOALS:
+        raise InputError(
+            f"{n_seeds:,} seeds x {n_episodes:,} episodes = {n:,} goals, more than the {MAX_GOALS:,} one command "
+            f"makes (each episode is planned once per variant and budget: that many would take years); ask for fewer"
+        )
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -168,15 +251,15 @@ class EpisodeTask:
     noise_seed: int
 
     @classmethod
-    def of(cls, run_id: int, goal_set: str, g: GoalRow) -> "EpisodeTask":
-        """The task of a stored goal within a run; its CEM noise is keyed by (goal set, seed, episode)."""
+    def of(cls, run_id: int, goal_set: str, g: GoalRow, noise_rep: int = 0) -> "EpisodeTask":
+        """The task of a stored goal within a run; its CEM noise is keyed by (goal set, seed, episode, rep)."""
         from mbq.plan import episode_noise_seed
 
         lay = json.loads(g.layout_json)
         return cls(
             run_id=run_id, goal_id=g.id, seed=g.seed, episode=g.episode, start=(g.start_x, g.start_y),
             goal=(g.goal_x, g.goal_y), wall_x=lay["W"], door_y=lay["D"],
-            noise_seed=episode_noise_seed(goal_set, g.seed, g.episode),
+            noise_seed=episode_noise_seed(goal_set, g.seed, g.episode, noise_rep),
         )
 
     def spec(self):
@@ -211,7 +294,7 @@ class PlanSetup:
     seeds: list[int]
     n_episodes: int
     work: list[VariantWork]
-    run_ids: dict[tuple[int, int], int]  # (variant_id, seed) -> run id
+    run_ids: dict[tuple[int, int, int], int]  # (variant_id, seed, noise rep) -> run id
     notes: list[str] = field(default_factory=list)
 
     @property
@@ -250,8 +333,12 @@ def prepare_plan(
     n_episodes: int,
     goal_set: str = DEFAULT_GOAL_SET,
     grace_s: float = GRACE_S,
+    noise_reps: int = 1,
 ) -> PlanSetup:
     """Resolve and record model, variants and budget; make goals; create runs; list missing episodes.
+
+    noise_reps K plans each goal K times, rep r with its own planner noise seed (rep 0: the usual one);
+    each rep is its own run, keyed by the rep.
 
     Everything that can be wrong with the request (unknown model or variant, bad bit-map file) is found
     before the registry is written to.
@@ -269,7 +356,7 @@ def prepare_plan(
         notes.append(f"run {rid}: recovered (its process stopped without finishing)")
     added, _ = ensure_goals(reg, goal_set, seeds, n_episodes)
     if added:
-        notes.append(f"goal set {goal_set!r}: made {added} new goals")
+        notes.append(f"goal set {goal_set!r}: made {added} new goal{'' if added == 1 else 's'}")
     info = getattr(model, "info", None) or {}
     whash = info.get("weight_hash")
     if not whash:
@@ -311,31 +398,31 @@ def prepare_plan(
             notes.append(f"{name} is stored as {vw.name} (same configuration)")
         by_hash[rv.content_hash] = vw
         work.append(vw)
-        for seed in seeds:
-            cell = f"{vw.name}/{budget.name}/{seed}"
+        for seed, rep in ((s, r) for s in seeds for r in range(noise_reps)):
+            cell = f"{vw.name}/{budget.name}/{seed}" + (f" rep {rep}" if rep else "")
             if budget.oracle_stop == "batch":
-                _check_batch_target(reg, (model_id, vid, budget_id, gs_row.id, seed), n_episodes, cell)
-            rid = reg.get_or_create_run(model_id, vid, budget_id, gs_row.id, seed, n_episodes)
-            run_ids[(vid, seed)] = rid
+                _check_batch_target(reg, (model_id, vid, budget_id, gs_row.id, seed, rep), n_episodes, cell)
+            rid = reg.get_or_create_run(model_id, vid, budget_id, gs_row.id, seed, n_episodes, noise_rep=rep)
+            run_ids[(vid, seed, rep)] = rid
             stored = reg.stored_episodes(rid)
             todo = [e for e in range(n_episodes) if e not in stored]
             if not todo:
-                notes.append(f"{cell}: all {n_episodes} episodes already stored, skipped")
+                notes.append(f"{cell}: {'the' if n_episodes == 1 else 'all'} {_n(n_episodes, 'episode')} already stored, skipped")
                 reg.close_run_if_complete(rid)
                 continue
             if len(todo) < n_episodes:
-                notes.append(f"{cell}: {n_episodes - len(todo)} episodes already stored, {len(todo)} to plan")
+                notes.append(f"{cell}: {_n(n_episodes - len(todo), 'episode')} already stored, {len(todo)} to plan")
             # oracle_stop = "batch": the run's episodes are one oracle batch, so a resumed run plans
             # all of them again (same outcomes) and stores only the missing ones
             plan = range(n_episodes) if budget.oracle_stop == "batch" else todo
-            vw.tasks += [EpisodeTask.of(rid, goal_set, goals[(seed, e)]) for e in plan]
+            vw.tasks += [EpisodeTask.of(rid, goal_set, goals[(seed, e)], rep) for e in plan]
     return PlanSetup(
         model=model, model_id=model_id, model_name=model_name, budget=budget, budget_id=budget_id,
         goal_set=goal_set, seeds=seeds, n_episodes=n_episodes, work=work, run_ids=run_ids, notes=notes,
     )
 
 
-def _check_batch_target(reg: Registry, key: tuple[int, int, int, int, int], n_episodes: int, cell: str) -> None:
+def _check_batch_target(reg: Registry, key: tuple[int, ...], n_episodes: int, cell: str) -> None:
     """Under oracle_stop = "batch" a run's episodes 0..n-1 are one batch: its n cannot change once stored."""
     run = reg.run_of_cell(*key)
     if run is None or run.n_episodes == n_episodes or not reg.stored_episodes(run.id):
@@ -422,6 +509,8 @@ def commit_episode(reg: Registry, task: EpisodeTask, result: Any) -> bool:
             forward_passes=result.forward_passes,
             final_xy=result.final_state,
             signals=result.signals,
+            actions=getattr(result, "actions", None),
+            noise_seed=task.noise_seed,
         )
     except DuplicateError:
         return False
@@ -484,6 +573,7 @@ class PlanOutcome:
 
     run_ids: list[int]  # every run of the requested cells
     planned: int = 0  # episodes planned and committed now
+    planned_for_others: int = 0  # of those, episodes another process asked for (it raised a held run's target)
     skipped_busy: list[str] = field(default_factory=list)  # runs held by another live process
     notes: list[str] = field(default_factory=list)
 
@@ -501,11 +591,12 @@ def plan_cells(
     grace_s: float = GRACE_S,
     heartbeat_s: float = HEARTBEAT_S,
     max_batch: int = MAX_BATCH,
+    noise_reps: int = 1,
 ) -> PlanOutcome:
-    """Plan every requested (variant, seed) episode not yet stored, committing each as it finishes."""
+    """Plan every requested (variant, seed, noise rep) episode not yet stored, committing each as it finishes."""
     setup = prepare_plan(
         reg, model_ref=model_ref, variants=variants, budget=budget, seeds=seeds, n_episodes=n_episodes,
-        goal_set=goal_set, grace_s=grace_s,
+        goal_set=goal_set, grace_s=grace_s, noise_reps=noise_reps,
     )
     outcome = PlanOutcome(run_ids=sorted(set(setup.run_ids.values())), notes=list(setup.notes))
     version = code_version()
@@ -514,10 +605,13 @@ def plan_cells(
     if progress is not None:
         progress.start(total)
 
+    asked = {(t.run_id, t.episode) for w in setup.work for t in w.tasks}
+
     def on_done(task: EpisodeTask, result: Any) -> None:
         with interrupt.deferred():  # a Ctrl-C waits until the episode is stored and counted
             if commit_episode(reg, task, result):
                 outcome.planned += 1
+                outcome.planned_for_others += (task.run_id, task.episode) not in asked
         if progress is not None:
             progress.advance(task, result)
         interrupt.check()  # a Ctrl-C that an earlier step swallowed stops here, after the commit
@@ -625,7 +719,7 @@ def _missing_tasks(reg: Registry, goal_set: str, run_id: int, batch: bool = Fals
         missing = list(range(run.n_episodes))
     goals = {g.episode: g for g in reg.goals(goal_set, seeds=[run.seed], episodes=run.n_episodes)}
     # the goal is made before any run asks for it; without it there is nothing to plan
-    return [EpisodeTask.of(run_id, goal_set, goals[e]) for e in missing if e in goals]
+    return [EpisodeTask.of(run_id, goal_set, goals[e], run.noise_rep) for e in missing if e in goals]
 
 
 def release_runs(reg: Registry, run_ids: Iterable[int], state: str, error: str | None = None) -> None:
@@ -654,7 +748,9 @@ __all__ = [
     "PlanOutcome",
     "PlanSetup",
     "VariantWork",
+    "MAX_GOALS",
     "build_variant_model",
+    "check_goal_count",
     "claim_for_planning",
     "code_version",
     "batch_chunks",

@@ -8,6 +8,7 @@ COMMAND_MODULES: list[str] = [
     "env",
     "train",
     "quantize",
+    "sensitivity",
     "goals",
     "plan",
     "stats",
@@ -15,6 +16,7 @@ COMMAND_MODULES: list[str] = [
     "dinowm",
     "frontier",
     "report",
+    "export",
     "study",
     "bench",
 ]

@@ -7,10 +7,11 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
+from rich import box
 from rich.table import Table
 
-from mbq.commands.common import DEFAULT_DB, DbOption, console
-from mbq.commands.report import BudgetsOpt, ModelFilterOpt, SourceOpt, load_inputs
+from mbq.commands.common import DEFAULT_DB, DbOption, check_writable_dir, console
+from mbq.commands.report import BudgetsOpt, LevelOpt, ModelFilterOpt, SourceOpt, load_inputs
 
 
 def frontier(
@@ -19,17 +20,20 @@ def frontier(
                                              help="Also write frontier.pdf/.png and the table (.tex, .md) here.")] = None,
     source: SourceOpt = None,
     model: ModelFilterOpt = None,
+    level: LevelOpt = 0.95,
     as_json: Annotated[bool, typer.Option("--json", help="Print the points as JSON.")] = False,
     db: DbOption = DEFAULT_DB,
 ) -> None:
-    """Success against model size per budget: run-level CI and the Pareto flag of every variant."""
+    """Success against model size per budget: n, both intervals and the Pareto flag of every variant."""
     from mbq.report.build import save_figure
     from mbq.report.data import Missing, ReportData
     from mbq.report.figures import frontier_figure
-    from mbq.report.tables import frontier_table
+    from mbq.report.tables import frontier_table, run_ci_note
     from mbq.errors import MbqError
 
-    data = ReportData(load_inputs(db, source, model, budget))
+    if out is not None:
+        check_writable_dir(out)
+    data = ReportData(load_inputs(db, source, model, budget, level=level))
     try:
         points = data.points
     except Missing as e:
@@ -40,17 +44,23 @@ def frontier(
         from mbq.report.render import cell_text
 
         tab = frontier_table(points)
-        t = Table(title=f"success-size frontier  [{data.inputs.source}]")
-        for c in tab.columns:
-            left = c in ("Budget", "Variant", "Family")
-            t.add_column(c, justify="left" if left else "right", no_wrap=c in ("Variant", "95% CI"))
+        from rich.markup import escape
+
+        t = Table(title=escape(f"success-size frontier  [{data.inputs.source}]"),  # [mbq] is not a style
+                  box=box.SIMPLE_HEAD, pad_edge=False, padding=(0, 1), collapse_padding=True)
+        # the terminal shows the columns a reader compares; the written table (--out) has all of them
+        keep = [k for k, c in enumerate(tab.columns) if c not in ("Family", "Disk (MiB)")]
+        short = {"Size (MiB)": "MiB", "Episodes": "eps", "Seeds": "seeds", "Success": "succ", "Pareto": "★"}
+        for k in keep:
+            c = tab.columns[k]
+            t.add_column(short.get(c, c), justify="left" if c in ("Budget", "Variant") else "right",
+                         no_wrap=c in ("Variant", "CI seeds", "CI episodes"))
         for row in tab.rows:
-            cells = [cell_text(c) for c in row]
+            cells = [cell_text(row[k]) for k in keep]
             cells[-1] = "★" if row[-1] else ""
             t.add_row(*cells, style="bold" if row[-1] else None)
         console.print(t)
-        console.print("success: run-level mean over seeds; CI: mean ± 1.96 sd/√seeds clipped to [0, 1]; "
-                      "★: no other variant is smaller and more successful")
+        console.print(run_ci_note(level) + " ★: no other variant is smaller and more successful.")
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
         tab = frontier_table(points)

@@ -18,7 +18,7 @@ study_app = typer.Typer(
     no_args_is_help=True,
 )
 
-StudyArg = Annotated[str, typer.Argument(help="A shipped study (demo, paper, rules, strict) or a path to a study .toml file.")]
+StudyArg = Annotated[str, typer.Argument(help="A shipped study (allocate, demo, paper, rules, strict) or a path to a study .toml file.")]
 OutOpt = Annotated[
     Optional[Path],
     typer.Option("--out", "-o", file_okay=False, help="Output folder for stats, frontier and report (default ./study-NAME)."),
@@ -188,6 +188,13 @@ def study_run(
     ex = make_executor(executor.value, workers=workers, scheduler=scheduler)
     spec, rs, reg = _resolve(study, db, write=True)
     out_dir = _out(out, spec.name)
+    from mbq.commands.common import check_writable_dir
+
+    try:
+        check_writable_dir(out_dir)
+    except BaseException:
+        reg.close()
+        raise
     try:
         if isinstance(ex, DaskExecutor):
             ex.connect()
