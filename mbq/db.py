@@ -144,6 +144,10 @@ class GoalRow(SQLModel, table=True):
     goal_y: float
     layout_json: str = "{}"
     init_dist: float
+    # the full start and goal states as JSON lists, for worlds whose state is more than the Wall's (x, y)
+    # (migration 6, "goal_states_json"); NULL on Wall goals, whose states are (start_x, start_y) etc.
+    start_json: str | None = None
+    goal_json: str | None = None
 
 
 class BudgetRow(SQLModel, table=True):
@@ -285,6 +289,20 @@ class ExternalEpisodeRow(SQLModel, table=True):
     init_dist: float
     final_dist: float | None = None
     signals_json: str = "{}"
+
+
+class SensitivityRow(SQLModel, table=True):
+    """One `mbq sensitivity` measurement: model x settings (key_hash), every unit x width in result_json."""
+
+    __tablename__ = "sensitivities"
+    id: int | None = Field(default=None, primary_key=True)
+    model_id: int = Field(foreign_key="models.id")
+    key_hash: str = Field(unique=True)
+    settings_json: str = "{}"
+    result_json: str = "{}"
+    seconds: float | None = None
+    code_version: str | None = None
+    created_at: str = Field(default_factory=utcnow)
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -547,6 +565,25 @@ ALTER TABLE episodes ADD COLUMN noise_seed INTEGER
 """
 
 
+_M6_GOAL_STATES_JSON = """
+ALTER TABLE goals ADD COLUMN start_json TEXT;
+ALTER TABLE goals ADD COLUMN goal_json TEXT
+"""
+
+_M7_SENSITIVITIES = """
+CREATE TABLE sensitivities (
+    id INTEGER PRIMARY KEY,
+    model_id INTEGER NOT NULL REFERENCES models(id),
+    key_hash TEXT NOT NULL UNIQUE,
+    settings_json TEXT NOT NULL DEFAULT '{}',
+    result_json TEXT NOT NULL DEFAULT '{}',
+    seconds REAL,
+    code_version TEXT,
+    created_at TEXT NOT NULL
+);
+"""
+
+
 # (version, name, SQL script or a function of the raw connection). Version i is reached by applying
 # migrations 1..i in order, all pending ones in one transaction.
 MIGRATIONS: tuple[tuple[int, str, Any], ...] = (
@@ -555,6 +592,8 @@ MIGRATIONS: tuple[tuple[int, str, Any], ...] = (
     (3, "budget_rules", _m3_budget_rules),
     (4, "run_noise_rep", _m4_run_noise_rep),
     (5, "episode_actions", _M5_EPISODE_ACTIONS),
+    (6, "goal_states_json", _M6_GOAL_STATES_JSON),
+    (7, "sensitivities", _M7_SENSITIVITIES),
 )
 SCHEMA_VERSION = MIGRATIONS[-1][0]
 
@@ -929,6 +968,24 @@ class Registry:
                 s.add(row)
             return row.id
 
+    def store_sensitivity(self, model_id: int, key_hash: str, settings: dict, result: dict,
+                          seconds: float | None = None) -> int:
+        """Record a sensitivity measurement (model x settings); an existing one with the key is kept."""
+        with self.session() as s:
+            row = s.exec(select(SensitivityRow).where(SensitivityRow.key_hash == key_hash)).first()
+            if row is None:
+                row = SensitivityRow(model_id=model_id, key_hash=key_hash, settings_json=_json(settings),
+                                     result_json=_json(result), seconds=seconds, code_version=__version__)
+                s.add(row)
+                s.flush()
+            return row.id
+
+    def find_sensitivity(self, key_hash: str) -> dict | None:
+        """The stored result JSON of the sensitivity measurement with this key, or None."""
+        with self.read() as s:
+            row = s.exec(select(SensitivityRow).where(SensitivityRow.key_hash == key_hash)).first()
+            return None if row is None else json.loads(row.result_json)
+
     def set_variant_size(
         self,
         variant_id: int,
@@ -1019,7 +1076,8 @@ class Registry:
     ) -> tuple[int, int]:
         """Store goals of a goal set (created if new), keeping every goal already stored unchanged.
 
-        goals: dicts with seed, episode, start_x, start_y, goal_x, goal_y, layout, init_dist.
+        goals: dicts with seed, episode, start_x, start_y, goal_x, goal_y, layout, init_dist, and for
+        worlds with longer states optionally start_state and goal_state (sequences of floats).
         Returns (added, already_there).
         """
         added = existing = 0
@@ -1050,6 +1108,8 @@ class Registry:
                         goal_y=g["goal_y"],
                         layout_json=_json(g.get("layout", layout)),
                         init_dist=g["init_dist"],
+                        start_json=None if g.get("start_state") is None else _json([float(v) for v in g["start_state"]]),
+                        goal_json=None if g.get("goal_state") is None else _json([float(v) for v in g["goal_state"]]),
                     )
                 )
                 have.add((g["seed"], g["episode"]))

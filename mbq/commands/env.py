@@ -1,4 +1,4 @@
-"""`mbq env render` (a PNG of a start/goal pair and a trajectory) and `mbq data wall` (a dataset).
+"""`mbq env render` (a PNG of a start/goal pair and a trajectory), `mbq data wall` and `mbq data pusht` (datasets).
 
 The core (mbq.env) is imported inside the commands so that `mbq --help` stays fast; matplotlib is
 used here only, never by the core.
@@ -17,7 +17,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from mbq.commands.common import DEFAULT_DB, DbOption, check_writable_file, console
 from mbq.errors import InputError
 
-env_app = typer.Typer(name="env", help="Look at the Wall environment.", no_args_is_help=True)
+env_app = typer.Typer(name="env", help="Look at the environments (Wall, PushT).", no_args_is_help=True)
 data_app = typer.Typer(name="data", help="Generate training data.", no_args_is_help=True)
 
 
@@ -52,22 +52,24 @@ def read_actions(path: Path) -> list[tuple[float, float]]:
 
 @env_app.command("render")
 def render(
-    start: Annotated[Optional[str], typer.Option("--start", help="Start state X,Y in canvas pixels (not with --run).")] = None,
-    goal: Annotated[Optional[str], typer.Option("--goal", help="Goal state X,Y in canvas pixels (not with --run).")] = None,
+    start: Annotated[Optional[str], typer.Option("--start", help="Start state: X,Y canvas pixels (Wall); PushT: agent x,y, block x,y, angle[, vx, vy] (not with --run).")] = None,
+    goal: Annotated[Optional[str], typer.Option("--goal", help="Goal state, in the form of --start (not with --run).")] = None,
     layout: Annotated[Optional[str], typer.Option("--layout", help="Wall layout W,D (default 32,30).")] = None,
-    img_size: Annotated[int, typer.Option("--img-size", min=8, max=512, help="Side of the model's view.")] = 32,
+    img_size: Annotated[Optional[int], typer.Option("--img-size", min=8, max=512, help="Side of the model's view (default: Wall 32, PushT 64).")] = None,
     actions: Annotated[
         Optional[Path],
         typer.Option("--actions", exists=True, dir_okay=False,
-                     help="JSON file: a list of [ax, ay] raw env actions (one per env step; each proposes a move "
-                          "of 2 x action canvas pixels before the wall rules), executed from the start."),
+                     help="JSON file: a list of [ax, ay] raw env actions (one per env step; Wall: each proposes a move "
+                          "of 2 x action canvas pixels before the wall rules; PushT: relative targets in units of 100 px), "
+                          "executed from the start."),
     ] = None,
-    out: Annotated[Path, typer.Option("--out", "-o", dir_okay=False, help="PNG file to write.")] = Path("wall.png"),
+    out: Annotated[Optional[Path], typer.Option("--out", "-o", dir_okay=False, help="PNG file to write (default ENV.png).")] = None,
     run: Annotated[
         Optional[str], typer.Option("--run", help="Draw a stored episode of this run (id or variant/budget/seed).")
     ] = None,
     episode: Annotated[Optional[int], typer.Option("--episode", "-e", min=0, help="The episode of --run.")] = None,
     db: DbOption = DEFAULT_DB,
+    env: Annotated[str, typer.Option("--env", help="Environment: 'wall' or 'pusht'.")] = "wall",
 ) -> None:
     """Write a PNG of the world: the canvas with start, goal and trajectory, and the model's views.
 
@@ -77,6 +79,21 @@ def render(
     import numpy as np
 
     from mbq.env import CANVAS, Layout, check_states, distance, render_batch, rollout_batch
+    from mbq.errors import UnknownNameError
+
+    if env not in ("wall", "pusht"):
+        raise UnknownNameError("env", env, ["pusht", "wall"])
+    out = out if out is not None else Path(f"{env}.png")
+    if env == "pusht":
+        if layout is not None:
+            raise InputError("PushT has no layout; drop --layout")
+        if run is not None or episode is not None:
+            raise InputError("--run draws stored Wall episodes; PushT episodes are not stored yet")
+        if start is None or goal is None:
+            raise InputError("give --start and --goal (5 or 7 numbers each) for PushT")
+        _render_pusht(start, goal, img_size or 64, actions, out)
+        return
+    img_size = img_size or 32
 
     check_writable_file(out)
     stored_final, not_recorded = None, False
@@ -119,6 +136,80 @@ def render(
             f"{'success' if ep.success else 'no success'} as stored (judged by the run's budget)")
         msg += f"; after {len(acts)} actions at ({final[0]:.2f}, {final[1]:.2f}), distance {d_final:.2f}, {verdict}"
     console.print(msg, highlight=False, soft_wrap=True)
+
+
+def _parse_pusht_state(text: str, option: str):
+    import numpy as np
+
+    from mbq.env.pusht import check_states
+
+    try:
+        vals = [float(p) for p in text.replace(" ", "").split(",")]
+    except ValueError:
+        vals = []
+    if len(vals) not in (5, 7):
+        raise InputError(
+            f"{option} takes a PushT state: agent x,y, block x,y, angle[, agent vx, vy] (5 or 7 numbers), got {text!r}"
+        )
+    return check_states(np.array(vals + [0.0, 0.0] if len(vals) == 5 else vals))
+
+
+def _render_pusht(start: str, goal: str, img_size: int, actions: Optional[Path], out: Path) -> None:
+    """`mbq env render --env pusht`: the 512-px world with the agent's and the block's paths."""
+    import numpy as np
+
+    from mbq.env import pusht
+
+    s = _parse_pusht_state(start, "--start")
+    g = _parse_pusht_state(goal, "--goal")
+    acts = read_actions(actions) if actions is not None else []
+    traj = pusht.rollout_batch(s[None], np.array(acts, dtype=np.float64).reshape(1, -1, 2))[0].astype(np.float64)
+    final = traj[-1]
+    canvas = pusht.render_batch(final[None], 256)[0]
+    views = pusht.render_batch(np.stack([traj[0], g, final]), img_size)
+    ok = bool(pusht.is_success(final, g))
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n_views = 3 if acts else 2
+    fig, axes = plt.subplots(
+        1, 1 + n_views, figsize=(4.2 + 2.6 * n_views, 4.9), gridspec_kw={"width_ratios": [1.6] + [1] * n_views},
+        layout="constrained",
+    )
+    ax = axes[0]
+    ax.imshow(canvas, extent=(0, 512, 512, 0))
+    if len(traj) > 1:
+        ax.plot(traj[:, 0], traj[:, 1], "-", color="tab:blue", lw=1.2, marker=".", ms=3, label="agent")
+        ax.plot(traj[:, 2], traj[:, 3], "-", color="tab:gray", lw=1.2, marker=".", ms=3, label="block origin")
+    ax.plot(*traj[0, :2], "o", mfc="none", mec="tab:red", ms=10, mew=1.5, label="agent start")
+    ax.plot(*g[:2], "x", color="tab:green", ms=10, mew=2.5, label="agent goal")
+    gx, gy = pusht.block_polygons(g[2], g[3], g[4])[0], pusht.block_polygons(g[2], g[3], g[4])[1]
+    for poly in (gx, gy):
+        ax.add_patch(plt.Polygon(poly, closed=True, fill=False, ec="tab:green", ls="--", lw=1.2))
+    title = "PushT world 512x512 (goal block dashed)"
+    if acts:
+        title += f"\n{len(acts)} steps, state_dist {float(pusht.state_dist(final, g)):.1f}, {'success' if ok else 'no success'}"
+    ax.set_title(title, fontsize=9)
+    ax.legend(loc="lower left", fontsize=7, framealpha=0.9)
+    for a, img, name in zip(axes[1:], views, ["start", "goal", "final"][:n_views]):
+        a.imshow(img, interpolation="nearest")
+        a.set_title(f"{name}, as the model sees it ({img_size}x{img_size})", fontsize=8)
+        a.set_xticks([])
+        a.set_yticks([])
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    msg = f"wrote {out}: PushT start {_state(traj[0])}, goal {_state(g)}"
+    if acts:
+        msg += f"; after {len(acts)} actions {_state(final)}, {'success' if ok else 'no success'}"
+    console.print(msg, highlight=False, soft_wrap=True)
+
+
+def _state(v) -> str:
+    return "(" + ", ".join(f"{float(x):.2f}" for x in v) + ")"
 
 
 def _figure(canvas, views, traj, goal, lay, img_size: int, d_final: float, with_actions: bool, out: Path,
@@ -209,6 +300,57 @@ def data_wall(
         f"door episodes {m['door_episodes']} (crossing {m['door_crossed']}); episodes visiting both rooms {m['crossed']}\n"
         f"action mean {_pair(st.action_mean)} std {_pair(st.action_std)}; "
         f"proprio mean {_pair(st.proprio_mean)} std {_pair(st.proprio_std)}\n"
+        f"content hash {digest}",
+        highlight=False,
+        soft_wrap=True,
+    )
+
+
+@data_app.command("pusht")
+def data_pusht(
+    episodes: Annotated[int, typer.Option("--episodes", "-n", min=1, max=1_000_000, help="Number of episodes.")] = 400,
+    length: Annotated[int, typer.Option("--length", "-T", min=1, max=10_000, help="Actions per episode (T + 1 frames).")] = 50,
+    seed: Annotated[int, typer.Option("--seed", min=0, help="Seed of the whole dataset.")] = 0,
+    out: Annotated[Path, typer.Option("--out", "-o", dir_okay=False, help="safetensors file to write.")] = Path(
+        "pusht-data.safetensors"
+    ),
+    img_size: Annotated[int, typer.Option("--img-size", min=8, max=512, help="Image side.")] = 64,
+    scripted_share: Annotated[
+        float,
+        typer.Option("--scripted-share", min=0.0, max=1.0, help="Share of episodes from the scripted pushing policy (the rest: random actions)."),
+    ] = 0.7,
+) -> None:
+    """Generate PushT trajectories (random actions and a scripted policy that pushes the block) with images and statistics."""
+    from mbq.env.pusht_data import generate_dataset, save_dataset
+
+    frames = episodes * (length + 1)
+    est = frames * img_size * img_size * 3
+    if est > 8 * 2**30:
+        raise InputError(f"{episodes} x {length + 1} frames at {img_size}px would need {est / 2**30:.1f} GiB; ask for fewer")
+    t0 = time.perf_counter()
+    columns = (
+        TextColumn("{task.description:<9}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), TimeRemainingColumn()
+    )
+    with Progress(*columns, console=console, transient=False) as progress:
+        tasks: dict[str, int] = {}
+
+        def report(stage: str, done: int, total: int) -> None:
+            if stage not in tasks:
+                tasks[stage] = progress.add_task(stage, total=total)
+            progress.update(tasks[stage], completed=done)
+
+        ds = generate_dataset(episodes, length, seed, img_size=img_size, scripted_share=scripted_share, progress=report)
+        digest = save_dataset(ds, out)
+    m, st = ds.meta, ds.stats
+    n_s, n_r = int(m["scripted"]), episodes - int(m["scripted"])
+    console.print(
+        f"wrote {out} ({out.stat().st_size / 2**20:.1f} MiB) in {time.perf_counter() - t0:.1f} s: {episodes} episodes x "
+        f"{length + 1} frames at {img_size}x{img_size} (pymunk {m['pymunk_version']})\n"
+        f"episodes that move the block: {int(m['moved'])}/{episodes} ({int(m['moved']) / episodes:.0%}); scripted "
+        f"{m['moved_scripted']}/{n_s}, random {m['moved_random']}/{n_r}\n"
+        f"action mean {_pair(st.action_mean)} std {_pair(st.action_std)} (units of 100 px)\n"
+        f"proprio mean {_pair(st.proprio_mean)} std {_pair(st.proprio_std)}\n"
+        f"state mean {_pair(st.state_mean)} std {_pair(st.state_std)}\n"
         f"content hash {digest}",
         highlight=False,
         soft_wrap=True,
