@@ -353,8 +353,14 @@ def _latex_document(title: str, built: dict[str, Any], skipped, prov, data: Repo
         "no value was typed by hand. The provenance section at the end says what produced them.",
     ]
     for sec, items in _sections(built, skipped):
-        # a heading needs room for what follows (its first figure or table) on the same page
-        L.append(r"\Needspace{0.3\textheight}")
+        # a heading needs room for what follows it on the same page: its first figure (placed [H], so it
+        # cannot float away from the heading) at its printed height plus a caption, or a table's start
+        first = next((obj for p, obj, note in items if note is None), None)
+        need = r"0.3\textheight"
+        if isinstance(first, tuple):
+            w, h = first
+            need = f"{h * min(1.0, TEXTWIDTH_IN / w) + 1.3:.2f}in"
+        L.append(rf"\Needspace{{{need}}}")
         L.append(rf"\section{{{latex_escape(sec)}}}")
         for p, obj, note in items:
             if note is not None:
@@ -365,7 +371,7 @@ def _latex_document(title: str, built: dict[str, Any], skipped, prov, data: Repo
                 w, _h = obj
                 width = r"\linewidth" if w >= TEXTWIDTH_IN else f"{w:.2f}in"
                 L += [
-                    r"\begin{figure}[!htbp]",
+                    r"\begin{figure}[H]",
                     r"\centering",
                     rf"\includegraphics[width={width}]{{figures/{p.key}.pdf}}",
                     rf"\caption{{{latex_text(p.caption_for(data))}}}",
