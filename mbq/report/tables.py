@@ -125,11 +125,15 @@ def frontier_table(points: Sequence[FrontierPoint]) -> Table:
 
 
 def paired_note(level: float, reps: Sequence[int] = (), seeds: Sequence[int] = ()) -> str:
-    """What the paired columns are: the shared units, the score CI and the bootstrap beside it."""
+    """What the paired columns are: the shared units, the score CI and the bootstrap beside it.
+
+    Table notes name commands without backticks: a table is meant to be pasted into a paper, where a
+    typewriter font at note size may not exist as a vector font (pdflatex would render it with METAFONT).
+    """
     boot = ""
     if reps:
         boot = (f" (the percentile bootstrap over units, {', '.join(map(str, sorted(set(reps))))} resamples, seed "
-                f"{', '.join(map(str, sorted(set(seeds))))}, is in `mbq stats paired`)")
+                f"{', '.join(map(str, sorted(set(seeds))))}, is in the output of mbq stats paired)")
     return ("Pairs: the (seed, episode) units both variants have; success of A and B, delta and CI use these "
             f"shared units only. CI: {level_text(level)} Tango score interval for a paired difference of "
             "proportions, which keeps its coverage when discordant pairs are few and is never zero-width"
@@ -310,7 +314,7 @@ def episodes_needed_table(rows: Sequence[tuple[str, int, int, float]], deltas: S
         align="lrr" + "r" * len(deltas),
         notes=(sentence + " Discordance: share of the default comparisons' shared pairs where exactly one variant "
                "succeeded; n: the smallest number of paired episodes whose exact power reaches 80% "
-               "(`mbq stats power --delta D --discordance Q`); – where the difference exceeds the discordance.",),
+               "(mbq stats power --delta D --discordance Q); – where the difference exceeds the discordance.",),
     )
 
 
