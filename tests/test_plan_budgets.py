@@ -16,14 +16,19 @@ PINNED_BA = "d050a6a6860f9454f550780ba2e0290be4bec664e1372ed8524db599784df323"
 def test_builtins_match_the_protocol():
     want = {"bA": (9, 2, 2), "bB": (12, 3, 3), "bB_light": (12, 2, 2), "dinowm": (5, 10, 10)}
     rules = {"": ("iteration_end", "batch"), "_nooracle": ("iteration_end", "none"), "_anystep": ("any_step", "episode")}
-    assert set(BUILTIN_BUDGETS) == {n + s for n in want for s in rules}
+    pusht = {"pusht": (5, 30, 10, 300, 30), "pusht_study": (5, 10, 6, 100, 10)}
+    assert set(BUILTIN_BUDGETS) == {n + s for n in want for s in rules} | set(pusht)
+    for name, (h, opt, it, samples, topk) in pusht.items():
+        b = get_budget(name)
+        assert (b.goal_H, b.opt_steps, b.max_iter, b.samples, b.topk) == (h, opt, it, samples, topk)
+        assert (b.var_scale, b.alpha, b.frameskip, b.rules) == (1.0, 1.0, 5, "iteration_end/batch")
     for name, (h, opt, it) in want.items():
         for suffix, (sa, orc) in rules.items():
             b = get_budget(name + suffix)
             assert (b.name, b.goal_H, b.opt_steps, b.max_iter) == (name + suffix, h, opt, it)
             assert (b.samples, b.topk, b.var_scale, b.alpha, b.frameskip) == (300, 30, 1.0, 1.0, 5)
             assert (b.success_at, b.oracle_stop, b.rules) == (sa, orc, f"{sa}/{orc}")
-    assert len({b.content_hash for b in BUILTIN_BUDGETS.values()}) == 12
+    assert len({b.content_hash for b in BUILTIN_BUDGETS.values()}) == 14
 
 
 def test_user_budgets_default_to_iteration_end_without_oracle():
@@ -143,7 +148,7 @@ def test_unknown_budget_lists_valid_names():
     with pytest.raises(UnknownNameError) as ei:
         get_budget("bC", extra={"mine": Budget("mine", goal_H=1, opt_steps=1, max_iter=1)})
     assert ei.value.valid == [*BUILTIN_BUDGETS, "mine"] and ei.value.valid[:4] == ["bA", "bB", "bB_light", "dinowm"]
-    assert "bA, bB, bB_light, dinowm, bA_nooracle" in str(ei.value) and "_anystep, mine" in str(ei.value)
+    assert "bA, bB, bB_light, dinowm, bA_nooracle" in str(ei.value) and "dinowm_anystep, pusht, pusht_study, mine" in str(ei.value)
 
 
 def test_user_budget_may_not_redefine_a_builtin():

@@ -10,7 +10,7 @@ import typer
 from rich import box
 from rich.table import Table
 
-from mbq.commands.common import DEFAULT_DB, DbOption, console
+from mbq.commands.common import DEFAULT_DB, DbOption, check_writable_dir, console
 from mbq.commands.report import BudgetsOpt, LevelOpt, ModelFilterOpt, SourceOpt, load_inputs
 
 
@@ -31,6 +31,8 @@ def frontier(
     from mbq.report.tables import frontier_table, run_ci_note
     from mbq.errors import MbqError
 
+    if out is not None:
+        check_writable_dir(out)
     data = ReportData(load_inputs(db, source, model, budget, level=level))
     try:
         points = data.points
@@ -42,7 +44,10 @@ def frontier(
         from mbq.report.render import cell_text
 
         tab = frontier_table(points)
-        t = Table(title=f"success-size frontier  [{data.inputs.source}]", box=box.SIMPLE_HEAD, pad_edge=False, padding=(0, 1), collapse_padding=True)
+        from rich.markup import escape
+
+        t = Table(title=escape(f"success-size frontier  [{data.inputs.source}]"),  # [mbq] is not a style
+                  box=box.SIMPLE_HEAD, pad_edge=False, padding=(0, 1), collapse_padding=True)
         # the terminal shows the columns a reader compares; the written table (--out) has all of them
         keep = [k for k, c in enumerate(tab.columns) if c not in ("Family", "Disk (MiB)")]
         short = {"Size (MiB)": "MiB", "Episodes": "eps", "Seeds": "seeds", "Success": "succ", "Pareto": "★"}

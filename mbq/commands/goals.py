@@ -7,9 +7,10 @@ from collections import defaultdict
 from typing import Annotated, Optional
 
 import typer
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
-from mbq.commands.common import DEFAULT_DB, DbOption, console
+from mbq.commands.common import DEFAULT_DB, DbOption, JsonFlag, console, emit_json, plural
 
 goals_app = typer.Typer(
     name="goals",
@@ -22,7 +23,11 @@ SeedsOption = Annotated[
     int, typer.Option("--seeds", min=1, max=10_000, help="Seeds 1..N (each seed has its own episodes).")
 ]
 EpisodesOption = Annotated[int, typer.Option("--episodes", "-n", min=1, max=100_000, help="Episodes per seed.")]
-NameOption = Annotated[str, typer.Option("--name", help="Goal set name (default: the env's name, 'wall').")]
+NameOption = Annotated[str, typer.Option("--name", help="Goal set name.")]
+NewNameOption = Annotated[
+    Optional[str],
+    typer.Option("--name", help="Goal set name (default: the env's name, 'wall', or wall-W<W>-D<D> with --layout)."),
+]
 
 
 def seed_list(seeds: int | None, seed: list[int] | None, default: int = 3) -> list[int]:
@@ -38,11 +43,11 @@ def seed_list(seeds: int | None, seed: list[int] | None, default: int = 3) -> li
 @goals_app.callback()
 def goals(
     ctx: typer.Context,
-    env: Annotated[str, typer.Option("--env", help="Environment (only 'wall' for now).")] = "wall",
+    env: Annotated[str, typer.Option("--env", help="Environment: 'wall' or 'pusht'.")] = "wall",
     seeds: SeedsOption = 3,
     seed: Annotated[Optional[list[int]], typer.Option("--seed", help="Explicit seed (repeatable); overrides --seeds.")] = None,
     episodes: EpisodesOption = 10,
-    name: NameOption = "",
+    name: NewNameOption = None,
     layout: Annotated[
         Optional[str], typer.Option("--layout", help="Wall layout W,D for a new goal set (default: the fixed 32,30).")
     ] = None,
@@ -52,21 +57,39 @@ def goals(
     if ctx.invoked_subcommand is not None:
         return
     from mbq.db import open_registry
-    from mbq.errors import UnknownNameError
-    from mbq.execute import layout_dict, ensure_goals
+    from mbq.errors import InputError, UnknownNameError
+    from mbq.execute import GOAL_CHUNK, GOAL_ENVS, check_goal_count, ensure_goals, layout_dict
 
-    if env != "wall":
-        raise UnknownNameError("env", env, ["wall"])
-    if not name:
+    if env not in GOAL_ENVS:
+        raise UnknownNameError("env", env, list(GOAL_ENVS))
+    if env == "pusht" and layout is not None:
+        raise typer.BadParameter("PushT has no layout", param_hint="--layout")
+    if name is not None and not name.strip():
+        raise InputError("--name must not be empty; leave it out for the default goal set name")
+    if name is None and env == "pusht":
+        name = env
+    if name is None:
         lay = layout_dict(layout)
         name = env if lay == layout_dict(None) else f"{env}-W{lay['W']}-D{lay['D']}"
     seed_ids = seed_list(seeds, seed)
+    check_goal_count(len(seed_ids), episodes)  # before the registry is opened (or made)
     with open_registry(db) as reg:
-        added, existing = ensure_goals(reg, name, seed_ids, episodes, env=env, layout=layout)
+        with Progress(TextColumn("drawing goals"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
+                      console=console, transient=True) as bar:
+            task = None
+
+            def report(done: int, total: int) -> None:
+                nonlocal task
+                if total > GOAL_CHUNK:  # only long work gets a bar
+                    if task is None:
+                        task = bar.add_task("goals", total=total)
+                    bar.update(task, completed=done)
+
+            added, existing = ensure_goals(reg, name, seed_ids, episodes, env=env, layout=layout, progress=report)
         n_total = len(reg.goals(name))
     console.print(
-        f"goal set [bold]{name}[/]: {added} new, {existing} already stored "
-        f"(seeds {_ranges(seed_ids)}, episodes 0..{episodes - 1}); {n_total} goals in {db}"
+        f"goal set [bold]{name}[/]: {added:,} new, {existing:,} already stored "
+        f"(seeds {_ranges(seed_ids)}, episodes 0..{episodes - 1}); {plural(n_total, 'goal')} in {db}"
     )
 
 
@@ -74,6 +97,7 @@ def goals(
 def show(
     name: NameOption = "wall",
     seed: Annotated[Optional[list[int]], typer.Option("--seed", help="Only this seed (repeatable).")] = None,
+    as_json: JsonFlag = False,
     db: DbOption = DEFAULT_DB,
 ) -> None:
     """List a goal set's start and goal states with their start-goal distances."""
@@ -83,19 +107,33 @@ def show(
         gs = reg.goal_set(name)
         rows = reg.goals(name, seeds=seed or None)
     layout = json.loads(gs.layout_json) if gs else {}
-    t = Table(title=f"goal set {name} (env {gs.env if gs else '?'}, layout {layout})")
-    for col in ("seed", "episode", "start (x, y)", "goal (x, y)", "start-goal dist"):
+    if as_json:
+        emit_json({
+            "name": name, "env": gs.env if gs else None, "layout": layout, "sampler": gs.sampler if gs else None,
+            "goals": [{"seed": g.seed, "episode": g.episode, "start": [g.start_x, g.start_y],
+                       "goal": [g.goal_x, g.goal_y], "init_dist": g.init_dist} for g in rows],
+        })
+        return
+    full = gs is not None and gs.env != "wall"
+    t = Table(title=f"goal set {name} (env {gs.env if gs else '?'}" + (")" if full else f", layout {layout})"))
+    cols = ("start state", "goal state") if full else ("start (x, y)", "goal (x, y)")
+    for col in ("seed", "episode", *cols, "start-goal dist"):
         t.add_column(col, justify="right")
     per_seed: dict[int, list[float]] = defaultdict(list)
+
+    def state(js: str | None, x: float, y: float) -> str:
+        vals = json.loads(js) if js else [x, y]
+        return "(" + ", ".join(f"{v:.2f}" for v in vals) + ")"
+
     for g in rows:
         t.add_row(
-            str(g.seed), str(g.episode), f"({g.start_x:.2f}, {g.start_y:.2f})", f"({g.goal_x:.2f}, {g.goal_y:.2f})",
+            str(g.seed), str(g.episode), state(g.start_json, g.start_x, g.start_y), state(g.goal_json, g.goal_x, g.goal_y),
             f"{g.init_dist:.2f}",
         )
         per_seed[g.seed].append(g.init_dist)
     console.print(t)
     for s, d in sorted(per_seed.items()):
-        console.print(f"seed {s}: {len(d)} episodes, mean start-goal distance {sum(d) / len(d):.2f} px")
+        console.print(f"seed {s}: {len(d)} episodes, mean start-goal distance {sum(d) / len(d):.2f}" + ("" if full else " px"))
 
 
 def _ranges(xs: list[int]) -> str:

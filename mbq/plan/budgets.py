@@ -3,7 +3,8 @@
 A budget holds every planner setting that is kept fixed within a comparison. The built-in budgets
 are the study's bA and bB, the strict replication's lighter bB (`bB_light`) and DINO-WM's own Wall
 defaults (`dinowm`), each under the original's judging rules and as `<name>_nooracle` and
-`<name>_anystep` (see `RULE_SUFFIXES`). Users add budgets in TOML, in the same form a study file uses::
+`<name>_anystep` (see `RULE_SUFFIXES`), and DINO-WM's PushT settings (`pusht`) with a cheaper PushT
+study budget (`pusht_study`), under the original's rules only. Users add budgets in TOML, in the same form a study file uses::
 
     [budgets.tiny]        # one table per budget; the table name is the budget name
     goal_H = 2            # planning horizon in model steps (required)
@@ -210,6 +211,20 @@ BUILTIN_BUDGETS: dict[str, Budget] = {
     for suffix, (sa, os_) in RULE_SUFFIXES.items()
     for name, kw in _SHIPPED
 }
+# PushT, under the original's rules only (success at iteration end, batch oracle stop):
+# `pusht` is DINO-WM's conf/plan_pusht.yaml (300 samples, top 30, horizon 5, 30 CEM steps, var_scale 1,
+# alpha 1); its max_iter is unbounded, capped here at 10 MPC rounds (250 env steps, under the 300 its gym
+# id declares). `pusht_study` is a cheaper study budget: a third of the samples and CEM steps, 6 rounds.
+BUILTIN_BUDGETS.update(
+    {
+        b.name: b
+        for b in (
+            Budget("pusht", goal_H=5, opt_steps=30, max_iter=10, success_at="iteration_end", oracle_stop="batch"),
+            Budget("pusht_study", goal_H=5, opt_steps=10, max_iter=6, samples=100, topk=10,
+                   success_at="iteration_end", oracle_stop="batch"),
+        )
+    }
+)
 
 
 def budgets_from_tables(tables: Mapping[str, Any], source: str = "<budgets>") -> dict[str, Budget]:
