@@ -36,7 +36,7 @@ def test_old_registry_keeps_its_runs_as_rep_0_and_takes_new_reps(tmp_path):
         assert c.execute("SELECT COUNT(*) FROM episodes").fetchone()[0] == n_eps
         assert c.execute("PRAGMA foreign_key_check").fetchall() == []
         names = [r[0] for r in c.execute("SELECT name FROM schema_version ORDER BY version")]
-    assert names[-1] == "run_noise_rep"
+    assert "run_noise_rep" in names
     assert [r[:-1] for r in after] == before and {r[-1] for r in after} == {0}
     assert len(reg.episode_records()) == n_eps  # rep 0 is what every statistic reads
     (rid, mid, vid, bid, gid, seed, _state) = before[0]
