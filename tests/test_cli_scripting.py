@@ -106,9 +106,9 @@ def test_stats_and_frontier_piped(home):
         assert f"{st[key]:.3f}" in out
     assert f"{st['delta']:+.3f}" in out and f"[{st['ci_low']:+.3f}, {st['ci_high']:+.3f}]" in out
     out = _piped("frontier", env)
-    assert "95% CI" in out and "Variant" in out and "[mbq]" in out
+    assert "CI seeds" in out and "Variant" in out and "[mbq]" in out
     for pt in _json(["frontier"], env)["points"]:
-        row = next(ln for ln in out.splitlines() if re.search(rf"│ {re.escape(pt['variant'])}\s+│", ln))
+        row = next(ln for ln in out.splitlines() if re.search(rf"(^|\s){re.escape(pt['variant'])}\s", ln))
         assert f"{pt['success']:.2f}" in row and f"[{pt['ci_low']:.2f}, {pt['ci_high']:.2f}]" in row, row
 
 

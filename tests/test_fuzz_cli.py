@@ -346,7 +346,8 @@ def _leaf_commands():
 
 # Long work when the arguments happen to be valid (training, benchmarks, datasets, whole studies,
 # planning): driven with bad input by the tests above and in tests/test_bad_input.py instead.
-SLOW = {("train",), ("bench",), ("data", "wall"), ("study", "run"), ("import", "dinowm"), ("plan",)}
+SLOW = {("train",), ("bench",), ("data", "wall"), ("data", "pusht"), ("study", "run"), ("import", "dinowm"), ("plan",),
+        ("sensitivity",), ("allocate",), ("models", "inspect")}
 LEAVES = [(p, opts) for p, opts in _leaf_commands() if tuple(p) not in SLOW]
 
 

@@ -286,6 +286,9 @@ def test_hostile_names_are_stored_as_data(tmp_path):
     (tmp_path / "budgets.toml").write_text(BUDGET_TOML)
     (tmp_path / "evil.toml").write_text(f"name = {json.dumps(HOSTILE_NAME)}\ndefault = 4\n")
     env = {"MBQ_BUDGETS": str(tmp_path / "budgets.toml"), "MBQ_MODEL": str(ckpt)}
+    # `mbq plan` makes only the default goal set by itself: the hostile one is made by `mbq goals`.
+    r = runner.invoke(app, ["goals", "--name", HOSTILE_NAME, "--seeds", "1", "--episodes", "1"], env=env)
+    assert r.exit_code == 0, r.output
     r = runner.invoke(app, ["plan", "--budget", "tiny", "-v", "evil.toml", "--seed", "1", "-n", "1", "--goals", HOSTILE_NAME], env=env)
     assert r.exit_code == 0, r.output
     db = tmp_path / "mbq.db"
