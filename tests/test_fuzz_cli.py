@@ -302,10 +302,22 @@ def test_env_render_arguments(cli_home, monkeypatch, argv):
 
 
 def _registry_bytes(d) -> dict[str, str]:
-    """The registry's files byte for byte (the database and any WAL / shared-memory file beside it)."""
+    """The registry database byte for byte, once settled: what any WAL beside it holds is checkpointed
+    into it first, so a command that wrote anything changes these bytes, while WAL / shared-memory
+    bookkeeping left by earlier examples' connections in this process does not."""
+    import sqlite3
+
     from fault_common import file_digest
 
-    return {p.name: file_digest(p) for p in sorted(d.glob("r.db*"))}
+    db = d / "r.db"
+    if not db.exists():
+        return {}
+    c = sqlite3.connect(db)
+    try:
+        c.execute("PRAGMA wal_checkpoint(TRUNCATE)")
+    finally:
+        c.close()
+    return {db.name: file_digest(db)}
 
 
 def _strict(argv, env, cwd, monkeypatch):
