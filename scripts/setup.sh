@@ -2,7 +2,7 @@
 # Set up mbq in ./.venv from a clean clone. Takes the CPU build of torch (never a multi-GB CUDA build).
 #   scripts/setup.sh          runtime dependencies
 #   scripts/setup.sh --test   plus the test dependencies and (as root, where missing) TeX Live for the
-#                             report tests
+#                             report tests (and poppler-utils, whose pdftotext checks the compiled PDF)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 want_test=0
@@ -19,11 +19,11 @@ if ! .venv/bin/python -c "import torch" >/dev/null 2>&1; then
 fi
 if [ "$want_test" = 1 ]; then
   $PIP install -q -e ".[test]"
-  if ! command -v pdflatex >/dev/null 2>&1 && [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then
-    echo "installing TeX Live (pdflatex) for the report tests ..."
+  if { ! command -v pdflatex >/dev/null 2>&1 || ! command -v pdftotext >/dev/null 2>&1; } && [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then
+    echo "installing TeX Live (pdflatex) and poppler-utils (pdftotext) for the report tests ..."
     apt-get update -qq >/dev/null
     DEBIAN_FRONTEND=noninteractive apt-get install -y -qq texlive-latex-base texlive-latex-recommended \
-      texlive-latex-extra >/dev/null
+      texlive-latex-extra poppler-utils >/dev/null
   fi
 else
   $PIP install -q -e .
