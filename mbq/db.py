@@ -31,19 +31,18 @@ from pathlib import Path
 
 from mbq.records import SIGNALS
 from mbq.registry.catalog import Catalog
-from mbq.registry.connection import Store, _check_journal_mode, _translate
+from mbq.registry.connection import Store
 from mbq.registry.external import External, ImportSummary
-from mbq.registry.migrations import MIGRATIONS, SCHEMA_VERSION, _apply_migrations, _schema_version
+from mbq.registry.migrations import MIGRATIONS, SCHEMA_VERSION
 from mbq.registry.queries import Queries, RunSummary
+from mbq.registry.records import (EpisodeDetail, EpisodeInfo, GoalInfo, GoalSetInfo, RunInfo, StoredVariant,
+                                  pack_actions, unpack_actions)
+from mbq.registry.results import Results
 from mbq.registry.runs import Runs
-from mbq.registry.tables import (BudgetRow, EpisodeRow, EpisodeSignalRow, ExternalEpisodeRow, ExternalRunRow,
-                                 ExternalSourceRow, ExternalVariantRow, GoalRow, GoalSetRow, ModelRow, RunRow,
-                                 RunSignalRow, SensitivityRow, VariantRow, VariantSizeRow, pack_actions,
-                                 unpack_actions)
 from mbq.registry.util import BUSY_TIMEOUT_MS, RUN_SIGNALS, RUN_STATES, DuplicateError, parse_time, utcnow
 
 
-class Registry(Catalog, Runs, Queries, External, Store):
+class Registry(Catalog, Runs, Queries, Results, External, Store):
     """A handle on one registry file. Cheap to create; holds a SQLAlchemy engine."""
 
 
@@ -68,9 +67,15 @@ __all__ = [
     "RUN_SIGNALS",
     "SIGNALS",
     "DuplicateError",
+    "EpisodeDetail",
+    "GoalInfo",
+    "GoalSetInfo",
     "ImportSummary",
     "Registry",
+    "RunInfo",
     "RunSummary",
+    "EpisodeInfo",
+    "StoredVariant",
     "open_registry",
     "parse_time",
     "utcnow",

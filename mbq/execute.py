@@ -30,7 +30,6 @@ registry-only commands (`mbq runs list`, `mbq goals show`) start without loading
 from __future__ import annotations
 
 import copy
-import json
 import os
 import socket
 import subprocess
@@ -43,7 +42,7 @@ from typing import Any, Callable, Iterable, Protocol, Sequence
 import numpy as np
 
 from mbq import __version__, interrupt
-from mbq.db import DuplicateError, GoalRow, Registry
+from mbq.db import DuplicateError, GoalInfo, Registry
 from mbq.errors import InputError, Interrupted, RegistryError, UnknownNameError
 
 DEFAULT_GOAL_SET = "wall"
@@ -195,7 +194,7 @@ def ensure_goals(
         return added, len(seeds) * n_episodes - added
     gs = reg.goal_set(name)
     if gs is not None:
-        stored = json.loads(gs.layout_json)
+        stored = gs.layout
         if layout is not None and layout_dict(layout) != stored:
             raise InputError(
                 f"goal set {name!r} has layout W={stored['W']}, D={stored['D']}; give another --name for another layout"
@@ -251,11 +250,11 @@ class EpisodeTask:
     noise_seed: int
 
     @classmethod
-    def of(cls, run_id: int, goal_set: str, g: GoalRow, noise_rep: int = 0) -> "EpisodeTask":
+    def of(cls, run_id: int, goal_set: str, g: GoalInfo, noise_rep: int = 0) -> "EpisodeTask":
         """The task of a stored goal within a run; its CEM noise is keyed by (goal set, seed, episode, rep)."""
         from mbq.plan import episode_noise_seed
 
-        lay = json.loads(g.layout_json)
+        lay = g.layout
         return cls(
             run_id=run_id, goal_id=g.id, seed=g.seed, episode=g.episode, start=(g.start_x, g.start_y),
             goal=(g.goal_x, g.goal_y), wall_x=lay["W"], door_y=lay["D"],

@@ -21,9 +21,12 @@ import csv
 import io
 import json
 from pathlib import Path
-from typing import Any, Iterable, Sequence
+from typing import TYPE_CHECKING, Any, Iterable, Sequence
 
 from mbq.errors import InputError
+
+if TYPE_CHECKING:
+    from mbq.db import Registry
 
 NOT_RECORDED = "not recorded"
 
@@ -73,49 +76,24 @@ def episodes_frame(db: str | Path = "mbq.db", **filters: Any):
     return pd.DataFrame(load_episodes(db, **filters))
 
 
-def _records(reg, *, budget=None, variant=None, goal_set=None, model=None) -> list[dict[str, Any]]:
-    import sqlalchemy as sa
-    from sqlmodel import select
-
-    from mbq.db import (BudgetRow, EpisodeRow, EpisodeSignalRow, GoalRow, GoalSetRow, ModelRow, RunRow,
-                        VariantRow, unpack_actions)
+def _records(reg: Registry, *, budget=None, variant=None, goal_set=None, model=None) -> list[dict[str, Any]]:
     from mbq.plan import episode_noise_seed
 
-    with reg.read() as s:
-        q = (
-            select(EpisodeRow, RunRow, VariantRow, BudgetRow, ModelRow, GoalSetRow, GoalRow)
-            .join(RunRow, RunRow.id == EpisodeRow.run_id)
-            .join(VariantRow, VariantRow.id == RunRow.variant_id)
-            .join(BudgetRow, BudgetRow.id == RunRow.budget_id)
-            .join(ModelRow, ModelRow.id == RunRow.model_id)
-            .join(GoalSetRow, GoalSetRow.id == RunRow.goal_set_id)
-            .join(GoalRow, GoalRow.id == EpisodeRow.goal_id)
-        )
-        if budget is not None:
-            q = q.where(BudgetRow.name == budget)
-        if goal_set is not None:
-            q = q.where(GoalSetRow.name == goal_set)
-        if model is not None:
-            q = q.where(sa.or_(ModelRow.name == model, ModelRow.weight_hash.startswith(model)))
-        rows = list(s.exec(q))
-        signals: dict[int, dict[str, float]] = {}
-        for r in s.exec(select(EpisodeSignalRow)):
-            signals.setdefault(r.episode_id, {})[r.name] = r.value
-    names = sorted({k for d in signals.values() for k in d})
+    details = reg.episode_details(budget=budget, variant=variant, goal_set=goal_set, model=model)
+    names = sorted({k for d in details for k in d.signals})
     out = []
-    for ep, run, var, bud, mod, gs, goal in rows:
-        if variant is not None and variant not in (var.name, *var.aliases) and not var.content_hash.startswith(variant):
-            continue
-        acts = unpack_actions(ep.actions)
+    for d in details:
+        run, ep, goal = d.run, d.episode, d.goal
+        acts = ep.executed_actions()
         rec: dict[str, Any] = {
             "run_id": run.id, "run_state": run.state, "run_attempt": run.attempt, "code_version": run.code_version,
-            "model": mod.name, "model_hash": mod.weight_hash,
-            "variant": var.name, "variant_hash": var.content_hash,
-            "budget": bud.name, "budget_hash": bud.content_hash, "budget_settings": bud.fields_json,
-            "goal_set": gs.name, "layout": goal.layout_json if goal.layout_json not in (None, "", "{}") else gs.layout_json,
+            "model": d.model, "model_hash": d.model_hash,
+            "variant": d.variant, "variant_hash": d.variant_hash,
+            "budget": d.budget, "budget_hash": d.budget_hash, "budget_settings": _canonical(d.budget_settings),
+            "goal_set": d.goal_set, "layout": _canonical(goal.layout),
             "seed": run.seed, "noise_rep": run.noise_rep, "episode": ep.episode,
             # stored with the episode since migration 5; for older episodes recomputed with the current rule
-            "noise_seed": ep.noise_seed if ep.noise_seed is not None else episode_noise_seed(gs.name, run.seed, ep.episode, run.noise_rep),
+            "noise_seed": ep.noise_seed if ep.noise_seed is not None else episode_noise_seed(d.goal_set, run.seed, ep.episode, run.noise_rep),
             "start_x": goal.start_x, "start_y": goal.start_y, "goal_x": goal.goal_x, "goal_y": goal.goal_y,
             "init_dist": ep.init_dist,
             "success": bool(ep.success), "final_dist": ep.final_dist, "final_x": ep.final_x, "final_y": ep.final_y,
@@ -123,12 +101,16 @@ def _records(reg, *, budget=None, variant=None, goal_set=None, model=None) -> li
             "wall_time_s_batch_share": ep.wall_time_s, "episode_attempt": ep.attempt, "stored_at": ep.created_at,
             "actions": NOT_RECORDED if acts is None else json.dumps(acts.tolist()),
         }
-        sig = signals.get(ep.id, {})
         for n in names:
-            rec[f"signal.{n}"] = sig.get(n)
+            rec[f"signal.{n}"] = d.signals.get(n)
         out.append(rec)
     out.sort(key=lambda r: (r["budget"], r["variant"], r["goal_set"], r["model"], r["seed"], r["episode"]))
     return out
+
+
+def _canonical(obj: Any) -> str:
+    """JSON text as the registry stores it (sorted keys, no spaces)."""
+    return json.dumps(obj, sort_keys=True, separators=(",", ":"))
 
 
 def write_csv(records: Sequence[dict[str, Any]], fh: io.TextIOBase) -> None:

@@ -7,6 +7,9 @@ and never touch the database. Imported outcomes from other pipelines become the 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Callable, Iterable, Sequence, TypeVar
+
+T = TypeVar("T")
 
 # Families used for colours/markers and for grouping; one vocabulary everywhere.
 FAMILIES = ("full", "uniform", "mixed", "asymmetric", "retention", "custom")
@@ -18,6 +21,28 @@ SIGNALS = (
     "visual_dist",  # mean absolute pixel difference to the goal image (0..255)
     "div_visual_emb_fpenc",  # visual divergence with the full-precision encoder on the target side
 )
+
+
+# The one rule for naming a stored thing (variant, model) by its hash: a prefix of at least this many of
+# its hex characters. Shorter prefixes are refused everywhere (one character would match a sixteenth of all).
+MIN_HASH_PREFIX = 6
+
+
+def is_hash_prefix(ref: str, full_hash: str) -> bool:
+    """Whether `ref` names `full_hash` by prefix (at least MIN_HASH_PREFIX characters, any case)."""
+    return len(ref) >= MIN_HASH_PREFIX and full_hash.startswith(ref.lower())
+
+
+def match_name(ref: str, items: Iterable[T], names: Callable[[T], Sequence[str]], full_hash: Callable[[T], str]) -> list[T]:
+    """The items `ref` names: those with `ref` among their names (display name and aliases); when there
+    are none, those whose hash `ref` is a prefix of (see `is_hash_prefix`). In the order given.
+
+    The caller decides what several hits mean: a filter takes them all, a lookup of one thing takes an
+    exact name's first hit and refuses an ambiguous hash prefix.
+    """
+    items = list(items)
+    exact = [it for it in items if ref in names(it)]
+    return exact or [it for it in items if is_hash_prefix(ref, full_hash(it))]
 
 
 def legacy_budget_settings(settings: dict) -> dict:

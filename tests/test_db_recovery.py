@@ -11,7 +11,8 @@ from datetime import datetime, timedelta, timezone
 import pytest
 import sqlalchemy as sa
 
-from mbq.db import RunRow, open_registry
+from mbq.db import open_registry
+from mbq.registry.tables import RunRow  # the test plays a crashed process, writing the table itself
 
 
 @pytest.fixture

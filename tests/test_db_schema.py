@@ -14,6 +14,7 @@ import sqlalchemy as sa
 from sqlmodel import SQLModel
 
 from mbq import db
+from mbq.registry import connection, migrations
 from mbq.db import SCHEMA_VERSION, open_registry
 from mbq.errors import RegistryError
 
@@ -134,8 +135,8 @@ def test_read_only_open_of_missing_or_old_registry_says_what_to_do(tmp_path):
 
 def test_journal_mode_other_than_wal_is_refused():
     with pytest.raises(RegistryError, match="WAL"):
-        db._check_journal_mode("delete", Path("x.db"))
-    db._check_journal_mode("wal", Path("x.db"))
+        connection._check_journal_mode("delete", Path("x.db"))
+    connection._check_journal_mode("wal", Path("x.db"))
 
 
 def test_write_sessions_take_the_write_lock_at_begin(tmp_path):
@@ -211,7 +212,7 @@ def _v2_registry_with_old_budgets(path):
     import json
 
     conn = sqlite3.connect(path, isolation_level=None)
-    db._apply_migrations(conn, upto=2)
+    migrations._apply_migrations(conn, upto=2)
     t = "2026-01-01T00:00:00.000+00:00"
     x = conn.execute
     old_ba = {"goal_H": 9, "opt_steps": 2, "max_iter": 2, "samples": 300, "topk": 30, "var_scale": 1.0, "alpha": 1.0,

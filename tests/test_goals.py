@@ -62,7 +62,7 @@ def test_cli_goals_named_set_with_layout(tmp_path):
     r = runner.invoke(app, ["goals", "--seeds", "1", "--episodes", "2", "--layout", "30,20"])
     assert r.exit_code == 0 and "wall-W30-D20" in r.output
     reg = open_registry(tmp_path / "mbq.db")
-    assert [g.layout_json for g in reg.goals("wall-W30-D20")] == ['{"D":20,"W":30}'] * 2
+    assert [g.layout for g in reg.goals("wall-W30-D20")] == [{"D": 20, "W": 30}] * 2
     r = runner.invoke(app, ["goals", "--name", "wall-W30-D20", "--layout", "32,30"])
     assert r.exit_code == 1 and "another --name" in r.output
 

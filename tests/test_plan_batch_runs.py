@@ -5,7 +5,8 @@ from __future__ import annotations
 import pytest
 import sqlalchemy as sa
 
-from mbq.db import EpisodeRow, open_registry
+from mbq.db import open_registry
+from mbq.registry.tables import EpisodeRow  # the test deletes stored episodes itself
 from mbq.errors import InputError
 from mbq.execute import batch_chunks, plan_cells
 from mbq.plan import Budget

@@ -11,7 +11,8 @@ from typer.testing import CliRunner
 from fault_common import planned_now
 
 from mbq.cli import app
-from mbq.db import EpisodeRow, RunRow, open_registry
+from mbq.db import open_registry
+from mbq.registry.tables import EpisodeRow, RunRow  # the tests play crashed processes, writing the tables
 from mbq.errors import Interrupted
 from mbq.execute import plan_cells
 from mbq.plan import Budget

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import shutil
 import sqlite3
 from pathlib import Path
@@ -30,7 +29,7 @@ def test_goals_pusht_stores_full_states_idempotently(tmp_path):
     assert [(g.seed, g.episode) for g in rows] == [(1, 0), (1, 1), (1, 2)]
     for g in rows:
         want = draw_goal(1, g.episode)
-        assert json.loads(g.start_json) == want["start"].tolist() and json.loads(g.goal_json) == want["goal"].tolist()
+        assert list(g.start_state) == want["start"].tolist() and list(g.goal_state) == want["goal"].tolist()
         assert (g.start_x, g.start_y) == tuple(want["start"][:2].tolist())
     show = runner.invoke(app, ["goals", "show", "--name", "pusht", "--db", db])
     assert show.exit_code == 0 and "start state" in show.output
@@ -41,7 +40,7 @@ def test_wall_goals_keep_their_columns_and_no_json(tmp_path):
     assert runner.invoke(app, ["goals", "--seeds", "1", "-n", "2", "--db", db]).exit_code == 0
     with open_registry(db, readonly=True) as reg:
         rows = reg.goals("wall")
-    assert all(g.start_json is None and g.goal_json is None for g in rows)
+    assert all(g.start_state is None and g.goal_state is None for g in rows)
 
 
 def test_pusht_goals_refuse_a_layout_and_unknown_envs(tmp_path):
@@ -61,7 +60,7 @@ def test_v1_registry_gains_the_state_columns_and_keeps_its_goals(tmp_path):
         names = reg.goal_set_names()
         rows = [g for n in names for g in reg.goals(n)]
         assert sorted((g.seed, g.episode, g.start_x, g.goal_y) for g in rows) == sorted(before)
-        assert all(g.start_json is None for g in rows)
+        assert all(g.start_state is None for g in rows)
     db = str(path)
     r = runner.invoke(app, ["goals", "--env", "pusht", "--seeds", "1", "-n", "1", "--db", db])
     assert r.exit_code == 0, r.output

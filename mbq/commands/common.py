@@ -6,12 +6,15 @@ import os
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 from rich.console import Console, ConsoleDimensions
 
 from mbq.errors import InputError
+
+if TYPE_CHECKING:
+    from mbq.db import EpisodeInfo
 
 DEFAULT_DB = Path("mbq.db")
 
@@ -84,15 +87,13 @@ class StoredEpisode:
     layout: dict  # {"W": ..., "D": ...}
     final: tuple[float, float] | None
     actions: Any  # (T, 2) float64 raw env actions, or None: stored before mbq recorded them
-    row: Any  # the EpisodeRow
+    row: EpisodeInfo
     signals: dict
 
 
 def stored_episode(db: Path, run: str, episode: int) -> StoredEpisode:
     """Episode `episode` of run `run` (id or variant/budget/seed); one clear error when it is not stored."""
-    import json
-
-    from mbq.db import open_registry, unpack_actions
+    from mbq.db import open_registry
 
     with open_registry(db, readonly=True) as reg:
         r = reg.find_run(run)
@@ -103,12 +104,10 @@ def stored_episode(db: Path, run: str, episode: int) -> StoredEpisode:
             raise InputError(f"run {r.run.id} ({r.ref}) has no stored episode {episode}; stored: {shown or 'none'}")
         e, sig = rows[episode]
         (g,) = [g for g in reg.goals(r.goal_set, seeds=[r.run.seed]) if g.id == e.goal_id]
-        gs = reg.goal_set(r.goal_set)
-    layout = json.loads(g.layout_json or "{}") or json.loads(gs.layout_json or "{}")  # early goals left theirs empty
     return StoredEpisode(
         run_ref=f"{r.run.id} ({r.ref})", episode=episode, success=bool(e.success), start=(g.start_x, g.start_y),
-        goal=(g.goal_x, g.goal_y), layout=layout,
-        final=None if e.final_x is None else (e.final_x, e.final_y), actions=unpack_actions(e.actions), row=e,
+        goal=(g.goal_x, g.goal_y), layout=g.layout,
+        final=None if e.final_x is None else (e.final_x, e.final_y), actions=e.executed_actions(), row=e,
         signals=sig,
     )
 

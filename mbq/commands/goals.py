@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from collections import defaultdict
 from typing import Annotated, Optional
 
@@ -106,7 +105,7 @@ def show(
     with open_registry(db, readonly=True) as reg:
         gs = reg.goal_set(name)
         rows = reg.goals(name, seeds=seed or None)
-    layout = json.loads(gs.layout_json) if gs else {}
+    layout = gs.layout if gs else {}
     if as_json:
         emit_json({
             "name": name, "env": gs.env if gs else None, "layout": layout, "sampler": gs.sampler if gs else None,
@@ -121,13 +120,13 @@ def show(
         t.add_column(col, justify="right")
     per_seed: dict[int, list[float]] = defaultdict(list)
 
-    def state(js: str | None, x: float, y: float) -> str:
-        vals = json.loads(js) if js else [x, y]
+    def state(full_state: tuple[float, ...] | None, x: float, y: float) -> str:
+        vals = full_state if full_state is not None else (x, y)
         return "(" + ", ".join(f"{v:.2f}" for v in vals) + ")"
 
     for g in rows:
         t.add_row(
-            str(g.seed), str(g.episode), state(g.start_json, g.start_x, g.start_y), state(g.goal_json, g.goal_x, g.goal_y),
+            str(g.seed), str(g.episode), state(g.start_state, g.start_x, g.start_y), state(g.goal_state, g.goal_x, g.goal_y),
             f"{g.init_dist:.2f}",
         )
         per_seed[g.seed].append(g.init_dist)

@@ -10,7 +10,9 @@ from sqlmodel import select
 
 from mbq import __version__
 from mbq.errors import RegistryError, UnknownNameError
+from mbq.records import match_name
 from mbq.registry.connection import Store
+from mbq.registry.records import GoalInfo, GoalSetInfo, StoredVariant
 from mbq.registry.tables import BudgetRow, GoalRow, GoalSetRow, ModelRow, SensitivityRow, VariantRow, VariantSizeRow
 from mbq.registry.util import _json
 
@@ -122,15 +124,12 @@ class Catalog(Store):
                 raise RegistryError(f"variant {variant_id} is not in registry {self.path}")
             return row.name
 
-    def find_variant(self, name_or_hash: str) -> VariantRow:
-        """A stored variant by display name, alias, or (prefix of) content hash."""
+    def find_variant(self, name_or_hash: str) -> StoredVariant:
+        """A stored variant by display name, alias, or unique content-hash prefix (`mbq.records.match_name`)."""
         with self.read() as s:
-            rows = list(s.exec(select(VariantRow)))
-        for r in rows:
-            if name_or_hash == r.name or name_or_hash in r.aliases:
-                return r
-        hits = [r for r in rows if len(name_or_hash) >= 6 and r.content_hash.startswith(name_or_hash)]
-        if len(hits) == 1:
+            rows = [StoredVariant.of(r) for r in s.exec(select(VariantRow).order_by(VariantRow.id))]
+        hits = match_name(name_or_hash, rows, lambda v: v.names, lambda v: v.content_hash)
+        if len(hits) == 1 or (hits and name_or_hash in hits[0].names):
             return hits[0]
         raise UnknownNameError("variant", name_or_hash, sorted(r.name for r in rows), "variants stored in the registry")
 
@@ -162,9 +161,11 @@ class Catalog(Store):
 
     # -- goals -----------------------------------------------------------------------------------
 
-    def goal_set(self, name: str) -> GoalSetRow | None:
+    def goal_set(self, name: str) -> GoalSetInfo | None:
+        """The goal set of this name, or None."""
         with self.read() as s:
-            return s.exec(select(GoalSetRow).where(GoalSetRow.name == name)).first()
+            row = s.exec(select(GoalSetRow).where(GoalSetRow.name == name)).first()
+            return None if row is None else GoalSetInfo.of(row)
 
     def goal_set_names(self) -> list[str]:
         with self.read() as s:
@@ -215,7 +216,7 @@ class Catalog(Store):
                 added += 1
         return added, existing
 
-    def goals(self, name: str, seeds: Sequence[int] | None = None, episodes: int | None = None) -> list[GoalRow]:
+    def goals(self, name: str, seeds: Sequence[int] | None = None, episodes: int | None = None) -> list[GoalInfo]:
         """Stored goals of a goal set, ordered by (seed, episode); optionally only some seeds / the first N."""
         with self.read() as s:
             gs = s.exec(select(GoalSetRow).where(GoalSetRow.name == name)).first()
@@ -226,5 +227,6 @@ class Catalog(Store):
                 q = q.where(GoalRow.seed.in_(list(seeds)))
             if episodes is not None:
                 q = q.where(GoalRow.episode < episodes)
-            return list(s.exec(q.order_by(GoalRow.seed, GoalRow.episode)))
+            layout = json.loads(gs.layout_json or "{}")
+            return [GoalInfo.of(g, layout) for g in s.exec(q.order_by(GoalRow.seed, GoalRow.episode))]
 

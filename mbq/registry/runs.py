@@ -13,7 +13,8 @@ from sqlmodel import Session, select
 
 from mbq.errors import RegistryError, UnknownNameError
 from mbq.registry.connection import Store
-from mbq.registry.tables import EpisodeRow, EpisodeSignalRow, RunRow, RunSignalRow, pack_actions
+from mbq.registry.records import RunInfo, pack_actions
+from mbq.registry.tables import EpisodeRow, EpisodeSignalRow, RunRow, RunSignalRow
 from mbq.registry.util import RUN_SIGNALS, RUN_STATES, _finite_or_none, _pid_alive, parse_time, utcnow
 
 
@@ -60,10 +61,10 @@ class Runs(Store):
 
     def run_of_cell(
         self, model_id: int, variant_id: int, budget_id: int, goal_set_id: int, seed: int, noise_rep: int = 0
-    ) -> RunRow | None:
+    ) -> RunInfo | None:
         """The run of this cell, or None (read only)."""
         with self.read() as s:
-            return s.exec(
+            row = s.exec(
                 select(RunRow).where(
                     RunRow.model_id == model_id,
                     RunRow.variant_id == variant_id,
@@ -73,13 +74,15 @@ class Runs(Store):
                     RunRow.noise_rep == noise_rep,
                 )
             ).first()
+            return None if row is None else RunInfo.of(row)
 
-    def run(self, run_id: int) -> RunRow:
+    def run(self, run_id: int) -> RunInfo:
+        """The run with this id (UnknownNameError listing the stored ids otherwise)."""
         with self.read() as s:
             row = s.get(RunRow, run_id)
             if row is None:
                 raise UnknownNameError("run", str(run_id), [str(i) for i in s.exec(select(RunRow.id))])
-            return row
+            return RunInfo.of(row)
 
     def stored_episodes(self, run_id: int) -> set[int]:
         with self.read() as s:

@@ -7,8 +7,6 @@ of `mbq.records` and `mbq.registry.records`.
 from __future__ import annotations
 
 import json
-from typing import Any
-
 import sqlalchemy as sa
 from sqlmodel import Field, SQLModel
 
@@ -145,23 +143,6 @@ class EpisodeRow(SQLModel, table=True):
     # episode's CEM noise seed; NULL for episodes stored before migration 5 ("not recorded").
     actions: bytes | None = None
     noise_seed: int | None = Field(default=None, sa_column=sa.Column(sa.BigInteger, nullable=True))
-
-
-def pack_actions(actions: Any) -> bytes:
-    """(T, 2) raw env actions -> the bytes stored in episodes.actions (float64, exact on replay)."""
-    import numpy as np
-
-    a = np.ascontiguousarray(np.asarray(actions, dtype="<f8").reshape(-1, 2))
-    return a.tobytes()
-
-
-def unpack_actions(blob: bytes | None):
-    """episodes.actions -> (T, 2) float64 array; None when the episode's actions were not recorded."""
-    if blob is None:
-        return None
-    import numpy as np
-
-    return np.frombuffer(blob, dtype="<f8").reshape(-1, 2).copy()
 
 
 class EpisodeSignalRow(SQLModel, table=True):

@@ -11,7 +11,7 @@ from __future__ import annotations
 import sqlite3
 from pathlib import Path
 
-from mbq.db import _apply_migrations
+from mbq.registry.migrations import _apply_migrations
 
 OUT = Path(__file__).with_name("registry_v1.db")
 T = "2026-01-01T00:00:00.000+00:00"
