@@ -21,7 +21,7 @@ from typing import TypeVar
 import numpy as np
 
 from mbq.errors import InputError, UnknownNameError
-from mbq.records import EpisodeRecord, RunRecord, VariantInfo
+from mbq.records import EpisodeRecord, RunRecord, VariantInfo, match_name
 from mbq.stats._result import Result
 
 T = TypeVar("T")
@@ -116,7 +116,7 @@ def single_source(records: Iterable[EpisodeRecord | RunRecord]) -> str | None:
 
 @dataclass(frozen=True)
 class VariantIndex:
-    """Look up variants by display name, alias or content hash (a unique prefix of at least 6 hex digits)."""
+    """Look up variants by display name, alias or content hash (a unique prefix of at least `MIN_HASH_PREFIX` = 6 hex digits)."""
 
     variants: tuple[VariantInfo, ...]
     by_name: dict[str, VariantInfo] = field(default_factory=dict)
@@ -144,12 +144,8 @@ class VariantIndex:
         """The variant for a name, alias or hash (prefix), or None."""
         if name in self.by_name:
             return self.by_name[name]
-        low = name.lower()
-        if len(low) >= 6 and all(c in "0123456789abcdef" for c in low):
-            hits = [v for v in self.variants if v.content_hash.startswith(low)]
-            if len(hits) == 1:
-                return hits[0]
-        return None
+        hits = match_name(name, self.variants, lambda v: (), lambda v: v.content_hash)  # the registry's rule
+        return hits[0] if len(hits) == 1 else None
 
     def resolve(self, name: str) -> VariantInfo:
         """The variant for a name; UnknownNameError listing the valid names otherwise."""
