@@ -39,7 +39,8 @@ from mbq.registry.records import (EpisodeDetail, EpisodeInfo, GoalInfo, GoalSetI
                                   pack_actions, unpack_actions)
 from mbq.registry.results import Results
 from mbq.registry.runs import Runs
-from mbq.registry.util import BUSY_TIMEOUT_MS, RUN_SIGNALS, RUN_STATES, DuplicateError, parse_time, utcnow
+from mbq.registry.util import BUSY_TIMEOUT_MS, RUN_STATES, DuplicateError, parse_time, utcnow
+from mbq.stats.signals import RUN_SIGNALS
 
 
 class Registry(Catalog, Runs, Queries, Results, External, Store):

@@ -87,3 +87,22 @@ def test_records_leaving_the_registry_are_frozen_plain_records(reg):
         with pytest.raises(dataclasses.FrozenInstanceError):
             setattr(thing, "id" if hasattr(thing, "id") else "variant", 0)
     assert reg.goals("wall")[0].layout == {"W": 32, "D": 30}  # parsed, never JSON text
+
+
+def test_run_signals_are_aggregated_by_mbq_stats():
+    from mbq.stats.signals import RUN_SIGNALS, batch_norm, batch_signals, mean_signals
+
+    assert batch_norm([3.0, 4.0]) == 5.0 and batch_norm([]) is None
+    assert batch_signals({"div_visual_emb": [3.0, 4.0], "visual_dist": [1.0]}) == {"batch_div_visual_emb": 5.0}
+    assert mean_signals({"div_visual_emb": [3.0, 4.0], "empty": []}) == {"div_visual_emb": 3.5}
+    assert RUN_SIGNALS == ("batch_div_visual_emb", "batch_div_proprio_emb")
+
+
+def test_the_registry_reads_run_signals_from_stats_without_scipy():
+    import subprocess
+    import sys
+
+    code = ("import sys, mbq.db, mbq.stats.signals; "
+            "print([m for m in ('scipy', 'mbq.stats.intervals', 'matplotlib', 'torch') if m in sys.modules])")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip()
+    assert out == "[]"

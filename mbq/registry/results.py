@@ -18,6 +18,7 @@ from mbq.registry.tables import (BudgetRow, EpisodeRow, EpisodeSignalRow, Extern
                                  ExternalSourceRow, ExternalVariantRow, GoalRow, GoalSetRow, ModelRow, RunRow,
                                  RunSignalRow, VariantRow, VariantSizeRow)
 from mbq.registry.util import _as_set, _source_name, utcnow
+from mbq.stats.signals import mean_signals
 
 
 class Results(Store):
@@ -121,7 +122,7 @@ class Results(Store):
                     if not es:
                         continue
                     fds = [e.final_dist for e in es if e.final_dist is not None]
-                    signals = {k: sum(v) / len(v) for k, v in sig.get(run.id, {}).items()}
+                    signals = mean_signals(sig.get(run.id, {}))
                     signals.update(run_sig.get(run.id, {}))
                     out.append(
                         RunRecord(

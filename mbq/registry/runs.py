@@ -15,7 +15,8 @@ from mbq.errors import RegistryError, UnknownNameError
 from mbq.registry.connection import Store
 from mbq.registry.records import RunInfo, pack_actions
 from mbq.registry.tables import EpisodeRow, EpisodeSignalRow, RunRow, RunSignalRow
-from mbq.registry.util import RUN_SIGNALS, RUN_STATES, _finite_or_none, _pid_alive, parse_time, utcnow
+from mbq.registry.util import RUN_STATES, _finite_or_none, _pid_alive, parse_time, utcnow
+from mbq.stats.signals import BATCH_SIGNALS, RUN_SIGNALS, batch_signals
 
 
 class Runs(Store):
@@ -220,27 +221,24 @@ class Runs(Store):
 
     @staticmethod
     def _store_run_signals(s: Session, run_id: int) -> None:
-        # The original's batch definition: one Frobenius norm over the run's episodes, i.e. the root of
-        # the sum of the per-episode squared norms. It grows with the number of episodes (kept only to
-        # compare with published numbers).
-        for run_signal, ep_signal in zip(RUN_SIGNALS, ("div_visual_emb", "div_proprio_emb")):
-            vals = list(
-                s.exec(
-                    select(EpisodeSignalRow.value)
-                    .join(EpisodeRow, EpisodeRow.id == EpisodeSignalRow.episode_id)
-                    .where(EpisodeRow.run_id == run_id, EpisodeSignalRow.name == ep_signal)
-                )
-            )
+        # What a run's batch signals are is mbq.stats' business; the registry only stores them.
+        per_episode: dict[str, list[float]] = {}
+        for name, value in s.exec(
+            select(EpisodeSignalRow.name, EpisodeSignalRow.value)
+            .join(EpisodeRow, EpisodeRow.id == EpisodeSignalRow.episode_id)
+            .where(EpisodeRow.run_id == run_id, EpisodeSignalRow.name.in_(list(BATCH_SIGNALS.values())))
+        ):
+            per_episode.setdefault(name, []).append(value)
+        values = batch_signals(per_episode)
+        for run_signal in RUN_SIGNALS:
             existing = s.get(RunSignalRow, (run_id, run_signal))
-            if not vals:
+            if run_signal not in values:
                 if existing is not None:
                     s.delete(existing)
-                continue
-            value = math.sqrt(sum(v * v for v in vals))
-            if existing is None:
-                s.add(RunSignalRow(run_id=run_id, name=run_signal, value=value))
+            elif existing is None:
+                s.add(RunSignalRow(run_id=run_id, name=run_signal, value=values[run_signal]))
             else:
-                existing.value = value
+                existing.value = values[run_signal]
                 s.add(existing)
 
     def recover_stale_runs(self, grace_s: float) -> list[int]:

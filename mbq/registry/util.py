@@ -16,9 +16,6 @@ from mbq.errors import RegistryError
 RUN_STATES = ("pending", "running", "done", "failed")
 BUSY_TIMEOUT_MS = 30_000
 
-# Run-level signals: the original's batch definitions (one Frobenius norm over all episodes of a run).
-RUN_SIGNALS = ("batch_div_visual_emb", "batch_div_proprio_emb")
-
 
 class DuplicateError(RegistryError):
     """A row with the same natural key is already stored (e.g. the same episode of the same run)."""
