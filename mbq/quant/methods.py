@@ -66,12 +66,26 @@ class Method(Protocol):
     name: str
 
     def canonical_options(self, options: Mapping[str, Any]) -> dict[str, Any]:
-        """Validate options, fill in defaults; the result is part of a variant's identity."""
+        """Validate options, fill in defaults; the result is part of a variant's identity
+        (`identity_options`: options added later are left out while they hold their default)."""
 
     def quantize(
         self, weight: torch.Tensor, bits: int, options: Mapping[str, Any], *, calib: Any = None
     ) -> QuantizedWeight:
         """weight (O, I) float -> QuantizedWeight with `bits`-bit codes."""
+
+
+def identity_options(method: Method, options: Mapping[str, Any]) -> dict[str, Any]:
+    """The canonical options that make up a variant's identity under `method`.
+
+    A method that gains an option after it shipped lists it in its `added_later` (a tuple of option
+    names, default none) and keeps its `defaults` entry: while the option holds that default it is left
+    out, so every variant stored before keeps its content hash; a variant that sets it gets a new one.
+    (The same rule as a budget's `_ADDED_LATER` settings in mbq.plan.budgets.)
+    """
+    later = getattr(method, "added_later", ())
+    defaults = getattr(method, "defaults", {})
+    return {k: v for k, v in options.items() if not (k in later and k in defaults and v == defaults[k])}
 
 
 def qmax_of(bits: int) -> int:
@@ -144,6 +158,7 @@ class RTN:
 
     name = "rtn"
     defaults: dict[str, Any] = {"group_size": None, "symmetric": True}
+    added_later: tuple[str, ...] = ()  # options added after release (see `identity_options`)
 
     def canonical_options(self, options: Mapping[str, Any]) -> dict[str, Any]:
         unknown = sorted(set(options) - set(self.defaults))

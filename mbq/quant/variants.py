@@ -56,7 +56,7 @@ from torch import nn
 
 from mbq.errors import ConfigError, InputError, IntegrityError, UnknownNameError
 from mbq.quant.groups import encoder_block_of, group_of, n_encoder_blocks, quantizable_linears
-from mbq.quant.methods import GROUP_SIZES, INT_BITS, get_method
+from mbq.quant.methods import GROUP_SIZES, INT_BITS, get_method, identity_options
 from mbq.records import FAMILIES
 
 FLOAT_BITS: tuple[int, ...] = (16, 32)
@@ -159,10 +159,14 @@ class ResolvedVariant:
 
     def identity_json(self) -> str:
         """The canonical JSON whose sha256 is the variant's identity (no display name in it)."""
+        # A field added to this dataclass later joins `ident` only when it differs from its default, and
+        # a method option added later is left out at its default (`identity_options`), so shipped
+        # variants keep their hashes. Calibrated methods carry their calibration set in their options
+        # (`calib_episodes`, `calib_seed`: mbq.quant.calib draws it from those), so it is part of the identity.
         ident = {
             "bitmap": dict(self.bitmap),
             "method": self.method,
-            "options": dict(self.options),
+            "options": identity_options(get_method(self.method), self.options),
             "rest_bits": self.rest_bits,
         }
         return json.dumps(ident, sort_keys=True, separators=(",", ":"))
