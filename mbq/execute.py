@@ -37,13 +37,20 @@ import threading
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
-from typing import Any, Callable, Iterable, Protocol, Sequence
+from typing import TYPE_CHECKING, Any, Callable, Iterable, Protocol, Sequence
 
 import numpy as np
 
 from mbq import __version__, interrupt
 from mbq.db import DuplicateError, GoalInfo, Registry
 from mbq.errors import InputError, Interrupted, RegistryError, UnknownNameError
+
+if TYPE_CHECKING:  # the core is imported lazily (module docstring); these names are for the types only
+    from torch import nn
+
+    from mbq.model.world import WorldModelNet
+    from mbq.plan import Budget, EpisodeResult, WorldModel
+    from mbq.quant import ResolvedVariant
 
 DEFAULT_GOAL_SET = "wall"
 GOAL_SAMPLER = "mbq.env.sample_start_goal(numpy.random.default_rng([seed, episode]), layout)"
@@ -275,7 +282,7 @@ class VariantWork:
     """A variant and the tasks still to plan with it (all seeds)."""
 
     name: str
-    resolved: Any  # mbq.quant.ResolvedVariant
+    resolved: ResolvedVariant
     variant_id: int
     tasks: list[EpisodeTask] = field(default_factory=list)
 
@@ -284,10 +291,10 @@ class VariantWork:
 class PlanSetup:
     """Everything `prepare_plan` resolved and recorded."""
 
-    model: Any  # the full-precision model (also the reference model for div_visual_emb_fpenc)
+    model: WorldModelNet  # the full-precision model (also the reference model for div_visual_emb_fpenc)
     model_id: int
     model_name: str
-    budget: Any  # mbq.plan.Budget
+    budget: Budget
     budget_id: int
     goal_set: str
     seeds: list[int]
@@ -301,25 +308,13 @@ class PlanSetup:
         return sum(len(w.tasks) for w in self.work)
 
 
-def resolve_model(reg: Registry, ref: str) -> tuple[Any, str, str | None]:
-    """Load a model: a name recorded in the registry (its checkpoint path), 'default', or a checkpoint path.
+def resolve_model(reg: Registry, ref: str) -> tuple[WorldModelNet, str, str | None]:
+    """Load a model: 'default', a checkpoint path, or a name recorded in the registry (its checkpoint path);
+    the one rule of `mbq.model.resolve.resolve_model_ref`. Returns (model, name to record, path)."""
+    from mbq.model.resolve import resolve_model_ref
 
-    Returns (model, name to record, path).
-    """
-    from mbq.model import default_model_path, load_model
-
-    if ref == "default":
-        return load_model("default"), "default", str(default_model_path())
-    if not Path(ref).exists():
-        known = reg.model_paths()
-        if ref in known:
-            return load_model(known[ref]), ref, known[ref]
-        raise UnknownNameError(
-            "model", ref, ["default", *sorted(known)], "or a checkpoint folder / model.json written by `mbq train`"
-        )
-    path = Path(ref).resolve()
-    folder = path.parent if path.is_file() else path  # a checkpoint folder, or its model.json
-    return load_model(path), folder.name, str(folder)
+    choice = resolve_model_ref(ref, reg.model_paths)
+    return choice.model, choice.name, choice.path
 
 
 def prepare_plan(
@@ -327,7 +322,7 @@ def prepare_plan(
     *,
     model_ref: str,
     variants: Sequence[str],
-    budget: Any,
+    budget: Budget,
     seeds: Sequence[int],
     n_episodes: int,
     goal_set: str = DEFAULT_GOAL_SET,
@@ -434,7 +429,7 @@ def _check_batch_target(reg: Registry, key: tuple[int, ...], n_episodes: int, ce
     )
 
 
-def batch_chunks(tasks: Sequence[EpisodeTask], budget: Any, max_batch: int = MAX_BATCH) -> list[list[EpisodeTask]]:
+def batch_chunks(tasks: Sequence[EpisodeTask], budget: Budget, max_batch: int = MAX_BATCH) -> list[list[EpisodeTask]]:
     """Split tasks into planner calls of at most max_batch episodes (a run over max_batch: one call).
 
     Under oracle_stop = "batch" a run's tasks (its oracle batch) are never split across calls; the
@@ -459,7 +454,7 @@ def batch_chunks(tasks: Sequence[EpisodeTask], budget: Any, max_batch: int = MAX
 # ----------------------------------------------------------------------------------------------------
 
 
-def build_variant_model(base_model: Any, resolved: Any) -> Any:
+def build_variant_model(base_model: nn.Module, resolved: ResolvedVariant) -> nn.Module:
     """The model quantized under `resolved` (a copy; the base model stays full precision)."""
     from mbq.quant import apply_variant
 
@@ -467,14 +462,14 @@ def build_variant_model(base_model: Any, resolved: Any) -> Any:
 
 
 def compute_episodes(
-    model: Any,
+    model: WorldModel,
     tasks: Sequence[EpisodeTask],
-    budget: Any,
+    budget: Budget,
     *,
-    reference_model: Any = None,
-    on_done: Callable[[EpisodeTask, Any], None] | None = None,
+    reference_model: WorldModel | None = None,
+    on_done: Callable[[EpisodeTask, EpisodeResult], None] | None = None,
     max_batch: int = MAX_BATCH,
-) -> list[Any]:
+) -> list[EpisodeResult]:
     """Plan `tasks` (pure: no registry); on_done(task, EpisodeResult) as each episode finishes.
 
     Each run's tasks are its own oracle batch (they matter under oracle_stop = "batch" only); returns
@@ -482,7 +477,7 @@ def compute_episodes(
     """
     from mbq.plan import plan_episodes
 
-    results: dict[int, Any] = {}
+    results: dict[int, EpisodeResult] = {}
     index = {id(t): i for i, t in enumerate(tasks)}
     for chunk in batch_chunks(tasks, budget, max_batch):
         cb = None if on_done is None else (lambda i, r, chunk=chunk: on_done(chunk[i], r))
@@ -492,7 +487,7 @@ def compute_episodes(
     return [results[i] for i in range(len(tasks))]
 
 
-def commit_episode(reg: Registry, task: EpisodeTask, result: Any) -> bool:
+def commit_episode(reg: Registry, task: EpisodeTask, result: EpisodeResult) -> bool:
     """Store one result; False when that episode is already stored (it is then left as it was)."""
     try:
         reg.record_episode(
@@ -521,7 +516,7 @@ class Progress(Protocol):
 
     def start(self, total: int) -> None: ...  # called again when the total shrinks
     def variant(self, name: str, n_tasks: int) -> None: ...
-    def advance(self, task: EpisodeTask, result: Any) -> None: ...
+    def advance(self, task: EpisodeTask, result: EpisodeResult) -> None: ...
 
 
 class Heartbeat:
@@ -582,7 +577,7 @@ def plan_cells(
     *,
     model_ref: str,
     variants: Sequence[str],
-    budget: Any,
+    budget: Budget,
     seeds: Sequence[int],
     n_episodes: int,
     goal_set: str = DEFAULT_GOAL_SET,
@@ -606,7 +601,7 @@ def plan_cells(
 
     asked = {(t.run_id, t.episode) for w in setup.work for t in w.tasks}
 
-    def on_done(task: EpisodeTask, result: Any) -> None:
+    def on_done(task: EpisodeTask, result: EpisodeResult) -> None:
         with interrupt.deferred():  # a Ctrl-C waits until the episode is stored and counted
             if commit_episode(reg, task, result):
                 outcome.planned += 1

@@ -15,6 +15,7 @@ from mbq.errors import InputError
 
 if TYPE_CHECKING:
     from mbq.db import EpisodeInfo
+    from mbq.model.resolve import ModelChoice
 
 DEFAULT_DB = Path("mbq.db")
 
@@ -103,13 +104,32 @@ def stored_episode(db: Path, run: str, episode: int) -> StoredEpisode:
             shown = f"{have[0]}..{have[-1]}" if have and have == list(range(have[0], have[-1] + 1)) else ", ".join(map(str, have))
             raise InputError(f"run {r.run.id} ({r.ref}) has no stored episode {episode}; stored: {shown or 'none'}")
         e, sig = rows[episode]
-        (g,) = [g for g in reg.goals(r.goal_set, seeds=[r.run.seed]) if g.id == e.goal_id]
+        g = reg.goal(e.goal_id)
     return StoredEpisode(
         run_ref=f"{r.run.id} ({r.ref})", episode=episode, success=bool(e.success), start=(g.start_x, g.start_y),
         goal=(g.goal_x, g.goal_y), layout=g.layout,
         final=None if e.final_x is None else (e.final_x, e.final_y), actions=e.executed_actions(), row=e,
         signals=sig,
     )
+
+
+def pick_source(present: list[str], wanted: str | None) -> str:
+    """The source to read (`mbq stats`, `mbq report`): `wanted` ("mbq", "import:<name>" or just the name),
+    or the only one with results; one clear error when there is none, several, or no such source."""
+    from mbq.errors import UnknownNameError
+
+    if wanted is not None:
+        for cand in (wanted, f"import:{wanted}"):
+            if cand in present:
+                return cand
+        raise UnknownNameError("source", wanted, present, hint="sources with results in the registry")
+    if not present:
+        raise InputError("the registry has no results yet; run `mbq plan` or `mbq import outcomes FILE.csv` first")
+    if len(present) > 1:
+        raise InputError(
+            f"the registry holds results of several sources ({', '.join(present)}); choose one with --source"
+        )
+    return present[0]
 
 
 def known_budget(name: str) -> bool:
@@ -125,18 +145,43 @@ def known_budget(name: str) -> bool:
     return True
 
 
+def check_variant_name(variant: str) -> None:
+    """Reject an unknown variant name before any model is loaded (a bit-map path is checked when resolved)."""
+    from mbq.quant.variants import looks_like_path, parse_variant_name
+
+    if not looks_like_path(variant):
+        parse_variant_name(variant)
+
+
 def known_variant(name: str) -> bool:
     """True if `name` follows the variant naming grammar (a file path is not a name)."""
     from mbq.errors import MbqError
-    from mbq.quant.variants import _looks_like_path, parse_variant_name
+    from mbq.quant.variants import looks_like_path
 
-    if _looks_like_path(name):
+    if looks_like_path(name):
         return False
     try:
-        parse_variant_name(name)
+        check_variant_name(name)
     except MbqError:
         return False
     return True
+
+
+def load_model_ref(ref: str, db: Path | None = None, *, allow_preset: bool = False) -> ModelChoice:
+    """Resolve --model (`mbq.model.resolve.resolve_model_ref`), names recorded in the registry at `db`
+    included; the registry is opened read-only, and only when the reference is no file, preset or 'default'."""
+    from mbq.model.resolve import resolve_model_ref
+
+    def known() -> dict[str, str]:
+        if db is None or not Path(db).exists():
+            return {}
+        from mbq.db import open_registry
+
+        with open_registry(db, readonly=True) as reg:
+            return reg.model_paths()
+
+    hint = "or a checkpoint folder / model.json written by `mbq train`" + (f"; registry {db}" if db else "")
+    return resolve_model_ref(ref, known, allow_preset=allow_preset, hint=hint)
 
 
 def no_results(kind: str, name: str, source: str, have: list[str], plan_hint: str) -> InputError:

@@ -10,7 +10,8 @@ import typer
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
-from mbq.commands.common import DEFAULT_DB, DbOption, JsonFlag, ModelOption, console, emit_json, plural
+from mbq.commands.common import (DEFAULT_DB, DbOption, JsonFlag, ModelOption, check_variant_name, console, emit_json,
+                                 plural)
 
 runs_app = typer.Typer(name="runs", help="List and show the runs stored in the registry.", no_args_is_help=True)
 
@@ -108,11 +109,9 @@ def plan(
     from mbq.db import open_registry
     from mbq.execute import DEFAULT_GOAL_SET, check_goal_count, plan_cells
 
-    from mbq.commands.quantize import _check_name
-
     b = _budget(budget, budgets_file)
     for v in variant:  # unknown names fail before anything is loaded or written
-        _check_name(v)
+        check_variant_name(v)
     seed_ids = seed_list(seeds, seed)
     check_goal_count(len(seed_ids), episodes)
     if goals != DEFAULT_GOAL_SET:

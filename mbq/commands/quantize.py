@@ -10,8 +10,9 @@ import typer
 from rich import box
 from rich.table import Table
 
-from mbq.commands.common import DEFAULT_DB, DbOption, JsonFlag, check_writable_dir, console, emit_json
-from mbq.errors import ConfigError, UnknownNameError
+from mbq.commands.common import (DEFAULT_DB, DbOption, JsonFlag, check_variant_name, check_writable_dir, console,
+                                 emit_json, load_model_ref)
+from mbq.errors import ConfigError
 
 ModelRef = Annotated[
     str,
@@ -37,44 +38,10 @@ SizeModelRef = Annotated[
 ]
 
 
-def _registry_models(db: Path) -> dict[str, str]:
-    """Model name -> checkpoint path recorded in the registry at `db` (read-only; {} when there is none)."""
-    from mbq.db import open_registry
-
-    if not db.exists():
-        return {}
-    with open_registry(db, readonly=True) as reg:
-        return reg.model_paths()
-
-
 def _load(ref: str, *, allow_preset: bool, db: Path = DEFAULT_DB):
-    """Resolve --model to an nn.Module: 'default', a checkpoint path, a name recorded in the registry,
-    or (when allowed) a preset on the meta device."""
-    from mbq import model as mbqmodel
-
-    presets = getattr(mbqmodel, "PRESETS", {})
-    if ref == "default" or Path(ref).exists():
-        return mbqmodel.load_model(ref), ref
-    if ref in presets:
-        if not allow_preset:
-            raise ConfigError(
-                f"preset {ref!r} has a shape but no weights, so it cannot be quantized; give a checkpoint "
-                f"(or 'default'), or use --list-layers / 'mbq variants show VARIANT --model {ref}' for sizes"
-            )
-        return mbqmodel.build_model(ref, device="meta"), f"preset {ref} (meta device)"
-    known = _registry_models(db)
-    if ref in known:
-        return mbqmodel.load_model(known[ref]), ref
-    valid = ["default", *sorted(known), *(sorted(presets) if allow_preset else [])]
-    raise UnknownNameError("model", ref, valid, f"or a checkpoint folder / model.json; registry {db}")
-
-
-def _check_name(variant: str) -> None:
-    """Reject an unknown variant name before loading any model (a path is checked when resolved)."""
-    from mbq.quant.variants import _looks_like_path, parse_variant_name
-
-    if not _looks_like_path(variant):
-        parse_variant_name(variant)
+    """--model as (nn.Module, label): the one rule of `mbq.model.resolve`, registry names included."""
+    choice = load_model_ref(ref, db, allow_preset=allow_preset)
+    return choice.model, choice.label
 
 
 def _safe(name: str) -> str:
@@ -127,7 +94,7 @@ def quantize(
     from mbq.quant import resolve_variant, size_report, write_artifact
     from mbq.quant.groups import all_linears, group_of
 
-    _check_name(variant)
+    check_variant_name(variant)
     if not list_layers:  # before the model is loaded: the default folder's parents are known already
         check_writable_dir(out if out is not None else db.parent / f"{db.stem}-artifacts" / "variants")
     net, label = _load(model, allow_preset=list_layers, db=db)
@@ -200,7 +167,7 @@ def variants_show(
     from mbq.quant import aliases_of, describe_name, resolve_variant, size_report
     from mbq.quant.variants import FP16_NOTE
 
-    _check_name(variant)
+    check_variant_name(variant)
     net, label = _load(model, allow_preset=True, db=db)
     rv = resolve_variant(variant, net)
     try:

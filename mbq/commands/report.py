@@ -12,8 +12,9 @@ from typing import Annotated
 
 import typer
 
-from mbq.commands.common import DEFAULT_DB, DbOption, check_writable_dir, console, err_console, known_budget, no_results
-from mbq.errors import ConfigError, InputError, UnknownNameError
+from mbq.commands.common import (DEFAULT_DB, DbOption, check_writable_dir, console, err_console, known_budget, no_results,
+                                 pick_source)
+from mbq.errors import ConfigError, UnknownNameError
 
 SourceOpt = Annotated[
     str | None,
@@ -42,7 +43,7 @@ def load_inputs(db: Path | None, source: str | None, model: str | None, budgets:
     reg = open_registry(db if db is not None else DEFAULT_DB, readonly=True)
     try:
         present = reg.sources()
-        src = _pick_source(present, source)
+        src = pick_source(present, source)
         kw = {"source": src}
         if model is not None:
             if not src == "mbq":
@@ -55,14 +56,9 @@ def load_inputs(db: Path | None, source: str | None, model: str | None, budgets:
         rep_episodes = every_rep if has_noise_reps(every_rep) else []
         runs = reg.run_records(**kw)
         variants = reg.variant_infos(model=model) if src == "mbq" else reg.variant_infos(source=src)
-        prov = reg.provenance()
+        prov = reg.provenance(source=src)
     finally:
         reg.close()
-    if src != "mbq":  # the registry's own models, budgets and goal sets say nothing about an import
-        prov = {**prov, "models": [], "code_versions": [], "goal_sets": [], "budgets": {},
-                "external_sources": [s for s in prov.get("external_sources", []) if f"import:{s.get('name')}" == src]}
-    else:
-        prov = {**prov, "external_sources": []}
     have = {r.budget for r in episodes} | {r.budget for r in runs}
     for b in budgets or []:
         if b not in have:
@@ -74,20 +70,6 @@ def load_inputs(db: Path | None, source: str | None, model: str | None, budgets:
         episodes=episodes, runs=runs, variants=[v for v in variants if v.content_hash in hashes], provenance=prov,
         budgets=budgets or None, source=src, rep_episodes=rep_episodes, **settings,
     )
-
-
-def _pick_source(present: list[str], wanted: str | None) -> str:
-    if wanted is not None:
-        for cand in (wanted, f"import:{wanted}"):
-            if cand in present:
-                return cand
-        raise UnknownNameError("source", wanted, present, hint="sources with results in the registry")
-    if not present:
-        raise InputError("the registry has no results yet; run `mbq plan` or `mbq import outcomes FILE.csv` first")
-    if len(present) > 1:
-        raise InputError(f"the registry holds results of several sources ({', '.join(present)}); "
-                         "choose one with --source")
-    return present[0]
 
 
 def _piece_help() -> str:

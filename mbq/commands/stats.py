@@ -11,7 +11,7 @@ import typer
 from rich.markup import escape
 from rich.table import Table
 
-from mbq.commands.common import DEFAULT_DB, DbOption, console, known_budget, known_variant, no_results
+from mbq.commands.common import DEFAULT_DB, DbOption, console, known_budget, known_variant, no_results, pick_source
 from mbq.errors import InputError, UnknownNameError
 
 stats_app = typer.Typer(
@@ -62,22 +62,6 @@ class _Data:
     budgets: list[str]
 
 
-def _pick_source(present: list[str], wanted: str | None) -> str:
-    if wanted is not None:
-        cand = [wanted, f"import:{wanted}"]
-        for c in cand:
-            if c in present:
-                return c
-        raise UnknownNameError("source", wanted, present, hint="sources with results in the registry")
-    if not present:
-        raise InputError("the registry has no results yet; run `mbq plan` or `mbq import outcomes FILE.csv` first")
-    if len(present) > 1:
-        raise InputError(
-            f"the registry holds results of several sources ({', '.join(present)}); choose one with --source"
-        )
-    return present[0]
-
-
 def _one_of(kind: str, option: str, found: set[str], wanted: str | None) -> None:
     """Statistics pair units of one model and one goal set; ask for a choice when there are several."""
     if wanted is None and len(found) > 1:
@@ -98,7 +82,7 @@ def _load(
     reg = open_registry(path, readonly=True)
     try:
         present = list(reg.sources())
-        src = _pick_source(present, source)
+        src = pick_source(present, source)
         filters: dict[str, Any] = {"source": src}
         if src == "mbq":
             done = [r for r in reg.run_summaries() if r.n_done > 0]

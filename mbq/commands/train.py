@@ -12,7 +12,7 @@ import typer
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
-from mbq.commands.common import console
+from mbq.commands.common import console, load_model_ref
 
 _PHASES = {
     "data": "generating data",
@@ -131,12 +131,10 @@ def show(
     as_json: Annotated[bool, typer.Option("--json", help="Print the sidecar metadata as JSON.")] = False,
 ) -> None:
     """Show a model's configuration, parameter counts per group, and weight hash."""
-    from mbq.model import PRESETS, build_model, load_model, param_counts
+    from mbq.model import param_counts
 
-    if ref in PRESETS and not Path(ref).exists():
-        model, label = build_model(ref, device="meta"), f"preset {ref} (meta device, no weights)"
-    else:
-        model, label = load_model(ref), ref
+    choice = load_model_ref(ref, allow_preset=True)
+    model, label = choice.model, choice.label
     info = model.info
     if as_json:
         console.print_json(json.dumps(info or {"config": model.config.to_dict()}))
@@ -189,10 +187,9 @@ def inspect(
     embedding) and, per group quantized alone with the study's RTN at 8/6/4/3/2 bits, the relative
     error of the visual latents and of the predictor's 1-step and k-step predictions.
     """
-    from mbq.model import load_model
     from mbq.model.inspect import inspect_model, task_trajectories
 
-    model = load_model(ref)
+    model = load_model_ref(ref).model
     if figure is not None and figure.suffix.lower() not in (".png", ".pdf"):
         from mbq.errors import InputError
 

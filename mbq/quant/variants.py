@@ -552,7 +552,8 @@ def resolve_bitmap(spec: BitmapSpec, model: nn.Module, source: str = "custom") -
     )
 
 
-def _looks_like_path(spec: str) -> bool:
+def looks_like_path(spec: str) -> bool:
+    """Whether a variant reference is a bit-map file path rather than a name (.toml/.json, or a folder)."""
     return spec.lower().endswith((".toml", ".json")) or "/" in spec or "\\" in spec
 
 
@@ -563,7 +564,7 @@ def resolve_variant(spec: str | Path, model: nn.Module) -> ResolvedVariant:
     """
     if isinstance(spec, ResolvedVariant):
         return spec
-    if isinstance(spec, Path) or _looks_like_path(str(spec)):
+    if isinstance(spec, Path) or looks_like_path(str(spec)):
         path = Path(spec)
         if not path.is_file():
             raise InputError(f"bit-map file {path} does not exist")

@@ -216,6 +216,15 @@ class Catalog(Store):
                 added += 1
         return added, existing
 
+    def goal(self, goal_id: int) -> GoalInfo:
+        """The stored goal with this id (RegistryError when there is none)."""
+        with self.read() as s:
+            row = s.get(GoalRow, goal_id)
+            if row is None:
+                raise RegistryError(f"goal {goal_id} is not in registry {self.path}")
+            gs = s.get(GoalSetRow, row.goal_set_id)
+            return GoalInfo.of(row, json.loads(gs.layout_json or "{}") if gs is not None else {})
+
     def goals(self, name: str, seeds: Sequence[int] | None = None, episodes: int | None = None) -> list[GoalInfo]:
         """Stored goals of a goal set, ordered by (seed, episode); optionally only some seeds / the first N."""
         with self.read() as s:

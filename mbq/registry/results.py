@@ -208,8 +208,13 @@ class Results(Store):
             )
         return out
 
-    def provenance(self) -> dict[str, Any]:
-        """What produced the stored results: models, code versions, budgets, goal sets, sources, counts, dates."""
+    def provenance(self, source: str | None = None) -> dict[str, Any]:
+        """What produced the stored results: models, code versions, budgets, goal sets, sources, counts, dates.
+
+        source: the provenance of one source's results only: "mbq" (no imported sources listed), or
+        "import:<name>" (that import only; the registry's own models, budgets and goal sets left out,
+        as they say nothing about it). None: everything.
+        """
         with self.read() as s:
             models = [
                 {"name": m.name, "weight_hash": m.weight_hash, "path": m.path}
@@ -242,7 +247,7 @@ class Results(Store):
                 }
                 for src in s.exec(select(ExternalSourceRow).order_by(ExternalSourceRow.name))
             ]
-        return {
+        out = {
             "registry": str(self.path),
             "schema_version": SCHEMA_VERSION,
             "mbq_version": __version__,
@@ -259,6 +264,12 @@ class Results(Store):
             "external_sources": srcs,
             "generated_at": utcnow(),
         }
+        if source == "mbq":
+            out["external_sources"] = []
+        elif source is not None:
+            out.update(models=[], code_versions=[], goal_sets=[], budgets={},
+                       external_sources=[x for x in srcs if x["name"] == _source_name(source)])
+        return out
 
     # -- helpers ---------------------------------------------------------------------------------
 

@@ -24,12 +24,19 @@ import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable, Protocol, Sequence
+from typing import TYPE_CHECKING, Any, Iterable, Protocol, Sequence
 
 from mbq import interrupt
 from mbq.errors import ConfigError, IntegrityError, Interrupted, MbqError, UnknownNameError
 from mbq.study.executors import EpisodeWork, Executor, SerialExecutor, UnitResult, WorkUnit
 from mbq.study.spec import StudySpec
+
+if TYPE_CHECKING:  # the registry and the core are imported lazily; these names are for the types only
+    from mbq.db import Registry
+    from mbq.model.world import WorldModelNet
+    from mbq.plan import Budget
+    from mbq.quant import ResolvedVariant
+    from mbq.records import EpisodeRecord
 
 STATE_FILE = "study.json"
 STATE_VERSION = 1
@@ -69,13 +76,13 @@ class ResolvedStudy:
     """A study file resolved against a model: budgets, variants (name -> ResolvedVariant), distinct cells."""
 
     spec: StudySpec
-    model: Any  # the full-precision model
+    model: WorldModelNet  # the full-precision model
     model_ref: str  # what the registry resolves (as `mbq plan --model` takes it)
     model_path: str  # the checkpoint folder workers load
     weight_hash: str
-    budgets: dict[str, Any]  # name -> mbq.plan.Budget
+    budgets: dict[str, Budget]
     variant_refs: dict[str, str]  # declared name -> what resolve_variant got (a bit-map path is made absolute)
-    variants: dict[str, Any]  # declared name -> mbq.quant.ResolvedVariant
+    variants: dict[str, ResolvedVariant]  # declared name -> its resolution
     cells: list[StudyCell]
     n_declared: int  # declared (variant, budget, seed) cells, before collapsing equal configurations
 
@@ -119,16 +126,16 @@ def _relative_to_study(ref: str, spec: StudySpec) -> str:
     return ref
 
 
-def resolve_study(spec: StudySpec, reg: Any = None) -> ResolvedStudy:
+def resolve_study(spec: StudySpec, reg: Registry | None = None) -> ResolvedStudy:
     """Resolve budgets, the model and the variants of `spec`; collapse equal configurations into one cell.
 
     reg: an open Registry to resolve model names recorded there (None: 'default' or a checkpoint path).
     Unknown budgets or variant names are reported before any model is loaded.
     """
-    from mbq.model import default_model_path, load_model, weight_hash  # noqa: PLC0415
+    from mbq.model import weight_hash  # noqa: PLC0415
     from mbq.plan import budgets_from_tables, get_budget  # noqa: PLC0415
     from mbq.quant import resolve_variant  # noqa: PLC0415
-    from mbq.quant.variants import _looks_like_path, parse_variant_name  # noqa: PLC0415
+    from mbq.quant.variants import looks_like_path, parse_variant_name  # noqa: PLC0415
 
     user = budgets_from_tables(spec.budgets, source=spec.source or spec.name)
     budgets = {b: get_budget(b, user) for b in spec.budget_names}
@@ -141,20 +148,17 @@ def resolve_study(spec: StudySpec, reg: Any = None) -> ResolvedStudy:
         if m_alloc:  # an allocation at a named variant's size: computed below, once the model is loaded
             parse_variant_name(m_alloc.group("target"))
             allocs.append(name)
-        elif _looks_like_path(name):
+        elif looks_like_path(name):
             refs[name] = _relative_to_study(name, spec)
         else:
             parse_variant_name(name)
             refs[name] = name
 
     ref = spec.model if spec.model == "default" else _relative_to_study(spec.model, spec)
-    if reg is not None:
-        from mbq.execute import resolve_model  # noqa: PLC0415
+    from mbq.model.resolve import resolve_model_ref  # noqa: PLC0415
 
-        model, _, path = resolve_model(reg, ref)
-    else:
-        model = load_model(ref)
-        path = str(default_model_path()) if ref == "default" else str(Path(ref).resolve())
+    choice = resolve_model_ref(ref, reg.model_paths if reg is not None else {})
+    model, path = choice.model, str(choice.path)
     whash = weight_hash(model.state_dict())
     recorded = (getattr(model, "info", None) or {}).get("weight_hash")
     if recorded and recorded != whash:
@@ -193,7 +197,7 @@ def resolve_study(spec: StudySpec, reg: Any = None) -> ResolvedStudy:
 # ----------------------------------------------------------------------------------------------------
 
 
-def stored_counts(reg: Any, rs: ResolvedStudy) -> dict[tuple[str, str, int], int]:
+def stored_counts(reg: Registry | None, rs: ResolvedStudy) -> dict[tuple[str, str, int], int]:
     """Per cell key: how many of the study's episodes (0..episodes-1) are stored for this model and goal set."""
     targets = rs.cell_targets()
     out = {k: 0 for k in targets}
@@ -206,14 +210,14 @@ def stored_counts(reg: Any, rs: ResolvedStudy) -> dict[tuple[str, str, int], int
     return out
 
 
-def _own_episode_records(reg: Any, rs: ResolvedStudy) -> list[Any]:
+def _own_episode_records(reg: Registry, rs: ResolvedStudy) -> list[EpisodeRecord]:
     try:
         return reg.episode_records(source="mbq", model=rs.weight_hash, goal_set=rs.spec.goal_set)
     except UnknownNameError:  # the model or goal set is not recorded yet: nothing is stored
         return []
 
 
-def study_inputs(reg: Any, rs: ResolvedStudy, *, seed: int = 0, n_resamples: int | None = None):
+def study_inputs(reg: Registry, rs: ResolvedStudy, *, seed: int = 0, n_resamples: int | None = None):
     """ReportInputs of exactly the study's cells: this model, this goal set, episodes 0..n-1 of each cell."""
     from mbq.report.data import ReportInputs  # noqa: PLC0415
 
@@ -294,7 +298,7 @@ class StudyStatus:
 
 
 def study_status(
-    reg: Any,
+    reg: Registry | None,
     rs: ResolvedStudy,
     out_dir: Path | None = None,
     formats: Sequence[str] | None = None,
@@ -378,7 +382,7 @@ def _safe(name: str) -> str:
 
 
 def run_study(
-    reg: Any,
+    reg: Registry,
     rs: ResolvedStudy,
     out_dir: Path,
     *,
@@ -445,7 +449,7 @@ def _ranges(xs: Sequence[int]) -> str:
     return ", ".join(map(str, xs))
 
 
-def _prepare(reg: Any, rs: ResolvedStudy, outcome: StudyOutcome) -> list[Any]:
+def _prepare(reg: Registry, rs: ResolvedStudy, outcome: StudyOutcome) -> list[Any]:
     """One `prepare_plan` per (stage, budget): records, goals, runs, and the tasks not yet stored."""
     from mbq.execute import prepare_plan  # noqa: PLC0415
 
@@ -464,11 +468,11 @@ def _prepare(reg: Any, rs: ResolvedStudy, outcome: StudyOutcome) -> list[Any]:
     return setups
 
 
-def _n_goals(reg: Any, goal_set: str) -> int:
+def _n_goals(reg: Registry, goal_set: str) -> int:
     return len(reg.goals(goal_set)) if reg.goal_set(goal_set) is not None else 0
 
 
-def _write_artifacts(reg: Any, rs: ResolvedStudy, model_id: int, missing: Sequence[str], outcome: StudyOutcome) -> None:
+def _write_artifacts(reg: Registry, rs: ResolvedStudy, model_id: int, missing: Sequence[str], outcome: StudyOutcome) -> None:
     """Write the packed artifact of each configuration in `missing` (content hashes) and record its bytes."""
     from mbq.quant import size_report, write_artifact  # noqa: PLC0415
 
@@ -648,7 +652,7 @@ def _analyse(reg, rs, out_dir: Path, formats, outcome: StudyOutcome, say, report
     (out_dir / STATE_FILE).write_text(json.dumps(state, indent=1) + "\n")
 
 
-def _sensitivity_figure(reg: Any, rs: ResolvedStudy, report_dir: Path, outcome: StudyOutcome) -> None:
+def _sensitivity_figure(reg: Registry, rs: ResolvedStudy, report_dir: Path, outcome: StudyOutcome) -> None:
     """For a study with allocations: the heat map of the planning sensitivity they were solved from."""
     from mbq.allocation import ALLOC_NAME_RE, _study_settings, sensitivity_key  # noqa: PLC0415
 
