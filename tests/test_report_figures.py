@@ -38,8 +38,22 @@ def offsets(ax, gid):
     return sum(len(c.get_offsets()) for c in ax.collections if c.get_gid() == gid)
 
 
-def test_backend_is_agg():
-    assert matplotlib.get_backend().lower() == "agg"
+def test_figures_draw_on_agg_without_switching_the_backend(tmp_path):
+    """mbq's figures carry their own Agg canvas; importing mbq.report leaves a user's backend alone."""
+    import subprocess
+    import sys
+
+    code = (
+        "import matplotlib, sys; matplotlib.use('svg'); "
+        "from mbq.report import palette, figures; "
+        "from matplotlib.backends.backend_agg import FigureCanvasAgg; "
+        "fig, ax = palette.subplots(figsize=(2, 2)); ax.plot([0, 1]); fig.savefig(sys.argv[1]); "
+        "print(matplotlib.get_backend(), isinstance(fig.canvas, FigureCanvasAgg), 'matplotlib.pyplot' in sys.modules)"
+    )
+    out = subprocess.run([sys.executable, "-c", code, str(tmp_path / "f.png")], capture_output=True, text=True,
+                         check=True).stdout.split()
+    assert out == ["svg", "True", "False"]
+    assert (tmp_path / "f.png").read_bytes()[:4] == b"\x89PNG"
 
 
 def test_frontier_panels_points_stars_and_labels(data, tmp_path):

@@ -169,13 +169,12 @@ def _render_pusht(start: str, goal: str, img_size: int, actions: Optional[Path],
     views = pusht.render_batch(np.stack([traj[0], g, final]), img_size)
     ok = bool(pusht.is_success(final, g))
 
-    import matplotlib
+    from matplotlib.patches import Polygon
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from mbq.report.palette import subplots  # its own Agg canvas: the process's backend is left alone
 
     n_views = 3 if acts else 2
-    fig, axes = plt.subplots(
+    fig, axes = subplots(
         1, 1 + n_views, figsize=(4.2 + 2.6 * n_views, 4.9), gridspec_kw={"width_ratios": [1.6] + [1] * n_views},
         layout="constrained",
     )
@@ -188,7 +187,7 @@ def _render_pusht(start: str, goal: str, img_size: int, actions: Optional[Path],
     ax.plot(*g[:2], "x", color="tab:green", ms=10, mew=2.5, label="agent goal")
     gx, gy = pusht.block_polygons(g[2], g[3], g[4])[0], pusht.block_polygons(g[2], g[3], g[4])[1]
     for poly in (gx, gy):
-        ax.add_patch(plt.Polygon(poly, closed=True, fill=False, ec="tab:green", ls="--", lw=1.2))
+        ax.add_patch(Polygon(poly, closed=True, fill=False, ec="tab:green", ls="--", lw=1.2))
     title = "PushT world 512x512 (goal block dashed)"
     if acts:
         title += f"\n{len(acts)} steps, state_dist {float(pusht.state_dist(final, g)):.1f}, {'success' if ok else 'no success'}"
@@ -201,7 +200,6 @@ def _render_pusht(start: str, goal: str, img_size: int, actions: Optional[Path],
         a.set_yticks([])
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=110)
-    plt.close(fig)
     msg = f"wrote {out}: PushT start {_state(traj[0])}, goal {_state(g)}"
     if acts:
         msg += f"; after {len(acts)} actions {_state(final)}, {'success' if ok else 'no success'}"
@@ -214,13 +212,12 @@ def _state(v) -> str:
 
 def _figure(canvas, views, traj, goal, lay, img_size: int, d_final: float, with_actions: bool, out: Path,
             final_only=None) -> None:
-    import matplotlib
+    from matplotlib.patches import Circle
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from mbq.report.palette import subplots  # its own Agg canvas: the process's backend is left alone
 
     n_views = 3 if with_actions else 2
-    fig, axes = plt.subplots(
+    fig, axes = subplots(
         1, 1 + n_views, figsize=(4.2 + 2.6 * n_views, 4.9), gridspec_kw={"width_ratios": [1.6] + [1] * n_views},
         layout="constrained",
     )
@@ -232,7 +229,7 @@ def _figure(canvas, views, traj, goal, lay, img_size: int, d_final: float, with_
     ax.plot(*goal, "x", color="tab:green", ms=10, mew=2.5, label="goal")
     if final_only is not None:
         ax.plot(*final_only, "s", mfc="none", mec="tab:blue", ms=8, mew=1.5, label="final (actions not recorded)")
-    ax.add_patch(plt.Circle(tuple(goal), 4.5, fill=False, ec="tab:green", ls="--", lw=1))
+    ax.add_patch(Circle(tuple(goal), 4.5, fill=False, ec="tab:green", ls="--", lw=1))
     title = f"world 65x65, W={lay.wall_x}, D={lay.door_y}"
     if final_only is not None:
         title += f"\nsteps not recorded, final distance {d_final:.2f}"
@@ -250,7 +247,6 @@ def _figure(canvas, views, traj, goal, lay, img_size: int, d_final: float, with_
         a.set_yticks([])
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=110)
-    plt.close(fig)
 
 
 @data_app.command("wall")

@@ -20,8 +20,6 @@ from mbq.report import tables as T
 from mbq.report.data import Missing, ReportData, ReportInputs
 from mbq.report.render import Table, latex_escape, latex_text, markdown_escape
 
-import matplotlib.pyplot as plt  # noqa: E402  (backend set by mbq.report.palette via figures)
-
 FORMATS = ("latex", "markdown")
 TEXTWIDTH_IN = 6.5  # A4 with 2.2 cm margins
 
@@ -232,7 +230,6 @@ def build_report(
             kinds = ("pdf", "png") if only else (("pdf",) if fmt == "latex" else ("png",))
             paths = save_figure(obj, out_dir / "figures" / p.key, kinds)
             size = tuple(obj.get_size_inches())
-            plt.close(obj)
             res.files += paths
             built[p.key] = size
         else:

@@ -13,14 +13,13 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from mbq.report import palette  # sets the Agg backend first
+from mbq.report import palette
 from mbq.report.frontier import FrontierPoint, frontier_order, pareto_flags
 from mbq.report.labels import place_labels
 
-import matplotlib.pyplot as plt  # noqa: E402
-from matplotlib.axes import Axes  # noqa: E402
-from matplotlib.figure import Figure  # noqa: E402
-from matplotlib.lines import Line2D  # noqa: E402
+from matplotlib.axes import Axes
+from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
 
 BUDGET_ORDER = ("bA", "bB", "bB_light", "dinowm")
 FIGURE_KEYS = (
@@ -61,7 +60,7 @@ def _panels(n: int, axes, width_per: float = 3.4, height: float = 2.9, sharey: b
         return axes[0].figure, axes[:n]
     # a page is about 6.5 in wide: wider figures would be shrunk and their fonts with them
     width_per = min(width_per, MAX_WIDTH_IN / n)
-    fig, ax = plt.subplots(1, n, figsize=(max(width_per * n, 3.6), height), sharey=sharey, squeeze=False,
+    fig, ax = palette.subplots(1, n, figsize=(max(width_per * n, 3.6), height), sharey=sharey, squeeze=False,
                            layout="constrained")
     return fig, list(ax[0])
 
@@ -139,7 +138,7 @@ def frontier_figure(points: Sequence[FrontierPoint], axes=None, *, interval: str
     groups = _by_budget(pts)
     with palette.report_style():
         if axes is None:
-            fig, ax_grid = plt.subplots(len(groups), 1, figsize=(MAX_WIDTH_IN, 3.0 * len(groups) + 0.5),
+            fig, ax_grid = palette.subplots(len(groups), 1, figsize=(MAX_WIDTH_IN, 3.0 * len(groups) + 0.5),
                                         squeeze=False, layout="constrained")
             axs = list(ax_grid[:, 0])
         else:
@@ -192,7 +191,7 @@ def budget_sensitivity_figure(points: Sequence[FrontierPoint], ax: Axes | None =
             variants.append(p.variant)
     with palette.report_style():
         if ax is None:
-            fig, ax = plt.subplots(figsize=(min(MAX_WIDTH_IN, max(3.6, 0.8 * len(variants) + 1.0)), 3.2),
+            fig, ax = palette.subplots(figsize=(min(MAX_WIDTH_IN, max(3.6, 0.8 * len(variants) + 1.0)), 3.2),
                                    layout="constrained")
         fig = ax.figure
         width = 0.7 / len(budgets)
@@ -253,7 +252,7 @@ def retention_figure(points: Sequence[FrontierPoint], ax: Axes | None = None, *,
     budgets = sorted({p.budget for p in ladder if p.family == "retention"}, key=budget_sort_key)
     with palette.report_style():
         if ax is None:
-            fig, ax = plt.subplots(figsize=(3.8, 3.0), layout="constrained")
+            fig, ax = palette.subplots(figsize=(3.8, 3.0), layout="constrained")
         fig = ax.figure
         k = 0
         handles = []
@@ -583,7 +582,7 @@ def forest_figure(results: Sequence[Any], families: dict[str, str] | None = None
     lv = f"{100 * rows[0].stats.level:g}%"
     with palette.report_style():
         if ax is None:
-            fig, ax = plt.subplots(figsize=(MAX_WIDTH_IN, max(2.6, 0.26 * n + 1.4)), layout="constrained")
+            fig, ax = palette.subplots(figsize=(MAX_WIDTH_IN, max(2.6, 0.26 * n + 1.4)), layout="constrained")
         fig = ax.figure
         ys = np.arange(n)[::-1]
         fams = []

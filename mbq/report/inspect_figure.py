@@ -8,10 +8,9 @@ from __future__ import annotations
 
 from typing import Sequence
 
-from mbq.report import palette  # sets the Agg backend first
+from matplotlib.figure import Figure
 
-import matplotlib.pyplot as plt  # noqa: E402
-from matplotlib.figure import Figure  # noqa: E402
+from mbq.report import palette
 
 _SERIES = (
     ("encoder_latent", "encoder quantized: visual latents"),
@@ -30,7 +29,7 @@ def inspect_figure(results: Sequence, labels: Sequence[str] | None = None, axes=
         raise ValueError("inspect figure: nothing to draw")
     with palette.report_style():
         if axes is None:
-            fig, axs = plt.subplots(1, len(results), figsize=(3.5 * len(results), 3.0), squeeze=False, sharey=True)
+            fig, axs = palette.subplots(1, len(results), figsize=(3.5 * len(results), 3.0), squeeze=False, sharey=True)
             axs = list(axs[0])
         else:
             axs = list(axes) if hasattr(axes, "__len__") else [axes]

@@ -8,15 +8,13 @@ from __future__ import annotations
 
 from contextlib import contextmanager
 from dataclasses import dataclass
+from typing import Any
 
 import matplotlib
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
 
-# Set before pyplot is imported anywhere in mbq.report: reports are written on headless machines.
-matplotlib.use("Agg")
-
-import matplotlib.pyplot as plt  # noqa: E402
-
-from mbq.records import FAMILIES  # noqa: E402
+from mbq.records import FAMILIES
 
 
 @dataclass(frozen=True)
@@ -77,8 +75,21 @@ def series_color(i: int) -> str:
 @contextmanager
 def report_style():
     """Apply the report's matplotlib settings inside a block, restoring the caller's afterwards."""
-    with plt.rc_context(RC):
+    with matplotlib.rc_context(RC):
         yield
+
+
+def subplots(nrows: int = 1, ncols: int = 1, *, figsize: tuple[float, float] | None = None,
+             layout: str | None = None, **kw: Any) -> tuple[Figure, Any]:
+    """A new figure and its axes, as `pyplot.subplots` makes them, but outside pyplot.
+
+    The figure draws on its own Agg canvas: mbq renders files on headless machines without switching
+    matplotlib's backend for the whole process (a notebook keeps its own), and nothing is left in
+    pyplot's list of open figures. kw: as `Figure.subplots` (sharey, squeeze, ...).
+    """
+    fig = Figure(figsize=figsize, layout=layout)
+    FigureCanvasAgg(fig)
+    return fig, fig.subplots(nrows, ncols, **kw)
 
 
 def shade(color: str, k: int, n: int) -> str:

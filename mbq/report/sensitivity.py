@@ -10,11 +10,10 @@ from typing import Sequence
 
 import numpy as np
 
-from mbq.report import palette  # noqa: F401  (sets the Agg backend first)
+from matplotlib.axes import Axes
+from matplotlib.figure import Figure
 
-import matplotlib.pyplot as plt  # noqa: E402
-from matplotlib.axes import Axes  # noqa: E402
-from matplotlib.figure import Figure  # noqa: E402
+from mbq.report import palette
 
 _SHORT = (("predictor.transformer.layers.", "pred "), ("encoder.blocks.", "enc "))
 
@@ -34,7 +33,7 @@ def sensitivity_heatmap(units: Sequence[str], widths: Sequence[int], values: np.
     """
     v = np.asarray(values, dtype=float)
     if ax is None:
-        fig, ax = plt.subplots(figsize=(min(7.0, 1.6 + 0.9 * len(widths)), 0.8 + 0.28 * len(units)))
+        fig, ax = palette.subplots(figsize=(min(7.0, 1.6 + 0.9 * len(widths)), 0.8 + 0.28 * len(units)))
     else:
         fig = ax.figure
     finite = v[np.isfinite(v)]
