@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-from fault_common import SLOW_BUDGET_TOML, copy_registry, file_digest, logical_digest
+from helpers.fault_common import SLOW_BUDGET_TOML, copy_registry, file_digest, logical_digest
 from mbq.cli import app
 
 runner = CliRunner()

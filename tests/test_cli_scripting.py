@@ -16,7 +16,7 @@ import sys
 import pytest
 from typer.testing import CliRunner
 
-from fault_common import BUDGET_TOML
+from helpers.fault_common import BUDGET_TOML
 from mbq.cli import app
 
 runner = CliRunner()

@@ -12,7 +12,7 @@ import time
 import pytest
 
 from mbq.db import open_registry
-from fault_common import planned_now
+from helpers.fault_common import planned_now
 
 pytestmark = pytest.mark.slow
 

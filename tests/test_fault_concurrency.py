@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import pytest
 
-from fault_common import assert_consistent, n_episodes, outcomes, plan_cmd, query, run, start, tiny_env
+from helpers.fault_common import assert_consistent, n_episodes, outcomes, plan_cmd, query, run, start, tiny_env
 
 pytestmark = pytest.mark.slow
 
@@ -86,7 +86,7 @@ def test_a_target_raised_while_another_process_plans_the_cell_is_completed(tmp_p
     so A must plan up to the raised target before it lets the run go; no episode may be left unplanned."""
     import signal
 
-    from fault_common import wait_until
+    from helpers.fault_common import wait_until
 
     env = tiny_env(tmp_path)
     db = tmp_path / "shared.db"

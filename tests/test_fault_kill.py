@@ -13,7 +13,7 @@ import signal
 
 import pytest
 
-from fault_common import (
+from helpers.fault_common import (
     planned_now,
     assert_consistent,
     n_episodes,

@@ -14,7 +14,7 @@ import time
 
 import pytest
 
-from fault_common import (
+from helpers.fault_common import (
     planned_now,
     assert_consistent,
     error_lines,

@@ -4,7 +4,7 @@ filesystem on which SQLite's WAL cannot work. Each gives one clear line and leav
 
 Mounts need root and a private mount namespace (`unshare -m`); where the machine does not allow them the
 tests skip with that reason. The filesystem without shared memory maps is a small FUSE server in plain
-Python (tests/fuse_passthrough.py) that opens every file with direct I/O. tests/test_db_schema.py already covers `mbq goals` on a full tmpfs and
+Python (tests/helpers/fuse_passthrough.py) that opens every file with direct I/O. tests/test_db_schema.py already covers `mbq goals` on a full tmpfs and
 `mbq runs list` / `mbq goals` on a read-only bind mount.
 """
 
@@ -22,7 +22,7 @@ from pathlib import Path
 
 import pytest
 
-from fault_common import (
+from helpers.fault_common import (
     planned_now,
     MBQ,
     _NO_MOUNT,
@@ -213,7 +213,7 @@ def test_write_commands_on_a_read_only_registry_are_one_line_and_change_nothing(
     assert query(db, "SELECT COUNT(*) FROM runs") == [(1,)]
 
 
-FUSE_HELPER = Path(__file__).with_name("fuse_passthrough.py")
+FUSE_HELPER = Path(__file__).parent / "helpers" / "fuse_passthrough.py"
 
 
 def _can_fuse() -> bool:

@@ -17,7 +17,7 @@ from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 from typer.testing import CliRunner
 
-from fault_common import BUDGET_TOML
+from helpers.fault_common import BUDGET_TOML
 from mbq.cli import app
 from mbq.errors import MbqError
 
@@ -307,7 +307,7 @@ def _registry_bytes(d) -> dict[str, str]:
     bookkeeping left by earlier examples' connections in this process does not."""
     import sqlite3
 
-    from fault_common import file_digest
+    from helpers.fault_common import file_digest
 
     db = d / "r.db"
     if not db.exists():
@@ -475,7 +475,7 @@ def test_an_early_ctrl_c_is_one_line_and_exit_1(cli_home, tmp_path_factory, whic
     import sys
     import time
 
-    from fault_common import copy_registry
+    from helpers.fault_common import copy_registry
 
     d = tmp_path_factory.mktemp("early")
     copy_registry(cli_home / "r.db", d / "r.db")

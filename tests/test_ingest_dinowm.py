@@ -1,5 +1,5 @@
 """`mbq import dinowm`: synthetic DINO-WM runs (whole pickled modules at DINO-WM's import paths, written
-by tests/dinowm_testdata.py and then deleted) import into mbq models that compute what the originals
+by tests/helpers/dinowm_testdata.py and then deleted) import into mbq models that compute what the originals
 computed; bad runs stop with one clear error."""
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
-from dinowm_testdata import Tiny, hydra_text, make_run
+from helpers.dinowm_testdata import Tiny, hydra_text, make_run
 from mbq.errors import ConfigError, InputError, UnsafePickleError
 from mbq.ingest import dinowm as ing
 from mbq.ingest.dinowm import parse_yaml
@@ -118,7 +118,7 @@ def test_imported_model_computes_what_the_original_modules_computed(run3, tmp_pa
         _close(model.action_encoder(run3.inputs["action"]), run3.outputs["action"])
         zmap = run3.inputs["decoder"]
         _close(model.decoder(zmap.flatten(2).transpose(1, 2)), run3.outputs["decoder"])
-        # DINO-WM's rollout (tests/dinowm_testdata.dinowm_rollout) from the same first frame
+        # DINO-WM's rollout (tests/helpers/dinowm_testdata.dinowm_rollout) from the same first frame
         vis0 = run3.inputs["rollout_visual0"]
         p0 = model.proprio_encoder(run3.inputs["proprio"])
         out = model.rollout(Latent(vis0, p0), run3.inputs["action"])

@@ -1,4 +1,4 @@
-"""Batched CEM on an analytic world model whose optimal plan is known (tests/plan_toy.py)."""
+"""Batched CEM on an analytic world model whose optimal plan is known (tests/helpers/plan_toy.py)."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from mbq.plan import Budget, Latent, cem_plan, last_frame_cost
-from plan_toy import LinearToyModel
+from helpers.plan_toy import LinearToyModel
 
 A = 10  # normalised model action width: frameskip 5 x 2
 

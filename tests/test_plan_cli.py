@@ -8,7 +8,7 @@ import pytest
 import sqlalchemy as sa
 from typer.testing import CliRunner
 
-from fault_common import planned_now
+from helpers.fault_common import planned_now
 
 from mbq.cli import app
 from mbq.db import open_registry

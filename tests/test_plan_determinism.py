@@ -13,7 +13,7 @@ import pytest
 
 from mbq.env import sample_start_goal
 from mbq.plan import Budget, EpisodeSpec, episode_noise_seed, plan_episodes
-from plan_toy import LinearToyModel
+from helpers.plan_toy import LinearToyModel
 
 
 def _specs(n, goal_set="wall", seed=1):
@@ -89,7 +89,7 @@ import json, sys
 sys.path.insert(0, {str(__import__('pathlib').Path(__file__).parent)!r})
 import torch; torch.set_num_threads(1)
 from test_plan_determinism import _key, _specs
-from plan_toy import LinearToyModel
+from helpers.plan_toy import LinearToyModel
 from mbq.plan import Budget, plan_episodes
 b = Budget("t", goal_H=2, opt_steps=2, max_iter=2, samples=24, topk=4)
 print(json.dumps([_key(r) for r in plan_episodes(LinearToyModel(), _specs(3)[::-1], b)][::-1]))

@@ -11,7 +11,7 @@ from mbq.env import render_batch, step_batch
 from mbq.errors import ConfigError, InputError
 from mbq.plan import Budget, EpisodeSpec, batch_visual_divergence, episode_noise_seed, plan_episodes
 from mbq.records import SIGNALS
-from plan_toy import LinearToyModel
+from helpers.plan_toy import LinearToyModel
 
 
 def _spec(start, goal, seed=0):

@@ -8,7 +8,7 @@ import torch
 
 import mbq.plan.mpc as mpc
 from mbq.plan import Budget, EpisodeSpec, Latent, cem_plan, plan_episodes
-from plan_toy import LinearToyModel
+from helpers.plan_toy import LinearToyModel
 
 
 def _spec(start, goal, seed=0):

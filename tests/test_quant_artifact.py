@@ -10,7 +10,7 @@ import torch
 from mbq.errors import ConfigError, IntegrityError
 from mbq.quant import apply_variant, load_artifact, resolve_variant, size_report, write_artifact
 from mbq.quant.artifact import JSON_FILE, WEIGHTS_FILE
-from quant_synth import SynthWorld
+from helpers.quant_synth import SynthWorld
 
 VARIANTS = ["fp32", "fp16", "uniform_int2", "uniform_int3", "uniform_int5", "uniform_int6", "uniform_int7",
             "mixed_int8", "e16p4", "ret50_tail", "uniform_int4_g32", "uniform_int3_asym", "mixed_int6_asym_g64"]

@@ -10,7 +10,7 @@ import torch
 from torch import nn
 
 from mbq.quant import from_original_name, list_variant_names, resolve_variant, size_report, variant_info
-from quant_synth import SynthWorld
+from helpers.quant_synth import SynthWorld
 
 TESTDATA = Path(__file__).resolve().parents[2] / "shared" / "testdata"
 if not TESTDATA.exists():  # the shared folder sits beside the checkout

@@ -13,7 +13,7 @@ from mbq.errors import ConfigError, InputError, IntegrityError, MbqError, Unknow
 from mbq.quant import list_variant_names, resolve_variant
 from mbq.quant.variants import ResolvedVariant, kept_blocks, parse_bitmap_text
 from mbq.records import FAMILIES
-from quant_synth import SynthWorld
+from helpers.quant_synth import SynthWorld
 
 
 @pytest.fixture(scope="module")

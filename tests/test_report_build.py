@@ -12,7 +12,7 @@ import sys
 import pytest
 from typer.testing import CliRunner
 
-import report_synth as S
+import helpers.report_synth as S
 from mbq.cli import app
 from mbq.db import open_registry
 

@@ -8,7 +8,7 @@ import pytest
 from matplotlib.colors import to_hex
 from matplotlib.text import Text
 
-import report_synth as S
+import helpers.report_synth as S
 from mbq.report import figures as F
 from mbq.report.build import save_figure
 from mbq.report.data import ReportData, ReportInputs

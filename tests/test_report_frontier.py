@@ -76,7 +76,7 @@ def test_flags_match_the_definition(points):
 
 
 def test_points_from_records_use_stats_run_level_ci():
-    import report_synth as S
+    import helpers.report_synth as S
 
     from mbq.report.data import ReportData, ReportInputs
     from mbq.stats import run_level_summary, runs_from_episodes

@@ -7,7 +7,7 @@ import subprocess
 
 import pytest
 
-import report_synth as S
+import helpers.report_synth as S
 from mbq.report import tables as T
 from mbq.report.data import ReportData, ReportInputs
 from mbq.report.render import Interval, Num, Table, latex_escape, markdown_escape

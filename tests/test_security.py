@@ -18,7 +18,7 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-from fault_common import BUDGET_TOML, query
+from helpers.fault_common import BUDGET_TOML, query
 from mbq.cli import app
 
 PKG = Path(__file__).resolve().parents[1] / "mbq"

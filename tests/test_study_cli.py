@@ -20,7 +20,7 @@ from mbq.study import load_study
 from mbq.study.executors import SerialExecutor
 from mbq.execute import plan_cells
 from mbq.study.runner import resolve_study, run_study, study_inputs
-from study_tiny import N_CELLS, N_DECLARED, N_EPISODES, TINY_STUDY, make_tiny_study, stored_episodes
+from helpers.study_tiny import N_CELLS, N_DECLARED, N_EPISODES, TINY_STUDY, make_tiny_study, stored_episodes
 
 runner = CliRunner()
 

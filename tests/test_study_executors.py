@@ -9,7 +9,7 @@ from mbq.errors import ConfigError
 from mbq.study import load_study
 from mbq.study.executors import DaskExecutor, LocalExecutor, SerialExecutor, default_workers, make_executor
 from mbq.study.runner import resolve_study, run_study
-from study_tiny import N_CELLS, N_EPISODES, make_tiny_study, stored_episodes
+from helpers.study_tiny import N_CELLS, N_EPISODES, make_tiny_study, stored_episodes
 
 
 def _run(folder, executor):
