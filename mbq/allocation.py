@@ -16,11 +16,19 @@ import json
 import re
 from dataclasses import replace
 from pathlib import Path
-from typing import Any, Callable
+from typing import TYPE_CHECKING, Callable
 
 from mbq.errors import ConfigError
 
-def _study_settings() -> Any:
+if TYPE_CHECKING:  # the registry and the core are imported lazily; these names are for the types only
+    from torch import nn
+
+    from mbq.db import Registry
+    from mbq.quant import ResolvedVariant
+    from mbq.quant.allocate import Allocation
+    from mbq.quant.sensitivity import SensitivityResult, SensitivitySettings
+
+def _study_settings() -> SensitivitySettings:
     from mbq.quant.sensitivity import SensitivitySettings  # noqa: PLC0415
 
     return SensitivitySettings(bits=(2, 3, 4, 6, 8, 16), units="block")
@@ -29,13 +37,13 @@ def _study_settings() -> Any:
 ALLOC_NAME_RE = re.compile(r"^alloc_(?P<objective>planning|output)_at_(?P<target>[A-Za-z0-9_]+)$")
 
 
-def sensitivity_key(weight_hash: str, settings: Any) -> str:
+def sensitivity_key(weight_hash: str, settings: SensitivitySettings) -> str:
     """The registry key of a measurement: sha256 of the model weight hash and the settings."""
     doc = {"model": weight_hash, "settings": settings.to_dict(), "format": 1}
     return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()
 
 
-def model_weight_hash(model: Any) -> str:
+def model_weight_hash(model: nn.Module) -> str:
     info = getattr(model, "info", None) or {}
     if info.get("weight_hash"):
         return info["weight_hash"]
@@ -44,8 +52,9 @@ def model_weight_hash(model: Any) -> str:
     return weight_hash(model.state_dict())
 
 
-def sensitivity_for(reg: Any, model: Any, model_name: str, model_path: str | None, settings: Any, *,
-                    progress: Callable[[str], None] | None = None) -> tuple[Any, bool]:
+def sensitivity_for(reg: Registry | None, model: nn.Module, model_name: str, model_path: str | None,
+                    settings: SensitivitySettings, *,
+                    progress: Callable[[str], None] | None = None) -> tuple[SensitivityResult, bool]:
     """(SensitivityResult, True if it was read from the registry). reg may be None (measure only)."""
     from mbq.quant.sensitivity import measure_sensitivity, result_from_dict  # noqa: PLC0415
 
@@ -63,7 +72,8 @@ def sensitivity_for(reg: Any, model: Any, model_name: str, model_path: str | Non
     return res, False
 
 
-def register_variant(reg: Any, model: Any, model_name: str, model_path: str | None, rv: Any) -> int:
+def register_variant(reg: Registry, model: nn.Module, model_name: str, model_path: str | None,
+                     rv: ResolvedVariant) -> int:
     """Record a resolved variant and its size on the model; returns the variant id."""
     from mbq.quant import size_report  # noqa: PLC0415
 
@@ -78,8 +88,8 @@ def register_variant(reg: Any, model: Any, model_name: str, model_path: str | No
     return vid
 
 
-def write_allocation(folder: Path, model: Any, alloc: Any, name: str, method: str = "rtn",
-                     method_options: dict | None = None) -> tuple[Any, Path]:
+def write_allocation(folder: Path, model: nn.Module, alloc: Allocation, name: str, method: str = "rtn",
+                     method_options: dict | None = None) -> tuple[ResolvedVariant, Path]:
     """Write the allocation's bit-map file `<folder>/<name>.toml`; returns (ResolvedVariant, path)."""
     from mbq.quant.allocate import allocation_variant  # noqa: PLC0415
 
@@ -91,8 +101,9 @@ def write_allocation(folder: Path, model: Any, alloc: Any, name: str, method: st
     return replace(rv, source=str(path), content_hash=""), path
 
 
-def resolve_allocation_name(name: str, model: Any, reg: Any, folder: Path, *, model_name: str = "default",
-                            model_path: str | None = None, settings: Any = None,
+def resolve_allocation_name(name: str, model: nn.Module, reg: Registry | None, folder: Path, *,
+                            model_name: str = "default", model_path: str | None = None,
+                            settings: SensitivitySettings | None = None,
                             progress: Callable[[str], None] | None = None) -> Path:
     """The bit-map file of a study's `alloc_<objective>_at_<variant>` name (see the module docstring)."""
     from mbq.quant import resolve_variant, size_report  # noqa: PLC0415

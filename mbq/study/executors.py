@@ -30,9 +30,15 @@ import time
 import uuid
 from collections import OrderedDict
 from dataclasses import dataclass
-from typing import Any, Iterator, Protocol, Sequence
+from typing import TYPE_CHECKING, Any, Iterator, Protocol, Sequence
 
 from mbq.errors import ConfigError, IntegrityError
+
+if TYPE_CHECKING:  # workers import the core lazily; these names are for the types only
+    from torch import nn
+
+    from mbq.plan import EpisodeResult
+    from mbq.quant import ResolvedVariant
 
 DASK_INSTALL = "pip install 'mbq[dask]'"
 _CACHE_VARIANTS = 4  # quantized copies a worker keeps (units arrive grouped by variant)
@@ -75,7 +81,7 @@ class UnitResult:
 
     run_id: int
     episodes: tuple[int, ...]
-    results: tuple[Any, ...]  # mbq.plan.EpisodeResult
+    results: tuple[EpisodeResult, ...]
     wall_s: float  # the unit's wall time in the worker, model loading included
     worker: str  # host:pid that computed it
 
@@ -84,8 +90,8 @@ class UnitResult:
 # the worker side (pure: no registry)
 # ----------------------------------------------------------------------------------------------------
 
-_models: dict[tuple[str, str], Any] = {}
-_variants: "OrderedDict[tuple[str, str], Any]" = OrderedDict()
+_models: dict[tuple[str, str], nn.Module] = {}
+_variants: OrderedDict[tuple[str, str], nn.Module] = OrderedDict()
 
 
 def _base_model(path: str, expected_hash: str):
@@ -105,7 +111,7 @@ def _base_model(path: str, expected_hash: str):
     return _models[key]
 
 
-def _variant_model(unit: WorkUnit, base: Any, resolved: Any):
+def _variant_model(unit: WorkUnit, base: nn.Module, resolved: ResolvedVariant) -> nn.Module:
     key = (unit.weight_hash, resolved.content_hash)
     if key in _variants:
         _variants.move_to_end(key)
