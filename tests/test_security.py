@@ -232,8 +232,8 @@ def test_a_bit_map_name_cannot_steer_where_the_artifact_goes(tmp_path, name):
 _SQL_CALLS = {"execute", "executemany", "executescript", "exec_driver_sql", "text"}
 # f-strings that build SQL from values that are not user data, with the reason each is safe
 _ALLOWED_SQL_FSTRINGS = {
-    ("db.py", "BUSY_TIMEOUT_MS"): "a module constant (an int); PRAGMA takes no bound parameters",
-    ("db.py", "mode"): "'IMMEDIATE' or 'DEFERRED', set only by mbq's own execution option; BEGIN takes no parameters",
+    ("connection.py", "BUSY_TIMEOUT_MS"): "a module constant (an int); PRAGMA takes no bound parameters",
+    ("connection.py", "mode"): "'IMMEDIATE' or 'DEFERRED', set only by mbq's own execution option; BEGIN takes no parameters",
 }
 
 
