@@ -151,7 +151,7 @@ def test_config_round_trips_and_rejects_what_it_does_not_know():
 
 # The weights `mbq train --preset wall-dino --seed 0 --threads 1` made (issue 16); a rerun in a fresh
 # process reproduced them bit for bit. Changing the shipped model means changing this line.
-DEFAULT_WEIGHT_HASH = "e60441f7e0a045b3"
+DEFAULT_WEIGHT_HASH = "29136fce9d557622"
 
 
 def test_the_shipped_default_model_loads_and_matches_its_record():

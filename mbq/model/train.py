@@ -141,12 +141,13 @@ TRAIN_PRESETS: dict[str, TrainConfig] = {
         tune_epochs=1, tune_steps=2,
     ),
     "wall-small": TrainConfig(enc_epochs=1.0, pred_epochs=6.0, tune_epochs=0.6),
-    # Sized for about half an hour on the 2-core machine (one thread; see the README's trade-off):
-    # ~490 self-distillation steps of 64 images, then 1.5 predictor epochs of 128 transitions.
+    # Sized for under 45 minutes on the 2-core machine (one thread): ~490 self-distillation steps of
+    # 64 images, then 6 predictor epochs of 128 transitions and 0.6 epoch of the 3-step pass
+    # (wall-small's predictor schedule; 1.5 + 0.15 epochs left FP planning success at 0.66 of 0.887).
     "wall-dino": TrainConfig(
         enc_objective="dino", corpus=CorpusSpec(size=32000, seed=0), dino=DinoSpec(ema_start=0.98),
-        enc_epochs=1.0, enc_batch=64, enc_lr=2e-3, pred_epochs=1.5, pred_batch=128, dec_batch=32,
-        tune_epochs=0.15,
+        enc_epochs=1.0, enc_batch=64, enc_lr=2e-3, pred_epochs=6.0, pred_batch=128, dec_batch=32,
+        tune_epochs=0.6,
     ),
     "dinowm": TrainConfig(pred_batch=32, enc_epochs=0),
 }
