@@ -45,7 +45,7 @@ def model_weight_hash(model: Any) -> str:
 
 
 def sensitivity_for(reg: Any, model: Any, model_name: str, model_path: str | None, settings: Any, *,
-                    progress: Callable[[str], None] | None = None) -> tuple[Any, bool]:
+                    progress: Callable[[int, int, str], None] | None = None) -> tuple[Any, bool]:
     """(SensitivityResult, True if it was read from the registry). reg may be None (measure only)."""
     from mbq.quant.sensitivity import measure_sensitivity, result_from_dict  # noqa: PLC0415
 
@@ -93,7 +93,7 @@ def write_allocation(folder: Path, model: Any, alloc: Any, name: str, method: st
 
 def resolve_allocation_name(name: str, model: Any, reg: Any, folder: Path, *, model_name: str = "default",
                             model_path: str | None = None, settings: Any = None,
-                            progress: Callable[[str], None] | None = None) -> Path:
+                            progress: Callable[[int, int, str], None] | None = None) -> Path:
     """The bit-map file of a study's `alloc_<objective>_at_<variant>` name (see the module docstring)."""
     from mbq.quant import resolve_variant, size_report  # noqa: PLC0415
     from mbq.quant.allocate import allocate  # noqa: PLC0415

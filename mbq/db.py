@@ -864,6 +864,19 @@ class Registry:
             raise _translate(e, self.path) from e
 
     def close(self) -> None:
+        """Fold the WAL into the main file (writable registries), then close the pooled connections.
+
+        SQLite folds the WAL in only when the last connection to the file closes; a connection held
+        elsewhere (another Registry on the file, another process) would leave this command's writes in
+        the -wal file, to be folded in by whichever later command closes last, even one that was
+        refused. A PASSIVE checkpoint never waits for other connections.
+        """
+        if not self.readonly:
+            try:
+                with self.engine.connect() as c:
+                    c.connection.dbapi_connection.execute("PRAGMA wal_checkpoint(PASSIVE)").fetchall()
+            except (sa_exc.DBAPIError, sqlite3.Error):
+                pass  # a busy or failing file: the next command that closes last folds it in
         self.engine.dispose()
 
     def __enter__(self) -> "Registry":

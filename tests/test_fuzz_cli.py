@@ -302,22 +302,30 @@ def test_env_render_arguments(cli_home, monkeypatch, argv):
 
 
 def _registry_bytes(d) -> dict[str, str]:
-    """The registry database byte for byte, once settled: what any WAL beside it holds is checkpointed
-    into it first, so a command that wrote anything changes these bytes, while WAL / shared-memory
-    bookkeeping left by earlier examples' connections in this process does not."""
-    import sqlite3
-
+    """The registry database file byte for byte, as it lies on disk (nothing is checkpointed first: a
+    command that wrote leaves its writes folded into the file when it closes the registry)."""
     from fault_common import file_digest
 
     db = d / "r.db"
-    if not db.exists():
-        return {}
-    c = sqlite3.connect(db)
-    try:
-        c.execute("PRAGMA wal_checkpoint(TRUNCATE)")
-    finally:
-        c.close()
-    return {db.name: file_digest(db)}
+    return {db.name: file_digest(db)} if db.exists() else {}
+
+
+def _open_registry_files(d) -> list[str]:
+    """Files of the registry `d/r.db` (the database, its -wal and -shm) this process still has open."""
+    import os
+
+    fd_dir = "/proc/self/fd"
+    if not os.path.isdir(fd_dir):  # not Linux: nothing to look at
+        return []
+    out = []
+    for fd in os.listdir(fd_dir):
+        try:
+            target = os.readlink(os.path.join(fd_dir, fd))
+        except OSError:
+            continue
+        if target.startswith(str(d / "r.db")):
+            out.append(target)
+    return sorted(out)
 
 
 def _strict(argv, env, cwd, monkeypatch):
@@ -329,6 +337,9 @@ def _strict(argv, env, cwd, monkeypatch):
     assert r.exit_code in (0, 1), (argv, r.exit_code, r.output)  # 130 (or 2) nowhere
     assert isinstance(r.exception, (SystemExit, type(None))), f"{argv}: unhandled {type(r.exception).__name__}: {r.exception}"
     assert "Traceback" not in r.output
+    # every command closes the registries it opened (a lingering connection would leave a later,
+    # refused command to fold this one's writes into the file)
+    assert _open_registry_files(cwd) == [], f"{argv}: left the registry open"
     if r.exit_code == 1:
         err = [ln for ln in r.stderr.splitlines() if ln.strip()]
         assert len(err) == 1 and err[0].startswith("error: "), (argv, r.stderr)
@@ -362,6 +373,21 @@ SLOW = {("train",), ("bench",), ("data", "wall"), ("data", "pusht"), ("study", "
         ("sensitivity",), ("allocate",), ("models", "inspect")}
 LEAVES = [(p, opts) for p, opts in _leaf_commands() if tuple(p) not in SLOW]
 
+# Slow commands fuzzed with bad input only: random options as for the others, then one of these last
+# (the last occurrence of an option wins), each refused whatever came before it and before any long work.
+REFUSING = {
+    ("sensitivity",): [["--bits", "1"], ["--bits", "x"], ["--bits", ","], ["--budget", "nope"], ["--model", "nope"],
+                       ["--metric", "bogus"], ["--out", "/proc/nope"], ["--problems", "0"], ["--samples", "3"],
+                       ["--calib-episodes", "0"], ["--bogus"]],
+    ("allocate",): [["--widths", "1"], ["--widths", "x"], ["--budget", "nope"], ["--model", "nope"],
+                    ["--name", "a b"], ["--objective", "bogus"], ["--units", "bogus"], ["--out", "/proc/nope"],
+                    ["--problems", "0"], ["--frontier", "1"], ["--bogus"]],
+    ("models", "inspect"): [["--episodes", "1"], ["--steps", "0"], ["--figure", "/proc/nope/f.png"],
+                            ["--figure", "f.svg"], ["--bogus"]],
+    ("data", "pusht"): [["-n", "0"], ["-T", "0"], ["--img-size", "4"], ["--scripted-share", "2"],
+                        ["--out", "/proc/nope/p.safetensors"], ["--seed", "-1"], ["--bogus"]],
+}
+
 
 def test_the_fuzzed_commands_cover_the_cli():
     paths = {tuple(p) for p, _ in _leaf_commands()}
@@ -384,6 +410,31 @@ def test_every_command_with_random_bad_input(cli_home, monkeypatch, argv):
     env = {"MBQ_MODEL": str(cli_home / "tiny-model"), "MBQ_DB": str(cli_home / "r.db"),
            "MBQ_BUDGETS": str(cli_home / "budgets.toml")}
     _strict(argv, env, cli_home, monkeypatch)
+
+
+@st.composite
+def refused_slow_lines(draw):
+    path = draw(st.sampled_from(sorted(REFUSING)))
+    opts = next(o for p, o in _leaf_commands() if tuple(p) == path)
+    # never --db: the refusal must be judged on the fuzzed registry
+    pairs = draw(st.lists(st.tuples(st.sampled_from([o for o in opts if o != "--db"]), junk), max_size=3))
+    last = draw(st.sampled_from(REFUSING[path]))
+    return [*path, *(x for kv in pairs for x in kv if x != "--help"), *last]
+
+
+def test_the_slow_commands_are_fuzzed_with_bad_input():
+    assert set(REFUSING) == SLOW & {tuple(p) for p, _ in _leaf_commands()} - {
+        ("train",), ("bench",), ("data", "wall"), ("study", "run"), ("import", "dinowm"), ("plan",)}
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
+@given(refused_slow_lines())
+def test_slow_commands_with_bad_input_are_refused(cli_home, monkeypatch, argv):
+    """sensitivity, allocate, models inspect and data pusht: refused (exit 1, one line), registry untouched."""
+    env = {"MBQ_MODEL": str(cli_home / "tiny-model"), "MBQ_DB": str(cli_home / "r.db"),
+           "MBQ_BUDGETS": str(cli_home / "budgets.toml")}
+    r = _strict(argv, env, cli_home, monkeypatch)
+    assert r.exit_code == 1, (argv, r.output)
 
 
 def _unwritable_paths():

@@ -137,7 +137,7 @@ def test_cli_sensitivity_then_allocate(tmp_path):
               "--calib-episodes", "1"]
     r = CliRunner().invoke(app, ["sensitivity", "--bits", "2", "--json", "--out", str(tmp_path / "fig"), *common])
     assert r.exit_code == 0, r.output
-    doc = json.loads(r.output)
+    doc = json.loads(r.stdout)  # the progress bar goes to stderr
     assert doc["cached"] is False and len(doc["rows"]) > 0
     assert (tmp_path / "fig" / "sensitivity-planning.png").stat().st_size > 0
     import sqlite3
@@ -146,7 +146,7 @@ def test_cli_sensitivity_then_allocate(tmp_path):
         assert c.execute("SELECT COUNT(*) FROM sensitivities").fetchone()[0] == 1
     r = CliRunner().invoke(app, ["allocate", "--avg-bits", "5", "--widths", "2,32", "--json", *common])
     assert r.exit_code == 0, r.output
-    out = json.loads(r.output)["allocations"][0]
+    out = json.loads(r.stdout)["allocations"][0]
     assert out["mean_bits"] <= 5
     from mbq.model import load_model
 

@@ -327,6 +327,7 @@ def data_pusht(
     est = frames * img_size * img_size * 3
     if est > 8 * 2**30:
         raise InputError(f"{episodes} x {length + 1} frames at {img_size}px would need {est / 2**30:.1f} GiB; ask for fewer")
+    check_writable_file(out)
     t0 = time.perf_counter()
     columns = (
         TextColumn("{task.description:<9}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), TimeRemainingColumn()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import time
 from enum import Enum
@@ -11,7 +12,7 @@ from typing import Annotated
 import typer
 from rich.table import Table
 
-from mbq.commands.common import DEFAULT_DB, DbOption, ModelOption, console
+from mbq.commands.common import DEFAULT_DB, DbOption, ModelOption, check_writable_dir, console, err_console
 from mbq.errors import ConfigError, InputError
 
 
@@ -46,6 +47,23 @@ def _settings(bits: str, budget: str, problems: int, samples: int, seed: int, ca
                                seed=seed, calib_episodes=calib_episodes)
 
 
+@contextlib.contextmanager
+def _unit_bar(to_stderr: bool):
+    """A progress bar over the measured units (elapsed, ETA); yields the callback for measure_sensitivity.
+    On stderr when stdout carries JSON."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+    columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+               TextColumn("ETA"), TimeRemainingColumn())
+    with Progress(*columns, console=err_console if to_stderr else console, transient=False) as p:
+        task = p.add_task("sensitivity", total=None)
+
+        def update(done: int, total: int, what: str) -> None:
+            p.update(task, completed=done, total=total, description=f"sensitivity: {what}")
+
+        yield update
+
+
 def _open(db: Path):
     from mbq.db import open_registry
 
@@ -65,10 +83,14 @@ def sensitivity(
     metric: Annotated[str, typer.Option("--metric", help="Metric of the printed table and the heat map.")] = "planning",
     out: Annotated[Path | None, typer.Option("--out", "-o", file_okay=False,
                                              help="Also write the heat map (sensitivity-<metric>.png/.pdf) here.")] = None,
-    as_json: Annotated[bool, typer.Option("--json", help="Print every unit x width as JSON.")] = False,
+    as_json: Annotated[bool, typer.Option("--json", help="Print every unit x width as JSON (the progress bar goes to stderr).")] = False,
     db: DbOption = DEFAULT_DB,
 ) -> None:
-    """Per Linear and per block, at each width with the rest at full precision: weight, output, latent and planning error."""
+    """Per Linear and per block, at each width with the rest at full precision: weight, output, latent and planning error.
+
+    Read from the registry when a measurement with the same model weights and settings is stored, else
+    measured (a progress bar over the units, with an ETA) and stored. Ends with the elapsed time.
+    """
     from mbq.allocation import sensitivity_for
     from mbq.execute import resolve_model
     from mbq.quant.sensitivity import METRICS
@@ -76,14 +98,13 @@ def sensitivity(
     if metric not in METRICS:
         raise ConfigError(f"unknown metric {metric!r}; valid: {', '.join(METRICS)}")
     st = _settings(bits, budget, problems, samples, seed, calib_episodes)
+    if out is not None:  # before anything is measured or stored
+        check_writable_dir(out)
     t0 = time.perf_counter()
     with _open(db) as reg:
         net, name, path = resolve_model(reg, model)
-        if as_json:
-            res, cached = sensitivity_for(reg, net, name, path, st)
-        else:
-            with console.status("measuring sensitivity ...") as status:
-                res, cached = sensitivity_for(reg, net, name, path, st, progress=lambda s: status.update(f"measuring {s}"))
+        with _unit_bar(as_json) as bar:
+            res, cached = sensitivity_for(reg, net, name, path, st, progress=bar)
     wall = time.perf_counter() - t0
     if as_json:
         typer.echo(json.dumps({**res.to_dict(), "cached": cached, "wall_s": wall}, indent=1))
@@ -96,7 +117,7 @@ def sensitivity(
         for u, row in zip(units, vals):
             t.add_row(u, *(f"{v:.3g}" for v in row))
         console.print(t)
-        console.print(f"measured in {res.seconds:.1f} s" + (f" (read from the registry in {wall:.1f} s)" if cached else ""))
+        console.print(f"measured in {res.seconds:.1f} s" + (" (then; now read from the registry)" if cached else ""))
     if out is not None:
         from mbq.report.build import save_figure
         from mbq.report.sensitivity import sensitivity_heatmap
@@ -105,6 +126,9 @@ def sensitivity(
         paths = save_figure(sensitivity_heatmap(units, widths, vals, metric), out / f"sensitivity-{metric}")
         if not as_json:
             console.print("wrote " + ", ".join(str(p) for p in paths))
+    if not as_json:
+        console.print(f"sensitivity done in {time.perf_counter() - t0:.1f} s (model loading, measuring or reading, "
+                      "storing and figures)")
 
 
 def allocate_cmd(
@@ -135,7 +159,7 @@ def allocate_cmd(
     """
     from mbq.allocation import register_variant, sensitivity_for, write_allocation
     from mbq.execute import resolve_model
-    from mbq.quant.allocate import allocate, frontier_sizes
+    from mbq.quant.allocate import allocate, check_request, frontier_sizes
     from mbq.quant.size import MIB
 
     ws = _widths(widths, "--widths")
@@ -147,6 +171,8 @@ def allocate_cmd(
         raise InputError(f"--name must be letters, digits, '-' and '_', not {name!r}")
     measured = tuple(sorted({w for w in ws if w != 32}))
     st = _settings(",".join(map(str, measured)) or "8", budget, problems, samples, seed, calib_episodes)
+    folder = out or db.parent / f"{db.stem}-artifacts" / "allocations"
+    check_writable_dir(folder)  # before anything is measured or stored
     with _open(db) as reg:
         net, mname, mpath = resolve_model(reg, model)
         if frontier is not None:
@@ -155,9 +181,10 @@ def allocate_cmd(
             budgets = [(int(size * MIB), None)]
         else:
             budgets = [(None, float(avg_bits))]
-        with console.status("sensitivity ...") if not as_json else _nullctx():
-            sens, _ = sensitivity_for(reg, net, mname, mpath, st)
-        folder = out or db.parent / f"{db.stem}-artifacts" / "allocations"
+        for nb, ab in budgets:  # a budget no allocation meets is refused before the sensitivity is measured
+            check_request(net, size_bytes=nb, avg_bits=ab, objective=objective.value, widths=ws, kind=units.value)
+        with _unit_bar(as_json) as bar:
+            sens, _ = sensitivity_for(reg, net, mname, mpath, st, progress=bar)
         results = []
         for nb, ab in budgets:
             t0 = time.perf_counter()
@@ -184,14 +211,6 @@ def allocate_cmd(
     if len(results) == 1:
         ub = results[0]["unit_bits"]
         console.print(", ".join(f"{u}: {b}" for u, b in ub.items()))
-
-
-class _nullctx:
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *a):
-        return False
 
 
 def register(app: typer.Typer) -> None:

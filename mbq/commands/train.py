@@ -192,11 +192,14 @@ def inspect(
     from mbq.model import load_model
     from mbq.model.inspect import inspect_model, task_trajectories
 
-    model = load_model(ref)
-    if figure is not None and figure.suffix.lower() not in (".png", ".pdf"):
+    if figure is not None:  # before the model is loaded and measured
+        from mbq.commands.common import check_writable_file
         from mbq.errors import InputError
 
-        raise InputError(f"--figure must end in .png or .pdf, not {figure.name!r}")
+        if figure.suffix.lower() not in (".png", ".pdf"):
+            raise InputError(f"--figure must end in .png or .pdf, not {figure.name!r}")
+        check_writable_file(figure, "--figure")
+    model = load_model(ref)
     images, proprio, actions = task_trajectories(model.config.img_size, episodes, steps, model.frameskip)
     r = inspect_model(model, images, proprio, actions)
     if figure is not None:

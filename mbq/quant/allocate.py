@@ -86,6 +86,37 @@ def fixed_bytes(model: nn.Module) -> int:
     return size_report(model, fp).paper_bytes - sum(layer_bytes(l, 32, {}) for l in lins.values())
 
 
+def check_request(model: nn.Module, *, size_bytes: int | None = None, avg_bits: float | None = None,
+                  objective: str = "planning", widths: Sequence[int] = ALLOC_WIDTHS, kind: str = "block",
+                  options: Mapping[str, Any] | None = None) -> list[int]:
+    """Everything `allocate` can refuse without the sensitivity (so a caller refuses before measuring):
+    the budget, the objective, the units and the widths. Returns the sorted widths."""
+    if (size_bytes is None) == (avg_bits is None):
+        raise ConfigError("give exactly one of --size and --avg-bits")
+    if objective not in OBJECTIVES:
+        raise ConfigError(f"unknown objective {objective!r}; valid: {', '.join(OBJECTIVES)}")
+    if kind not in ("block", "layer"):
+        raise ConfigError(f"allocation units must be 'block' or 'layer', not {kind!r}")
+    ws = sorted(set(int(w) for w in widths))
+    bad = [w for w in ws if w not in INT_BITS + (16, 32)]
+    if bad or not ws:
+        raise ConfigError(f"allocation widths must be among 2..8, 16, 32; got {', '.join(map(str, bad)) or 'none'}")
+    opts = dict(options or {"group_size": None, "symmetric": True})
+    if size_bytes is not None:
+        lins = quantizable_linears(model)
+        floor = fixed_bytes(model) + sum(
+            min(sum(layer_bytes(lins[n], w, opts) for n in names) for w in ws) for names in _units(model, kind).values())
+        if int(size_bytes) < floor:
+            raise ConfigError(f"no allocation fits {size_bytes} bytes ({size_bytes / MIB:.4f} MiB): the smallest "
+                              f"with widths {', '.join(map(str, ws))} is {int(floor)} bytes ({floor / MIB:.4f} MiB)")
+    else:
+        if not math.isfinite(avg_bits) or avg_bits <= 0:
+            raise ConfigError(f"--avg-bits must be a positive number, not {avg_bits!r}")
+        if min(ws) > avg_bits:
+            raise ConfigError(f"no allocation has a mean width <= {avg_bits}: the smallest width is {min(ws)}")
+    return ws
+
+
 def allocate(model: nn.Module, sens: SensitivityResult, *, size_bytes: int | None = None,
              avg_bits: float | None = None, objective: str = "planning", widths: Sequence[int] = ALLOC_WIDTHS,
              kind: str = "block", options: Mapping[str, Any] | None = None) -> Allocation:
@@ -97,16 +128,8 @@ def allocate(model: nn.Module, sens: SensitivityResult, *, size_bytes: int | Non
     """
     from scipy.optimize import Bounds, LinearConstraint, milp  # noqa: PLC0415
 
-    if (size_bytes is None) == (avg_bits is None):
-        raise ConfigError("give exactly one of --size and --avg-bits")
-    if objective not in OBJECTIVES:
-        raise ConfigError(f"unknown objective {objective!r}; valid: {', '.join(OBJECTIVES)}")
-    if kind not in ("block", "layer"):
-        raise ConfigError(f"allocation units must be 'block' or 'layer', not {kind!r}")
-    widths = sorted(set(int(w) for w in widths))
-    bad = [w for w in widths if w not in INT_BITS + (16, 32)]
-    if bad or not widths:
-        raise ConfigError(f"allocation widths must be among 2..8, 16, 32; got {', '.join(map(str, bad)) or 'none'}")
+    widths = check_request(model, size_bytes=size_bytes, avg_bits=avg_bits, objective=objective, widths=widths,
+                           kind=kind, options=options)
     opts = dict(options or {"group_size": None, "symmetric": True})
     metric = OBJECTIVES[objective]
     measured = {(r.unit, r.bits): getattr(r, metric) for r in sens.rows if r.kind == kind}
@@ -131,18 +154,10 @@ def allocate(model: nn.Module, sens: SensitivityResult, *, size_bytes: int | Non
     if size_bytes is not None:
         cap = int(size_bytes) - fixed
         cons.append(LinearConstraint(size[None, :], -np.inf, cap))
-        floor = fixed + sum(min(size[j] for j, (u, _) in enumerate(var) if u == n) for n in names)
-        if cap < floor - fixed:
-            raise ConfigError(f"no allocation fits {size_bytes} bytes ({size_bytes / MIB:.4f} MiB): the smallest "
-                              f"with widths {', '.join(map(str, widths))} is {int(floor)} bytes ({floor / MIB:.4f} MiB)")
     else:
-        if not math.isfinite(avg_bits) or avg_bits <= 0:
-            raise ConfigError(f"--avg-bits must be a positive number, not {avg_bits!r}")
         total = sum(l.weight.numel() for l in lins.values())
         wv = np.array([w for _, w in var], dtype=np.float64)
         cons.append(LinearConstraint((numel * wv)[None, :], -np.inf, avg_bits * total))
-        if min(widths) > avg_bits:
-            raise ConfigError(f"no allocation has a mean width <= {avg_bits}: the smallest width is {min(widths)}")
     integ, box = np.ones(len(var)), Bounds(0, 1)
     res = milp(cost, constraints=cons, integrality=integ, bounds=box, options={"mip_rel_gap": 0.0})
     if res.x is None:

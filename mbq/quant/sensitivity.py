@@ -201,9 +201,12 @@ def _rank_stats(c_ref: np.ndarray, c: np.ndarray) -> tuple[float, float]:
 
 @torch.no_grad()
 def measure_sensitivity(model: nn.Module, settings: SensitivitySettings | None = None, *,
-                        progress: Callable[[str], None] | None = None) -> SensitivityResult:
+                        progress: Callable[[int, int, str], None] | None = None) -> SensitivityResult:
     """Sensitivity of every quantizable Linear and block of `model` (a WorldModelNet, real device)
-    at every width of `settings`; see the module docstring. The model is restored on return."""
+    at every width of `settings`; see the module docstring. The model is restored on return.
+
+    progress(done, total, what): called once the calibration data and the reference plans are
+    ready (done 0) and after each unit (a Linear or a block, all widths) is measured."""
     s = settings or SensitivitySettings()
     t0 = time.perf_counter()
     model = model.eval()
@@ -234,6 +237,8 @@ def measure_sensitivity(model: nn.Module, settings: SensitivitySettings | None =
             w = originals[n]
             deq[(n, b)] = w.half().float() if b == 16 else dequantize(rtn.quantize(w, b, {}))
     rows: list[SensitivityRow] = []
+    if progress is not None:
+        progress(0, len(units), "calibration data and reference plans ready")
     try:
         for ui, (unit, kind, names) in enumerate(units):
             for b in s.bits:
@@ -257,7 +262,7 @@ def measure_sensitivity(model: nn.Module, settings: SensitivitySettings | None =
                     planning=1.0 - rho,
                 ))
             if progress is not None:
-                progress(f"{ui + 1}/{len(units)} {unit}")
+                progress(ui + 1, len(units), unit)
     finally:
         for n in linears:
             linears[n].weight.copy_(originals[n])
