@@ -296,6 +296,8 @@ class PlanSetup:
     work: list[VariantWork]
     run_ids: dict[tuple[int, int, int], int]  # (variant_id, seed, noise rep) -> run id
     notes: list[str] = field(default_factory=list)
+    model_path: str | None = None  # the checkpoint worker processes load (None: not a checkpoint on disk)
+    weight_hash: str = ""  # the model's weight hash as recorded
 
     @property
     def n_tasks(self) -> int:
@@ -419,6 +421,7 @@ def prepare_plan(
     return PlanSetup(
         model=model, model_id=model_id, model_name=model_name, budget=budget, budget_id=budget_id,
         goal_set=goal_set, seeds=seeds, n_episodes=n_episodes, work=work, run_ids=run_ids, notes=notes,
+        model_path=model_path, weight_hash=whash,
     )
 
 
@@ -592,14 +595,23 @@ def plan_cells(
     heartbeat_s: float = HEARTBEAT_S,
     max_batch: int = MAX_BATCH,
     noise_reps: int = 1,
+    executor: Any = None,
 ) -> PlanOutcome:
-    """Plan every requested (variant, seed, noise rep) episode not yet stored, committing each as it finishes."""
+    """Plan every requested (variant, seed, noise rep) episode not yet stored, committing each as it finishes.
+
+    executor: an `mbq.study.executors` executor with more than one worker plans the runs there, through
+    the study runner's loop (`plan_units`: all runs claimed first, one unit per run, each committed as
+    it returns); None or one worker: in this process, below. The stored outcomes are the same.
+    """
     setup = prepare_plan(
         reg, model_ref=model_ref, variants=variants, budget=budget, seeds=seeds, n_episodes=n_episodes,
         goal_set=goal_set, grace_s=grace_s, noise_reps=noise_reps,
     )
     outcome = PlanOutcome(run_ids=sorted(set(setup.run_ids.values())), notes=list(setup.notes))
     version = code_version()
+    if executor is not None and getattr(executor, "n_workers", 1) > 1:
+        _plan_on_workers(reg, setup, executor, outcome, progress, version)
+        return outcome
 
     total = setup.n_tasks
     if progress is not None:
@@ -656,6 +668,39 @@ def plan_cells(
         release_runs(reg, outcome.run_ids, "failed", f"{type(e).__name__}: {e}")
         raise
     return outcome
+
+
+def _plan_on_workers(reg: Registry, setup: PlanSetup, executor: Any, outcome: PlanOutcome, progress: Any,
+                     version: str) -> None:
+    """plan_cells on an executor's workers: the study runner's `plan_units` over one unit per run."""
+    from mbq.study.runner import StudyOutcome, plan_units, units_of  # noqa: PLC0415
+
+    if setup.model_path is None:
+        raise InputError("--workers needs a model checkpoint on disk that worker processes can load")
+    units, tasks = units_of([setup], setup.model_path, setup.weight_hash)
+    if progress is not None:
+        progress.start(sum(len(u.episodes) for u in units))
+    if not units:
+        return
+    study_outcome = StudyOutcome()
+
+    class _Adapter:  # the study runner reports units; plan_cells' Progress counts episodes
+        def unit_done(self, unit: Any, result: Any, n_success: int) -> None:
+            if progress is not None:
+                for e, r in zip(result.episodes, result.results):
+                    progress.advance(tasks[(result.run_id, e)], r)
+
+    def started() -> None:
+        if progress is not None:
+            progress.variant(executor.describe(), len(tasks))
+
+    try:
+        plan_units(reg, units, tasks, executor, study_outcome, version, progress=_Adapter(), on_start=started,
+                   rerun="the runs are resumable: rerun the same command to plan the missing episodes")
+    finally:
+        outcome.planned = study_outcome.episodes_planned
+        outcome.skipped_busy += study_outcome.skipped_busy
+        outcome.notes += study_outcome.notes
 
 
 @dataclass(frozen=True)

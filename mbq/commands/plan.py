@@ -22,12 +22,14 @@ class RunState(str, Enum):  # = mbq.db.RUN_STATES (a test keeps them equal)
     failed = "failed"
 
 
-def _duration(s: float) -> str:
-    return f"{s:.0f} s" if s < 120 else f"{s / 60:.1f} min" if s < 7200 else f"{s / 3600:.1f} h"
-
-
 def _fmt(x: float | None, spec: str = ".2f") -> str:
     return "-" if x is None else format(x, spec)
+
+
+def _user_budgets(budgets_file: Path | None) -> dict:
+    from mbq.plan import load_budgets
+
+    return dict(load_budgets(budgets_file)) if budgets_file is not None else {}
 
 
 def _budget(name: str, budgets_file: Path | None):
@@ -41,21 +43,18 @@ class _RichProgress:
     """Renders plan_cells' progress: one bar over all episodes, with an ETA and the running success;
     before the first episode, an estimate of the time from the registry's measured throughput."""
 
-    def __init__(self, progress: Progress, estimate: tuple[float, int] | None = None):
+    def __init__(self, progress: Progress, estimate: Any = None, workers: int = 1):
         self.p = progress
         self.task = None
         self.name = ""
         self.ok = self.n = 0
-        self.estimate = estimate
+        self.estimate = estimate  # an mbq.estimate.Estimate, or None
+        self.workers = workers
 
     def start(self, total: int) -> None:
         if self.task is None:
-            if total and self.estimate is not None:
-                s_ep, n = self.estimate
-                self.p.console.print(
-                    f"estimate: {total} episodes x {s_ep:.2f} s = {_duration(total * s_ep)} "
-                    f"(mean of {plural(n, 'episode')} stored at this budget)"
-                )
+            if total:
+                self.p.console.print(plan_estimate_line(self.estimate, total, self.workers))
             self.task = self.p.add_task("planning", total=total)
         else:  # runs taken by another process leave fewer episodes to plan
             self.p.update(self.task, total=total)
@@ -93,8 +92,15 @@ def plan(
         typer.Option("--budgets", envvar="MBQ_BUDGETS", exists=True, dir_okay=False, help="TOML file of user budgets."),
     ] = None,
     threads: Annotated[
-        Optional[int], typer.Option("--threads", min=1, max=256, help="torch CPU threads (default: torch's own choice).")
+        Optional[int], typer.Option("--threads", min=1, max=256,
+                                    help="torch CPU threads (default: torch's own choice; with --workers N: per worker, default 1).")
     ] = None,
+    workers: Annotated[
+        int, typer.Option("--workers", "-w", min=1, max=512,
+                          help="Worker processes that plan the runs (one run per task, as `mbq study run`); this "
+                               "process stays the only registry writer. 1 = plan in this process. The stored "
+                               "outcomes do not depend on it.")
+    ] = 1,
     db: DbOption = DEFAULT_DB,
 ) -> None:
     """Plan every paired episode of (variant x seed) under a budget that is not yet in the registry.
@@ -103,6 +109,10 @@ def plan(
     rerunning the same command plans exactly the missing ones. A run another live process is planning
     is left to it (that process also plans the episodes asked for here); the command then says so and
     still exits 0, so check `mbq runs list` once that process is done.
+
+    Before planning it prints a time estimate from this registry's measured seconds per episode
+    (see mbq/estimate.py). With --workers N the runs are claimed together and planned in N
+    processes; each run's episodes are committed when its worker returns them.
     """
     from mbq.commands.goals import seed_list
     from mbq.db import open_registry
@@ -117,12 +127,19 @@ def plan(
     check_goal_count(len(seed_ids), episodes)
     if goals != DEFAULT_GOAL_SET:
         _check_goal_set(db, goals, seed_ids, episodes)
-    if threads is not None:
+    executor = None
+    if workers > 1:
+        from mbq.study.executors import LocalExecutor
+
+        executor = LocalExecutor(workers, threads=threads or 1)
+    elif threads is not None:
         import torch
 
         torch.set_num_threads(threads)
     with open_registry(db) as reg:
-        estimate = _throughput(reg, b.name)
+        from mbq.estimate import estimate_cell
+
+        estimate = estimate_cell(reg.run_summaries(), b, budgets=_user_budgets(budgets_file))
         columns = (
             TextColumn("{task.description}"),
             BarColumn(),
@@ -134,7 +151,8 @@ def plan(
         with Progress(*columns, console=console, transient=False) as progress:
             outcome = plan_cells(
                 reg, model_ref=model, variants=variant, budget=b, seeds=seed_ids, n_episodes=episodes,
-                goal_set=goals, progress=_RichProgress(progress, estimate), noise_reps=noise_reps,
+                goal_set=goals, progress=_RichProgress(progress, estimate, workers), noise_reps=noise_reps,
+                executor=executor,
             )
         for note in outcome.notes:
             console.print(f"[dim]{note}[/]")
@@ -146,6 +164,19 @@ def plan(
         title += (f" ({outcome.planned_for_others} of them because another process raised a run's episode "
                   "target while this one held it)")
     console.print(_summary_table(summaries, title=title))
+
+
+def plan_estimate_line(est: Any, n_episodes: int, workers: int = 1) -> str:
+    """'estimate: N episodes x s = total (...)', or the no-estimate line (see mbq.estimate)."""
+    from mbq.estimate import NO_ESTIMATE, duration
+
+    if est is None:
+        return NO_ESTIMATE
+    total = n_episodes * est.seconds_per_episode
+    line = f"estimate: {plural(n_episodes, 'episode')} x {est.seconds_per_episode:.2f} s = {duration(total)}"
+    if workers > 1:
+        line += f" in one process; about {duration(total / workers)} over {workers} workers"
+    return line + f" ({est.describe()})"
 
 
 def _check_goal_set(db: Path, name: str, seeds: list[int], episodes: int) -> None:
@@ -165,15 +196,6 @@ def _check_goal_set(db: Path, name: str, seeds: list[int], episodes: int) -> Non
         hint=f"make it with `mbq goals --name {name} {seeds_opt} --episodes {episodes}`; "
              "`mbq plan` makes only the default goal set 'wall' by itself",
     )
-
-
-def _throughput(reg, budget: str) -> tuple[float, int] | None:
-    """(mean planning seconds per episode, episodes measured) of this registry's runs at `budget`."""
-    done = [r for r in reg.run_summaries(budget=budget) if r.n_done and r.mean_wall_time_s is not None]
-    n = sum(r.n_done for r in done)
-    if not n:
-        return None
-    return sum(r.mean_wall_time_s * r.n_done for r in done) / n, n
 
 
 S_EP_NOTE = ("s/ep: planning seconds per episode, its share of the batch it was planned in (a variant's "

@@ -78,6 +78,7 @@ def study_show(study: StudyArg, out: OutOpt = None, db: DbOption = DEFAULT_DB) -
     spec, rs, reg = _resolve(study, db, write=False)
     try:
         status = study_status(reg, rs, _out(out, spec.name))
+        summaries = reg.run_summaries() if reg is not None else []
     finally:
         if reg is not None:
             reg.close()
@@ -105,6 +106,8 @@ def study_show(study: StudyArg, out: OutOpt = None, db: DbOption = DEFAULT_DB) -
     console.print(line)
     console.print(f"episodes: {status.episodes_done(rs)} of {rs.n_episodes} stored; cells done: "
                   f"{status.cells_done(rs)} of {len(rs.cells)}")
+    for line in _estimate_lines(rs, status, summaries):
+        console.print(line)
     if status.complete(rs):
         console.print(f"complete: the report in {_out(out, spec.name)} is up to date")
     elif status.cells_done(rs) == len(rs.cells):
@@ -112,6 +115,43 @@ def study_show(study: StudyArg, out: OutOpt = None, db: DbOption = DEFAULT_DB) -
     else:
         console.print(f"run it with `mbq study run {study}` (cells are planned in parallel, one worker process "
                       "per CPU core; --workers N to choose)")
+
+
+def _estimate_lines(rs, status, summaries) -> list[str]:
+    """The planning time of the episodes not yet stored, per cell from mbq.estimate (one process), and
+    spread over the default local workers."""
+    from mbq.estimate import NO_ESTIMATE, duration, estimate_cell
+    from mbq.study.executors import default_workers
+
+    todo = [(c, c.episodes - min(status.stored.get(c.key, 0), c.episodes)) for c in rs.cells]
+    todo = [(c, n) for c, n in todo if n > 0]
+    if not todo:
+        return []
+    total, unknown, rough, bases = 0.0, 0, 0, {}
+    for c, n in todo:
+        est = estimate_cell(summaries, rs.budgets[c.budget], model_hash=rs.weight_hash, variant_hash=c.variant_hash,
+                            budgets=rs.budgets)
+        if est is None:
+            unknown += n
+            continue
+        total += n * est.seconds_per_episode
+        rough += n if est.rough else 0
+        bases[est.basis] = bases.get(est.basis, 0) + n
+    n_todo = sum(n for _, n in todo)
+    if unknown == n_todo:
+        return [NO_ESTIMATE]
+    w = default_workers()
+    line = (f"estimate: {n_todo - unknown:,} of the {n_todo:,} episodes to plan take about {duration(total)} in one "
+            f"process" + (f", about {duration(total / w)} over the default {w} workers" if w > 1 else "")
+            + " (planning only, from this registry's measured seconds per episode: "
+            + "; ".join(f"{n:,} episodes {b}" for b, n in bases.items()) + ")")
+    out = [line]
+    if rough:
+        out.append(f"rough: {rough:,} of them are scaled from another budget (nothing measured at theirs yet)")
+    if unknown:
+        out.append(f"{unknown:,} episodes have no estimate (their budget's settings are unknown here and nothing "
+                   "was measured at it)")
+    return out
 
 
 class _RichStudyProgress:

@@ -488,7 +488,14 @@ def _write_artifacts(reg: Any, rs: ResolvedStudy, model_id: int, missing: Sequen
 
 
 def _units(rs: ResolvedStudy, setups: Sequence[Any], threads: int | None = None) -> tuple[list[WorkUnit], dict]:
-    """One WorkUnit per run (cell) with its missing episodes; tasks by (run_id, episode) for committing."""
+    return units_of(setups, rs.model_path, rs.weight_hash, threads)
+
+
+def units_of(setups: Sequence[Any], model_path: str, weight_hash: str,
+             threads: int | None = None) -> tuple[list[WorkUnit], dict]:
+    """One WorkUnit per run (cell) of `setups` (execute.PlanSetup) with its missing episodes, for workers
+    that load the checkpoint at model_path (weights hashing to weight_hash); tasks by (run_id, episode)
+    for committing."""
     tasks: dict[tuple[int, int], Any] = {}
     meta: dict[int, tuple[str, Any, Any]] = {}  # run id -> (variant name, resolved, budget)
     for setup in setups:
@@ -503,8 +510,8 @@ def _units(rs: ResolvedStudy, setups: Sequence[Any], threads: int | None = None)
     for rid, ts in by_run.items():
         name, rv, budget = meta[rid]
         units.append(WorkUnit(
-            run_id=rid, label=f"{name}/{budget.name}/{ts[0].seed}", model_path=rs.model_path,
-            weight_hash=rs.weight_hash, variant_json=rv.to_json(), budget=budget.to_dict(),
+            run_id=rid, label=f"{name}/{budget.name}/{ts[0].seed}", model_path=model_path,
+            weight_hash=weight_hash, variant_json=rv.to_json(), budget=budget.to_dict(),
             episodes=tuple(EpisodeWork(t.episode, tuple(t.start), tuple(t.goal), t.wall_x, t.door_y, t.noise_seed)
                            for t in ts),
             threads=threads,
@@ -513,8 +520,6 @@ def _units(rs: ResolvedStudy, setups: Sequence[Any], threads: int | None = None)
 
 
 def _plan(reg, rs, setups, executor, progress, outcome: StudyOutcome, version: str) -> None:
-    from mbq.execute import GRACE_S, HEARTBEAT_S, Heartbeat, claim_for_planning, commit_episode, release_runs  # noqa: PLC0415
-
     units, tasks = _units(rs, setups)
     stored = stored_counts(reg, rs)
     cells_done = sum(1 for c in rs.cells if stored.get(c.key, 0) >= c.episodes)
@@ -523,6 +528,26 @@ def _plan(reg, rs, setups, executor, progress, outcome: StudyOutcome, version: s
         if progress is not None:
             progress.note(f"all {len(rs.cells)} cells are stored; nothing to plan")
         return
+
+    def started() -> None:
+        if progress is not None:
+            progress.plan_start(len(rs.cells), cells_done, rs.n_episodes, eps_done)
+
+    plan_units(reg, units, tasks, executor, outcome, version, progress=progress, on_start=started,
+               rerun="rerun the same `mbq study run` to resume with the missing ones")
+
+
+def plan_units(reg, units: Sequence[WorkUnit], tasks: dict, executor: Executor, outcome: Any, version: str, *,
+               progress: Any = None, on_start: Any = None, rerun: str = "rerun the same command to resume") -> None:
+    """Claim the units' runs, compute them on `executor`, commit each episode as its unit returns.
+
+    The one loop behind `mbq study run` and `mbq plan --workers`: this process is the only registry
+    writer. outcome: a StudyOutcome (episodes_planned, cells_planned, skipped_busy, notes, timings are
+    updated). progress.unit_done(unit, result, n_success) after each unit; on_start() once the runs
+    are claimed. On Ctrl-C the held runs go back to pending and Interrupted says `rerun`.
+    """
+    from mbq.execute import GRACE_S, HEARTBEAT_S, Heartbeat, claim_for_planning, commit_episode, release_runs  # noqa: PLC0415
+
     todo: list[WorkUnit] = []
     beat = Heartbeat(reg, HEARTBEAT_S)  # also the list of runs this process holds
     try:
@@ -541,8 +566,8 @@ def _plan(reg, rs, setups, executor, progress, outcome: StudyOutcome, version: s
                 if eps and u.budget.get("oracle_stop") == "batch":
                     eps = u.episodes  # the run is one oracle batch: planned whole, the stored ones not stored again
                 todo.append(u if len(eps) == len(u.episodes) else _replace_eps(u, eps))
-            if progress is not None:
-                progress.plan_start(len(rs.cells), cells_done, rs.n_episodes, eps_done)
+            if on_start is not None:
+                on_start()
             for res in executor.run(todo):
                 n_ok = 0
                 for e, r in zip(res.episodes, res.results):
@@ -565,7 +590,7 @@ def _plan(reg, rs, setups, executor, progress, outcome: StudyOutcome, version: s
         release_runs(reg, [u.run_id for u in units], "pending")
         raise Interrupted(
             f"interrupted after committing {outcome.episodes_planned} episode(s) in {outcome.cells_planned} cell(s); "
-            "rerun the same `mbq study run` to resume with the missing ones"
+            f"{rerun}"
         ) from None
     except BaseException as e:
         release_runs(reg, [u.run_id for u in units], "failed", f"{type(e).__name__}: {e}")

@@ -1,0 +1,123 @@
+"""Time estimates before planning starts, from the throughput this registry has measured.
+
+One estimator for every command that prints one (`mbq plan`, `mbq study show`). It takes the run
+summaries a registry returns (`Registry.run_summaries()`: each run's budget, model and variant hash,
+episodes stored and their mean planning seconds per episode) and answers, for a cell (budget, and
+where known model and variant), how many seconds one episode takes, from the closest measurement:
+
+1. episodes stored at the same budget, model and variant;
+2. at the same budget and model (any variant);
+3. at the same budget (any model);
+4. a rough estimate when nothing was planned at this budget: the seconds per episode of another
+   budget, scaled by the planner work per episode of the two budgets (max_iter x opt_steps x samples x
+   goal_H predictor steps, all MPC iterations run: an upper bound where the oracle stops early).
+   Only budgets whose settings are known (built-in names, or those passed in) can be scaled from.
+
+None when the registry has planned nothing usable: then `mbq bench` measures this machine.
+
+The figures are per-episode planning seconds of this registry's machine(s), in one process; they
+do not know about the load of the machine now.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Iterable, Mapping
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """Seconds per episode for one cell, and what they come from."""
+
+    seconds_per_episode: float
+    n_measured: int  # stored episodes the figure is the mean of
+    basis: str  # e.g. "same budget, model and variant"
+    rough: bool = False  # True: scaled from another budget
+
+    def describe(self) -> str:
+        what = f"mean of {self.n_measured:,} episode{'' if self.n_measured == 1 else 's'} stored, {self.basis}"
+        return f"rough estimate: {what}" if self.rough else what
+
+
+def planner_work(budget: Any) -> int:
+    """Predictor steps one episode may take under `budget` (all MPC iterations run)."""
+    return int(budget.max_iter) * int(budget.opt_steps) * int(budget.samples) * int(budget.goal_H)
+
+
+def _mean(rows: list[Any]) -> tuple[float, int] | None:
+    n = sum(r.n_done for r in rows)
+    if not n:
+        return None
+    return sum(r.mean_wall_time_s * r.n_done for r in rows) / n, n
+
+
+def estimate_cell(
+    summaries: Iterable[Any],
+    budget: Any,
+    *,
+    model_hash: str | None = None,
+    variant_hash: str | None = None,
+    budgets: Mapping[str, Any] | None = None,
+) -> Estimate | None:
+    """Seconds per episode of one cell (see the module docstring for the order of the fallbacks).
+
+    summaries: RunSummary-like rows (budget, model_hash, variant_hash, n_done, mean_wall_time_s).
+    budget: the cell's mbq.plan.Budget. budgets: settings of other budget names to scale from (user
+    budgets); built-in names are known anyway.
+    """
+    rows = [r for r in summaries if r.n_done and r.mean_wall_time_s is not None]
+    same = [r for r in rows if r.budget == budget.name]
+    steps = []
+    if model_hash is not None and variant_hash is not None:
+        steps.append(("same budget, model and variant",
+                      [r for r in same if r.model_hash == model_hash and r.variant_hash == variant_hash]))
+    if model_hash is not None:
+        steps.append(("same budget and model, other variants", [r for r in same if r.model_hash == model_hash]))
+    steps.append(("same budget" + (", other models" if model_hash is not None else ""), same))
+    for basis, subset in steps:
+        m = _mean(subset)
+        if m is not None:
+            return Estimate(m[0], m[1], basis)
+    return _scaled(rows, budget, model_hash, budgets or {})
+
+
+def _scaled(rows: list[Any], budget: Any, model_hash: str | None, budgets: Mapping[str, Any]) -> Estimate | None:
+    from mbq.errors import MbqError  # noqa: PLC0415
+    from mbq.plan import get_budget  # noqa: PLC0415
+
+    work = planner_work(budget)
+    by_budget: dict[str, list[Any]] = {}
+    for r in rows:
+        by_budget.setdefault(r.budget, []).append(r)
+    best: tuple[int, str, float, int] | None = None  # (n, name, s/ep scaled, n)
+    for name, rs in sorted(by_budget.items()):
+        other = budgets.get(name)
+        if other is None:
+            try:
+                other = get_budget(name)
+            except MbqError:
+                continue  # a user budget whose settings are not known here
+        mine = [r for r in rs if r.model_hash == model_hash] or rs
+        m = _mean(mine)
+        if m is None or not planner_work(other):
+            continue
+        scaled = m[0] * work / planner_work(other)
+        if best is None or m[1] > best[0]:
+            best = (m[1], name, scaled, m[1])
+    if best is None:
+        return None
+    _, name, s_ep, n = best
+    return Estimate(s_ep, n, f"at budget {name}, scaled by the planner work per episode "
+                             "(max_iter x opt_steps x samples x goal_H; an upper bound)", rough=True)
+
+
+def duration(s: float) -> str:
+    """12 s, 3.5 min, 2.1 h."""
+    return f"{s:.0f} s" if s < 120 else f"{s / 60:.1f} min" if s < 7200 else f"{s / 3600:.1f} h"
+
+
+NO_ESTIMATE = ("no time estimate: this registry has no planned episodes to measure from "
+               "(`mbq bench` measures this machine's planning speed)")
+
+
+__all__ = ["Estimate", "NO_ESTIMATE", "duration", "estimate_cell", "planner_work"]
