@@ -541,10 +541,11 @@ def test_an_early_ctrl_c_is_one_line_and_exit_1(cli_home, tmp_path_factory, whic
     finally:
         if p.poll() is None:
             p.kill()
-    # Before mbq.entry.main has installed mbq's handler (interpreter start-up, site, the import of
-    # mbq.entry itself: tens of milliseconds, more under load) Python's own Ctrl-C handling applies.
+    # Before the first statement of mbq.entry has installed mbq's handler (interpreter start-up, site,
+    # the console script's first lines: tens of milliseconds, more under load) Python's own Ctrl-C
+    # handling applies; any traceback that passes through mbq.entry is mbq's and fails the test.
     before_mbq = "Fatal Python error: init_import_site" in err or (
-        "Traceback" in err and not re.search(r'entry\.py", line \d+, in main', err))
+        "Traceback" in err and not re.search(r'mbq[/\\]entry\.py"', err))
     assume(not before_mbq)
     assert p.returncode in (0, 1), (EARLY[which], delay, p.returncode, err)
     assert "Traceback" not in err and "KeyboardInterrupt" not in err, err

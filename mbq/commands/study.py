@@ -72,7 +72,12 @@ def _resolve(study: str, db: Path, *, write: bool):
 
 @study_app.command("show")
 def study_show(study: StudyArg, out: OutOpt = None, db: DbOption = DEFAULT_DB) -> None:
-    """Print the study's plan: budgets, cells (equal configurations collapsed), episodes and which are stored."""
+    """Print the study's plan: budgets, cells (equal configurations collapsed), episodes, which are stored, and a time estimate.
+
+    The estimate covers the episodes not yet stored, from this registry's measured seconds per episode
+    (same budget, model and variant where stored; the fallbacks are in mbq/estimate.py), in one
+    process and spread over the default workers.
+    """
     from mbq.study.runner import study_status
 
     spec, rs, reg = _resolve(study, db, write=False)
