@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import re
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Optional
 
 import typer
 from rich import box
@@ -121,17 +121,43 @@ def quantize(
     list_layers: Annotated[
         bool, typer.Option("--list-layers", help="Print every Linear layer with group, shape and bits; write nothing.")
     ] = False,
+    calib_episodes: Annotated[
+        Optional[int], typer.Option(
+            "--calib-episodes", min=1, max=256, show_default=False,
+            help="GPTQ/AWQ only: planning problems the calibration data is drawn from (default 8). Another "
+                 "recipe is another variant: new hash, its own artifact and registry entry, named "
+                 "<variant>-calib<N>-seed<S>. Refused for rtn, hqq and w8a8 (no calibration data).")
+    ] = None,
+    calib_seed: Annotated[
+        Optional[int], typer.Option(
+            "--calib-seed", min=0, show_default=False,
+            help="GPTQ/AWQ only: seed of the calibration problems and action samples (default 0); as --calib-episodes.")
+    ] = None,
     db: DbOption = DEFAULT_DB,
 ) -> None:
-    """Quantize the model under VARIANT and write the packed artifact (safetensors + JSON)."""
+    """Quantize the model under VARIANT and write the packed artifact (safetensors + JSON).
+
+    The variant is recorded in the --db registry with its sizes and artifact folder, and the folder
+    also gets `bitmap.toml`, a bit-map file of exactly this variant, so `mbq plan --variant
+    <folder>/bitmap.toml` plans it (needed for a calibration recipe other than the default one).
+    """
     from mbq.quant import resolve_variant, size_report, write_artifact
+    from mbq.quant.calib import with_recipe
     from mbq.quant.groups import all_linears, group_of
+    from mbq.quant.variants import bitmap_file_text
 
     _check_name(variant)
+    recipe = calib_episodes is not None or calib_seed is not None
+    if list_layers and recipe:
+        raise ConfigError("--calib-episodes and --calib-seed choose how a variant is quantized; --list-layers "
+                          "quantizes nothing")
     if not list_layers:  # before the model is loaded: the default folder's parents are known already
         check_writable_dir(out if out is not None else db.parent / f"{db.stem}-artifacts" / "variants")
+        _check_registry_writable(db)
     net, label = _load(model, allow_preset=list_layers, db=db)
     rv = resolve_variant(variant, net)
+    if recipe:
+        rv = with_recipe(rv, calib_episodes, calib_seed)
     if list_layers:
         t = Table(title=f"{rv.name} [{rv.short_hash}] on {label}")
         for c in ("layer", "group", "shape (O x I)", "bits"):
@@ -147,10 +173,53 @@ def quantize(
             (getattr(net, "info", None) or {}).get("weight_hash")}
     with console.status(f"quantizing {rv.name} ..."):
         info = write_artifact(net, rv, folder, extra_meta=meta)
+    (folder / "bitmap.toml").write_text(bitmap_file_text(rv), encoding="utf-8")
     rep = size_report(net, rv, disk_bytes=info.disk_bytes)
+    _record(db, model, net, rv, rep, info.disk_bytes, folder)
     console.print(_size_table(rep, f"{rv.name}  [{rv.short_hash}]  family {rv.family}, method {rv.method}"))
+    if rv.method in ("gptq", "awq"):
+        o = rv.options
+        console.print(f"calibration recipe: {o['calib_episodes']} episodes, seed {o['calib_seed']} (part of the hash)")
     console.print(f"wrote {folder}  ({info.disk_bytes:,} bytes on disk: weights {info.weights_bytes:,}, "
-                  f"sha256 {info.sha256[:16]}...)")
+                  f"sha256 {info.sha256[:16]}...); recorded in {db}; plan it with "
+                  f"`mbq plan --variant {folder / 'bitmap.toml'}`" + ("" if rv.source != "named" or recipe else
+                                                                     f" or `--variant {rv.name}`"))
+
+
+def _check_registry_writable(db: Path) -> None:
+    """The registry quantize records into must be writable (checked before any work)."""
+    from mbq.db import open_registry
+
+    open_registry(db).close()
+
+
+def _record(db: Path, ref: str, net, rv, rep, disk_bytes: int, folder: Path) -> None:
+    """Record the model, the variant (by content hash) and its sizes and artifact folder in the registry."""
+    from mbq.db import open_registry
+    from mbq.model import default_model_path
+
+    info = getattr(net, "info", None) or {}
+    whash = info.get("weight_hash")
+    if not whash:
+        from mbq.model import weight_hash
+
+        whash = weight_hash(net.state_dict())
+    if ref == "default":
+        name, path = "default", str(default_model_path())
+    elif Path(ref).exists():
+        p = Path(ref).resolve()
+        p = p.parent if p.is_file() else p
+        name, path = p.name, str(p)
+    else:  # a name recorded in the registry
+        name, path = ref, _registry_models(db).get(ref)
+    with open_registry(db) as reg:
+        mid = reg.upsert_model(name, whash, path, info.get("config"))
+        vid = reg.upsert_variant(rv.content_hash, rv.name, bitmap=dict(rv.bitmap), method=rv.method,
+                                 options=dict(rv.options), family=rv.family, encoder_bits=rv.encoder_bits,
+                                 predictor_bits=rv.predictor_bits, retention_pct=rv.retention_pct,
+                                 retention_order=rv.retention_order, config=rv.to_dict())
+        reg.set_variant_size(vid, mid, size_mib=rep.total_mib, groups={g: rep.mib(g) for g in rep.groups},
+                             disk_bytes=disk_bytes, artifact_path=str(folder))
 
 
 variants_app = typer.Typer(help="Named quantization variants and bit maps.", no_args_is_help=True)

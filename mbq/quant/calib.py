@@ -81,6 +81,37 @@ class CalibData:
     actions: torch.Tensor
 
 
+CALIBRATED_METHODS = ("gptq", "awq")  # the methods that draw calibration data (RTN and HQQ need none)
+
+
+def with_recipe(resolved: Any, episodes: int | None = None, seed: int | None = None) -> Any:
+    """`resolved` (a ResolvedVariant of a calibrated method) with its calibration recipe replaced.
+
+    None keeps that part of the recipe. Another recipe is another variant: its content hash changes,
+    and its display name gains `-calib<episodes>-seed<seed>` (the default recipe keeps the plain name,
+    so it stays the named variant it was). ConfigError for a method that takes no calibration data.
+    """
+    import dataclasses  # noqa: PLC0415
+
+    if resolved.method not in CALIBRATED_METHODS:
+        raise ConfigError(
+            f"{resolved.name} uses method {resolved.method}, which needs no calibration data, so --calib-episodes "
+            f"and --calib-seed do not apply; they choose the recipe of the calibrated methods "
+            f"({', '.join(CALIBRATED_METHODS)}: a _gptq or _awq name, or [method] name = \"gptq\" in a bit map)"
+        )
+    opts = dict(resolved.options)
+    old = CalibRecipe.from_options(opts)
+    new = CalibRecipe(old.episodes if episodes is None else int(episodes), old.seed if seed is None else int(seed))
+    if new == old:
+        return resolved
+    opts.update(calib_episodes=new.episodes, calib_seed=new.seed)
+    base = resolved.name
+    for d in (DEFAULT_CALIB_EPISODES, old.episodes):  # a name made here before: rename from its root
+        base = base.split(f"-calib{d}-seed")[0]
+    name = base if new == CalibRecipe() else f"{base}-calib{new.episodes}-seed{new.seed}"
+    return dataclasses.replace(resolved, name=name, options=opts, content_hash="")
+
+
 def collect(model: nn.Module, recipe: CalibRecipe) -> CalibData:
     """Draw the calibration data of `recipe` for `model` (a WorldModelNet: img_size, frameskip,
     action_dim, denormalize_actions). Deterministic for (recipe, model's normalisation)."""

@@ -548,6 +548,19 @@ def resolve_bitmap(spec: BitmapSpec, model: nn.Module, source: str = "custom") -
     )
 
 
+def bitmap_file_text(rv: ResolvedVariant) -> str:
+    """A bit-map TOML file that resolves to `rv` again (the same content hash) on the same model:
+    every layer by its exact name, the method and every option that is set."""
+    def val(v: Any) -> str:
+        return "true" if v is True else "false" if v is False else repr(v) if isinstance(v, float) else str(v)
+
+    lines = [f"name = {json.dumps(rv.name)}", "default = 32", f"rest_bits = {rv.rest_bits}", "", "[bits]"]
+    lines += [f"{json.dumps(n)} = {b}" for n, b in rv.bitmap.items()]
+    lines += ["", "[method]", f"name = {json.dumps(rv.method)}"]
+    lines += [f"{k} = {val(v)}" for k, v in rv.options.items() if v is not None]
+    return "\n".join(lines) + "\n"
+
+
 def _looks_like_path(spec: str) -> bool:
     return spec.lower().endswith((".toml", ".json")) or "/" in spec or "\\" in spec
 
