@@ -54,7 +54,7 @@ def model_weight_hash(model: nn.Module) -> str:
 
 def sensitivity_for(reg: Registry | None, model: nn.Module, model_name: str, model_path: str | None,
                     settings: SensitivitySettings, *,
-                    progress: Callable[[str], None] | None = None) -> tuple[SensitivityResult, bool]:
+                    progress: Callable[[int, int, str], None] | None = None) -> tuple[SensitivityResult, bool]:
     """(SensitivityResult, True if it was read from the registry). reg may be None (measure only)."""
     from mbq.quant.sensitivity import measure_sensitivity, result_from_dict  # noqa: PLC0415
 
@@ -104,7 +104,7 @@ def write_allocation(folder: Path, model: nn.Module, alloc: Allocation, name: st
 def resolve_allocation_name(name: str, model: nn.Module, reg: Registry | None, folder: Path, *,
                             model_name: str = "default", model_path: str | None = None,
                             settings: SensitivitySettings | None = None,
-                            progress: Callable[[str], None] | None = None) -> Path:
+                            progress: Callable[[int, int, str], None] | None = None) -> Path:
     """The bit-map file of a study's `alloc_<objective>_at_<variant>` name (see the module docstring)."""
     from mbq.quant import resolve_variant, size_report  # noqa: PLC0415
     from mbq.quant.allocate import allocate  # noqa: PLC0415
