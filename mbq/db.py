@@ -207,6 +207,11 @@ class EpisodeRow(SQLModel, table=True):
     # episode's CEM noise seed; NULL for episodes stored before migration 5 ("not recorded").
     actions: bytes | None = None
     noise_seed: int | None = Field(default=None, sa_column=sa.Column(sa.BigInteger, nullable=True))
+    # The world's registered name and the whole final state as a JSON list (migration 8,
+    # "episode_final_state_json", which fills both for older episodes from their goal set's env and
+    # final_x/final_y); final_x/final_y stay its first two numbers (the Wall's dot, PushT's agent).
+    task: str | None = None
+    final_state_json: str | None = None
 
 
 def pack_actions(actions: Any) -> bytes:
@@ -584,6 +589,32 @@ CREATE TABLE sensitivities (
 """
 
 
+_M8_EPISODE_FINAL_STATE_SQL = """
+ALTER TABLE episodes ADD COLUMN task TEXT;
+ALTER TABLE episodes ADD COLUMN final_state_json TEXT
+"""
+
+
+def _m8_episode_final_state_json(conn: sqlite3.Connection) -> None:
+    """Episodes get the world's name and their whole final state as JSON (frozen; never edit).
+
+    Existing episodes are filled from their goal set's env and from (final_x, final_y), which held the
+    whole final state of every world planned before this migration (the Wall's). The JSON is written
+    by Python (repr of each float), so a state read back is bit for bit the stored columns.
+    """
+    for stmt in _split_sql(_M8_EPISODE_FINAL_STATE_SQL):
+        conn.execute(stmt)
+    conn.execute(
+        "UPDATE episodes SET task = (SELECT goal_sets.env FROM goals JOIN goal_sets ON goal_sets.id = goals.goal_set_id"
+        " WHERE goals.id = episodes.goal_id)"
+    )
+    rows = conn.execute("SELECT id, final_x, final_y FROM episodes WHERE final_x IS NOT NULL AND final_y IS NOT NULL").fetchall()
+    conn.executemany(
+        "UPDATE episodes SET final_state_json = ? WHERE id = ?",
+        [(_json([float(x), float(y)]), i) for i, x, y in rows],
+    )
+
+
 # (version, name, SQL script or a function of the raw connection). Version i is reached by applying
 # migrations 1..i in order, all pending ones in one transaction.
 MIGRATIONS: tuple[tuple[int, str, Any], ...] = (
@@ -594,6 +625,7 @@ MIGRATIONS: tuple[tuple[int, str, Any], ...] = (
     (5, "episode_actions", _M5_EPISODE_ACTIONS),
     (6, "goal_states_json", _M6_GOAL_STATES_JSON),
     (7, "sensitivities", _M7_SENSITIVITIES),
+    (8, "episode_final_state_json", _m8_episode_final_state_json),
 )
 SCHEMA_VERSION = MIGRATIONS[-1][0]
 
@@ -1274,11 +1306,17 @@ class Registry:
         signals: dict[str, float] | None = None,
         actions: Any = None,
         noise_seed: int | None = None,
+        task: str | None = None,
+        final_state: Sequence[float] | None = None,
     ) -> int:
         """Insert one finished episode and its signals in one transaction (DuplicateError if stored).
 
-        actions: the executed raw env actions, (env_steps, 2), stored exactly (float64); None = not recorded.
+        actions: the executed raw env actions, (env_steps, action_dim), stored exactly (float64); None = not
+        recorded. task: the world's name; final_state: the whole final state (its first two numbers also
+        go to final_x/final_y when final_xy is not given).
         """
+        if final_xy is None and final_state is not None:
+            final_xy = tuple(final_state)[:2]
         with self.session() as s:
             run = s.get(RunRow, run_id)
             row = EpisodeRow(
@@ -1297,6 +1335,8 @@ class Registry:
                 attempt=run.attempt if run else 0,
                 actions=None if actions is None else pack_actions(actions),
                 noise_seed=None if noise_seed is None else int(noise_seed),
+                task=task,
+                final_state_json=None if final_state is None else _json([float(v) for v in final_state]),
             )
             s.add(row)
             s.flush()

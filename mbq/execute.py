@@ -44,7 +44,8 @@ import numpy as np
 
 from mbq import __version__, interrupt
 from mbq.db import DuplicateError, GoalRow, Registry
-from mbq.errors import InputError, Interrupted, RegistryError, UnknownNameError
+from mbq.errors import ConfigError, InputError, Interrupted, RegistryError, UnknownNameError
+from mbq.records import EpisodeTask
 
 DEFAULT_GOAL_SET = "wall"
 GOAL_SAMPLER = "mbq.env.sample_start_goal(numpy.random.default_rng([seed, episode]), layout)"
@@ -94,59 +95,46 @@ def layout_dict(layout: Any = None) -> dict[str, int]:
 
 
 def draw_goals(seeds: Iterable[int], episodes: Iterable[int], layout: Any = None) -> list[dict[str, Any]]:
-    """Start and goal states for every (seed, episode): see the module docstring for the keying.
+    """Wall start and goal states for every (seed, episode): `task_goals("wall", ...)` (see the module
+    docstring for the keying); layout: anything `mbq.env.Layout.parse` takes (None = the fixed layout)."""
+    return task_goals("wall", seeds, episodes, layout)
 
-    layout: anything `mbq.env.Layout.parse` takes (None = the fixed layout).
-    Returns dicts with seed, episode, start_x, start_y, goal_x, goal_y, layout, init_dist.
+
+def draw_pusht_goals(seeds: Iterable[int], episodes: Iterable[int]) -> list[dict[str, Any]]:
+    """PushT start and goal states for every (seed, episode): `task_goals("pusht", ...)`, with the full
+    7-number states as start_state and goal_state and init_dist the original's state_dist."""
+    return task_goals("pusht", seeds, episodes)
+
+
+def task_goals(env: str, seeds: Iterable[int], episodes: Iterable[int], params: Any = None) -> list[dict[str, Any]]:
+    """Start and goal states of world `env` for every (seed, episode) (`mbq.env.base.draw_goal`).
+
+    Returns dicts as `Registry.add_goals` takes them: seed, episode, start_x, start_y, goal_x, goal_y
+    (the states' first two numbers), layout (the task parameters' JSON form), init_dist (the task's
+    distance), and, for states longer than (x, y), the whole states as start_state and goal_state.
     """
-    from mbq.env import Layout, sample_start_goal
+    from mbq.env import get_task
+    from mbq.env.base import draw_goal
 
-    lay = Layout.parse(layout)
-    stored = lay.as_dict()
+    task = get_task(env)
+    params = task.parse_params(params)
+    stored = task.params_json(params)
+    full = len(task.state_names) > 2
     out = []
     for s in seeds:
         for e in episodes:
             if s < 0 or e < 0:
                 raise InputError(f"seeds and episodes must be >= 0 (got seed {s}, episode {e})")
-            start, goal = sample_start_goal(np.random.default_rng([s, e]), lay)
+            start, goal = draw_goal(task, int(s), int(e), params)
             start, goal = np.asarray(start, dtype=float), np.asarray(goal, dtype=float)
-            out.append(
-                dict(
-                    seed=int(s),
-                    episode=int(e),
-                    start_x=float(start[0]),
-                    start_y=float(start[1]),
-                    goal_x=float(goal[0]),
-                    goal_y=float(goal[1]),
-                    layout=stored,
-                    init_dist=float(np.linalg.norm(goal - start)),
-                )
+            g = dict(
+                seed=int(s), episode=int(e), start_x=float(start[0]), start_y=float(start[1]),
+                goal_x=float(goal[0]), goal_y=float(goal[1]), layout=stored,
+                init_dist=float(task.distance(start, goal)),
             )
-    return out
-
-
-def draw_pusht_goals(seeds: Iterable[int], episodes: Iterable[int]) -> list[dict[str, Any]]:
-    """PushT start and goal states for every (seed, episode) (mbq.env.pusht_data.draw_goal).
-
-    Returns dicts as `draw_goals` does, with start_x, start_y, goal_x, goal_y = the agent's position,
-    the full 7-number states as start_state and goal_state, layout {} and init_dist = the 7-number
-    state distance (the original's state_dist).
-    """
-    from mbq.env.pusht import state_dist
-    from mbq.env.pusht_data import draw_goal
-
-    out = []
-    for s in seeds:
-        for e in episodes:
-            g = draw_goal(int(s), int(e))
-            start, goal = g["start"], g["goal"]
-            out.append(
-                dict(
-                    seed=int(s), episode=int(e), start_x=float(start[0]), start_y=float(start[1]),
-                    goal_x=float(goal[0]), goal_y=float(goal[1]), layout={}, init_dist=float(state_dist(start, goal)),
-                    start_state=[float(v) for v in start], goal_state=[float(v) for v in goal],
-                )
-            )
+            if full:
+                g.update(start_state=[float(v) for v in start], goal_state=[float(v) for v in goal])
+            out.append(g)
     return out
 
 
@@ -155,66 +143,59 @@ def ensure_goals(
     name: str,
     seeds: Sequence[int],
     n_episodes: int,
-    env: str = "wall",
+    env: str | None = None,
     layout: dict | None = None,
     progress: Callable[[int, int], None] | None = None,
 ) -> tuple[int, int]:
     """Make sure goal set `name` has episodes 0..n_episodes-1 for every seed; returns (added, existing).
 
-    A new Wall goal set takes `layout` (default: the fixed Wall layout); an existing one keeps its own.
-    PushT goal sets have no layout.
+    env: the world (a registered task name); None = the goal set's own, or the Wall for a new one.
+    A new goal set takes `layout` (the task's parameters; default: the task's default, e.g. the fixed
+    Wall layout); an existing one keeps its own. Worlds without parameters (PushT) refuse a layout.
     At most MAX_GOALS goals per request (seeds x episodes), so a typo cannot fill the disk. New goals
     are drawn and committed in chunks of GOAL_CHUNK, each chunk reported as progress(done, total).
     """
-    if env not in GOAL_ENVS:
-        raise UnknownNameError("env", env, list(GOAL_ENVS))
+    from mbq.env import get_task, task_names
+    from mbq.env.base import goal_sampler
+
+    known = reg.goal_set(name)
+    env = env if env is not None else (known.env if known is not None else "wall")
+    if env not in task_names():
+        raise UnknownNameError("env", env, task_names())
     if n_episodes < 1:
         raise InputError(f"--episodes must be at least 1 (got {n_episodes})")
     check_goal_count(len(seeds), n_episodes)
-    known = reg.goal_set(name)
     if known is not None and known.env != env:
-        raise InputError(
-            f"goal set {name!r} holds {known.env} goals, not {env} ones"
-            + ("; `mbq plan` and `mbq study run` plan Wall goal sets only so far" if env == "wall" else "")
-        )
-    if env == "pusht":
-        if layout is not None:
-            raise InputError("PushT has no layout; drop --layout")
-        gs = reg.goal_set(name)
-        have = {(g.seed, g.episode) for g in reg.goals(name)} if gs is not None else set()
-        missing = [(s, e) for s in seeds for e in range(n_episodes) if (s, e) not in have]
-        added = 0
-        if progress is not None:
-            progress(0, len(missing))
-        for i in range(0, max(len(missing), 1), GOAL_CHUNK):
-            chunk = missing[i : i + GOAL_CHUNK]
-            n, _ = reg.add_goals(name, env, {}, PUSHT_GOAL_SAMPLER, [g for s, e in chunk for g in draw_pusht_goals([s], [e])])
-            added += n
-            if progress is not None:
-                progress(i + len(chunk), len(missing))
-        return added, len(seeds) * n_episodes - added
-    gs = reg.goal_set(name)
-    if gs is not None:
-        stored = json.loads(gs.layout_json)
-        if layout is not None and layout_dict(layout) != stored:
+        raise InputError(f"goal set {name!r} holds {known.env} goals, not {env} ones")
+    task = get_task(env)
+    if layout is not None and task.params_json(task.default_params()) == {}:
+        raise InputError(f"{env} has no layout; drop --layout")
+    sampler = GOAL_SAMPLER if env == "wall" else goal_sampler(task)  # the Wall's words, as stored before
+    if known is not None:
+        stored = json.loads(known.layout_json)
+        if layout is not None and task.params_json(layout) != stored:
             raise InputError(
-                f"goal set {name!r} has layout W={stored['W']}, D={stored['D']}; give another --name for another layout"
+                f"goal set {name!r} has layout {_layout_words(stored)}; give another --name for another layout"
             )
         layout = stored
-    layout = layout_dict(layout)
-    have = {(g.seed, g.episode) for g in reg.goals(name)} if gs is not None else set()
+    params_json = task.params_json(layout)
+    have = {(g.seed, g.episode) for g in reg.goals(name)} if known is not None else set()
     missing = [(s, e) for s in seeds for e in range(n_episodes) if (s, e) not in have]
     added = 0
     if progress is not None:
         progress(0, len(missing))
     for i in range(0, max(len(missing), 1), GOAL_CHUNK):
         chunk = missing[i : i + GOAL_CHUNK]
-        rows = [g for s, e in chunk for g in draw_goals([s], [e], layout)]
-        n, _ = reg.add_goals(name, env, layout, GOAL_SAMPLER, rows)  # also creates the goal set when new
+        rows = [g for s, e in chunk for g in task_goals(env, [s], [e], params_json)]
+        n, _ = reg.add_goals(name, env, params_json, sampler, rows)  # also creates the goal set when new
         added += n
         if progress is not None:
             progress(i + len(chunk), len(missing))
     return added, len(seeds) * n_episodes - added
+
+
+def _layout_words(stored: dict) -> str:
+    return f"W={stored['W']}, D={stored['D']}" if set(stored) == {"W", "D"} else json.dumps(stored, sort_keys=True)
 
 
 def _n(n: int, word: str) -> str:
@@ -236,39 +217,24 @@ def check_goal_count(n_seeds: int, n_episodes: int) -> None:
 # ----------------------------------------------------------------------------------------------------
 
 
-@dataclass(frozen=True)
-class EpisodeTask:
-    """One paired episode to plan and where its result goes (run, goal, index)."""
+def goal_states(g: GoalRow) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """A stored goal's (start, goal) states: the whole states where the goal set stores them (worlds
+    whose state is more than (x, y)), else (start_x, start_y) and (goal_x, goal_y)."""
+    start = tuple(float(v) for v in json.loads(g.start_json)) if g.start_json else (g.start_x, g.start_y)
+    goal = tuple(float(v) for v in json.loads(g.goal_json)) if g.goal_json else (g.goal_x, g.goal_y)
+    return start, goal
 
-    run_id: int
-    goal_id: int
-    seed: int
-    episode: int
-    start: tuple[float, float]
-    goal: tuple[float, float]
-    wall_x: int
-    door_y: int
-    noise_seed: int
 
-    @classmethod
-    def of(cls, run_id: int, goal_set: str, g: GoalRow, noise_rep: int = 0) -> "EpisodeTask":
-        """The task of a stored goal within a run; its CEM noise is keyed by (goal set, seed, episode, rep)."""
-        from mbq.plan import episode_noise_seed
+def episode_task(run_id: int, goal_set: str, task: str, g: GoalRow, noise_rep: int = 0) -> EpisodeTask:
+    """The task of a stored goal within a run of world `task`; its CEM noise is keyed by (goal set, seed,
+    episode, rep)."""
+    from mbq.plan import episode_noise_seed
 
-        lay = json.loads(g.layout_json)
-        return cls(
-            run_id=run_id, goal_id=g.id, seed=g.seed, episode=g.episode, start=(g.start_x, g.start_y),
-            goal=(g.goal_x, g.goal_y), wall_x=lay["W"], door_y=lay["D"],
-            noise_seed=episode_noise_seed(goal_set, g.seed, g.episode, noise_rep),
-        )
-
-    def spec(self):
-        from mbq.plan import EpisodeSpec
-
-        return EpisodeSpec(
-            start=np.array(self.start), goal=np.array(self.goal), wall_x=self.wall_x, door_y=self.door_y,
-            noise_seed=self.noise_seed,
-        )
+    start, goal = goal_states(g)
+    return EpisodeTask(
+        run_id=run_id, goal_id=g.id, seed=g.seed, episode=g.episode, task=task, start=start, goal=goal,
+        params_json=g.layout_json or "{}", noise_seed=episode_noise_seed(goal_set, g.seed, g.episode, noise_rep),
+    )
 
 
 @dataclass
@@ -296,16 +262,33 @@ class PlanSetup:
     work: list[VariantWork]
     run_ids: dict[tuple[int, int, int], int]  # (variant_id, seed, noise rep) -> run id
     notes: list[str] = field(default_factory=list)
+    task: str = "wall"  # the goal set's world
+    model_path: str | None = None  # the checkpoint folder the model was loaded from
+    weight_hash: str = ""
 
     @property
     def n_tasks(self) -> int:
         return sum(len(w.tasks) for w in self.work)
 
 
-def resolve_model(reg: Registry, ref: str) -> tuple[Any, str, str | None]:
-    """Load a model: a name recorded in the registry (its checkpoint path), 'default', or a checkpoint path.
+def shipped_model_path(name: str) -> Path | None:
+    """The folder of a model shipped with mbq under mbq/assets/<name> ('default', 'pusht'), if present."""
+    from importlib import resources
 
-    Returns (model, name to record, path).
+    if not name or "/" in name or "\\" in name or name.startswith("."):
+        return None
+    folder = Path(str(resources.files("mbq") / "assets" / name))
+    return folder if (folder / "model.json").exists() else None
+
+
+SHIPPED_MODELS = ("default", "pusht")  # names `--model` resolves to mbq/assets/<name>
+
+
+def resolve_model(reg: Registry, ref: str) -> tuple[Any, str, str | None]:
+    """Load a model: a name recorded in the registry (its checkpoint path), a shipped model ('default',
+    'pusht': mbq/assets/<name>), or a checkpoint path.
+
+    Returns (model, name to record, path). A shipped name whose folder is missing is one clear error.
     """
     from mbq.model import default_model_path, load_model
 
@@ -315,12 +298,38 @@ def resolve_model(reg: Registry, ref: str) -> tuple[Any, str, str | None]:
         known = reg.model_paths()
         if ref in known:
             return load_model(known[ref]), ref, known[ref]
+        shipped = shipped_model_path(ref)
+        if shipped is not None:
+            return load_model(shipped), ref, str(shipped)
+        if ref in SHIPPED_MODELS:
+            raise UnknownNameError(
+                "model", ref, ["default", *sorted(known)],
+                f"the shipped model {ref!r} is not in this installation (no mbq/assets/{ref}/model.json); "
+                "train one with `mbq train` and pass its checkpoint folder",
+            )
         raise UnknownNameError(
             "model", ref, ["default", *sorted(known)], "or a checkpoint folder / model.json written by `mbq train`"
         )
     path = Path(ref).resolve()
     folder = path.parent if path.is_file() else path  # a checkpoint folder, or its model.json
     return load_model(path), folder.name, str(folder)
+
+
+def check_model_fits(model: Any, task_name: str) -> None:
+    """ConfigError when a model cannot plan world `task_name`: its proprio or action width is not the
+    task's (a Wall model asked to plan PushT goals, say)."""
+    from mbq.env import get_task
+
+    task = get_task(task_name)
+    cfg = getattr(model, "config", None)
+    proprio = getattr(cfg, "proprio_dim", None)
+    action = getattr(cfg, "action_dim", getattr(model, "action_dim", None))
+    want_p, want_a = len(task.proprio_index), task.action_dim
+    if (proprio is not None and proprio != want_p) or (action is not None and action != want_a):
+        raise ConfigError(
+            f"the model takes proprio of {proprio} and actions of {action} numbers, but {task_name} has "
+            f"{want_p} and {want_a}: plan {task_name} goals with a model trained on {task_name}"
+        )
 
 
 def prepare_plan(
@@ -337,11 +346,12 @@ def prepare_plan(
 ) -> PlanSetup:
     """Resolve and record model, variants and budget; make goals; create runs; list missing episodes.
 
-    noise_reps K plans each goal K times, rep r with its own planner noise seed (rep 0: the usual one);
-    each rep is its own run, keyed by the rep.
+    The world is the goal set's (`goal_sets.env`; a new goal set is the Wall's). noise_reps K plans
+    each goal K times, rep r with its own planner noise seed (rep 0: the usual one); each rep is its
+    own run, keyed by the rep.
 
-    Everything that can be wrong with the request (unknown model or variant, bad bit-map file) is found
-    before the registry is written to.
+    Everything that can be wrong with the request (unknown model or variant, bad bit-map file, a
+    model of another world) is found before the registry is written to.
     """
     from mbq.quant import aliases_of, resolve_variant, size_report
 
@@ -349,12 +359,15 @@ def prepare_plan(
         raise InputError("give at least one --variant")
     seeds = sorted(set(int(s) for s in seeds))
     model, model_name, model_path = resolve_model(reg, model_ref)
+    known = reg.goal_set(goal_set)
+    task = known.env if known is not None else "wall"
+    check_model_fits(model, task)
     resolved = [(name, resolve_variant(name, model)) for name in variants]
 
     notes: list[str] = []
     for rid in reg.recover_stale_runs(grace_s):
         notes.append(f"run {rid}: recovered (its process stopped without finishing)")
-    added, _ = ensure_goals(reg, goal_set, seeds, n_episodes)
+    added, _ = ensure_goals(reg, goal_set, seeds, n_episodes, env=task)
     if added:
         notes.append(f"goal set {goal_set!r}: made {added} new goal{'' if added == 1 else 's'}")
     info = getattr(model, "info", None) or {}
@@ -370,7 +383,7 @@ def prepare_plan(
 
     work: list[VariantWork] = []
     by_hash: dict[str, VariantWork] = {}
-    run_ids: dict[tuple[int, int], int] = {}
+    run_ids: dict[tuple[int, int, int], int] = {}
     for name, rv in resolved:
         if rv.content_hash in by_hash:
             notes.append(f"{name} is the same configuration as {by_hash[rv.content_hash].name}: planned once")
@@ -415,10 +428,11 @@ def prepare_plan(
             # oracle_stop = "batch": the run's episodes are one oracle batch, so a resumed run plans
             # all of them again (same outcomes) and stores only the missing ones
             plan = range(n_episodes) if budget.oracle_stop == "batch" else todo
-            vw.tasks += [EpisodeTask.of(rid, goal_set, goals[(seed, e)], rep) for e in plan]
+            vw.tasks += [episode_task(rid, goal_set, task, goals[(seed, e)], rep) for e in plan]
     return PlanSetup(
         model=model, model_id=model_id, model_name=model_name, budget=budget, budget_id=budget_id,
         goal_set=goal_set, seeds=seeds, n_episodes=n_episodes, work=work, run_ids=run_ids, notes=notes,
+        task=task, model_path=model_path, weight_hash=whash,
     )
 
 
@@ -495,6 +509,7 @@ def compute_episodes(
 
 def commit_episode(reg: Registry, task: EpisodeTask, result: Any) -> bool:
     """Store one result; False when that episode is already stored (it is then left as it was)."""
+    full = getattr(result, "final_state_full", None) or getattr(result, "final_state", None)
     try:
         reg.record_episode(
             task.run_id,
@@ -511,6 +526,8 @@ def commit_episode(reg: Registry, task: EpisodeTask, result: Any) -> bool:
             signals=result.signals,
             actions=getattr(result, "actions", None),
             noise_seed=task.noise_seed,
+            task=task.task,
+            final_state=full,
         )
     except DuplicateError:
         return False
@@ -518,18 +535,20 @@ def commit_episode(reg: Registry, task: EpisodeTask, result: Any) -> bool:
 
 
 class Progress(Protocol):
-    """What `plan_cells` reports to (the CLI renders it with rich)."""
+    """What the planning loop reports to (`mbq plan` renders it with rich). Every method is optional:
+    the loop calls those a sink has (`mbq study run`'s sink has `unit_done` only)."""
 
-    def start(self, total: int) -> None: ...  # called again when the total shrinks
-    def variant(self, name: str, n_tasks: int) -> None: ...
-    def advance(self, task: EpisodeTask, result: Any) -> None: ...
+    def start(self, total: int) -> None: ...  # called again when the total changes
+    def variant(self, name: str, n_tasks: int) -> None: ...  # a variant's runs are about to be planned
+    def advance(self, task: EpisodeTask, result: Any) -> None: ...  # one episode finished (committed)
+    def unit_done(self, unit: Any, result: Any, n_ok: int) -> None: ...  # one run's work unit finished
 
 
 class Heartbeat:
     """Refreshes the heartbeat of the runs this process holds, from a daemon thread.
 
     Also the list of those runs: `add` after a claim, `discard` once a run is closed, `held()` for
-    `release_runs` when the process stops early. Any planner loop (plan_cells, a study runner) uses it.
+    `release_runs` when the process stops early.
     """
 
     def __init__(self, reg: Registry, every_s: float):
@@ -569,13 +588,171 @@ class Heartbeat:
 
 @dataclass
 class PlanOutcome:
-    """What `plan_cells` did."""
+    """What the planning loop did."""
 
     run_ids: list[int]  # every run of the requested cells
     planned: int = 0  # episodes planned and committed now
     planned_for_others: int = 0  # of those, episodes another process asked for (it raised a held run's target)
     skipped_busy: list[str] = field(default_factory=list)  # runs held by another live process
     notes: list[str] = field(default_factory=list)
+    units_done: int = 0  # work units (runs) finished
+    timings: list[tuple[Any, Any]] = field(default_factory=list)  # (WorkUnit, UnitResult) per finished unit
+
+
+def work_units(setup: PlanSetup, vw: VariantWork, tasks: Sequence[EpisodeTask] | None = None) -> list[Any]:
+    """One `WorkUnit` per run of a variant's tasks (plain data a worker plans without the registry)."""
+    from mbq.study.executors import WorkUnit
+
+    by_run: dict[int, list[EpisodeTask]] = {}
+    for t in (vw.tasks if tasks is None else tasks):
+        by_run.setdefault(t.run_id, []).append(t)
+    budget = setup.budget.to_dict()
+    return [
+        WorkUnit(
+            run_id=rid, label=f"{vw.name}/{setup.budget.name}/{ts[0].seed}", model_path=str(setup.model_path),
+            weight_hash=setup.weight_hash, variant_json=vw.resolved.to_json(), budget=budget,
+            episodes=tuple(sorted(ts, key=lambda t: t.episode)),
+        )
+        for rid, ts in by_run.items()
+    ]
+
+
+def plan_setups(
+    reg: Registry,
+    setups: Sequence[PlanSetup],
+    *,
+    executor: Any = None,
+    progress: Any = None,
+    grace_s: float = GRACE_S,
+    heartbeat_s: float = HEARTBEAT_S,
+    max_batch: int = MAX_BATCH,
+    resume_hint: str = "rerun the same command to plan the missing episodes",
+) -> PlanOutcome:
+    """THE planning loop of `mbq plan` and `mbq study run`: plan every task of `setups`, committing
+    each episode as it is stored, and leave every run closed (done, pending or failed).
+
+    executor: where episodes are computed (`mbq.study.executors`; None = this process, serially).
+    In this process a variant's runs are claimed just before they are planned (so concurrent sweeps
+    share the work) and its episodes are committed one by one as the planner finishes them; with
+    workers every run is claimed first and each run's episodes are committed when its unit returns.
+    Runs are claimed (state `running`, heartbeat every heartbeat_s from a background thread; a run
+    another live process holds is left to it), and once planned closed as `done` (complete) or back to
+    `pending`; a held run whose target another process raised meanwhile is planned up to it first.
+    On Ctrl-C the runs this process holds go back to `pending` and `Interrupted` is raised (what
+    finished is committed; resume_hint says how to resume); on any other error they are marked
+    `failed` and the error is re-raised, wrapped as an MbqError unless it is one.
+    """
+    from mbq.errors import MbqError
+    from mbq.study.executors import SerialExecutor, remember_model
+
+    executor = executor if executor is not None else SerialExecutor(max_batch=max_batch)
+    in_process = isinstance(executor, SerialExecutor)
+    outcome = PlanOutcome(run_ids=sorted({rid for st in setups for rid in st.run_ids.values()}))
+    for st in setups:
+        outcome.notes += [n for n in st.notes if n not in outcome.notes]
+        if in_process and st.model_path:
+            remember_model(st.model_path, st.weight_hash, st.model)  # the loaded model, not a second copy
+    version = code_version()
+    call = _caller(progress)
+    asked = {(t.run_id, t.episode) for st in setups for w in st.work for t in w.tasks}
+    committed: set[tuple[int, int]] = set()
+    tasks_of: dict[tuple[int, int], EpisodeTask] = {}
+    owner: dict[int, tuple[PlanSetup, VariantWork]] = {}
+    groups: list[list[tuple[PlanSetup, VariantWork]]] = []
+    seen: set[tuple[int, int]] = set()
+    for st in setups:
+        for vw in st.work:
+            # a run two setups share (a study's stages) is planned once, by the first that lists it
+            vw.tasks = [t for t in vw.tasks if (t.run_id, t.episode) not in seen and not seen.add((t.run_id, t.episode))]
+            if vw.tasks:
+                groups.append([(st, vw)])
+                for t in vw.tasks:
+                    owner.setdefault(t.run_id, (st, vw))
+    if not in_process and groups:
+        groups = [[g for grp in groups for g in grp]]  # workers: claim everything, plan it all at once
+    total = sum(len(vw.tasks) for grp in groups for _, vw in grp)
+    call("start", total)
+
+    def on_episode(task: EpisodeTask, result: Any) -> None:
+        key = (task.run_id, task.episode)
+        if key in committed:
+            return
+        committed.add(key)
+        with interrupt.deferred():  # a Ctrl-C waits until the episode is stored and counted
+            if commit_episode(reg, task, result):
+                outcome.planned += 1
+                outcome.planned_for_others += key not in asked
+        call("advance", task, result)
+        interrupt.check()  # a Ctrl-C that an earlier step swallowed stops here, after the commit
+
+    def run(units: list[Any]) -> None:
+        results = executor.run(units, on_episode=on_episode) if in_process else executor.run(units)
+        for res in results:
+            unit = next(u for u in units if u.run_id == res.run_id)
+            by_ep = {t.episode: t for t in unit.episodes}
+            for e, r in zip(res.episodes, res.results):
+                on_episode(by_ep[e], r)
+            outcome.units_done += 1
+            outcome.timings.append((unit, res))
+            call("unit_done", unit, res, sum(bool(r.success) for r in res.results))
+            interrupt.check()
+
+    beat = Heartbeat(reg, heartbeat_s)  # also the list of runs this process holds
+    try:
+        with beat:
+            for group in groups:
+                units = []
+                for st, vw in group:
+                    before = len(vw.tasks)
+                    kept = _claim(reg, vw.tasks, grace_s, version, outcome, beat, st.budget.oracle_stop == "batch")
+                    if len(kept) != before:
+                        total -= before - len(kept)
+                        call("start", total)
+                    if kept:
+                        if in_process:
+                            call("variant", vw.name, len(kept))
+                        units += work_units(st, vw, kept)
+                while units:
+                    run(units)
+                    interrupt.check()
+                    # Another process may have raised a held run's target (asked for more episodes) and
+                    # left the run to us because we hold it: plan up to that target before letting go.
+                    held = sorted({u.run_id for u in units})
+                    more = []
+                    for rid in held:
+                        st, vw = owner[rid]
+                        missing = _missing_tasks(reg, st.goal_set, rid, st.budget.oracle_stop == "batch", st.task)
+                        committed.difference_update({(t.run_id, t.episode) for t in missing})
+                        more += work_units(st, vw, missing)
+                    if more:
+                        total += sum(len(u.episodes) for u in more)
+                        call("start", total)
+                    for rid in held:
+                        if rid not in {u.run_id for u in more}:
+                            reg.close_run_if_complete(rid, release=True)
+                            beat.discard(rid)
+                    units = more
+    except KeyboardInterrupt:
+        # every run of the request, not only the heartbeat's list: a Ctrl-C can land between a claim
+        # and its `beat.add`; release_runs closes only the runs this process really holds
+        release_runs(reg, outcome.run_ids, "pending")
+        raise Interrupted(f"interrupted after committing {outcome.planned} episode(s); the runs are resumable: {resume_hint}") from None
+    except BaseException as e:
+        release_runs(reg, outcome.run_ids, "failed", f"{type(e).__name__}: {e}")
+        if isinstance(e, MbqError) or not isinstance(e, Exception):
+            raise
+        raise MbqError(f"planning failed ({type(e).__name__}: {e}); the runs it held are marked failed, what "
+                       f"finished is committed; {resume_hint}") from e
+    return outcome
+
+
+def _caller(progress: Any) -> Callable[..., None]:
+    def call(name: str, *args: Any) -> None:
+        f = getattr(progress, name, None) if progress is not None else None
+        if f is not None:
+            f(*args)
+
+    return call
 
 
 def plan_cells(
@@ -592,70 +769,16 @@ def plan_cells(
     heartbeat_s: float = HEARTBEAT_S,
     max_batch: int = MAX_BATCH,
     noise_reps: int = 1,
+    executor: Any = None,
 ) -> PlanOutcome:
-    """Plan every requested (variant, seed, noise rep) episode not yet stored, committing each as it finishes."""
+    """Plan every requested (variant, seed, noise rep) episode not yet stored (`prepare_plan`, then the
+    planning loop `plan_setups`), committing each as it finishes."""
     setup = prepare_plan(
         reg, model_ref=model_ref, variants=variants, budget=budget, seeds=seeds, n_episodes=n_episodes,
         goal_set=goal_set, grace_s=grace_s, noise_reps=noise_reps,
     )
-    outcome = PlanOutcome(run_ids=sorted(set(setup.run_ids.values())), notes=list(setup.notes))
-    version = code_version()
-
-    total = setup.n_tasks
-    if progress is not None:
-        progress.start(total)
-
-    asked = {(t.run_id, t.episode) for w in setup.work for t in w.tasks}
-
-    def on_done(task: EpisodeTask, result: Any) -> None:
-        with interrupt.deferred():  # a Ctrl-C waits until the episode is stored and counted
-            if commit_episode(reg, task, result):
-                outcome.planned += 1
-                outcome.planned_for_others += (task.run_id, task.episode) not in asked
-        if progress is not None:
-            progress.advance(task, result)
-        interrupt.check()  # a Ctrl-C that an earlier step swallowed stops here, after the commit
-
-    beat = Heartbeat(reg, heartbeat_s)  # also the list of runs this process holds
-    try:
-        with beat:
-            for vw in setup.work:
-                before = len(vw.tasks)
-                vw.tasks = _claim(reg, vw.tasks, grace_s, version, outcome, beat, setup.budget.oracle_stop == "batch")
-                if len(vw.tasks) != before and progress is not None:
-                    total -= before - len(vw.tasks)
-                    progress.start(total)
-                if not vw.tasks:
-                    continue
-                if progress is not None:
-                    progress.variant(vw.name, len(vw.tasks))
-                model = build_variant_model(setup.model, vw.resolved)
-                interrupt.check()  # deepcopy can swallow a KeyboardInterrupt; the latch still has it
-                tasks = vw.tasks
-                while tasks:
-                    compute_episodes(model, tasks, setup.budget, reference_model=setup.model, on_done=on_done, max_batch=max_batch)
-                    # Another process may have raised a held run's target (asked for more episodes) and
-                    # left the run to us because we hold it: plan up to that target before letting go.
-                    tasks = [t for rid in sorted({t.run_id for t in tasks})
-                             for t in _missing_tasks(reg, setup.goal_set, rid, setup.budget.oracle_stop == "batch")]
-                    if tasks and progress is not None:
-                        total += len(tasks)
-                        progress.start(total)
-                del model
-                for rid in sorted({t.run_id for t in vw.tasks}):
-                    reg.close_run_if_complete(rid, release=True)
-                    beat.discard(rid)
-    except KeyboardInterrupt:
-        # All the cells' runs: release_runs closes only the runs this process really holds.
-        release_runs(reg, outcome.run_ids, "pending")
-        raise Interrupted(
-            f"interrupted after committing {outcome.planned} episode(s); the runs are resumable: "
-            "rerun the same command to plan the missing episodes"
-        ) from None
-    except BaseException as e:
-        release_runs(reg, outcome.run_ids, "failed", f"{type(e).__name__}: {e}")
-        raise
-    return outcome
+    return plan_setups(reg, [setup], executor=executor, progress=progress, grace_s=grace_s,
+                       heartbeat_s=heartbeat_s, max_batch=max_batch)
 
 
 @dataclass(frozen=True)
@@ -708,7 +831,7 @@ def _claim(
     return keep
 
 
-def _missing_tasks(reg: Registry, goal_set: str, run_id: int, batch: bool = False) -> list[EpisodeTask]:
+def _missing_tasks(reg: Registry, goal_set: str, run_id: int, batch: bool = False, task: str = "wall") -> list[EpisodeTask]:
     """Tasks for the episodes of a run not stored yet, up to its current target (batch: all, if any is missing)."""
     run = reg.run(run_id)
     stored = reg.stored_episodes(run_id)
@@ -719,7 +842,7 @@ def _missing_tasks(reg: Registry, goal_set: str, run_id: int, batch: bool = Fals
         missing = list(range(run.n_episodes))
     goals = {g.episode: g for g in reg.goals(goal_set, seeds=[run.seed], episodes=run.n_episodes)}
     # the goal is made before any run asks for it; without it there is nothing to plan
-    return [EpisodeTask.of(run_id, goal_set, goals[e], run.noise_rep) for e in missing if e in goals]
+    return [episode_task(run_id, goal_set, task, goals[e], run.noise_rep) for e in missing if e in goals]
 
 
 def release_runs(reg: Registry, run_ids: Iterable[int], state: str, error: str | None = None) -> None:
@@ -749,18 +872,26 @@ __all__ = [
     "PlanSetup",
     "VariantWork",
     "MAX_GOALS",
+    "SHIPPED_MODELS",
     "build_variant_model",
     "check_goal_count",
+    "check_model_fits",
     "claim_for_planning",
     "code_version",
     "batch_chunks",
     "commit_episode",
     "compute_episodes",
     "draw_goals",
+    "draw_pusht_goals",
     "ensure_goals",
+    "episode_task",
+    "goal_states",
     "layout_dict",
     "plan_cells",
+    "plan_setups",
     "prepare_plan",
     "release_runs",
     "resolve_model",
+    "task_goals",
+    "work_units",
 ]

@@ -88,3 +88,36 @@ class RunRecord:
     signals: dict[str, float] = field(default_factory=dict)  # run-level means (or imported values)
     size_mib: float | None = None
     source: str = "mbq"
+
+
+@dataclass(frozen=True)
+class EpisodeTask:
+    """One paired episode to plan and where its result goes: plain data, picklable (a study's workers
+    receive it), environment-independent (mbq.env.base.Task names the world).
+
+    run_id, goal_id: where the result is stored; seed, episode: the paired unit; task: the world's
+    registered name; start, goal: its states (tuples of floats, the task's state layout); params_json:
+    the task parameters as goal sets store them (JSON text, "{}" for a world without any); noise_seed:
+    the episode's CEM noise seed.
+    """
+
+    run_id: int
+    goal_id: int
+    seed: int
+    episode: int
+    task: str
+    start: tuple[float, ...]
+    goal: tuple[float, ...]
+    params_json: str
+    noise_seed: int
+
+    def spec(self):
+        """The planner's `mbq.plan.EpisodeSpec` of this episode."""
+        import json
+
+        import numpy as np
+
+        from mbq.plan import EpisodeSpec
+
+        return EpisodeSpec(self.task, np.array(self.start, dtype=np.float64), np.array(self.goal, dtype=np.float64),
+                           json.loads(self.params_json), self.noise_seed)

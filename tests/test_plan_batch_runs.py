@@ -64,8 +64,8 @@ def test_a_batch_run_is_planned_whole_whatever_the_chunk_size_and_on_resume(tiny
 def test_batch_chunks_keep_runs_together_only_under_batch():
     from mbq.execute import EpisodeTask
 
-    tasks = [EpisodeTask(run_id=r, goal_id=0, seed=1, episode=e, start=(10.0, 10.0), goal=(50.0, 50.0), wall_x=32,
-                         door_y=30, noise_seed=e) for r, n in ((1, 3), (2, 2), (3, 4)) for e in range(n)]
+    tasks = [EpisodeTask(run_id=r, goal_id=0, seed=1, episode=e, task="wall", start=(10.0, 10.0), goal=(50.0, 50.0),
+                         params_json="{\"D\":30,\"W\":32}", noise_seed=e) for r, n in ((1, 3), (2, 2), (3, 4)) for e in range(n)]
     runs = [[t.run_id for t in c] for c in batch_chunks(tasks, BATCH, max_batch=5)]
     assert runs == [[1, 1, 1, 2, 2], [3, 3, 3, 3]]
     assert [len(c) for c in batch_chunks(tasks, Budget("n", goal_H=1, opt_steps=1, max_iter=1), max_batch=5)] == [5, 4]

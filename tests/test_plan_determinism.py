@@ -20,7 +20,7 @@ def _specs(n, goal_set="wall", seed=1):
     out = []
     for e in range(n):
         start, goal = sample_start_goal(np.random.default_rng([seed, e]), None)
-        out.append(EpisodeSpec(start, goal, 32, 30, episode_noise_seed(goal_set, seed, e)))
+        out.append(EpisodeSpec.wall(start, goal, 32, 30, episode_noise_seed(goal_set, seed, e)))
     return out
 
 
@@ -101,7 +101,7 @@ print(json.dumps([_key(r) for r in plan_episodes(LinearToyModel(), _specs(3)[::-
 def test_different_noise_seeds_give_different_plans():
     b = Budget("t", goal_H=3, opt_steps=2, max_iter=1, samples=16, topk=4, oracle_stop="none")
     s = _specs(1)[0]
-    other = EpisodeSpec(s.start, s.goal, s.wall_x, s.door_y, s.noise_seed + 1)
+    other = EpisodeSpec("wall", s.start, s.goal, s.params, s.noise_seed + 1)
     a, c = plan_episodes(LinearToyModel(), [s, other], b)
     assert a.final_state != c.final_state
 

@@ -15,7 +15,7 @@ from plan_toy import LinearToyModel
 
 
 def _spec(start, goal, seed=0):
-    return EpisodeSpec(np.array(start, float), np.array(goal, float), 32, 30, seed)
+    return EpisodeSpec.wall(np.array(start, float), np.array(goal, float), 32, 30, seed)
 
 
 def _scripted(direction):
@@ -122,7 +122,7 @@ def test_errors():
     with pytest.raises(InputError):
         _spec((10, 10), (np.nan, 20))
     with pytest.raises(InputError):
-        EpisodeSpec(np.array([10.0, 10.0]), np.array([20.0, 20.0]), 32, 30, -1)
+        EpisodeSpec.wall(np.array([10.0, 10.0]), np.array([20.0, 20.0]), 32, 30, -1)
 
 
 def test_random_policy_floor_latches_like_the_planner():

@@ -29,7 +29,7 @@ def test_its_rollout_is_the_environment_every_frameskip_steps():
 
 def test_it_plans_through_the_door_when_the_goal_is_just_beyond_it():
     oracle = TrueDynamicsModel(REF)
-    spec = EpisodeSpec(start=np.array([24.0, 30.0]), goal=np.array([40.0, 30.0]), wall_x=32, door_y=30, noise_seed=7)
+    spec = EpisodeSpec.wall(start=np.array([24.0, 30.0]), goal=np.array([40.0, 30.0]), wall_x=32, door_y=30, noise_seed=7)
     budget = Budget("t", goal_H=3, opt_steps=4, max_iter=3, samples=64, topk=8)
     (r,) = plan_episodes(oracle, [spec], budget)
     assert r.success and r.final_dist < 4.5
@@ -37,6 +37,6 @@ def test_it_plans_through_the_door_when_the_goal_is_just_beyond_it():
 
 def test_an_episode_of_another_layout_is_refused():
     oracle = TrueDynamicsModel(REF)
-    spec = EpisodeSpec(start=np.array([20.0, 30.0]), goal=np.array([50.0, 20.0]), wall_x=40, door_y=20, noise_seed=1)
+    spec = EpisodeSpec.wall(start=np.array([20.0, 30.0]), goal=np.array([50.0, 20.0]), wall_x=40, door_y=20, noise_seed=1)
     with pytest.raises(InputError, match="layout W=32, D=30"):
         plan_episodes(oracle, [spec], Budget("t", goal_H=2, opt_steps=1, max_iter=1, samples=16, topk=4))

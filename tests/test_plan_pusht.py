@@ -57,7 +57,7 @@ def test_specs_are_checked_per_task():
         _spec([1.0, 2.0], [3.0, 4.0], 1)
     with pytest.raises(InputError, match="outside the walls"):
         _spec([200, 200, 2, 380, 0, 0, 0], [200, 200, 300, 300, 0, 0, 0], 1)
-    wall = EpisodeSpec(np.array([10.0, 10.0]), np.array([20.0, 20.0]), 32, 30, 1)
+    wall = EpisodeSpec.wall(np.array([10.0, 10.0]), np.array([20.0, 20.0]), 32, 30, 1)
     push = _spec([200, 200, 300, 300, 0, 0, 0], [220, 200, 300, 300, 0, 0, 0], 2)
     with pytest.raises(InputError, match="one world"):
         plan_episodes(PushTTrueDynamicsModel(img_size=16), [wall, push], TINY)

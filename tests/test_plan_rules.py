@@ -12,7 +12,7 @@ from plan_toy import LinearToyModel
 
 
 def _spec(start, goal, seed=0):
-    return EpisodeSpec(np.array(start, float), np.array(goal, float), 32, 30, seed)
+    return EpisodeSpec.wall(np.array(start, float), np.array(goal, float), 32, 30, seed)
 
 
 def _scripted(direction):

@@ -155,7 +155,7 @@ def test_w8a8_plans_deterministically():
     q = apply_variant(m, resolve_variant("w8a8", m))
     budget = Budget("t", goal_H=2, opt_steps=2, max_iter=2, samples=16, topk=4)
     rng = np.random.default_rng(0)
-    specs = [EpisodeSpec(rng.uniform(5, 25, 2), rng.uniform(40, 60, 2), 32, 30, episode_noise_seed("w", 0, e))
+    specs = [EpisodeSpec.wall(rng.uniform(5, 25, 2), rng.uniform(40, 60, 2), 32, 30, episode_noise_seed("w", 0, e))
              for e in range(2)]
     r1 = plan_episodes(q, specs, budget)
     r2 = plan_episodes(q, specs, budget)

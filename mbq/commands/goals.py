@@ -58,10 +58,11 @@ def goals(
         return
     from mbq.db import open_registry
     from mbq.errors import InputError, UnknownNameError
-    from mbq.execute import GOAL_CHUNK, GOAL_ENVS, check_goal_count, ensure_goals, layout_dict
+    from mbq.env import task_names
+    from mbq.execute import GOAL_CHUNK, check_goal_count, ensure_goals, layout_dict
 
-    if env not in GOAL_ENVS:
-        raise UnknownNameError("env", env, list(GOAL_ENVS))
+    if env not in task_names():
+        raise UnknownNameError("env", env, task_names())
     if env == "pusht" and layout is not None:
         raise typer.BadParameter("PushT has no layout", param_hint="--layout")
     if name is not None and not name.strip():
@@ -102,6 +103,7 @@ def show(
 ) -> None:
     """List a goal set's start and goal states with their start-goal distances."""
     from mbq.db import open_registry
+    from mbq.execute import goal_states
 
     with open_registry(db, readonly=True) as reg:
         gs = reg.goal_set(name)
@@ -110,8 +112,8 @@ def show(
     if as_json:
         emit_json({
             "name": name, "env": gs.env if gs else None, "layout": layout, "sampler": gs.sampler if gs else None,
-            "goals": [{"seed": g.seed, "episode": g.episode, "start": [g.start_x, g.start_y],
-                       "goal": [g.goal_x, g.goal_y], "init_dist": g.init_dist} for g in rows],
+            "goals": [{"seed": g.seed, "episode": g.episode, "start": list(goal_states(g)[0]),
+                       "goal": list(goal_states(g)[1]), "init_dist": g.init_dist} for g in rows],
         })
         return
     full = gs is not None and gs.env != "wall"

@@ -61,6 +61,13 @@ class Task(Protocol):
     def sample_params(self, rng: np.random.Generator) -> Any:
         """Randomised task parameters drawn from `rng` (the Wall's random layouts; PushT: None)."""
 
+    def parse_params(self, value: Any) -> Any:
+        """Task parameters from what a user or the registry gives (None or {}: the default; the Wall also
+        takes a Layout, a (W, D) pair, "W,D" or {"W": .., "D": ..}); raises InputError when invalid."""
+
+    def params_json(self, params: Any) -> dict:
+        """The JSON form of task parameters, as goal sets store them ({} for a task without any)."""
+
     def sample_start_goal(self, rng: np.random.Generator, params: Any = None) -> tuple[np.ndarray, np.ndarray]:
         """One (start, goal) pair of (state_dim,) float64 states, drawn from `rng` under `params`."""
 
@@ -84,6 +91,24 @@ class Task(Protocol):
 
     def proprio(self, states: Any) -> np.ndarray:
         """(..., state_dim) -> (..., len(proprio_index)) the proprio part of the states."""
+
+
+def draw_goal(task: Task, seed: int, episode: int, params: Any = None) -> tuple[np.ndarray, np.ndarray]:
+    """The (start, goal) of paired episode (seed, episode) as goal sets store them: the task's own
+    `draw_goal(seed, episode, params)` where it has one (PushT: along a held-out trajectory), else
+    `task.sample_start_goal(np.random.default_rng([seed, episode]), params)` (the Wall's), so a goal
+    depends on (seed, episode) only."""
+    own = getattr(task, "draw_goal", None)
+    if own is not None:
+        return own(seed, episode, params)
+    return task.sample_start_goal(np.random.default_rng([seed, episode]), params)
+
+
+def goal_sampler(task: Task) -> str:
+    """How `draw_goal` draws this task's goals, in words (stored with the goal set)."""
+    return getattr(task, "goal_sampler", None) or (
+        f"mbq.env.get_task({task.name!r}).sample_start_goal(numpy.random.default_rng([seed, episode]), params)"
+    )
 
 
 _REGISTRY: dict[str, str] = {
@@ -126,4 +151,4 @@ def per_episode(params: Any, n: int) -> list[Any]:
     return [params] * n
 
 
-__all__ = ["BatchSim", "Task", "get_task", "per_episode", "register_task", "task_names"]
+__all__ = ["BatchSim", "Task", "draw_goal", "get_task", "goal_sampler", "per_episode", "register_task", "task_names"]

@@ -647,6 +647,25 @@ class PushTTask:
     def sample_params(self, rng: np.random.Generator) -> None:
         return None
 
+    goal_sampler = "mbq.env.pusht_data.draw_goal(seed, episode): 25 steps along a held-out scripted trajectory"
+
+    def parse_params(self, value: Any) -> None:
+        self._no_params(None if isinstance(value, dict) and not value else value)
+        return None
+
+    def draw_goal(self, seed: int, episode: int, params: Any = None) -> tuple[np.ndarray, np.ndarray]:
+        """The stored goal source of paired episode (seed, episode): `mbq.env.pusht_data.draw_goal`
+        (a goal goal_H steps along a held-out trajectory, as the original's evaluation draws them)."""
+        from mbq.env.pusht_data import draw_goal
+
+        self._no_params(params)
+        g = draw_goal(int(seed), int(episode))
+        return g["start"], g["goal"]
+
+    def params_json(self, params: Any) -> dict:
+        self.parse_params(params)
+        return {}
+
     def sample_start_goal(self, rng: np.random.Generator, params: Any = None) -> tuple[np.ndarray, np.ndarray]:
         """The `random_state` goal source's ranges (start, then goal) drawn from `rng`; the faithful
         RandomState(seed) version is `sample_start_goal(seed)` of this module."""

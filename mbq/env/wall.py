@@ -628,6 +628,12 @@ class WallTask:
     def sample_params(self, rng: np.random.Generator) -> Layout:
         return sample_layout(rng)
 
+    def parse_params(self, value: Any) -> Layout:
+        return Layout.parse(None if isinstance(value, dict) and not value else value)
+
+    def params_json(self, params: Any) -> dict:
+        return self.parse_params(params).as_dict()
+
     def sample_start_goal(self, rng: np.random.Generator, params: Any = None) -> tuple[np.ndarray, np.ndarray]:
         return sample_start_goal(rng, params)
 

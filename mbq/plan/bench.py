@@ -58,7 +58,7 @@ def bench_specs(n: int, seed: int = 1, goal_set: str = "bench") -> list[EpisodeS
     out = []
     for e in range(n):
         start, goal = sample_start_goal(np.random.default_rng([seed, e]), None)
-        out.append(EpisodeSpec(start, goal, DEFAULT_LAYOUT.wall_x, DEFAULT_LAYOUT.door_y,
+        out.append(EpisodeSpec.wall(start, goal, DEFAULT_LAYOUT.wall_x, DEFAULT_LAYOUT.door_y,
                                episode_noise_seed(goal_set, seed, e)))
     return out
 

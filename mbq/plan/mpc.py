@@ -52,12 +52,12 @@ import hashlib
 import math
 import time
 from dataclasses import dataclass, field
-from typing import Callable, Hashable, Sequence
+from typing import Any, Callable, Hashable, Sequence
 
 import numpy as np
 import torch
 
-from mbq.env import SUCCESS_RADIUS, check_states, get_task  # SUCCESS_RADIUS: the Wall's, re-exported
+from mbq.env import SUCCESS_RADIUS, get_task  # SUCCESS_RADIUS: the Wall's, re-exported
 from mbq.env.base import BatchSim, Task
 from mbq.errors import ConfigError, InputError
 from mbq.plan.budgets import Budget
@@ -91,38 +91,33 @@ def episode_noise_seed(goal_set_id: str, seed: int, episode: int, rep: int = 0) 
 
 @dataclass(frozen=True, eq=False)
 class EpisodeSpec:
-    """One episode to plan.
+    """One episode to plan, in any registered world.
 
-    start, goal: the task's states ((2,) (x, y) canvas pixels for the Wall; (7,) for PushT); wall_x,
-    door_y: the Wall's layout (0 for other worlds, which take no layout); noise_seed: seeds the
-    episode's own CEM noise generator (use `episode_noise_seed`); task: the world's registered name.
+    task: the world's registered name (`mbq.env.get_task`); start, goal: the task's states
+    ((state_dim,) floats: (x, y) canvas pixels for the Wall, 7 numbers for PushT); params: the task's
+    parameters, anything `Task.parse_params` takes (the Wall's Layout; None for the default or for a
+    world without any), stored parsed; noise_seed: seeds the episode's own CEM noise generator (use
+    `episode_noise_seed`).
     """
 
+    task: str
     start: np.ndarray
     goal: np.ndarray
-    wall_x: int
-    door_y: int
+    params: Any
     noise_seed: int
-    task: str = "wall"
 
     @classmethod
     def of_task(cls, task: str, start, goal, noise_seed: int, params=None) -> "EpisodeSpec":
-        """An episode of any registered world; params: the Wall's Layout (None = default), else None."""
-        if task == "wall":
-            from mbq.env import Layout
+        """An episode of any registered world (params None: the task's default parameters)."""
+        return cls(task, start, goal, params, noise_seed)
 
-            lay = Layout.parse(params)
-            return cls(start, goal, lay.wall_x, lay.door_y, noise_seed)
-        return cls(start, goal, 0, 0, noise_seed, task=task)
-
-    @property
-    def params(self):
-        """The episode's task parameters: the Wall's Layout, None for worlds without any."""
-        if self.task == "wall":
-            from mbq.env import Layout
-
-            return Layout(self.wall_x, self.door_y)
-        return None
+    @classmethod
+    def wall(cls, start, goal, wall_x: int, door_y: int, noise_seed: int) -> "EpisodeSpec":
+        """A Wall episode under the layout (wall_x, door_y)."""
+        for name, v in (("wall_x", wall_x), ("door_y", door_y)):
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
+                raise InputError(f"episode {name} must be an integer, got {v!r}")
+        return cls("wall", start, goal, (int(wall_x), int(door_y)), noise_seed)
 
     def __post_init__(self) -> None:
         task = get_task(self.task)
@@ -134,18 +129,20 @@ class EpisodeSpec:
                 raise InputError(f"episode {name} must be {what}, got {getattr(self, name)!r}")
             v.setflags(write=False)
             object.__setattr__(self, name, v)
-        for name in ("wall_x", "door_y", "noise_seed"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
-                raise InputError(f"episode {name} must be an integer, got {v!r}")
-            object.__setattr__(self, name, int(v))
+        object.__setattr__(self, "params", task.parse_params(self.params))
+        v = self.noise_seed
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
+            raise InputError(f"episode noise_seed must be an integer, got {v!r}")
+        object.__setattr__(self, "noise_seed", int(v))
         if not 0 <= self.noise_seed < 2**64:
             raise InputError(f"noise_seed must be in [0, 2**64), got {self.noise_seed}")
-        if self.task == "wall":
-            # Raises InputError for states outside the arena or inside the wall, and for bad layouts.
-            check_states(np.stack([self.start, self.goal]), (self.wall_x, self.door_y))
-        else:
-            task.check_states(np.stack([self.start, self.goal]), None)
+        # Raises InputError for states the world does not allow (outside the arena, inside the wall)
+        task.check_states(np.stack([self.start, self.goal]), self.params)
+
+    @property
+    def params_json(self) -> dict:
+        """The task parameters in the JSON form goal sets store ({} for a world without any)."""
+        return get_task(self.task).params_json(self.params)
 
     @property
     def init_dist(self) -> float:

@@ -33,21 +33,13 @@ from dataclasses import dataclass
 from typing import Any, Iterator, Protocol, Sequence
 
 from mbq.errors import ConfigError, IntegrityError
+from mbq.records import EpisodeTask
 
 DASK_INSTALL = "pip install 'mbq[dask]'"
 _CACHE_VARIANTS = 4  # quantized copies a worker keeps (units arrive grouped by variant)
 
 
-@dataclass(frozen=True)
-class EpisodeWork:
-    """One episode to plan: explicit start and goal states, layout and planner noise seed."""
-
-    episode: int
-    start: tuple[float, float]
-    goal: tuple[float, float]
-    wall_x: int
-    door_y: int
-    noise_seed: int
+EpisodeWork = EpisodeTask  # one episode of a unit: explicit task, states, parameters and noise seed
 
 
 @dataclass(frozen=True)
@@ -65,7 +57,7 @@ class WorkUnit:
     weight_hash: str
     variant_json: str
     budget: dict[str, Any]
-    episodes: tuple[EpisodeWork, ...]
+    episodes: tuple[EpisodeTask, ...]
     threads: int | None = None
 
 
@@ -86,6 +78,12 @@ class UnitResult:
 
 _models: dict[tuple[str, str], Any] = {}
 _variants: "OrderedDict[tuple[str, str], Any]" = OrderedDict()
+
+
+def remember_model(path: str, weight_hash: str, model: Any) -> None:
+    """Hand this process's already loaded full-precision model to the in-process executor (so
+    `mbq plan` plans with the model it resolved instead of loading the checkpoint a second time)."""
+    _models[(str(path), weight_hash)] = model
 
 
 def _base_model(path: str, expected_hash: str):
@@ -119,29 +117,30 @@ def _variant_model(unit: WorkUnit, base: Any, resolved: Any):
     return model
 
 
+def _unit_model(unit: WorkUnit):
+    """(quantized model, full-precision model, budget) of a unit."""
+    from mbq.plan import Budget  # noqa: PLC0415
+    from mbq.quant import ResolvedVariant  # noqa: PLC0415
+
+    base = _base_model(unit.model_path, unit.weight_hash)
+    model = _variant_model(unit, base, ResolvedVariant.from_json(unit.variant_json))
+    b = dict(unit.budget)
+    return model, base, Budget.from_dict(b.pop("name"), b)
+
+
 def run_unit(unit: WorkUnit) -> UnitResult:
     """Plan one unit's episodes (in whatever process this runs); pure apart from the model cache."""
     import socket  # noqa: PLC0415
 
-    import numpy as np  # noqa: PLC0415
     import torch  # noqa: PLC0415
 
-    from mbq.plan import Budget, EpisodeSpec, plan_episodes  # noqa: PLC0415
-    from mbq.quant import ResolvedVariant  # noqa: PLC0415
+    from mbq.plan import plan_episodes  # noqa: PLC0415
 
     t0 = time.perf_counter()
     if unit.threads:
         torch.set_num_threads(unit.threads)
-    base = _base_model(unit.model_path, unit.weight_hash)
-    resolved = ResolvedVariant.from_json(unit.variant_json)
-    model = _variant_model(unit, base, resolved)
-    b = dict(unit.budget)
-    budget = Budget.from_dict(b.pop("name"), b)
-    specs = [
-        EpisodeSpec(start=np.array(e.start), goal=np.array(e.goal), wall_x=e.wall_x, door_y=e.door_y, noise_seed=e.noise_seed)
-        for e in unit.episodes
-    ]
-    results = plan_episodes(model, specs, budget, reference_model=base)
+    model, base, budget = _unit_model(unit)
+    results = plan_episodes(model, [e.spec() for e in unit.episodes], budget, reference_model=base)
     return UnitResult(
         run_id=unit.run_id,
         episodes=tuple(e.episode for e in unit.episodes),
@@ -149,6 +148,42 @@ def run_unit(unit: WorkUnit) -> UnitResult:
         wall_s=time.perf_counter() - t0,
         worker=f"{socket.gethostname()}:{os.getpid()}",
     )
+
+
+def _plan_in_process(units: Sequence[WorkUnit], on_episode: Any, max_batch: int) -> Iterator[UnitResult]:
+    """Units of one configuration (model, variant, budget) planned together in this process, in
+    planner calls of at most max_batch episodes (`mbq.execute.batch_chunks`: a batch-oracle run is
+    never split); on_episode(task, result) as each episode finishes; a unit's result once its
+    episodes are all done (wall_s: the sum of its episodes' batch shares, model loading not included)."""
+    import socket  # noqa: PLC0415
+
+    from mbq.execute import compute_episodes  # noqa: PLC0415
+
+    model, base, budget = _unit_model(units[0])
+    left = {u.run_id: len(u.episodes) for u in units}
+    got: dict[tuple[int, int], Any] = {}
+    emitted: list[UnitResult] = []
+    worker = f"{socket.gethostname()}:{os.getpid()}"
+
+    def done(task: EpisodeTask, result: Any) -> None:
+        got[(task.run_id, task.episode)] = result
+        left[task.run_id] -= 1
+        if on_episode is not None:
+            on_episode(task, result)
+        if left[task.run_id] == 0:
+            u = next(x for x in units if x.run_id == task.run_id)
+            res = tuple(got[(u.run_id, e.episode)] for e in u.episodes)
+            emitted.append(UnitResult(u.run_id, tuple(e.episode for e in u.episodes), res,
+                                      float(sum(r.wall_time_s for r in res)), worker))
+
+    tasks = [e for u in units for e in u.episodes]
+    # one planner call at a time, so the units it finished are handed on before the next call starts
+    from mbq.execute import batch_chunks  # noqa: PLC0415
+
+    for chunk in batch_chunks(tasks, budget, max_batch):
+        compute_episodes(model, chunk, budget, reference_model=base, on_done=done, max_batch=max_batch)
+        while emitted:
+            yield emitted.pop(0)
 
 
 def _init_local_worker(threads: int, parent_pid: int) -> None:
@@ -185,17 +220,32 @@ class Executor(Protocol):
 
 
 class SerialExecutor:
-    """Every unit in this process, in order."""
+    """Every unit in this process, in order; consecutive units of one configuration (model, variant,
+    budget) are planned together in planner calls of at most max_batch episodes, and on_episode
+    (task, result) is called as each episode finishes (the planning loop commits it there)."""
 
     name = "serial"
     n_workers = 1
 
+    def __init__(self, max_batch: int = 64):
+        self.max_batch = max_batch
+
     def describe(self) -> str:
         return "serial (this process)"
 
-    def run(self, units: Sequence[WorkUnit]) -> Iterator[UnitResult]:
-        for u in units:
-            yield run_unit(u)
+    def run(self, units: Sequence[WorkUnit], on_episode: Any = None) -> Iterator[UnitResult]:
+        i = 0
+        while i < len(units):
+            key = _config_key(units[i])
+            j = i
+            while j < len(units) and _config_key(units[j]) == key:
+                j += 1
+            yield from _plan_in_process(units[i:j], on_episode, self.max_batch)
+            i = j
+
+
+def _config_key(u: WorkUnit) -> tuple:
+    return (u.model_path, u.weight_hash, u.variant_json, sorted(u.budget.items()), u.threads)
 
 
 class LocalExecutor:
@@ -344,5 +394,6 @@ __all__ = [
     "WorkUnit",
     "default_workers",
     "make_executor",
+    "remember_model",
     "run_unit",
 ]

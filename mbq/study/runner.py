@@ -26,9 +26,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable, Protocol, Sequence
 
-from mbq import interrupt
-from mbq.errors import ConfigError, IntegrityError, Interrupted, MbqError, UnknownNameError
-from mbq.study.executors import EpisodeWork, Executor, SerialExecutor, UnitResult, WorkUnit
+from mbq.errors import ConfigError, IntegrityError, UnknownNameError
+from mbq.study.executors import Executor, SerialExecutor, UnitResult, WorkUnit
 from mbq.study.spec import StudySpec
 
 STATE_FILE = "study.json"
@@ -396,7 +395,6 @@ def run_study(
     analyse=False stops after planning (no stats, frontier or report; `study show` then lists it as done).
     Raises Interrupted on Ctrl-C (what finished is committed; rerun to resume).
     """
-    from mbq.execute import code_version  # noqa: PLC0415
     from mbq.stats import DEFAULT_RESAMPLES  # noqa: PLC0415
 
     executor = executor or SerialExecutor()
@@ -429,7 +427,7 @@ def run_study(
     # 3. plan
     t = time.perf_counter()
     say("plan", executor.describe())
-    _plan(reg, rs, setups, executor, progress, outcome, code_version())
+    _plan(reg, rs, setups, executor, progress, outcome)
     outcome.step_s["plan"] = time.perf_counter() - t
 
     # 4-6. stats, frontier, report
@@ -487,100 +485,28 @@ def _write_artifacts(reg: Any, rs: ResolvedStudy, model_id: int, missing: Sequen
         outcome.artifacts_written.append(display)
 
 
-def _units(rs: ResolvedStudy, setups: Sequence[Any], threads: int | None = None) -> tuple[list[WorkUnit], dict]:
-    """One WorkUnit per run (cell) with its missing episodes; tasks by (run_id, episode) for committing."""
-    tasks: dict[tuple[int, int], Any] = {}
-    meta: dict[int, tuple[str, Any, Any]] = {}  # run id -> (variant name, resolved, budget)
-    for setup in setups:
-        for vw in setup.work:
-            for t in vw.tasks:
-                tasks.setdefault((t.run_id, t.episode), t)
-                meta.setdefault(t.run_id, (vw.name, vw.resolved, setup.budget))
-    by_run: dict[int, list[Any]] = {}
-    for (rid, _), t in sorted(tasks.items()):
-        by_run.setdefault(rid, []).append(t)
-    units = []
-    for rid, ts in by_run.items():
-        name, rv, budget = meta[rid]
-        units.append(WorkUnit(
-            run_id=rid, label=f"{name}/{budget.name}/{ts[0].seed}", model_path=rs.model_path,
-            weight_hash=rs.weight_hash, variant_json=rv.to_json(), budget=budget.to_dict(),
-            episodes=tuple(EpisodeWork(t.episode, tuple(t.start), tuple(t.goal), t.wall_x, t.door_y, t.noise_seed)
-                           for t in ts),
-            threads=threads,
-        ))
-    return units, tasks
+def _plan(reg, rs, setups, executor, progress, outcome: StudyOutcome) -> None:
+    """The study's missing episodes through the planning loop `mbq.execute.plan_setups` (claims,
+    heartbeat, commits, release on Ctrl-C or error), one work unit per cell."""
+    from mbq.execute import plan_setups  # noqa: PLC0415
 
-
-def _plan(reg, rs, setups, executor, progress, outcome: StudyOutcome, version: str) -> None:
-    from mbq.execute import GRACE_S, HEARTBEAT_S, Heartbeat, claim_for_planning, commit_episode, release_runs  # noqa: PLC0415
-
-    units, tasks = _units(rs, setups)
     stored = stored_counts(reg, rs)
     cells_done = sum(1 for c in rs.cells if stored.get(c.key, 0) >= c.episodes)
     eps_done = sum(min(stored.get(c.key, 0), c.episodes) for c in rs.cells)
-    if not units:
+    if not any(vw.tasks for st in setups for vw in st.work):
         if progress is not None:
             progress.note(f"all {len(rs.cells)} cells are stored; nothing to plan")
         return
-    todo: list[WorkUnit] = []
-    beat = Heartbeat(reg, HEARTBEAT_S)  # also the list of runs this process holds
-    try:
-        with beat:
-            # claim every run before submitting: the pool works on all of them at once
-            for u in units:
-                c = claim_for_planning(reg, u.run_id, GRACE_S, version)
-                if c.busy:
-                    outcome.skipped_busy.append(f"{u.label}: {c.note}")
-                elif c.note:
-                    outcome.notes.append(f"{u.label}: {c.note}")
-                if not c.held:
-                    continue
-                beat.add(u.run_id)
-                eps = tuple(e for e in u.episodes if e.episode not in c.stored)
-                if eps and u.budget.get("oracle_stop") == "batch":
-                    eps = u.episodes  # the run is one oracle batch: planned whole, the stored ones not stored again
-                todo.append(u if len(eps) == len(u.episodes) else _replace_eps(u, eps))
-            if progress is not None:
-                progress.plan_start(len(rs.cells), cells_done, rs.n_episodes, eps_done)
-            for res in executor.run(todo):
-                n_ok = 0
-                for e, r in zip(res.episodes, res.results):
-                    with interrupt.deferred():  # a Ctrl-C waits until the episode is stored and counted
-                        if commit_episode(reg, tasks[(res.run_id, e)], r):
-                            outcome.episodes_planned += 1
-                    n_ok += bool(r.success)
-                reg.close_run_if_complete(res.run_id, release=True)
-                beat.discard(res.run_id)
-                outcome.cells_planned += 1
-                unit = next(u for u in todo if u.run_id == res.run_id)
-                b = unit.budget["name"]
-                outcome.timings.append(CellTiming(unit.label, b, len(res.episodes), res.wall_s, res.worker))
-                if progress is not None:
-                    progress.unit_done(unit, res, n_ok)
-                interrupt.check()  # a Ctrl-C that an earlier step swallowed stops here, after the commit
-    except KeyboardInterrupt:
-        # every unit's run, not only the heartbeat's list: a Ctrl-C can land between a claim and its
-        # `beat.add`; release_runs closes only the runs this process really holds
-        release_runs(reg, [u.run_id for u in units], "pending")
-        raise Interrupted(
-            f"interrupted after committing {outcome.episodes_planned} episode(s) in {outcome.cells_planned} cell(s); "
-            "rerun the same `mbq study run` to resume with the missing ones"
-        ) from None
-    except BaseException as e:
-        release_runs(reg, [u.run_id for u in units], "failed", f"{type(e).__name__}: {e}")
-        if isinstance(e, MbqError):
-            raise
-        if isinstance(e, Exception):
-            raise MbqError(f"a cell failed while planning ({type(e).__name__}: {e}); the runs it held are marked "
-                           "failed, what finished is committed; rerun to retry") from e
-        raise
-
-
-def _replace_eps(u: WorkUnit, eps: tuple[EpisodeWork, ...]) -> WorkUnit:
-    from dataclasses import replace  # noqa: PLC0415
-
-    return replace(u, episodes=eps)
+    if progress is not None:
+        progress.plan_start(len(rs.cells), cells_done, rs.n_episodes, eps_done)
+    res = plan_setups(reg, setups, executor=executor, progress=progress,
+                      resume_hint="rerun the same `mbq study run` to resume with the missing ones")
+    outcome.episodes_planned += res.planned
+    outcome.cells_planned += res.units_done
+    outcome.skipped_busy += res.skipped_busy
+    outcome.notes += [n for n in res.notes if n.startswith("run ") and n not in outcome.notes]
+    for unit, r in res.timings:
+        outcome.timings.append(CellTiming(unit.label, unit.budget["name"], len(r.episodes), r.wall_s, r.worker))
 
 
 def _analyse(reg, rs, out_dir: Path, formats, outcome: StudyOutcome, say, report_seed: int, n_resamples) -> None:
