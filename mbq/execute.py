@@ -332,6 +332,45 @@ def check_model_fits(model: Any, task_name: str) -> None:
         )
 
 
+def record_model(reg: Registry, model: Any, name: str, path: str | None) -> tuple[int, str]:
+    """Record a model (by its weight hash); returns (model id, weight hash)."""
+    info = getattr(model, "info", None) or {}
+    whash = info.get("weight_hash")
+    if not whash:
+        from mbq.model import weight_hash
+
+        whash = weight_hash(model.state_dict())
+    return reg.upsert_model(name, whash, path, info.get("config")), whash
+
+
+def record_variant(reg: Registry, rv: Any, model: Any, model_id: int, *, artifact: Any = None,
+                   artifact_path: str | None = None) -> int:
+    """Record a resolved variant, its aliases and its sizes on a model; with `artifact` (the ArtifactInfo
+    `write_artifact` returned) also the packed artifact's bytes and folder, so a study finds it
+    written and does not quantize again. Returns the variant id."""
+    from mbq.quant import aliases_of, size_report
+
+    vid = reg.upsert_variant(
+        rv.content_hash,
+        rv.name,
+        bitmap=dict(rv.bitmap),
+        method=rv.method,
+        options=dict(rv.options),
+        family=rv.family,
+        encoder_bits=rv.encoder_bits,
+        predictor_bits=rv.predictor_bits,
+        retention_pct=rv.retention_pct,
+        retention_order=rv.retention_order,
+        config=rv.to_dict(),
+    )
+    for alias in aliases_of(rv, model):
+        reg.upsert_variant(rv.content_hash, alias)
+    rep = size_report(model, rv)
+    reg.set_variant_size(vid, model_id, size_mib=rep.total_mib, groups={g: rep.mib(g) for g in rep.groups},
+                         disk_bytes=None if artifact is None else artifact.disk_bytes, artifact_path=artifact_path)
+    return vid
+
+
 def prepare_plan(
     reg: Registry,
     *,
@@ -353,7 +392,7 @@ def prepare_plan(
     Everything that can be wrong with the request (unknown model or variant, bad bit-map file, a
     model of another world) is found before the registry is written to.
     """
-    from mbq.quant import aliases_of, resolve_variant, size_report
+    from mbq.quant import resolve_variant
 
     if not variants:
         raise InputError("give at least one --variant")
@@ -370,13 +409,7 @@ def prepare_plan(
     added, _ = ensure_goals(reg, goal_set, seeds, n_episodes, env=task)
     if added:
         notes.append(f"goal set {goal_set!r}: made {added} new goal{'' if added == 1 else 's'}")
-    info = getattr(model, "info", None) or {}
-    whash = info.get("weight_hash")
-    if not whash:
-        from mbq.model import weight_hash
-
-        whash = weight_hash(model.state_dict())
-    model_id = reg.upsert_model(model_name, whash, model_path, info.get("config"))
+    model_id, whash = record_model(reg, model, model_name, model_path)
     budget_id = reg.upsert_budget(budget.name, budget.settings(), budget.content_hash)
     gs_row = reg.goal_set(goal_set)
     goals = {(g.seed, g.episode): g for g in reg.goals(goal_set, seeds=seeds, episodes=n_episodes)}
@@ -389,23 +422,7 @@ def prepare_plan(
             notes.append(f"{name} is the same configuration as {by_hash[rv.content_hash].name}: planned once")
             reg.upsert_variant(rv.content_hash, name)
             continue
-        vid = reg.upsert_variant(
-            rv.content_hash,
-            rv.name,
-            bitmap=dict(rv.bitmap),
-            method=rv.method,
-            options=dict(rv.options),
-            family=rv.family,
-            encoder_bits=rv.encoder_bits,
-            predictor_bits=rv.predictor_bits,
-            retention_pct=rv.retention_pct,
-            retention_order=rv.retention_order,
-            config=rv.to_dict(),
-        )
-        for alias in aliases_of(rv, model):
-            reg.upsert_variant(rv.content_hash, alias)
-        rep = size_report(model, rv)
-        reg.set_variant_size(vid, model_id, size_mib=rep.total_mib, groups={g: rep.mib(g) for g in rep.groups})
+        vid = record_variant(reg, rv, model, model_id)
         vw = VariantWork(name=reg.variant_name(vid), resolved=rv, variant_id=vid)
         if vw.name != name:
             notes.append(f"{name} is stored as {vw.name} (same configuration)")
@@ -890,6 +907,8 @@ __all__ = [
     "plan_cells",
     "plan_setups",
     "prepare_plan",
+    "record_model",
+    "record_variant",
     "release_runs",
     "resolve_model",
     "task_goals",

@@ -11,7 +11,9 @@ hash), the variant (name, content hash), the budget (name, content hash, setting
 set (name, layout), seed, episode, the CEM noise seed, the start and goal states, the outcome
 (success, distances, final state, MPC iterations, env steps, forward passes, the episode's share of
 its batch's seconds), every divergence signal as `signal.<name>`, and the executed actions (JSON list
-of [ax, ay] raw env actions), or "not recorded" for an episode stored before mbq kept them.
+of [ax, ay] raw env actions), or "not recorded" for an episode stored before mbq kept them, then the
+world (`task`: "wall", "pusht") and its whole start, goal and final states as JSON lists (start_x ..
+final_y keep their first two numbers: the Wall's dot, PushT's agent).
 Imported outcomes (`mbq import`) carry no such provenance and are not exported here.
 """
 
@@ -39,6 +41,8 @@ FIELDS: tuple[str, ...] = (
     "mpc_iters", "env_steps", "forward_passes", "wall_time_s_batch_share",
     "episode_attempt", "stored_at",
     "actions",
+    # environment-independent (migration 8): the world, and its whole states as JSON lists
+    "task", "start_state", "goal_state", "final_state",
 )
 
 
@@ -122,6 +126,10 @@ def _records(reg, *, budget=None, variant=None, goal_set=None, model=None) -> li
             "mpc_iters": ep.mpc_iters, "env_steps": ep.env_steps, "forward_passes": ep.forward_passes,
             "wall_time_s_batch_share": ep.wall_time_s, "episode_attempt": ep.attempt, "stored_at": ep.created_at,
             "actions": NOT_RECORDED if acts is None else json.dumps(acts.tolist()),
+            "task": ep.task or gs.env,
+            "start_state": goal.start_json or json.dumps([goal.start_x, goal.start_y]),
+            "goal_state": goal.goal_json or json.dumps([goal.goal_x, goal.goal_y]),
+            "final_state": ep.final_state_json or (None if ep.final_x is None else json.dumps([ep.final_x, ep.final_y])),
         }
         sig = signals.get(ep.id, {})
         for n in names:

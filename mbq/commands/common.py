@@ -79,13 +79,14 @@ class StoredEpisode:
     run_ref: str  # e.g. "3 (fp32/bA/1)"
     episode: int
     success: bool
-    start: tuple[float, float]
-    goal: tuple[float, float]
-    layout: dict  # {"W": ..., "D": ...}
-    final: tuple[float, float] | None
+    start: tuple[float, ...]  # the task's whole start state ((x, y) for the Wall)
+    goal: tuple[float, ...]
+    layout: dict  # the task parameters as stored ({"W": ..., "D": ...} for the Wall, {} for PushT)
+    final: tuple[float, ...] | None  # the whole final state (None: not stored)
     actions: Any  # (T, 2) float64 raw env actions, or None: stored before mbq recorded them
     row: Any  # the EpisodeRow
     signals: dict
+    task: str = "wall"  # the world (the goal set's env)
 
 
 def stored_episode(db: Path, run: str, episode: int) -> StoredEpisode:
@@ -104,12 +105,18 @@ def stored_episode(db: Path, run: str, episode: int) -> StoredEpisode:
         e, sig = rows[episode]
         (g,) = [g for g in reg.goals(r.goal_set, seeds=[r.run.seed]) if g.id == e.goal_id]
         gs = reg.goal_set(r.goal_set)
+    from mbq.execute import goal_states
+
     layout = json.loads(g.layout_json or "{}") or json.loads(gs.layout_json or "{}")  # early goals left theirs empty
+    start, goal = goal_states(g)
+    if e.final_state_json:
+        final = tuple(float(v) for v in json.loads(e.final_state_json))
+    else:
+        final = None if e.final_x is None else (e.final_x, e.final_y)
     return StoredEpisode(
-        run_ref=f"{r.run.id} ({r.ref})", episode=episode, success=bool(e.success), start=(g.start_x, g.start_y),
-        goal=(g.goal_x, g.goal_y), layout=layout,
-        final=None if e.final_x is None else (e.final_x, e.final_y), actions=unpack_actions(e.actions), row=e,
-        signals=sig,
+        run_ref=f"{r.run.id} ({r.ref})", episode=episode, success=bool(e.success), start=start, goal=goal,
+        layout=layout, final=final, actions=unpack_actions(e.actions), row=e, signals=sig,
+        task=e.task or gs.env,
     )
 
 

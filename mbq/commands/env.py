@@ -88,12 +88,11 @@ def render(
         if layout is not None:
             raise InputError("PushT has no layout; drop --layout")
         if run is not None or episode is not None:
-            raise InputError("--run draws stored Wall episodes; PushT episodes are not stored yet")
+            raise InputError("--run draws a stored episode in the world it was planned in: drop --env")
         if start is None or goal is None:
             raise InputError("give --start and --goal (5 or 7 numbers each) for PushT")
         _render_pusht(start, goal, img_size or 64, actions, out)
         return
-    img_size = img_size or 32
 
     check_writable_file(out)
     stored_final, not_recorded = None, False
@@ -105,6 +104,12 @@ def render(
         from mbq.commands.common import stored_episode
 
         ep = stored_episode(db, run, episode)
+        if ep.task == "pusht":
+            _draw_pusht(np.array(ep.start, dtype=np.float64), np.array(ep.goal, dtype=np.float64),
+                        [] if ep.actions is None else [tuple(a) for a in ep.actions], img_size or 64, out, stored=ep)
+            return
+        if ep.task != "wall":
+            raise InputError(f"run {ep.run_ref} was planned in world {ep.task!r}; `mbq env render` draws the Wall and PushT")
         lay = Layout.parse(f"{ep.layout['W']},{ep.layout['D']}")
         s, g = np.array(ep.start, dtype=np.float64), np.array(ep.goal, dtype=np.float64)
         if ep.actions is None:  # stored before mbq kept actions: at most the final position is known
@@ -118,6 +123,7 @@ def render(
         s = check_states(parse_point(start, "--start"), lay)
         g = check_states(parse_point(goal, "--goal"), lay)
         acts = read_actions(actions) if actions is not None else []
+    img_size = img_size or 32
     traj = rollout_batch(s[None], np.array(acts, dtype=np.float64).reshape(1, -1, 2), lay.wall_x, lay.door_y)[0]
     final = traj[-1] if stored_final is None else np.array(stored_final, dtype=np.float64)
     canvas = render_batch(final[None], CANVAS, lay.wall_x, lay.door_y)[0]
@@ -163,11 +169,24 @@ def _render_pusht(start: str, goal: str, img_size: int, actions: Optional[Path],
     s = _parse_pusht_state(start, "--start")
     g = _parse_pusht_state(goal, "--goal")
     acts = read_actions(actions) if actions is not None else []
+    check_writable_file(out)
+    _draw_pusht(s, g, acts, img_size, out)
+
+
+def _draw_pusht(s, g, acts, img_size: int, out: Path, stored=None) -> None:
+    """The PushT figure of start s, goal g (7-number states) and the trajectory of `acts` replayed from s;
+    stored: a StoredEpisode (`--run`), whose stored final state and success are shown as stored."""
+    import numpy as np
+
+    from mbq.env import pusht
+
     traj = pusht.rollout_batch(s[None], np.array(acts, dtype=np.float64).reshape(1, -1, 2))[0].astype(np.float64)
     final = traj[-1]
+    if stored is not None and stored.final is not None and len(stored.final) == len(final):
+        final = np.array(stored.final, dtype=np.float64)  # what the planner's worlds reached, as stored
     canvas = pusht.render_batch(final[None], 256)[0]
     views = pusht.render_batch(np.stack([traj[0], g, final]), img_size)
-    ok = bool(pusht.is_success(final, g))
+    ok = bool(pusht.is_success(final, g)) if stored is None else stored.success
 
     import matplotlib
 
@@ -203,7 +222,17 @@ def _render_pusht(start: str, goal: str, img_size: int, actions: Optional[Path],
     fig.savefig(out, dpi=110)
     plt.close(fig)
     msg = f"wrote {out}: PushT start {_state(traj[0])}, goal {_state(g)}"
-    if acts:
+    if stored is not None:
+        msg = f"wrote {out}: run {stored.run_ref} episode {stored.episode}, PushT start {_state(s)}, goal {_state(g)}"
+        if stored.final is not None:
+            msg += f"; final state {_state(final)} as stored, state_dist {float(pusht.state_dist(final, g)):.2f}"
+        if stored.actions is None:
+            msg += "; actions not recorded"
+        elif stored.final is not None:
+            same = np.array_equal(traj[-1], final) if len(traj) > 1 else True
+            msg += f"; {len(acts)} stored actions replayed from the start {'reach it' if same else 'end elsewhere (replay differs)'}"
+        msg += f", {'success' if ok else 'no success'} as stored (judged by the run's budget)"
+    elif acts:
         msg += f"; after {len(acts)} actions {_state(final)}, {'success' if ok else 'no success'}"
     console.print(msg, highlight=False, soft_wrap=True)
 

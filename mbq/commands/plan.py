@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from enum import Enum
 from pathlib import Path
 from typing import Annotated, Any, Optional
@@ -241,7 +242,9 @@ def _run_doc(r) -> dict:
 def _episode_doc(e, sig: dict) -> dict:
     return {
         "episode": e.episode, "success": bool(e.success), "init_dist": e.init_dist, "final_dist": e.final_dist,
-        "final_xy": None if e.final_x is None else [e.final_x, e.final_y], "mpc_iters": e.mpc_iters,
+        "final_xy": None if e.final_x is None else [e.final_x, e.final_y],
+        "final_state": json.loads(e.final_state_json) if e.final_state_json else None, "task": e.task,
+        "mpc_iters": e.mpc_iters,
         "env_steps": e.env_steps, "wall_time_s_batch_share": e.wall_time_s, "forward_passes": e.forward_passes,
         "attempt": e.attempt, "created_at": e.created_at, "signals": dict(sorted(sig.items())),
     }
@@ -319,6 +322,9 @@ def _show_steps(db: Path, run: str, episode: int, as_json: bool) -> None:
     from mbq.env import distance, rollout_batch
 
     ep = stored_episode(db, run, episode)
+    if ep.task != "wall":
+        _show_task_steps(ep, as_json)
+        return
     head = (f"run {ep.run_ref}, episode {episode}: {'success' if ep.success else 'no success'}; start "
             f"({ep.start[0]:.2f}, {ep.start[1]:.2f}), goal ({ep.goal[0]:.2f}, {ep.goal[1]:.2f}), layout "
             f"W={ep.layout['W']}, D={ep.layout['D']}")
@@ -351,6 +357,53 @@ def _show_steps(db: Path, run: str, episode: int, as_json: bool) -> None:
     if ep.final is not None and not np.allclose(traj[-1], ep.final, atol=1e-9):
         console.print(f"[yellow]note: the replay ends at ({traj[-1][0]:.2f}, {traj[-1][1]:.2f}), the stored final "
                       f"state is ({ep.final[0]:.2f}, {ep.final[1]:.2f})[/]")
+
+
+def _show_task_steps(ep, as_json: bool) -> None:
+    """The executed steps of a stored episode of any world, replayed from its start through its Task."""
+    import numpy as np
+
+    from mbq.env import get_task
+
+    task = get_task(ep.task)
+    names = list(task.state_names)
+    head = (f"run {ep.run_ref}, episode {ep.episode} ({ep.task}): {'success' if ep.success else 'no success'} as "
+            f"stored; start {_vec(ep.start)}, goal {_vec(ep.goal)}")
+    if ep.actions is None:
+        if as_json:
+            emit_json({"run": ep.run_ref, "episode": ep.episode, "task": ep.task, "success": ep.success,
+                       "steps": None, "actions": "not recorded", "final": ep.final})
+            return
+        console.print(head)
+        console.print(f"steps: not recorded; final state {_vec(ep.final) if ep.final else '-'}")
+        return
+    goal = np.array(ep.goal, dtype=np.float64)
+    sim = task.simulate(np.array(ep.start, dtype=np.float64)[None], task.parse_params(ep.layout or None) if ep.layout else None)
+    steps = []
+    for t, a in enumerate(ep.actions):
+        x = np.asarray(sim.step(np.asarray(a, dtype=np.float64)[None]), dtype=np.float64)[0]
+        steps.append({"step": t + 1, "action": [float(v) for v in a], "state": [float(v) for v in x],
+                      "dist": float(task.distance(x, goal))})
+    if as_json:
+        emit_json({"run": ep.run_ref, "episode": ep.episode, "task": ep.task, "success": ep.success,
+                   "start": list(ep.start), "goal": list(ep.goal), "layout": ep.layout, "state_names": names,
+                   "steps": steps, "final": list(ep.final) if ep.final else None})
+        return
+    console.print(head)
+    t = Table(caption=f"action: raw env action; state after the step ({', '.join(names)}); dist: the task's "
+                      "distance to the goal")
+    for col in ("step", "action", "state", "dist"):
+        t.add_column(col, justify="right")
+    for st in steps:
+        t.add_row(str(st["step"]), _vec(st["action"], "+.3f"), _vec(st["state"]), f"{st['dist']:.2f}")
+    console.print(t)
+    if ep.final is not None and steps and not np.allclose(steps[-1]["state"], ep.final, atol=1e-9):
+        console.print(f"[yellow]note: the replay ends at {_vec(steps[-1]['state'])}, the stored final state is "
+                      f"{_vec(ep.final)}[/]")
+
+
+def _vec(v, spec: str = ".2f") -> str:
+    return "(" + ", ".join(format(float(x), spec) for x in v) + ")"
 
 
 def register(app: typer.Typer) -> None:

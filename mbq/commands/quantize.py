@@ -52,9 +52,13 @@ def _load(ref: str, *, allow_preset: bool, db: Path = DEFAULT_DB):
     or (when allowed) a preset on the meta device."""
     from mbq import model as mbqmodel
 
+    from mbq.execute import shipped_model_path
+
     presets = getattr(mbqmodel, "PRESETS", {})
     if ref == "default" or Path(ref).exists():
         return mbqmodel.load_model(ref), ref
+    if shipped_model_path(ref) is not None and ref not in _registry_models(db):
+        return mbqmodel.load_model(shipped_model_path(ref)), ref
     if ref in presets:
         if not allow_preset:
             raise ConfigError(
@@ -147,10 +151,34 @@ def quantize(
             (getattr(net, "info", None) or {}).get("weight_hash")}
     with console.status(f"quantizing {rv.name} ..."):
         info = write_artifact(net, rv, folder, extra_meta=meta)
+    _record_artifact(db, net, model, rv, info, folder)
     rep = size_report(net, rv, disk_bytes=info.disk_bytes)
     console.print(_size_table(rep, f"{rv.name}  [{rv.short_hash}]  family {rv.family}, method {rv.method}"))
     console.print(f"wrote {folder}  ({info.disk_bytes:,} bytes on disk: weights {info.weights_bytes:,}, "
                   f"sha256 {info.sha256[:16]}...)")
+
+
+def _record_artifact(db: Path, net, ref: str, rv, info, folder: Path) -> None:
+    """Record the model, the variant and the artifact just written in the registry at `db`, so that
+    `mbq study run` finds the artifact and does not quantize again."""
+    from mbq.db import open_registry
+    from mbq.execute import record_model, record_variant, shipped_model_path
+    from mbq.model import default_model_path
+
+    with open_registry(db) as reg:
+        known = reg.model_paths()
+        if ref == "default":
+            name, path = "default", str(default_model_path())
+        elif Path(ref).exists():
+            p = Path(ref).resolve()
+            folder_of = p.parent if p.is_file() else p  # a checkpoint folder, or its model.json
+            name, path = folder_of.name, str(folder_of)
+        elif ref in known:
+            name, path = ref, known[ref]
+        else:
+            name, path = ref, str(shipped_model_path(ref))
+        model_id, _ = record_model(reg, net, name, path)
+        record_variant(reg, rv, net, model_id, artifact=info, artifact_path=str(Path(folder).resolve()))
 
 
 variants_app = typer.Typer(help="Named quantization variants and bit maps.", no_args_is_help=True)
