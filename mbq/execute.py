@@ -382,10 +382,12 @@ def prepare_plan(
     goal_set: str = DEFAULT_GOAL_SET,
     grace_s: float = GRACE_S,
     noise_reps: int = 1,
+    env: str | None = None,
 ) -> PlanSetup:
     """Resolve and record model, variants and budget; make goals; create runs; list missing episodes.
 
-    The world is the goal set's (`goal_sets.env`; a new goal set is the Wall's). noise_reps K plans
+    The world is the goal set's (`goal_sets.env`); env names it for a new goal set (None: the Wall)
+    and must match an existing one's. noise_reps K plans
     each goal K times, rep r with its own planner noise seed (rep 0: the usual one); each rep is its
     own run, keyed by the rep.
 
@@ -399,7 +401,12 @@ def prepare_plan(
     seeds = sorted(set(int(s) for s in seeds))
     model, model_name, model_path = resolve_model(reg, model_ref)
     known = reg.goal_set(goal_set)
-    task = known.env if known is not None else "wall"
+    task = known.env if known is not None else (env or "wall")
+    if env is not None and env != task:
+        raise InputError(f"goal set {goal_set!r} holds {task} goals, not {env} ones; give another goal set name")
+    from mbq.env import get_task
+
+    get_task(task)  # an unknown world is named before anything is written
     check_model_fits(model, task)
     resolved = [(name, resolve_variant(name, model)) for name in variants]
 

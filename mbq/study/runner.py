@@ -152,8 +152,17 @@ def resolve_study(spec: StudySpec, reg: Any = None) -> ResolvedStudy:
 
         model, _, path = resolve_model(reg, ref)
     else:
-        model = load_model(ref)
-        path = str(default_model_path()) if ref == "default" else str(Path(ref).resolve())
+        from mbq.execute import SHIPPED_MODELS, shipped_model_path  # noqa: PLC0415
+
+        shipped = shipped_model_path(ref) if ref != "default" and not Path(ref).exists() else None
+        if shipped is None and ref in SHIPPED_MODELS and ref != "default":
+            raise UnknownNameError(
+                "model", ref, ["default"],
+                f"the study {spec.name!r} names the shipped model {ref!r}, which is not in this installation "
+                f"(no mbq/assets/{ref}/model.json); train one with `mbq train` and give its checkpoint folder as [study].model",
+            )
+        model = load_model(shipped if shipped is not None else ref)
+        path = str(default_model_path()) if ref == "default" else str(shipped or Path(ref).resolve())
     whash = weight_hash(model.state_dict())
     recorded = (getattr(model, "info", None) or {}).get("weight_hash")
     if recorded and recorded != whash:
@@ -453,7 +462,7 @@ def _prepare(reg: Any, rs: ResolvedStudy, outcome: StudyOutcome) -> list[Any]:
         for b in st.budgets:
             setup = prepare_plan(
                 reg, model_ref=rs.model_ref, variants=[rs.variant_refs[v] for v in st.variants], budget=rs.budgets[b],
-                seeds=list(st.seeds), n_episodes=st.episodes, goal_set=rs.spec.goal_set,
+                seeds=list(st.seeds), n_episodes=st.episodes, goal_set=rs.spec.goal_set, env=rs.spec.env,
             )
             # keep what is news (recoveries); "already stored" and alias notes are what `study show` lists
             outcome.notes += [n for n in setup.notes if n.startswith("run ")]

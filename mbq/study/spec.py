@@ -7,6 +7,7 @@ A study file is TOML::
     description = "..."
     model = "default"             # model reference (name, path or "default")
     goal_set = "wall"             # goal set name; goals are made on demand
+    env = "wall"                  # the world its goals are drawn in (a registered task: "wall", "pusht")
     episodes = 10                 # paired episodes per cell
 
     [budgets.tiny]                # optional user budgets, same fields as mbq.plan.Budget
@@ -92,6 +93,7 @@ class StudySpec:
     report_formats: tuple[str, ...] = ("markdown",)
     report_out: str = "report"
     source: str = ""
+    env: str = "wall"  # the world of the goal set
 
     def cells(self) -> list[Cell]:
         """Every declared cell, in stage order; the same (variant, budget, seed) declared twice appears once."""
@@ -150,7 +152,8 @@ def parse_study(text: str, source: str = "<string>") -> StudySpec:
     where = f"{source}"
     _only_keys(data, {"study", "stage", "budgets", "comparison", "report"}, where)
     study = _table(data.get("study"), f"{where}: [study]")
-    _only_keys(study, {"name", "description", "model", "goal_set", "episodes"}, f"{where}: [study]")
+    _only_keys(study, {"name", "description", "model", "goal_set", "env", "episodes"}, f"{where}: [study]")
+    env = _name(study.get("env", "wall"), f"{where}: [study].env")
     name = _name(study.get("name"), f"{where}: [study].name")
     default_eps = _pos_int(study.get("episodes", 10), f"{where}: [study].episodes", hi=100_000)
     stages_raw = data.get("stage")
@@ -204,6 +207,7 @@ def parse_study(text: str, source: str = "<string>") -> StudySpec:
         report_formats=formats,
         report_out=out,
         source=source,
+        env=env,
     )
 
 
