@@ -50,7 +50,7 @@ from mbq.records import EpisodeTask
 DEFAULT_GOAL_SET = "wall"
 GOAL_SAMPLER = "mbq.env.sample_start_goal(numpy.random.default_rng([seed, episode]), layout)"
 PUSHT_GOAL_SAMPLER = "mbq.env.pusht_data.draw_goal(seed, episode): 25 steps along a held-out scripted trajectory"
-GOAL_ENVS = ("pusht", "wall")
+GOAL_ENVS = ("pusht", "wall")  # the shipped worlds (any registered task plans: mbq.env.task_names())
 HEARTBEAT_S = 20.0  # how often a running process refreshes its runs' heartbeat
 GRACE_S = 300.0  # a `running` run whose heartbeat is older than this is taken as abandoned
 MAX_GOALS = 100_000  # goals per request (seeds x episodes); the paper's study needs about 1,000
@@ -170,7 +170,7 @@ def ensure_goals(
     task = get_task(env)
     if layout is not None and task.params_json(task.default_params()) == {}:
         raise InputError(f"{env} has no layout; drop --layout")
-    sampler = GOAL_SAMPLER if env == "wall" else goal_sampler(task)  # the Wall's words, as stored before
+    sampler = goal_sampler(task)
     if known is not None:
         stored = json.loads(known.layout_json)
         if layout is not None and task.params_json(layout) != stored:

@@ -73,7 +73,7 @@ def test_pusht_goal_sets_are_planned_stored_and_read_back(pusht_model, tmp_path)
     assert len(recs) == 4 and {x["task"] for x in recs} == {"pusht"}
     assert all(len(json.loads(x["final_state"])) == 7 and len(json.loads(x["goal_state"])) == 7 for x in recs)
 
-    for cmd in (("stats", "paired", "uniform_int4", "fp32"), ("frontier",), ("runs", "list")):
+    for cmd in (("stats", "matchups", "uniform_int4", "fp32"), ("frontier",), ("runs", "list")):
         r, out = _run(*cmd, "--db", db)
         assert r.exit_code == 0, (cmd, r.output)
     r, out = _run("runs", "show", str(runs[0].run.id), "--episode", "0", "--db", db)

@@ -610,6 +610,7 @@ class WallTask:
     takes) per episode or one for all. State = proprio = the dot's (x, y)."""
 
     name = "wall"
+    goal_sampler = "mbq.env.sample_start_goal(numpy.random.default_rng([seed, episode]), layout)"
     state_names = ("x", "y")
     proprio_index = (0, 1)
     action_dim = 2
