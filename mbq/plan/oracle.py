@@ -40,10 +40,10 @@ class TrueDynamicsModel:
         return self.reference.denormalize_actions(actions)
 
     def encode(self, images: torch.Tensor, proprio: torch.Tensor) -> Latent:
-        from mbq.env import render_batch
+        from mbq.env import get_task
 
         xy = proprio.detach().double().cpu().numpy().reshape(-1, 2)
-        expected = render_batch(xy, self.img_size, self.layout.wall_x, self.layout.door_y)
+        expected = get_task("wall").render_batch(xy, self.img_size, self.layout)
         if not np.array_equal(np.asarray(images.cpu()), expected):
             raise InputError(
                 f"an image does not show layout W={self.layout.wall_x}, D={self.layout.door_y} with the dot at its "
@@ -52,12 +52,16 @@ class TrueDynamicsModel:
         return self._latent(torch.from_numpy(xy)[:, None])
 
     def rollout(self, z0: Latent, actions: torch.Tensor) -> Latent:
-        from mbq.env import rollout_batch
+        from mbq.env import get_task
 
+        task = get_task("wall")
         raw = self.denormalize_actions(actions).double().cpu().numpy()
         start = z0.proprio[:, -1].double().cpu().numpy()
-        traj = rollout_batch(start, raw, self.layout.wall_x, self.layout.door_y)[:, :: self.frameskip]
-        return self._latent(torch.from_numpy(traj))
+        traj = np.empty((start.shape[0], raw.shape[1] + 1, 2))
+        traj[:, 0] = start
+        for t in range(raw.shape[1]):  # the world's own step, through its Task
+            traj[:, t + 1] = task.step_batch(traj[:, t], raw[:, t], self.layout)
+        return self._latent(torch.from_numpy(traj[:, :: self.frameskip]))
 
     @staticmethod
     def _latent(xy: torch.Tensor) -> Latent:
