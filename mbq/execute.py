@@ -1,26 +1,30 @@
 """Orchestration between the registry and the core: goals, and planning the episodes not yet stored.
 
-`mbq goals` and `mbq plan` call into here; so will a later `mbq study` with workers. The work is split
-in three separable steps, so that workers can compute while the parent process stays the only writer:
+`mbq goals`, `mbq plan` and `mbq study run` call into here. The work is split in three separable
+steps, so that workers can compute while the parent process stays the only writer:
 
 1. `prepare_plan` (parent, writes): resolve the model, variants and budget (all checked before anything
-   is written), record them, make missing goals, recover runs left `running` by dead processes, create
-   the runs, and list the `EpisodeTask`s not yet stored, grouped per variant (`VariantWork`);
-2. `compute_episodes` (pure, any process): plan a list of tasks with `mbq.plan.plan_episodes` on a
-   model built once for the variant, handing each finished `EpisodeResult` to a callback;
+   is written, the model against the goal set's world), record them, make missing goals, recover runs
+   left `running` by dead processes, create the runs, and list the `EpisodeTask`s not yet stored,
+   grouped per variant (`VariantWork`);
+2. computing (pure, any process): `mbq.study.executors` plans `WorkUnit`s (one per run) with
+   `mbq.plan.plan_episodes`, in this process (`SerialExecutor`, batched across a variant's runs) or in
+   workers;
 3. `commit_episode` (parent, writes): store one result under its natural key (run, episode).
 
-`plan_cells` runs the three in one process: it claims a variant's runs just before planning them
-(state `running`, heartbeat every `HEARTBEAT_S` from a background thread; a run another live process
-holds is left to it, so concurrent sweeps share the work), commits every episode as soon as the planner finishes it,
-and closes each run as `done` (all its episodes stored) or back to `pending`. On Ctrl-C the runs it
-holds go back to `pending` and `Interrupted` is raised: what finished is committed, and the same
-command resumes with exactly the missing episodes.
+`plan_setups` is THE planning loop, used by `mbq plan` (`plan_cells`) and `mbq study run` alike: it
+claims runs (state `running`, heartbeat every `HEARTBEAT_S` from a background thread; a run another
+live process holds is left to it, so concurrent sweeps share the work), commits every episode as soon
+as it is finished, plans a held run up to a target another process raised meanwhile, and closes each
+run as `done` (all its episodes stored) or back to `pending`. On Ctrl-C the runs it holds go back to
+`pending` and `Interrupted` is raised: what finished is committed, and the same command resumes with
+exactly the missing episodes; any other error marks them `failed` and is re-raised as an MbqError.
 
-Goals: for goal set G, seed s and episode e the start and goal states are drawn by
-`mbq.env.sample_start_goal(np.random.default_rng([s, e]), layout)`, a generator keyed by
-(seed, episode) only, so a goal never depends on how many episodes were asked for or in which order,
-and asking for more episodes later appends without touching the stored ones. The stored states, not
+Goals: for goal set G, seed s and episode e the start and goal states are drawn by the world's Task
+(`mbq.env.base.draw_goal`: the Wall's `sample_start_goal(np.random.default_rng([s, e]), layout)`,
+PushT's held-out trajectory keyed by (s, e)), keyed by (seed, episode) only, so a goal never depends
+on how many episodes were asked for or in which order, and asking for more episodes later appends
+without touching the stored ones. The stored states, not
 the formula, are what planning uses.
 
 The core packages (env, model, quant, plan) are imported inside the functions that need them, so the
