@@ -740,6 +740,7 @@ def plan_setups(
                         if in_process:
                             call("variant", vw.name, len(kept))
                         units += work_units(st, vw, kept)
+                units = _merge_units(units)
                 while units:
                     run(units)
                     interrupt.check()
@@ -772,6 +773,20 @@ def plan_setups(
         raise MbqError(f"planning failed ({type(e).__name__}: {e}); the runs it held are marked failed, what "
                        f"finished is committed; {resume_hint}") from e
     return outcome
+
+
+def _merge_units(units: Sequence[Any]) -> list[Any]:
+    """One unit per run: the units of a run two setups list (a study's stages) joined, episodes in order."""
+    from dataclasses import replace
+
+    by_run: dict[int, Any] = {}
+    for u in units:
+        if u.run_id in by_run:
+            eps = {t.episode: t for t in by_run[u.run_id].episodes + u.episodes}
+            by_run[u.run_id] = replace(by_run[u.run_id], episodes=tuple(eps[e] for e in sorted(eps)))
+        else:
+            by_run[u.run_id] = u
+    return list(by_run.values())
 
 
 def _caller(progress: Any) -> Callable[..., None]:

@@ -150,3 +150,46 @@ def test_quantize_records_its_artifact_so_the_study_does_not_quantize_again(tmp_
     with open_registry(tmp_path / "other.db") as reg:
         rs = resolve_study(load_study(study), reg)
         assert len(study_status(reg, rs).artifacts_missing) == 3
+
+
+SHARED_CELL = """
+[study]
+name = "shared"
+model = "tiny-model"
+episodes = 2
+
+[budgets.t1]
+goal_H = 2
+opt_steps = 1
+max_iter = 1
+samples = 8
+topk = 2
+
+[[stage]]
+name = "a"
+budgets = ["t1"]
+seeds = [1]
+variants = ["fp32"]
+
+[[stage]]
+name = "b"
+budgets = ["t1"]
+seeds = [1]
+variants = ["fp32", "uniform_int4"]
+episodes = 3
+"""
+
+
+def test_a_run_two_stages_share_is_one_unit_in_workers(tmp_path):
+    from mbq.study import load_study
+    from mbq.study.executors import LocalExecutor
+    from mbq.study.runner import resolve_study, run_study
+    from study_tiny import make_tiny_study
+
+    study = make_tiny_study(tmp_path, SHARED_CELL)
+    with open_registry(tmp_path / "mbq.db") as reg:
+        rs = resolve_study(load_study(study), reg)
+        out = run_study(reg, rs, tmp_path / "out", executor=LocalExecutor(1, threads=1), analyse=False)
+        runs = {s.variant: s for s in reg.run_summaries()}
+    assert out.cells_planned == 2 and out.episodes_planned == 6  # fp32's run: one unit of 3 episodes
+    assert runs["fp32"].n_done == 3 and runs["fp32"].run.state == "done" and runs["uniform_int4"].n_done == 3

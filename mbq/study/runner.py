@@ -494,6 +494,23 @@ def _write_artifacts(reg: Any, rs: ResolvedStudy, model_id: int, missing: Sequen
         outcome.artifacts_written.append(display)
 
 
+def _units(rs: ResolvedStudy, setups: Sequence[Any], threads: int | None = None) -> tuple[list[WorkUnit], dict]:
+    """One WorkUnit per run (cell) with its missing episodes (`mbq.execute.work_units`; a run two
+    stages share appears once), and the tasks by (run_id, episode)."""
+    from dataclasses import replace  # noqa: PLC0415
+
+    from mbq.execute import _merge_units, work_units  # noqa: PLC0415
+
+    tasks: dict[tuple[int, int], Any] = {}
+    units: list[WorkUnit] = []
+    for setup in setups:
+        for vw in setup.work:
+            mine = [t for t in vw.tasks if (t.run_id, t.episode) not in tasks]
+            tasks.update({(t.run_id, t.episode): t for t in mine})
+            units += [u if threads is None else replace(u, threads=threads) for u in work_units(setup, vw, mine)]
+    return _merge_units(units), tasks
+
+
 def _plan(reg, rs, setups, executor, progress, outcome: StudyOutcome) -> None:
     """The study's missing episodes through the planning loop `mbq.execute.plan_setups` (claims,
     heartbeat, commits, release on Ctrl-C or error), one work unit per cell."""
