@@ -52,8 +52,7 @@ from mbq.errors import ConfigError, InputError, Interrupted, RegistryError, Unkn
 from mbq.records import EpisodeTask
 
 DEFAULT_GOAL_SET = "wall"
-GOAL_SAMPLER = "mbq.env.sample_start_goal(numpy.random.default_rng([seed, episode]), layout)"
-PUSHT_GOAL_SAMPLER = "mbq.env.pusht_data.draw_goal(seed, episode): 25 steps along a held-out scripted trajectory"
+GOAL_SAMPLER = "mbq.env.sample_start_goal(numpy.random.default_rng([seed, episode]), layout)"  # the Wall's, as stored
 GOAL_ENVS = ("pusht", "wall")  # the shipped worlds (any registered task plans: mbq.env.task_names())
 HEARTBEAT_S = 20.0  # how often a running process refreshes its runs' heartbeat
 GRACE_S = 300.0  # a `running` run whose heartbeat is older than this is taken as abandoned
