@@ -739,6 +739,8 @@ def plan_setups(
                         if in_process:
                             call("variant", vw.name, len(kept))
                         units += work_units(st, vw, kept)
+                if not in_process and units:
+                    call("variant", executor.describe(), sum(len(u.episodes) for u in units))
                 units = _merge_units(units)
                 while units:
                     run(units)
