@@ -83,13 +83,14 @@ class StoredEpisode:
     run_ref: str  # e.g. "3 (fp32/bA/1)"
     episode: int
     success: bool
-    start: tuple[float, float]
-    goal: tuple[float, float]
-    layout: dict  # {"W": ..., "D": ...}
-    final: tuple[float, float] | None
+    start: tuple[float, ...]  # the task's whole start state ((x, y) for the Wall)
+    goal: tuple[float, ...]
+    layout: dict  # the task parameters as stored ({"W": ..., "D": ...} for the Wall, {} for PushT)
+    final: tuple[float, ...] | None  # the whole final state (None: not stored)
     actions: Any  # (T, 2) float64 raw env actions, or None: stored before mbq recorded them
     row: EpisodeInfo
     signals: dict
+    task: str = "wall"  # the world (the goal set's env)
 
 
 def stored_episode(db: Path, run: str, episode: int) -> StoredEpisode:
@@ -105,11 +106,13 @@ def stored_episode(db: Path, run: str, episode: int) -> StoredEpisode:
             raise InputError(f"run {r.run.id} ({r.ref}) has no stored episode {episode}; stored: {shown or 'none'}")
         e, sig = rows[episode]
         g = reg.goal(e.goal_id)
+        gs = reg.goal_set(r.goal_set)
+    start = g.start_state or (g.start_x, g.start_y)
+    goal = g.goal_state or (g.goal_x, g.goal_y)
     return StoredEpisode(
-        run_ref=f"{r.run.id} ({r.ref})", episode=episode, success=bool(e.success), start=(g.start_x, g.start_y),
-        goal=(g.goal_x, g.goal_y), layout=g.layout,
-        final=None if e.final_x is None else (e.final_x, e.final_y), actions=e.executed_actions(), row=e,
-        signals=sig,
+        run_ref=f"{r.run.id} ({r.ref})", episode=episode, success=bool(e.success), start=start, goal=goal,
+        layout=g.layout, final=e.final_state, actions=e.executed_actions(), row=e, signals=sig,
+        task=e.task or gs.env,
     )
 
 

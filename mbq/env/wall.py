@@ -610,6 +610,7 @@ class WallTask:
     takes) per episode or one for all. State = proprio = the dot's (x, y)."""
 
     name = "wall"
+    goal_sampler = "mbq.env.sample_start_goal(numpy.random.default_rng([seed, episode]), layout)"
     state_names = ("x", "y")
     proprio_index = (0, 1)
     action_dim = 2
@@ -627,6 +628,12 @@ class WallTask:
 
     def sample_params(self, rng: np.random.Generator) -> Layout:
         return sample_layout(rng)
+
+    def parse_params(self, value: Any) -> Layout:
+        return Layout.parse(None if isinstance(value, dict) and not value else value)
+
+    def params_json(self, params: Any) -> dict:
+        return self.parse_params(params).as_dict()
 
     def sample_start_goal(self, rng: np.random.Generator, params: Any = None) -> tuple[np.ndarray, np.ndarray]:
         return sample_start_goal(rng, params)

@@ -290,6 +290,32 @@ CREATE TABLE sensitivities (
 """
 
 
+_M8_EPISODE_FINAL_STATE_SQL = """
+ALTER TABLE episodes ADD COLUMN task TEXT;
+ALTER TABLE episodes ADD COLUMN final_state_json TEXT
+"""
+
+
+def _m8_episode_final_state_json(conn: sqlite3.Connection) -> None:
+    """Episodes get the world's name and their whole final state as JSON (frozen; never edit).
+
+    Existing episodes are filled from their goal set's env and from (final_x, final_y), which held the
+    whole final state of every world planned before this migration (the Wall's). The JSON is written
+    by Python (repr of each float), so a state read back is bit for bit the stored columns.
+    """
+    for stmt in _split_sql(_M8_EPISODE_FINAL_STATE_SQL):
+        conn.execute(stmt)
+    conn.execute(
+        "UPDATE episodes SET task = (SELECT goal_sets.env FROM goals JOIN goal_sets ON goal_sets.id = goals.goal_set_id"
+        " WHERE goals.id = episodes.goal_id)"
+    )
+    rows = conn.execute("SELECT id, final_x, final_y FROM episodes WHERE final_x IS NOT NULL AND final_y IS NOT NULL").fetchall()
+    conn.executemany(
+        "UPDATE episodes SET final_state_json = ? WHERE id = ?",
+        [(_json([float(x), float(y)]), i) for i, x, y in rows],
+    )
+
+
 # (version, name, SQL script or a function of the raw connection). Version i is reached by applying
 # migrations 1..i in order, all pending ones in one transaction.
 MIGRATIONS: tuple[tuple[int, str, Any], ...] = (
@@ -300,6 +326,7 @@ MIGRATIONS: tuple[tuple[int, str, Any], ...] = (
     (5, "episode_actions", _M5_EPISODE_ACTIONS),
     (6, "goal_states_json", _M6_GOAL_STATES_JSON),
     (7, "sensitivities", _M7_SENSITIVITIES),
+    (8, "episode_final_state_json", _m8_episode_final_state_json),
 )
 SCHEMA_VERSION = MIGRATIONS[-1][0]
 

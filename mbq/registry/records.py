@@ -175,6 +175,15 @@ class EpisodeInfo:
     created_at: str
     noise_seed: int | None  # None: stored before migration 5 (not recorded)
     actions: bytes | None = field(default=None, repr=False)  # packed, see `executed_actions`
+    task: str | None = None  # the world's name (None: stored before migration 8 filled it)
+    final_state_json: str | None = None  # the whole final state as JSON (migration 8)
+
+    @property
+    def final_state(self) -> tuple[float, ...] | None:
+        """The whole final state (the Wall's (x, y), PushT's 7 numbers); None when not stored."""
+        if self.final_state_json:
+            return tuple(float(v) for v in json.loads(self.final_state_json))
+        return None if self.final_x is None else (self.final_x, self.final_y)
 
     def executed_actions(self):
         """The executed raw env actions as a (T, 2) float64 array; None when they were not recorded."""
@@ -187,7 +196,8 @@ class EpisodeInfo:
             init_dist=row.init_dist, final_dist=row.final_dist, mpc_iters=row.mpc_iters, env_steps=row.env_steps,
             wall_time_s=row.wall_time_s, forward_passes=row.forward_passes, final_x=row.final_x,
             final_y=row.final_y, attempt=row.attempt, created_at=row.created_at, noise_seed=row.noise_seed,
-            actions=row.actions,
+            actions=row.actions, task=getattr(row, "task", None),
+            final_state_json=getattr(row, "final_state_json", None),
         )
 
 

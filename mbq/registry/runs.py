@@ -15,7 +15,7 @@ from mbq.errors import RegistryError, UnknownNameError
 from mbq.registry.connection import Store
 from mbq.registry.records import RunInfo, pack_actions
 from mbq.registry.tables import EpisodeRow, EpisodeSignalRow, RunRow, RunSignalRow
-from mbq.registry.util import RUN_STATES, _finite_or_none, _pid_alive, parse_time, utcnow
+from mbq.registry.util import RUN_STATES, _finite_or_none, _json, _pid_alive, parse_time, utcnow
 from mbq.stats.signals import BATCH_SIGNALS, RUN_SIGNALS, batch_signals
 
 
@@ -167,11 +167,17 @@ class Runs(Store):
         signals: dict[str, float] | None = None,
         actions: Any = None,
         noise_seed: int | None = None,
+        task: str | None = None,
+        final_state: Sequence[float] | None = None,
     ) -> int:
         """Insert one finished episode and its signals in one transaction (DuplicateError if stored).
 
-        actions: the executed raw env actions, (env_steps, 2), stored exactly (float64); None = not recorded.
+        actions: the executed raw env actions, (env_steps, action_dim), stored exactly (float64); None = not
+        recorded. task: the world's name; final_state: the whole final state (its first two numbers also
+        go to final_x/final_y when final_xy is not given).
         """
+        if final_xy is None and final_state is not None:
+            final_xy = tuple(final_state)[:2]
         with self.session() as s:
             run = s.get(RunRow, run_id)
             row = EpisodeRow(
@@ -190,6 +196,8 @@ class Runs(Store):
                 attempt=run.attempt if run else 0,
                 actions=None if actions is None else pack_actions(actions),
                 noise_seed=None if noise_seed is None else int(noise_seed),
+                task=task,
+                final_state_json=None if final_state is None else _json([float(v) for v in final_state]),
             )
             s.add(row)
             s.flush()

@@ -143,6 +143,11 @@ class EpisodeRow(SQLModel, table=True):
     # episode's CEM noise seed; NULL for episodes stored before migration 5 ("not recorded").
     actions: bytes | None = None
     noise_seed: int | None = Field(default=None, sa_column=sa.Column(sa.BigInteger, nullable=True))
+    # The world's registered name and the whole final state as a JSON list (migration 8,
+    # "episode_final_state_json", which fills both for older episodes from their goal set's env and
+    # final_x/final_y); final_x/final_y stay its first two numbers (the Wall's dot, PushT's agent).
+    task: str | None = None
+    final_state_json: str | None = None
 
 
 class EpisodeSignalRow(SQLModel, table=True):
