@@ -210,8 +210,9 @@ def test_a_bit_map_name_cannot_steer_where_the_artifact_goes(tmp_path, name):
     (work / "map.toml").write_text(f'name = {json.dumps(name)}\ndefault = 4\n')
     arts = work / "mbq-artifacts"
 
-    def outside():
-        return {p for p in tmp_path.rglob("*") if not p.is_relative_to(arts)} | set(Path("/tmp").glob("mbq-escaped*"))
+    def outside():  # the registry named by --db (quantize records the artifact there) is no escape
+        return ({p for p in tmp_path.rglob("*") if not p.is_relative_to(arts) and not p.name.startswith("mbq.db")}
+                | set(Path("/tmp").glob("mbq-escaped*")))
 
     before = outside()
     r = runner.invoke(app, ["quantize", "map.toml", "-m", str(ckpt), "--db", str(work / "mbq.db")])
