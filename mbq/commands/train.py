@@ -25,10 +25,10 @@ _PHASES = {
 
 
 def train(
-    preset: Annotated[str, typer.Option("--preset", "-p", help="Model preset: tiny, wall-dino (the shipped default's), wall-small (the previous default's), dinowm.")] = "wall-dino",
+    preset: Annotated[str, typer.Option("--preset", "-p", help="Model preset: tiny, wall-dino (the shipped default's), wall-small (the previous default's), dinowm; PushT: pusht-small (the shipped 'pusht' model's), pusht-tiny.")] = "wall-dino",
     data: Annotated[
         Optional[Path],
-        typer.Option("--data", dir_okay=False, help="Dataset file ('mbq data wall'); generated and written here if missing."),
+        typer.Option("--data", dir_okay=False, help="Dataset file ('mbq data wall', or 'mbq data pusht' for a PushT preset); generated and written here if missing."),
     ] = None,
     out: Annotated[Optional[Path], typer.Option("--out", "-o", file_okay=False, help="Checkpoint folder to write.")] = None,
     seed: Annotated[int, typer.Option("--seed", min=0, help="Seed of initialisation, split, batches and masks.")] = 0,
@@ -72,7 +72,10 @@ def train(
             info = "  ".join(f"{k} {v:.4f}" for k, v in metrics.items())
             bar.update(tasks[phase], completed=done, total=total, info=info)
 
-        from mbq.env.data import load_dataset, save_dataset
+        if cfg.task == "pusht":
+            from mbq.env.pusht_data import load_dataset, save_dataset
+        else:
+            from mbq.env.data import load_dataset, save_dataset
 
         if data is not None and data.exists():
             ds = load_dataset(data)

@@ -7,6 +7,9 @@ Four presets (see PRESETS):
   its encoder pretrained by self-distillation on a generic corpus.
 - ``wall-small``: the previous default (encoder pretrained by masked-pixel reconstruction on the
   task's frames), kept so that its recipe stays reproducible.
+- ``pusht-small``: the PushT model mbq ships trained (mbq/assets/pusht): wall-dino's encoder and
+  predictor widths at 64 px with patch 16 (16 patches), a 4-number proprio, task ``pusht``.
+- ``pusht-tiny``: for tests; the PushT path end to end in seconds.
 - ``dinowm``: the full DINO-WM Wall shape (DINOv2 ViT-S/14 at 196 px, predictor width 404, depth 6,
   16 x 64 heads, MLP 2048, num_hist 1, the VQ-VAE-shaped decoder). Build it on the meta device to count
   or size it without allocating memory.
@@ -119,8 +122,10 @@ class ModelConfig:
     action_emb_dim: int = 10
     frameskip: int = 5
     num_hist: int = 1
+    task: str = "wall"
 
     def __post_init__(self) -> None:
+        _check(isinstance(self.task, str) and bool(self.task), "task must be a task name such as 'wall' or 'pusht'")
         _check(self.proprio_dim >= 1 and self.proprio_emb_dim >= 1, "proprio dims must be >= 1")
         _check(self.action_dim >= 1 and self.action_emb_dim >= 1, "action dims must be >= 1")
         _check(self.frameskip >= 1, "frameskip must be >= 1")
@@ -151,6 +156,8 @@ class ModelConfig:
     def to_dict(self) -> dict[str, Any]:
         """A JSON-ready dict with a format version."""
         d = asdict(self)
+        if d["task"] == "wall":
+            del d["task"]
         d["version"] = CONFIG_VERSION
         return d
 
@@ -224,7 +231,36 @@ DINOWM = ModelConfig(
     decoder=DecoderConfig(kind="vqvae", channels=384, res_blocks=4, res_channels=128, n_embed=2048),
 )
 
-PRESETS: dict[str, ModelConfig] = {c.name: c for c in (TINY, WALL_DINO, WALL_SMALL, DINOWM)}
+# PushT (issue 21), DINO-WM's second world. Its layout is DINO-WM's for PushT: visual tokens, a
+# 4-number proprio (agent x, y, vx, vy = state[0, 1, 5, 6]) and the action embedding (frameskip 5
+# relative actions, 10 numbers) tiled onto every patch. Deliberate differences, for the CPU:
+# - 64 px images (the original: 224 px) with patch 16, so 16 patches as for the Wall at 32 px / patch 8
+#   and the same planning cost per rollout; at 64 px the agent's disk is 3.75 px across and the T's bar
+#   15 x 3.75 px;
+# - num_hist 1 (the original's PushT training uses 3): one frame with the proprio is the whole state
+#   here (the block keeps no velocity between physics steps, damping 0; the agent's velocity is in the
+#   proprio), and three frames of history would make every rollout about 2.4 times as expensive under
+#   the `pusht` budget's 30 CEM steps. The encoder and predictor keep wall-dino's widths, so they hold
+#   nearly equal Linear weight counts (331,776 vs 326,400) and 12 encoder blocks for the retention ladder.
+PUSHT_SMALL = ModelConfig(
+    name="pusht-small",
+    encoder=EncoderConfig(img_size=64, patch_size=16, dim=48, depth=12, heads=3, mlp_ratio=4.0, layerscale_init=1.0),
+    predictor=PredictorConfig(depth=6, heads=4, dim_head=16, mlp_dim=272, dropout=0.0),
+    decoder=DecoderConfig(kind="conv", channels=64),
+    proprio_dim=4,
+    task="pusht",
+)
+
+PUSHT_TINY = ModelConfig(
+    name="pusht-tiny",
+    encoder=EncoderConfig(img_size=16, patch_size=8, dim=16, depth=2, heads=2, mlp_ratio=2.0, layerscale_init=1.0),
+    predictor=PredictorConfig(depth=2, heads=2, dim_head=8, mlp_dim=32, dropout=0.0),
+    decoder=DecoderConfig(kind="conv", channels=8),
+    proprio_dim=4,
+    task="pusht",
+)
+
+PRESETS: dict[str, ModelConfig] = {c.name: c for c in (TINY, WALL_DINO, WALL_SMALL, DINOWM, PUSHT_SMALL, PUSHT_TINY)}
 
 
 def get_preset(name: str) -> ModelConfig:

@@ -13,7 +13,11 @@ numpy Generator. Four kinds of picture, in the shares of `CorpusSpec`:
   plain or gradient background;
 - **textures**: gratings, square-wave stripes and checkerboards at random frequencies, angles and
   phases, in two random colours;
-- **noise**: per-pixel noise (grey or colour) and smooth noise (a coarse random grid upsampled).
+- **noise**: per-pixel noise (grey or colour) and smooth noise (a coarse random grid upsampled);
+- **pusht** (share 0 unless asked for; the PushT model's corpus has them, as issue 16 suggests):
+  PushT frames (mbq.env.pusht's renderer) at random states drawn wider than the original's reset
+  ranges: the agent anywhere in the arena, the block's origin anywhere 40 px inside the walls, any
+  angle. Random states, not trajectories: the corpus holds no frame of the training data.
 
 Crops of all of these come from the multi-crop augmentation (mbq.model.pretrain), not from here.
 Everything is numpy; images are uint8 (N, S, S, 3).
@@ -27,7 +31,7 @@ import numpy as np
 
 from mbq.errors import ConfigError
 
-KINDS = ("wall", "shapes", "textures", "noise")
+KINDS = ("wall", "shapes", "textures", "noise", "pusht")
 
 
 @dataclass(frozen=True)
@@ -40,17 +44,18 @@ class CorpusSpec:
     textures: float = 0.2
     noise: float = 0.15
     seed: int = 0
+    pusht: float = 0.0  # last, and 0 by default, so the Wall's corpora draw exactly what they drew before
 
     def __post_init__(self) -> None:
         if self.size < len(KINDS):
             raise ConfigError(f"corpus size must be at least {len(KINDS)}")
-        shares = [self.wall, self.shapes, self.textures, self.noise]
+        shares = [self.wall, self.shapes, self.textures, self.noise, self.pusht]
         if min(shares) < 0 or sum(shares) <= 0:
             raise ConfigError("corpus shares must be >= 0 and not all 0")
 
     def counts(self) -> dict[str, int]:
         """Images per kind, summing to `size` (the rounding remainder goes to the first kind)."""
-        shares = np.array([self.wall, self.shapes, self.textures, self.noise], dtype=np.float64)
+        shares = np.array([self.wall, self.shapes, self.textures, self.noise, self.pusht], dtype=np.float64)
         n = np.floor(shares / shares.sum() * self.size).astype(int)
         n[0] += self.size - n.sum()
         return dict(zip(KINDS, (int(v) for v in n)))
@@ -155,7 +160,19 @@ def noise_frames(rng: np.random.Generator, n: int, s: int) -> np.ndarray:
     return np.rint(out).clip(0, 255).astype(np.uint8)
 
 
-_MAKERS = {"wall": wall_frames, "shapes": shape_frames, "textures": texture_frames, "noise": noise_frames}
+def pusht_frames(rng: np.random.Generator, n: int, s: int) -> np.ndarray:
+    """(n, s, s, 3) uint8 PushT frames at random states (see the module docstring)."""
+    from mbq.env import pusht
+
+    states = np.zeros((n, pusht.STATE_DIM), dtype=np.float64)
+    states[:, 0:2] = rng.uniform(0.0, pusht.WORLD, (n, 2))
+    states[:, 2:4] = rng.uniform(pusht.WALL_LO + 40.0, pusht.WALL_HI - 40.0, (n, 2))
+    states[:, 4] = rng.uniform(0.0, 2 * np.pi, n)
+    return pusht.render_batch(states, s)
+
+
+_MAKERS = {"wall": wall_frames, "shapes": shape_frames, "textures": texture_frames, "noise": noise_frames,
+           "pusht": pusht_frames}
 
 
 def generic_corpus(spec: CorpusSpec, img_size: int, chunk: int = 4096) -> np.ndarray:
@@ -172,4 +189,5 @@ def generic_corpus(spec: CorpusSpec, img_size: int, chunk: int = 4096) -> np.nda
     return images[rng.permutation(len(images))]
 
 
-__all__ = ["CorpusSpec", "KINDS", "generic_corpus", "noise_frames", "shape_frames", "texture_frames", "wall_frames"]
+__all__ = ["CorpusSpec", "KINDS", "generic_corpus", "noise_frames", "pusht_frames", "shape_frames", "texture_frames",
+           "wall_frames"]

@@ -1,4 +1,9 @@
-"""Training a world model on Wall trajectories (pure: no CLI, no files except through the arguments).
+"""Training a world model on Wall or PushT trajectories (pure: no CLI, no files except through the arguments).
+
+The world is the preset's ``task``: Wall presets train on mbq.env.data's random walks (`DataSpec`),
+PushT presets (pusht-small, pusht-tiny) on mbq.env.pusht_data's random and scripted-pushing
+trajectories (`PushTDataSpec`, the data of ``mbq data pusht``), with the 4-number proprio
+state[0, 1, 5, 6]. The recipe below is the same for both.
 
 Three phases, as DINO-WM with its frozen DINOv2 encoder:
 
@@ -84,6 +89,21 @@ class DataSpec:
     near_door: int = 1500  # extra random walks started near the door (see near_door_trajectories)
 
 
+@dataclass(frozen=True)
+class PushTDataSpec:
+    """How to generate PushT training data if none is given (mbq.env.pusht_data.generate_dataset,
+    the generator of ``mbq data pusht``)."""
+
+    episodes: int = 400
+    length: int = 50  # env steps (actions) per trajectory
+    seed: int = 0
+    scripted_share: float = 0.7
+
+    @property
+    def task(self) -> str:
+        return "pusht"
+
+
 ENC_OBJECTIVES = ("masked_pixels", "dino")
 
 
@@ -92,7 +112,7 @@ class TrainConfig:
     """Training hyper-parameters. Epochs count passes over the training frames (encoder) or over
     the training transitions (predictor: every start offset of every training trajectory)."""
 
-    data: DataSpec = field(default_factory=DataSpec)
+    data: DataSpec | PushTDataSpec = field(default_factory=DataSpec)
     val_frac: float = 0.1
     # "masked_pixels": masked patch reconstruction on the training frames (the previous default);
     # "dino": self-distillation (DINO + iBOT, mbq.model.pretrain) on the generic corpus
@@ -149,6 +169,24 @@ TRAIN_PRESETS: dict[str, TrainConfig] = {
         tune_epochs=0.15,
     ),
     "dinowm": TrainConfig(pred_batch=32, enc_epochs=0),
+    # PushT (issue 21): wall-dino's recipe on PushT. The corpus adds PushT frames at random states
+    # (not trajectories) to the generic pictures; the predictor trains on 2,000 trajectories of 50
+    # steps from `mbq data pusht`'s generator (70 % scripted pushing); sized for about half an hour
+    # on the 2-core machine with one thread.
+    "pusht-small": TrainConfig(
+        data=PushTDataSpec(episodes=2000, length=50, seed=0),
+        enc_objective="dino",
+        corpus=CorpusSpec(size=24000, wall=0.1, shapes=0.25, textures=0.2, noise=0.15, pusht=0.3, seed=0),
+        dino=DinoSpec(ema_start=0.98), enc_epochs=1.0, enc_batch=64, enc_lr=2e-3,
+        pred_epochs=4.0, pred_batch=128, dec_batch=16, tune_epochs=0.3,
+    ),
+    "pusht-tiny": TrainConfig(
+        data=PushTDataSpec(episodes=24, length=12, seed=0),
+        val_frac=0.2, enc_objective="dino",
+        corpus=CorpusSpec(size=256, wall=0.1, shapes=0.25, textures=0.2, noise=0.15, pusht=0.3, seed=0),
+        enc_epochs=1, enc_batch=32, enc_lr=2e-3, pred_epochs=4, pred_batch=64, pred_lr=2e-3, eval_steps=2,
+        tune_epochs=1, tune_steps=2,
+    ),
 }
 
 
@@ -186,6 +224,16 @@ class Trajectories:
             content_hash=ds.content_hash,
         )
 
+    @classmethod
+    def from_pusht_dataset(cls, ds: Any) -> "Trajectories":
+        """From an mbq.env.pusht_data.PushTDataset: proprio = state[0, 1, 5, 6] (no copy of the images)."""
+        return cls(
+            torch.from_numpy(ds.visual),
+            torch.from_numpy(ds.proprio),
+            torch.from_numpy(ds.actions.astype("float32", copy=False)),
+            content_hash=ds.content_hash,
+        )
+
     @property
     def length(self) -> int:
         return self.actions.shape[1]
@@ -213,11 +261,19 @@ class TrainResult:
     wall_time_s: float
 
 
-def generate_data(spec: DataSpec, img_size: int, progress: Progress | None = None) -> Any:
-    """An mbq.env.data.WallDataset generated to `spec` (fixed layout W=32, D=30)."""
+def generate_data(spec: DataSpec | PushTDataSpec, img_size: int, progress: Progress | None = None) -> Any:
+    """An mbq.env.data.WallDataset generated to a DataSpec (fixed layout W=32, D=30), or an
+    mbq.env.pusht_data.PushTDataset to a PushTDataSpec."""
+    report = progress or (lambda *a: None)
+    if isinstance(spec, PushTDataSpec):
+        from mbq.env.pusht_data import generate_dataset as pusht_dataset
+
+        return pusht_dataset(
+            episodes=spec.episodes, length=spec.length, seed=spec.seed, img_size=img_size,
+            scripted_share=spec.scripted_share, progress=lambda stage, done, total: report("data", done, total, {}),
+        )
     from mbq.env.data import generate_dataset
 
-    report = progress or (lambda *a: None)
     return generate_dataset(
         episodes=spec.episodes, length=spec.length, seed=spec.seed, img_size=img_size, door_share=spec.door_share,
         progress=lambda stage, done, total: report("data", done, total, {}),
@@ -257,9 +313,23 @@ def near_door_trajectories(spec: DataSpec, img_size: int) -> Trajectories:
     )
 
 
-def training_trajectories(spec: DataSpec, img_size: int, base: Any = None, progress: Progress | None = None) -> Trajectories:
+def training_trajectories(
+    spec: DataSpec | PushTDataSpec, img_size: int, base: Any = None, progress: Progress | None = None,
+) -> Trajectories:
     """The training set of `spec`: `base` (a WallDataset; generated to spec when None) plus the
-    spec.near_door walks of `near_door_trajectories`."""
+    spec.near_door walks of `near_door_trajectories`; for a PushTDataSpec, `base` (a PushTDataset,
+    e.g. from ``mbq data pusht``; generated to spec when None) alone."""
+    if isinstance(spec, PushTDataSpec):
+        from mbq.env.pusht_data import PushTDataset
+
+        ds = base if base is not None else generate_data(spec, img_size, progress)
+        if not isinstance(ds, PushTDataset):
+            raise InputError("a PushT model trains on PushT data ('mbq data pusht'), not on Wall data")
+        return Trajectories.from_pusht_dataset(ds)
+    from mbq.env.data import WallDataset
+
+    if base is not None and not isinstance(base, WallDataset):
+        raise InputError("a Wall model trains on Wall data ('mbq data wall'), not on PushT data")
     data = Trajectories.from_wall_dataset(base if base is not None else generate_data(spec, img_size, progress))
     return data.concat(near_door_trajectories(spec, img_size)) if spec.near_door else data
 
@@ -576,7 +646,8 @@ def rollout_error(model: WorldModelNet, data: Trajectories, steps: int) -> dict[
     """Open-loop rollout error on `data` from each trajectory's first frame under its true actions.
 
     Returns per model step k = 1..K (K = min(steps, L // frameskip)): visual MSE, proprio-embedding MSE,
-    the dot position error in canvas pixels (decoded from the proprio embedding by least squares),
+    the position error in pixels of the proprio's first two numbers (the Wall's dot, PushT's agent;
+    decoded from the proprio embedding by least squares),
     and the stand-still baseline's visual MSE and position error (predicting frame 0 forever).
     """
     fs = model.frameskip
@@ -596,8 +667,8 @@ def rollout_error(model: WorldModelNet, data: Trajectories, steps: int) -> dict[
         zn = torch.linalg.lstsq(W, (emb - bias).reshape(-1, W.shape[0]).T).solution.T
         return zn.reshape(*emb.shape[:-1], -1) * model.proprio_std + model.proprio_mean
 
-    real_xy = data.proprio[:, idx].float()
-    pos_err = (to_px(pred.proprio) - real_xy).norm(dim=-1).mean(0)
+    real_xy = data.proprio[:, idx, :2].float()
+    pos_err = (to_px(pred.proprio)[..., :2] - real_xy).norm(dim=-1).mean(0)
     still_err = (real_xy[:, :1] - real_xy).norm(dim=-1).mean(0)
     vis_mse = ((pred.visual - truth_vis) ** 2).mean(dim=(0, 2, 3))
     still_vis = ((truth_vis[:, :1] - truth_vis) ** 2).mean(dim=(0, 2, 3))
@@ -631,6 +702,11 @@ def train_world_model(
     progress = progress or (lambda *a: None)
     if data.images.shape[2] != cfg.img_size:
         raise InputError(f"the data's images are {data.images.shape[2]} px but the model needs {cfg.img_size} px")
+    if data.proprio.shape[-1] != cfg.proprio_dim or data.actions.shape[-1] != cfg.action_dim:
+        raise InputError(
+            f"the data's proprio and actions have {data.proprio.shape[-1]} and {data.actions.shape[-1]} numbers but "
+            f"the model ({cfg.name}, task {cfg.task}) needs {cfg.proprio_dim} and {cfg.action_dim}"
+        )
     gen = torch.Generator().manual_seed(seed)
     N = data.images.shape[0]
     n_val = max(1, int(round(N * tc.val_frac)))
@@ -669,6 +745,7 @@ def train_world_model(
 __all__ = [
     "DataSpec",
     "Progress",
+    "PushTDataSpec",
     "TRAIN_PRESETS",
     "TrainConfig",
     "TrainResult",
