@@ -303,20 +303,21 @@ class PlanSetup:
 
 
 def resolve_model(reg: Registry, ref: str) -> tuple[Any, str, str | None]:
-    """Load a model: a name recorded in the registry (its checkpoint path), 'default', or a checkpoint path.
+    """Load a model: a name recorded in the registry (its checkpoint path), a shipped model's name
+    ('default', 'pusht'), or a checkpoint path.
 
     Returns (model, name to record, path).
     """
-    from mbq.model import default_model_path, load_model
+    from mbq.model import SHIPPED_MODELS, load_model, shipped_model_path
 
-    if ref == "default":
-        return load_model("default"), "default", str(default_model_path())
+    if ref in SHIPPED_MODELS:
+        return load_model(ref), ref, str(shipped_model_path(ref))
     if not Path(ref).exists():
         known = reg.model_paths()
         if ref in known:
             return load_model(known[ref]), ref, known[ref]
         raise UnknownNameError(
-            "model", ref, ["default", *sorted(known)], "or a checkpoint folder / model.json written by `mbq train`"
+            "model", ref, [*sorted(SHIPPED_MODELS), *sorted(known)], "or a checkpoint folder / model.json written by `mbq train`"
         )
     path = Path(ref).resolve()
     folder = path.parent if path.is_file() else path  # a checkpoint folder, or its model.json

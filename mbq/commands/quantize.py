@@ -53,7 +53,7 @@ def _load(ref: str, *, allow_preset: bool, db: Path = DEFAULT_DB):
     from mbq import model as mbqmodel
 
     presets = getattr(mbqmodel, "PRESETS", {})
-    if ref == "default" or Path(ref).exists():
+    if ref in mbqmodel.SHIPPED_MODELS or Path(ref).exists():
         return mbqmodel.load_model(ref), ref
     if ref in presets:
         if not allow_preset:
@@ -65,7 +65,7 @@ def _load(ref: str, *, allow_preset: bool, db: Path = DEFAULT_DB):
     known = _registry_models(db)
     if ref in known:
         return mbqmodel.load_model(known[ref]), ref
-    valid = ["default", *sorted(known), *(sorted(presets) if allow_preset else [])]
+    valid = [*sorted(mbqmodel.SHIPPED_MODELS), *sorted(known), *(sorted(presets) if allow_preset else [])]
     raise UnknownNameError("model", ref, valid, f"or a checkpoint folder / model.json; registry {db}")
 
 

@@ -130,7 +130,7 @@ models_app = typer.Typer(help="World-model checkpoints.", no_args_is_help=True)
 
 @models_app.command("show")
 def show(
-    ref: Annotated[str, typer.Argument(help="'default' (the shipped model), a checkpoint folder or model.json, or a preset name.")] = "default",
+    ref: Annotated[str, typer.Argument(help="'default' (the shipped Wall model), 'pusht' (the shipped PushT model), a checkpoint folder or model.json, or a preset name.")] = "default",
     as_json: Annotated[bool, typer.Option("--json", help="Print the sidecar metadata as JSON.")] = False,
 ) -> None:
     """Show a model's configuration, parameter counts per group, and weight hash."""
@@ -178,7 +178,7 @@ def show(
 
 @models_app.command("inspect")
 def inspect(
-    ref: Annotated[str, typer.Argument(help="'default' (the shipped model) or a checkpoint folder or model.json.")] = "default",
+    ref: Annotated[str, typer.Argument(help="'default' (the shipped Wall model), 'pusht' (the shipped PushT model), or a checkpoint folder or model.json.")] = "default",
     as_json: Annotated[bool, typer.Option("--json", help="Print the measurements as JSON.")] = False,
     figure: Annotated[
         Optional[Path], typer.Option("--figure", dir_okay=False, help="Also write the error-vs-bits figure here (.png or .pdf).")
@@ -200,7 +200,8 @@ def inspect(
         from mbq.errors import InputError
 
         raise InputError(f"--figure must end in .png or .pdf, not {figure.name!r}")
-    images, proprio, actions = task_trajectories(model.config.img_size, episodes, steps, model.frameskip)
+    images, proprio, actions = task_trajectories(model.config.img_size, episodes, steps, model.frameskip,
+                                                 task=model.config.task)
     r = inspect_model(model, images, proprio, actions)
     if figure is not None:
         from mbq.report.inspect_figure import inspect_figure

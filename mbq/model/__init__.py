@@ -3,7 +3,8 @@
 Contract names (others code against these):
 
 - `build_model(preset_or_config, device="cpu", seed=0)` -> WorldModelNet (device="meta" to size it)
-- `load_model(ref="default", device="cpu")` -> WorldModelNet in eval mode ('default' = shipped model)
+- `load_model(ref="default", device="cpu")` -> WorldModelNet in eval mode ('default' = the shipped Wall
+  model, 'pusht' = the shipped PushT model; `SHIPPED_MODELS`, `shipped_model_path(name)`)
 - `save_checkpoint(model, out_dir, ...)`, `load_checkpoint(path)`, `read_metadata(path)`,
   `weight_hash(state_dict)`, `default_model_path()`
 - `ModelConfig` / `EncoderConfig` / `PredictorConfig` / `DecoderConfig`, `PRESETS`, `get_preset`
@@ -13,12 +14,14 @@ Contract names (others code against these):
 """
 
 from mbq.model.checkpoint import (
+    SHIPPED_MODELS,
     build_model,
     default_model_path,
     load_checkpoint,
     load_model,
     read_metadata,
     save_checkpoint,
+    shipped_model_path,
     weight_hash,
 )
 from mbq.model.config import PRESETS, DecoderConfig, EncoderConfig, ModelConfig, PredictorConfig, get_preset
@@ -32,6 +35,7 @@ __all__ = [
     "ModelConfig",
     "Normalization",
     "PredictorConfig",
+    "SHIPPED_MODELS",
     "WorldModelNet",
     "build_model",
     "default_model_path",
@@ -41,5 +45,6 @@ __all__ = [
     "param_counts",
     "read_metadata",
     "save_checkpoint",
+    "shipped_model_path",
     "weight_hash",
 ]

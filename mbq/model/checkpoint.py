@@ -36,9 +36,20 @@ WEIGHTS_NAME = "model.safetensors"
 META_NAME = "model.json"
 
 
+# Models shipped with mbq, by the name that loads them: the Wall default and the PushT model.
+SHIPPED_MODELS: dict[str, str] = {"default": "default", "pusht": "pusht"}  # name -> folder under mbq/assets
+
+
 def default_model_path() -> Path:
     """The folder of the shipped default model (mbq/assets/default)."""
-    return Path(str(resources.files("mbq") / "assets" / "default"))
+    return shipped_model_path("default")
+
+
+def shipped_model_path(name: str) -> Path:
+    """The folder of a shipped model by name ('default': the Wall default; 'pusht': the PushT model)."""
+    if name not in SHIPPED_MODELS:
+        raise UnknownNameError("shipped model", name, sorted(SHIPPED_MODELS))
+    return Path(str(resources.files("mbq") / "assets" / SHIPPED_MODELS[name]))
 
 
 def weight_hash(state_dict: dict[str, torch.Tensor]) -> str:
@@ -188,15 +199,16 @@ def load_checkpoint(path: str | os.PathLike, *, device: str | torch.device = "cp
 
 
 def load_model(ref: str | os.PathLike = "default", *, device: str | torch.device = "cpu") -> WorldModelNet:
-    """Resolve a model reference: 'default' (the shipped model) or a checkpoint path.
+    """Resolve a model reference: a shipped model's name ('default': the Wall default, 'pusht': the
+    PushT model; see SHIPPED_MODELS) or a checkpoint path.
 
     The registry resolves its own model names to paths before calling this.
     """
-    if str(ref) == "default":
-        return load_checkpoint(default_model_path(), device=device)
+    if str(ref) in SHIPPED_MODELS:
+        return load_checkpoint(shipped_model_path(str(ref)), device=device)
     path = Path(ref)
     if not path.exists():
         raise UnknownNameError(
-            "model", str(ref), ["default"], hint="or a checkpoint folder / model.json written by 'mbq train'"
+            "model", str(ref), sorted(SHIPPED_MODELS), hint="or a checkpoint folder / model.json written by 'mbq train'"
         )
     return load_checkpoint(path, device=device)

@@ -140,9 +140,19 @@ def inspect_model(
     )
 
 
-def task_trajectories(img_size: int, n: int = 64, steps: int = 5, frameskip: int = 5, seed: int = 16):
-    """(images (n, T, S, S, 3) uint8, proprio (n, T, 2), actions (n, steps * frameskip, 2)) torch
-    tensors: random walks of mbq.env.data in the task's layout (seeded), for `inspect_model`."""
+def task_trajectories(img_size: int, n: int = 64, steps: int = 5, frameskip: int = 5, seed: int = 16,
+                      task: str = "wall"):
+    """(images (n, T, S, S, 3) uint8, proprio (n, T, Dp), actions (n, steps * frameskip, 2)) torch
+    tensors, for `inspect_model`: random walks of mbq.env.data in the task's layout (seeded), or for
+    task "pusht" mbq.env.pusht_data's random and scripted-pushing trajectories (Dp = 4)."""
+    if task == "pusht":
+        from mbq.env.pusht_data import generate_dataset as pusht_dataset
+
+        ds = pusht_dataset(episodes=n, length=steps * frameskip, seed=seed, img_size=img_size)
+        return (
+            torch.from_numpy(np.ascontiguousarray(ds.visual)), torch.from_numpy(ds.proprio).float(),
+            torch.from_numpy(ds.actions.astype(np.float32)),
+        )
     from mbq.env.data import generate_dataset
 
     ds = generate_dataset(episodes=n, length=steps * frameskip, seed=seed, img_size=img_size, door_share=0.4)

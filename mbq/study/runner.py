@@ -125,7 +125,7 @@ def resolve_study(spec: StudySpec, reg: Any = None) -> ResolvedStudy:
     reg: an open Registry to resolve model names recorded there (None: 'default' or a checkpoint path).
     Unknown budgets or variant names are reported before any model is loaded.
     """
-    from mbq.model import default_model_path, load_model, weight_hash  # noqa: PLC0415
+    from mbq.model import SHIPPED_MODELS, load_model, shipped_model_path, weight_hash  # noqa: PLC0415
     from mbq.plan import budgets_from_tables, get_budget  # noqa: PLC0415
     from mbq.quant import resolve_variant  # noqa: PLC0415
     from mbq.quant.variants import _looks_like_path, parse_variant_name  # noqa: PLC0415
@@ -147,14 +147,14 @@ def resolve_study(spec: StudySpec, reg: Any = None) -> ResolvedStudy:
             parse_variant_name(name)
             refs[name] = name
 
-    ref = spec.model if spec.model == "default" else _relative_to_study(spec.model, spec)
+    ref = spec.model if spec.model in SHIPPED_MODELS else _relative_to_study(spec.model, spec)
     if reg is not None:
         from mbq.execute import resolve_model  # noqa: PLC0415
 
         model, _, path = resolve_model(reg, ref)
     else:
         model = load_model(ref)
-        path = str(default_model_path()) if ref == "default" else str(Path(ref).resolve())
+        path = str(shipped_model_path(ref)) if ref in SHIPPED_MODELS else str(Path(ref).resolve())
     whash = weight_hash(model.state_dict())
     recorded = (getattr(model, "info", None) or {}).get("weight_hash")
     if recorded and recorded != whash:
