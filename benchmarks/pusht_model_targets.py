@@ -1,7 +1,7 @@
 """The shipped PushT model's targets (issue 21): FP success at `pusht` beside the floor and the ceiling.
 
     .venv/bin/python benchmarks/pusht_model_targets.py [--model pusht] [--budget pusht] [--seed 1]
-        [--episodes 50] [--first 0] [--threads 1] [--skip-model] [--skip-ceiling] [--json out.json]
+        [--episodes 50] [--first 0] [--chunk N] [--threads 1] [--skip-model] [--skip-ceiling] [--json out.json]
 
 Plans episodes first..first+N-1 of one seed, drawn as `mbq goals --env pusht` draws them (a goal 25
 env steps along a held-out scripted trajectory; CEM noise of goal set `pusht`), three ways under the
@@ -13,8 +13,10 @@ same budget, CEM/MPC and noise:
   the world model) in the model's action space (its action normalisation), so CEM's samples are the
   same raw actions for both.
 
-All episodes of one call are one oracle batch (the `pusht` budget's batch oracle stop), as a study's
-run of those episodes is. Prints each episode's outcome, the success rates, the model's share of the
+All episodes are one oracle batch (the `pusht` budget's batch oracle stop), as a study's run of those
+episodes is; `--chunk N` plans them instead in consecutive calls of N episodes, each its own oracle
+batch (as runs of N episodes would be), printing and writing (--json) the results after each call, so
+a long measurement that is stopped keeps every finished chunk. Prints each episode's outcome, the success rates, the model's share of the
 ceiling and the wall time per episode, and the issue's targets (FP success >= 0.6 and >= 70 % of the
 ceiling) met or not. Figures only: nothing is asserted.
 """
@@ -56,6 +58,7 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--episodes", type=int, default=50)
     ap.add_argument("--first", type=int, default=0)
+    ap.add_argument("--chunk", type=int, default=0, help="plan in calls of this many episodes (0: one call)")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--skip-model", action="store_true", help="only the floor and the ceiling")
     ap.add_argument("--skip-ceiling", action="store_true", help="only the model and the floor")
@@ -76,31 +79,36 @@ def main() -> None:
     out["floor"] = [bool(f.success) for f in floor]
     print(f"random policy (floor): {sum(out['floor'])}/{n}", flush=True)
 
-    if not args.skip_model:
-        t0 = time.perf_counter()
-        res = plan_episodes(model, specs, budget, on_episode_done=lambda i, r: print(
-            f"  model episode {args.first + i}: success={r.success} iters={r.mpc_iters} cem_steps={r.cem_steps} "
-            f"final dist {r.final_dist:.1f} (start {r.init_dist:.1f})", flush=True))
-        wall = time.perf_counter() - t0
-        out["model_rows"] = [_row(r) for r in res]
-        out["model_wall_s"] = round(wall, 1)
-        ok = sum(r.success for r in res)
-        print(f"model (FP): {ok}/{n} = {ok / n:.3f}; {wall:.0f} s wall, {wall / n:.1f} s per episode, "
-              f"load {os.getloadavg()[0]:.1f}", flush=True)
+    chunk = args.chunk if args.chunk > 0 else n
+    out["chunk"] = chunk
 
+    def measure(key: str, wm, what: str) -> None:
+        rows: list[dict] = []
+        t0 = time.perf_counter()
+        for lo in range(0, n, chunk):
+            part = specs[lo : lo + chunk]
+            res = plan_episodes(wm, part, budget, on_episode_done=lambda i, r, lo=lo: print(
+                f"  {what} episode {args.first + lo + i}: success={r.success} iters={r.mpc_iters} "
+                f"cem_steps={r.cem_steps} final dist {r.final_dist:.1f} (start {r.init_dist:.1f})", flush=True))
+            rows += [_row(r) for r in res]
+            wall = time.perf_counter() - t0
+            out[f"{key}_rows"], out[f"{key}_wall_s"] = rows, round(wall, 1)
+            ok = sum(r["success"] for r in rows)
+            print(f"{what}: {ok}/{len(rows)} = {ok / len(rows):.3f} after episodes {args.first}..{args.first + len(rows) - 1}; "
+                  f"{wall:.0f} s wall, {wall / len(rows):.1f} s per episode, load {os.getloadavg()[0]:.1f}", flush=True)
+            if args.json:
+                with open(args.json, "w") as f:
+                    json.dump(out, f, indent=1)
+
+    if not args.skip_model:
+        measure("model", model, "model (FP)")
     if not args.skip_ceiling:
         norm = model.normalization
         oracle = PushTTrueDynamicsModel(norm.action_mean, norm.action_std, frameskip=model.frameskip,
                                         img_size=model.img_size)
-        t0 = time.perf_counter()
-        ceil = plan_episodes(oracle, specs, budget)
-        wall = time.perf_counter() - t0
-        out["ceiling_rows"] = [_row(r) for r in ceil]
-        out["ceiling_wall_s"] = round(wall, 1)
-        ok = sum(r.success for r in ceil)
-        print(f"true dynamics (ceiling), the model's action space: {ok}/{n} = {ok / n:.3f}; {wall:.0f} s wall", flush=True)
+        measure("ceiling", oracle, "true dynamics (ceiling), the model's action space")
 
-    if "model_rows" in out and "ceiling_rows" in out:
+    if len(out.get("model_rows", ())) == n and len(out.get("ceiling_rows", ())) == n:
         m = sum(r["success"] for r in out["model_rows"]) / n
         c = sum(r["success"] for r in out["ceiling_rows"]) / n
         share = m / c if c else float("nan")

@@ -129,6 +129,24 @@ def test_mbq_train_trains_the_pusht_preset_and_refuses_wall_data(tmp_path):
     assert not (tmp_path / "x" / "model.safetensors").exists()
 
 
+def test_mbq_train_of_the_pusht_path_gives_the_same_weights_in_fresh_processes(tmp_path):
+    # the shipped model's command, on the tiny preset of the same code path, twice in new interpreters
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    hashes = []
+    for k in range(2):
+        out = tmp_path / f"run{k}"
+        subprocess.run(
+            [sys.executable, "-m", "mbq", "train", "--preset", "pusht-tiny", "--seed", "0", "--threads", "1",
+             "--epochs", "1", "--out", str(out)], cwd=root, check=True, capture_output=True, text=True,
+        )
+        hashes.append(read_metadata(out)["weight_hash"])
+    assert hashes[0] == hashes[1]
+
+
 def test_wall_data_for_a_pusht_preset_is_one_clear_error():
     from mbq.env.data import generate_dataset
 
@@ -163,3 +181,20 @@ def test_the_shipped_pusht_model_loads_by_name_and_matches_its_pinned_hash():
 def test_an_unknown_shipped_name_lists_the_shipped_models():
     with pytest.raises(UnknownNameError, match="pusht"):
         shipped_model_path("nope")
+
+
+def test_the_planner_worlds_accept_states_the_dynamics_reached_outside_the_canvas():
+    # the agent is never clipped and passes through the walls, so planning can move it off the
+    # canvas; the oracle and the executing worlds start from such states, user input is still checked
+    from mbq.env import get_task
+    from mbq.env.pusht import PushTWorlds, check_states
+
+    s = np.array([[-1.8, 185.5, 256.0, 256.0, 0.3, -40.0, 0.0]])
+    with pytest.raises(InputError, match="outside"):
+        check_states(s)
+    with pytest.raises(InputError, match="outside"):
+        PushTWorlds(s)
+    sim = get_task("pusht").simulate(s)
+    assert sim.states[0, 0] < 0 and np.isfinite(sim.step(np.zeros((1, 2)))).all()
+    with pytest.raises(InputError, match="finite"):
+        get_task("pusht").simulate(np.full((1, 7), np.nan))

@@ -119,12 +119,15 @@ EDGE_PX = 4.0
 # ------------------------------------------------------------------------------------------ input checks
 
 
-def check_states(states: Any) -> np.ndarray:
+def check_states(states: Any, arena: bool = True) -> np.ndarray:
     """Validate user-given PushT states: shape (..., 7), finite, agent and block inside the arena.
 
     The agent's position must lie in the 512 x 512 world [0, 512]; the block's origin strictly inside
     the walls (5, 506) on both axes. The angle may be any finite number (the original's random draws
     are unwrapped); velocities any finite numbers. Returns a float64 (..., 7) array.
+    arena=False checks shape and finiteness only: for states the dynamics reached (the agent is never
+    clipped and passes through the walls, and a block squeezed against a wall can poke its origin past
+    it for a moment), which the planner hands back to fresh worlds.
     """
     try:
         s = np.asarray(states, dtype=np.float64)
@@ -136,6 +139,8 @@ def check_states(states: Any) -> np.ndarray:
         )
     if not np.all(np.isfinite(s)):
         raise InputError("a PushT state must be finite numbers (found NaN or infinity)")
+    if not arena:
+        return s
     flat = s.reshape(-1, STATE_DIM)
     agent_out = np.any((flat[:, 0:2] < 0) | (flat[:, 0:2] > WORLD), axis=1)
     block_out = np.any((flat[:, 2:4] <= WALL_LO) | (flat[:, 2:4] >= WALL_HI), axis=1)
@@ -202,14 +207,15 @@ class PushTWorlds:
     """N independent PushT worlds (one pymunk Space each), stepped together.
 
     PushTWorlds(states): states (N, 7) (checked by `check_states`) are applied as the original's
-    reset-to-state does: a fresh world per state, then one substep. `states` then holds the N states
+    reset-to-state does: a fresh world per state, then one substep (arena=False: states the dynamics
+    reached, checked for shape and finiteness only; see `check_states`). `states` then holds the N states
     after that substep. `step(actions)` executes one control step (10 substeps) per world from
     relative actions (N, 2) in the original's units (target = p + 100 a) and returns the new states.
     The worlds keep pymunk's contact cache between steps, as one original env does.
     """
 
-    def __init__(self, states: Any):
-        s = check_states(states)
+    def __init__(self, states: Any, arena: bool = True):
+        s = check_states(states, arena)
         if s.ndim != 2:
             raise InputError(f"PushTWorlds takes states of shape (N, 7), got {s.shape}")
         self._worlds = []
@@ -658,8 +664,10 @@ class PushTTask:
         return check_states(states)
 
     def simulate(self, starts: Any, params: Any = None) -> PushTWorlds:
+        # The planner hands over stored starts (checked when stored) and states its worlds reached
+        # (the oracle replays plans from them); an agent that planning moved off the canvas is legal.
         self._no_params(params)
-        return PushTWorlds(starts)
+        return PushTWorlds(starts, arena=False)
 
     def step_batch(self, states: Any, actions: Any, params: Any = None) -> np.ndarray:
         self._no_params(params)
