@@ -198,3 +198,19 @@ def test_the_planner_worlds_accept_states_the_dynamics_reached_outside_the_canva
     assert sim.states[0, 0] < 0 and np.isfinite(sim.step(np.zeros((1, 2)))).all()
     with pytest.raises(InputError, match="finite"):
         get_task("pusht").simulate(np.full((1, 7), np.nan))
+
+
+def test_a_model_is_refused_on_another_worlds_episodes(tiny_result):
+    from mbq.env.pusht_data import draw_goal
+    from mbq.errors import ConfigError
+    from mbq.model import build_model
+    from mbq.plan import Budget, EpisodeSpec, plan_episodes
+
+    budget = Budget("t", goal_H=1, opt_steps=1, max_iter=1, samples=4, topk=2)
+    g = draw_goal(1, 0)
+    pusht_ep = [EpisodeSpec.of_task("pusht", g["start"], g["goal"], 0)]
+    with pytest.raises(ConfigError, match="made for the 'wall' world"):
+        plan_episodes(build_model("tiny"), pusht_ep, budget)
+    wall_ep = [EpisodeSpec.of_task("wall", np.array([10.0, 10.0]), np.array([50.0, 50.0]), 0)]
+    with pytest.raises(ConfigError, match="made for the 'pusht' world"):
+        plan_episodes(tiny_result.model, wall_ep, budget)

@@ -328,6 +328,9 @@ def plan_episodes(
         raise ConfigError(f"budget {budget.name!r} has frameskip {budget.frameskip} but the model uses {model.frameskip}")
     if batches is not None and len(batches) != len(specs):
         raise ValueError(f"plan_episodes: {len(specs)} episodes but {len(batches)} batch labels")
+    made_for = getattr(getattr(model, "config", None), "task", None)  # a WorldModelNet's world
+    if isinstance(made_for, str) and made_for != _task_of(specs).name:
+        raise ConfigError(f"the model was made for the {made_for!r} world but the episodes are {_task_of(specs).name!r} episodes")
     groups = np.zeros(len(specs), dtype=np.int64)
     if batches is not None:
         ids: dict = {}
