@@ -24,7 +24,7 @@ pytestmark = pytest.mark.slow
 
 # The weights `mbq train --preset pusht-small --seed 0 --threads 1 --out mbq/assets/pusht` made
 # (issue 21). Changing the shipped PushT model means changing this line.
-PUSHT_WEIGHT_HASH = "PENDING"
+PUSHT_WEIGHT_HASH = "9f3d485e5787"
 
 
 @pytest.fixture(scope="module")
