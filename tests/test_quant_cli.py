@@ -98,4 +98,4 @@ def test_quantize_finds_a_registry_model_by_name_and_writes_beside_the_registry(
 
     r = runner.invoke(app, ["quantize", "uniform_int3", "--model", "nosuch", "--db", str(db)])
     assert r.exit_code == 1 and len(r.stderr.strip().splitlines()) == 1
-    assert r.stderr.startswith("error: unknown model 'nosuch'; valid: default, mywm"), r.stderr
+    assert r.stderr.startswith("error: unknown model 'nosuch'; valid: default, pusht, mywm"), r.stderr
