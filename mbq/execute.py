@@ -293,10 +293,10 @@ def resolve_model(reg: Registry, ref: str) -> tuple[Any, str, str | None]:
 
     Returns (model, name to record, path). A shipped name whose folder is missing is one clear error.
     """
-    from mbq.model import default_model_path, load_model
+    from mbq.model import SHIPPED_MODELS, load_model, shipped_model_path
 
-    if ref == "default":
-        return load_model("default"), "default", str(default_model_path())
+    if ref in SHIPPED_MODELS:
+        return load_model(ref), ref, str(shipped_model_path(ref))
     if not Path(ref).exists():
         known = reg.model_paths()
         if ref in known:
@@ -311,7 +311,7 @@ def resolve_model(reg: Registry, ref: str) -> tuple[Any, str, str | None]:
                 "train one with `mbq train` and pass its checkpoint folder",
             )
         raise UnknownNameError(
-            "model", ref, ["default", *sorted(known)], "or a checkpoint folder / model.json written by `mbq train`"
+            "model", ref, [*sorted(SHIPPED_MODELS), *sorted(known)], "or a checkpoint folder / model.json written by `mbq train`"
         )
     path = Path(ref).resolve()
     folder = path.parent if path.is_file() else path  # a checkpoint folder, or its model.json

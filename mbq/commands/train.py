@@ -25,10 +25,10 @@ _PHASES = {
 
 
 def train(
-    preset: Annotated[str, typer.Option("--preset", "-p", help="Model preset: tiny, wall-dino (the shipped default's), wall-small (the previous default's), dinowm.")] = "wall-dino",
+    preset: Annotated[str, typer.Option("--preset", "-p", help="Model preset: tiny, wall-dino (the shipped default's), wall-small (the previous default's), dinowm; PushT: pusht-small (the shipped 'pusht' model's), pusht-tiny.")] = "wall-dino",
     data: Annotated[
         Optional[Path],
-        typer.Option("--data", dir_okay=False, help="Dataset file ('mbq data wall'); generated and written here if missing."),
+        typer.Option("--data", dir_okay=False, help="Dataset file ('mbq data wall', or 'mbq data pusht' for a PushT preset); generated and written here if missing."),
     ] = None,
     out: Annotated[Optional[Path], typer.Option("--out", "-o", file_okay=False, help="Checkpoint folder to write.")] = None,
     seed: Annotated[int, typer.Option("--seed", min=0, help="Seed of initialisation, split, batches and masks.")] = 0,
@@ -72,7 +72,10 @@ def train(
             info = "  ".join(f"{k} {v:.4f}" for k, v in metrics.items())
             bar.update(tasks[phase], completed=done, total=total, info=info)
 
-        from mbq.env.data import load_dataset, save_dataset
+        if cfg.task == "pusht":
+            from mbq.env.pusht_data import load_dataset, save_dataset
+        else:
+            from mbq.env.data import load_dataset, save_dataset
 
         if data is not None and data.exists():
             ds = load_dataset(data)
@@ -127,7 +130,7 @@ models_app = typer.Typer(help="World-model checkpoints.", no_args_is_help=True)
 
 @models_app.command("show")
 def show(
-    ref: Annotated[str, typer.Argument(help="'default' (the shipped model), a checkpoint folder or model.json, or a preset name.")] = "default",
+    ref: Annotated[str, typer.Argument(help="'default' (the shipped Wall model), 'pusht' (the shipped PushT model), a checkpoint folder or model.json, or a preset name.")] = "default",
     as_json: Annotated[bool, typer.Option("--json", help="Print the sidecar metadata as JSON.")] = False,
 ) -> None:
     """Show a model's configuration, parameter counts per group, and weight hash."""
@@ -173,7 +176,7 @@ def show(
 
 @models_app.command("inspect")
 def inspect(
-    ref: Annotated[str, typer.Argument(help="'default' (the shipped model) or a checkpoint folder or model.json.")] = "default",
+    ref: Annotated[str, typer.Argument(help="'default' (the shipped Wall model), 'pusht' (the shipped PushT model), or a checkpoint folder or model.json.")] = "default",
     as_json: Annotated[bool, typer.Option("--json", help="Print the measurements as JSON.")] = False,
     figure: Annotated[
         Optional[Path], typer.Option("--figure", dir_okay=False, help="Also write the error-vs-bits figure here (.png or .pdf).")
@@ -197,7 +200,8 @@ def inspect(
             raise InputError(f"--figure must end in .png or .pdf, not {figure.name!r}")
         check_writable_file(figure, "--figure")
     model = load_model_ref(ref).model
-    images, proprio, actions = task_trajectories(model.config.img_size, episodes, steps, model.frameskip)
+    images, proprio, actions = task_trajectories(model.config.img_size, episodes, steps, model.frameskip,
+                                                 task=model.config.task)
     r = inspect_model(model, images, proprio, actions)
     if figure is not None:
         from mbq.report.inspect_figure import inspect_figure

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from mbq.errors import ConfigError, UnknownNameError
-from mbq.model.checkpoint import build_model, default_model_path, load_model
+from mbq.model.checkpoint import SHIPPED_MODELS, build_model, load_model, shipped_model_path
 from mbq.model.config import PRESETS
 from mbq.model.world import WorldModelNet
 
@@ -50,8 +50,8 @@ def resolve_model_ref(
     preset name (meta device, no weights); otherwise a preset name is refused with what to give instead.
     Unknown references raise UnknownNameError listing the valid names.
     """
-    if ref == "default":
-        return ModelChoice(load_model("default"), "default", str(default_model_path()), "default")
+    if ref in SHIPPED_MODELS:  # 'default' (the Wall's), 'pusht': mbq/assets/<name>
+        return ModelChoice(load_model(ref), ref, str(shipped_model_path(ref)), ref)
     if Path(ref).exists():
         path = Path(ref).resolve()
         folder = path.parent if path.is_file() else path  # a checkpoint folder, or its model.json
@@ -66,5 +66,5 @@ def resolve_model_ref(
             f"preset {ref!r} has a shape but no weights, so it cannot be used here; give a checkpoint "
             f"(or 'default'), or use --list-layers / 'mbq variants show VARIANT --model {ref}' for sizes"
         )
-    valid = ["default", *sorted(paths), *(sorted(PRESETS) if allow_preset else [])]
+    valid = [*sorted(SHIPPED_MODELS), *sorted(paths), *(sorted(PRESETS) if allow_preset else [])]
     raise UnknownNameError("model", ref, valid, hint)
