@@ -183,6 +183,9 @@ class RunRow(SQLModel, table=True):
     code_version: str | None = None
     error: str | None = None
     created_at: str = Field(default_factory=utcnow)
+    # JSON list of the distinct machines that planned the run's episodes (mbq.kernels.machine_record:
+    # CPU, vector extensions, torch, oneDNN, kernel path); NULL before migration run_machine
+    machine_json: str | None = None
 
 
 class EpisodeRow(SQLModel, table=True):
@@ -207,6 +210,17 @@ class EpisodeRow(SQLModel, table=True):
     # episode's CEM noise seed; NULL for episodes stored before migration 5 ("not recorded").
     actions: bytes | None = None
     noise_seed: int | None = Field(default=None, sa_column=sa.Column(sa.BigInteger, nullable=True))
+
+
+def run_machines(machine_json: str | None) -> list[dict[str, Any]]:
+    """runs.machine_json -> the list of machine records ([] when not recorded)."""
+    if not machine_json:
+        return []
+    try:
+        got = json.loads(machine_json)
+    except ValueError:
+        return []
+    return [m for m in got if isinstance(m, dict)] if isinstance(got, list) else []
 
 
 def pack_actions(actions: Any) -> bytes:
@@ -583,6 +597,11 @@ CREATE TABLE sensitivities (
 );
 """
 
+# Which machine planned a run (issue 22): runs planned before it say "not recorded"
+_M_RUN_MACHINE = """
+ALTER TABLE runs ADD COLUMN machine_json TEXT
+"""
+
 
 # (version, name, SQL script or a function of the raw connection). Version i is reached by applying
 # migrations 1..i in order, all pending ones in one transaction.
@@ -594,6 +613,7 @@ MIGRATIONS: tuple[tuple[int, str, Any], ...] = (
     (5, "episode_actions", _M5_EPISODE_ACTIONS),
     (6, "goal_states_json", _M6_GOAL_STATES_JSON),
     (7, "sensitivities", _M7_SENSITIVITIES),
+    (8, "run_machine", _M_RUN_MACHINE),
 )
 SCHEMA_VERSION = MIGRATIONS[-1][0]
 
@@ -1246,6 +1266,17 @@ class Registry:
             s.add(row)
         return True, note
 
+    def record_run_machine(self, run_id: int, machine: dict[str, Any]) -> None:
+        """Add `machine` (mbq.kernels.machine_record) to the run's machines unless it is listed already."""
+        with self.session() as s:
+            row = s.get(RunRow, run_id)
+            if row is None:
+                raise RegistryError(f"run {run_id} vanished from registry {self.path}")
+            have = run_machines(row.machine_json)
+            if machine not in have:
+                row.machine_json = _json(have + [dict(machine)])
+                s.add(row)
+
     def heartbeat(self, run_ids: Iterable[int]) -> None:
         ids = list(run_ids)
         if not ids:
@@ -1825,6 +1856,9 @@ class Registry:
                     {"name": gs.name, "env": gs.env, "layout": json.loads(gs.layout_json), "seeds": seeds, "n_goals": n, "sampler": gs.sampler}
                 )
             code_versions = sorted({v for v in s.exec(select(RunRow.code_version)) if v})
+            machines: list[dict[str, Any]] = []
+            for mj in s.exec(select(RunRow.machine_json).where(RunRow.machine_json.is_not(None))):
+                machines += [m for m in run_machines(mj) if m not in machines]
             n_runs = s.exec(select(sa.func.count(RunRow.id))).one()
             n_done = s.exec(select(sa.func.count(RunRow.id)).where(RunRow.state == "done")).one()
             n_eps = s.exec(select(sa.func.count(EpisodeRow.id))).one()
@@ -1847,6 +1881,7 @@ class Registry:
             "mbq_version": __version__,
             "models": models,
             "code_versions": code_versions,
+            "machines": machines,  # distinct machine records of the runs (migration run_machine)
             "budgets": budgets,
             "budget_renames": renamed,  # name -> name before migration budget_rules
             "goal_sets": goal_sets,

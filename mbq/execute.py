@@ -467,6 +467,14 @@ def build_variant_model(base_model: Any, resolved: Any) -> Any:
     return apply_variant(copy.deepcopy(base_model), resolved).eval()
 
 
+def run_machine_record(model: Any) -> dict:
+    """What is stored with a run about the machine planning it (mbq.kernels.machine_record), with
+    the kernel path `model` takes here."""
+    from mbq.kernels import kernel_path, machine_record
+
+    return machine_record(kernel_path(model))
+
+
 def compute_episodes(
     model: Any,
     tasks: Sequence[EpisodeTask],
@@ -630,6 +638,9 @@ def plan_cells(
                 if progress is not None:
                     progress.variant(vw.name, len(vw.tasks))
                 model = build_variant_model(setup.model, vw.resolved)
+                machine = run_machine_record(model)
+                for rid in sorted({t.run_id for t in vw.tasks}):
+                    reg.record_run_machine(rid, machine)
                 interrupt.check()  # deepcopy can swallow a KeyboardInterrupt; the latch still has it
                 tasks = vw.tasks
                 while tasks:

@@ -10,8 +10,15 @@ import torch
 torch.set_num_threads(1)
 
 
+@pytest.fixture(scope="session")
+def _kernel_cache(tmp_path_factory):
+    # kernel probes (mbq.kernels.probe) run once per test session, not once per test's home folder
+    return tmp_path_factory.mktemp("kernel-cache")
+
+
 @pytest.fixture(autouse=True)
-def _isolated(tmp_path, monkeypatch):
+def _isolated(tmp_path, monkeypatch, _kernel_cache):
+    monkeypatch.setenv("MBQ_KERNEL_CACHE", str(_kernel_cache))
     monkeypatch.setenv("MBQ_DB", str(tmp_path / "mbq.db"))
     monkeypatch.setenv("MBQ_HOME", str(tmp_path / "home"))
     monkeypatch.setenv("HOME", str(tmp_path / "home"))

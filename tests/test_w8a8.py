@@ -28,6 +28,8 @@ def test_int8_matmul_is_exact_on_both_backends(monkeypatch, m, k, n):
     g = torch.Generator().manual_seed(m + k)
     a, b = _rand_int8((m, k), g), _rand_int8((k, n), g)
     want = a.long() @ b.long()
+    # torch._int_mm itself, whatever its probe said of it on this machine
+    monkeypatch.setattr(w8, "_INT_MM_SHAPES", {(k, n): True})
     got = int8_matmul(a, b)
     assert got.dtype == torch.int32 and torch.equal(got.long(), want)
     monkeypatch.setattr(w8, "INT_MM_CPU", False)  # the documented float fallback (float64 for k > 1040)

@@ -235,7 +235,24 @@ def _run_doc(r) -> dict:
         "success_rate": r.success_rate, "mean_final_dist": r.mean_final_dist,
         "mean_wall_time_s_batch_share": r.mean_wall_time_s, "attempt": rr.attempt, "code_version": rr.code_version,
         "started_at": rr.started_at, "finished_at": rr.finished_at, "pid": rr.pid, "host": rr.host, "note": rr.error,
+        "machines": _machines(rr),
     }
+
+
+def _machines(rr) -> list[dict]:
+    from mbq.db import run_machines
+
+    return run_machines(getattr(rr, "machine_json", None))
+
+
+def _machine_lines(rr) -> list[str]:
+    from mbq.kernels.machine import describe_machine
+
+    ms = _machines(rr)
+    if not ms:
+        return ["machine: not recorded (planned before mbq recorded machines, or not planned yet)"]
+    return [f"machine: {describe_machine(m)}, {m.get('threads', '?')} threads; kernel path {m.get('kernel_path') or '-'}"
+            for m in ms]
 
 
 def _episode_doc(e, sig: dict) -> dict:
@@ -286,6 +303,7 @@ def runs_show(
         f"state {rr.state}, attempt {rr.attempt}, episodes {r.n_done}/{rr.n_episodes}, success {_fmt(r.success_rate)}",
         f"started {rr.started_at or '-'}, finished {rr.finished_at or '-'}, code {rr.code_version or '-'}",
     ]
+    lines += _machine_lines(rr)
     if rr.state == "running":
         lines.append(f"held by pid {rr.pid} on {rr.host}, heartbeat {rr.heartbeat}")
     if rr.error:

@@ -50,6 +50,7 @@ def can_fuse(x: torch.Tensor, linear: nn.Module, act: nn.Module) -> bool:
     """Whether `act(linear(x))` may run as one fused oneDNN call (see the module docstring)."""
     return (
         FUSED_LINEAR_GELU
+        and not torch.compiler.is_compiling()  # Inductor fuses (and freezes) the pair itself
         and not torch.is_grad_enabled()
         and type(linear) is nn.Linear
         and type(act) is nn.GELU

@@ -55,6 +55,29 @@ def _probe_int_mm() -> bool:
 
 
 INT_MM_CPU: bool = _probe_int_mm()
+# (K, N) -> whether torch._int_mm passed its child-process probe at that shape on this machine
+# (mbq.kernels.probe: a crash, a wrong result or a slowdown against the exact float product keeps
+# that shape on the float product, whose integers are the same)
+_INT_MM_SHAPES: dict[tuple[int, int], bool] = {}
+
+
+def prepare_int_mm(shapes: "list[tuple[int, int]]") -> bool:
+    """Probe torch._int_mm at the (K, N) shapes of a model's int8 layers (one child process for all,
+    cached per machine); True when it will be used for them. Without the kernel, False at once."""
+    if not INT_MM_CPU:
+        return False
+    todo = sorted({(int(k), int(n)) for k, n in shapes} - set(_INT_MM_SHAPES))
+    if todo:
+        from mbq.kernels.probe import PROBE_M, probe
+
+        ok = probe("int_mm", [(PROBE_M, k, n) for k, n in todo]).ok
+        _INT_MM_SHAPES.update({s: ok for s in todo})
+    return all(_INT_MM_SHAPES[(int(k), int(n))] for k, n in shapes)
+
+
+def uses_int_mm(k: int, n: int) -> bool:
+    """Whether a CPU int8 product of inner width k and n columns runs through torch._int_mm here."""
+    return INT_MM_CPU and prepare_int_mm([(k, n)])
 
 
 def int8_matmul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -64,7 +87,7 @@ def int8_matmul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """
     m, k = a.shape
     n = b.shape[1]
-    if a.device.type == "cpu" and INT_MM_CPU:
+    if a.device.type == "cpu" and uses_int_mm(k, n):
         return torch._int_mm(a, b)
     if a.device.type == "cuda" and m > 16 and k % 8 == 0 and n % 8 == 0:
         return torch._int_mm(a, b)
@@ -209,6 +232,9 @@ class W8A8:
             else:
                 layer = W8A8Linear.from_linear(lin)
             setattr(parent, leaf, layer)
+        if next(model.parameters(), torch.empty(0)).device.type == "cpu":
+            # probe the int8 kernel at these layers' shapes before the first rollout needs it
+            prepare_int_mm([(m.in_features, m.out_features) for m in model.modules() if isinstance(m, W8A8Linear)])
         return model
 
 
@@ -226,6 +252,8 @@ __all__ = [
     "W8A8Linear",
     "count_w8a8_layers",
     "int8_matmul",
+    "prepare_int_mm",
     "quantize_activations",
     "quantize_weight",
+    "uses_int_mm",
 ]

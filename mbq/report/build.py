@@ -279,6 +279,14 @@ def provenance_items(inputs: ReportInputs, data: ReportData) -> list[tuple[str, 
         items.append(("Model", "not recorded (imported results)"))
     cv = prov.get("code_versions") or []
     items.append(("Code version", ", ".join(map(str, cv)) if cv else f"not recorded per run; report by mbq {__version__}"))
+    from mbq.kernels.machine import describe_machine
+
+    machines = prov.get("machines") or []
+    for m in machines:
+        items.append(("Machine", f"{describe_machine(m)}, {m.get('threads', '?')} threads; kernel path "
+                                 f"{m.get('kernel_path') or '-'}"))
+    if not machines and models:
+        items.append(("Machine", "not recorded (runs planned before mbq recorded machines)"))
     budgets = sorted({r.budget for r in data.episodes} | {r.budget for r in data.runs}, key=F.budget_sort_key)
     known = prov.get("budgets") or {}
     renamed = prov.get("budget_renames") or {}

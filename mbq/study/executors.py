@@ -78,6 +78,7 @@ class UnitResult:
     results: tuple[Any, ...]  # mbq.plan.EpisodeResult
     wall_s: float  # the unit's wall time in the worker, model loading included
     worker: str  # host:pid that computed it
+    machine: dict | None = None  # mbq.kernels.machine_record of the worker, with the model's kernel path
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -142,12 +143,15 @@ def run_unit(unit: WorkUnit) -> UnitResult:
         for e in unit.episodes
     ]
     results = plan_episodes(model, specs, budget, reference_model=base)
+    from mbq.execute import run_machine_record  # noqa: PLC0415
+
     return UnitResult(
         run_id=unit.run_id,
         episodes=tuple(e.episode for e in unit.episodes),
         results=tuple(results),
         wall_s=time.perf_counter() - t0,
         worker=f"{socket.gethostname()}:{os.getpid()}",
+        machine=run_machine_record(model),
     )
 
 

@@ -550,6 +550,8 @@ def _plan(reg, rs, setups, executor, progress, outcome: StudyOutcome, version: s
                         if commit_episode(reg, tasks[(res.run_id, e)], r):
                             outcome.episodes_planned += 1
                     n_ok += bool(r.success)
+                if getattr(res, "machine", None):
+                    reg.record_run_machine(res.run_id, res.machine)
                 reg.close_run_if_complete(res.run_id, release=True)
                 beat.discard(res.run_id)
                 outcome.cells_planned += 1
