@@ -638,13 +638,12 @@ def plan_cells(
                 if progress is not None:
                     progress.variant(vw.name, len(vw.tasks))
                 model = build_variant_model(setup.model, vw.resolved)
-                machine = run_machine_record(model)
-                for rid in sorted({t.run_id for t in vw.tasks}):
-                    reg.record_run_machine(rid, machine)
                 interrupt.check()  # deepcopy can swallow a KeyboardInterrupt; the latch still has it
                 tasks = vw.tasks
                 while tasks:
                     compute_episodes(model, tasks, setup.budget, reference_model=setup.model, on_done=on_done, max_batch=max_batch)
+                    for rid in sorted({t.run_id for t in tasks}):  # the machine and kernel path that planned them
+                        reg.record_run_machine(rid, run_machine_record(model))
                     # Another process may have raised a held run's target (asked for more episodes) and
                     # left the run to us because we hold it: plan up to that target before letting go.
                     tasks = [t for rid in sorted({t.run_id for t in tasks})

@@ -1,6 +1,6 @@
 """Which kernel path a model's forward takes on this machine, in words (stored with every run).
 
-Examples: "fp32 eager; Linear+GELU fused (oneDNN)", "fp32 compiled (Inductor, freezing)",
+Examples: "fp32 eager; Linear+GELU fused (oneDNN)", "fp32 predictor compiled (inductor-freezing)",
 "w8a8: int8 products by torch._int_mm", "w8a8: int8 products as exact float32 products
 (torch._int_mm refused by its probe: crashed)". The words are built from the model itself
 (its layer types, its dtype, whether its predictor is compiled) and from the probes' verdicts, so
@@ -24,9 +24,12 @@ def kernel_path(model: nn.Module) -> str:
     except StopIteration:
         dtype, device = torch.float32, "cpu"
     base = {torch.float32: "fp32", torch.float16: "fp16", torch.bfloat16: "bf16"}.get(dtype, str(dtype))
-    compiled = getattr(model, "compiled_path", None)
-    parts = [f"{base} {compiled}" if compiled else f"{base} eager"]
-    if device == "cpu" and dtype == torch.float32 and FUSED_LINEAR_GELU and not compiled:
+    from mbq.kernels.compiled import compiled_status
+
+    pred = getattr(model, "predictor", None)
+    compiled = compiled_status(pred) if isinstance(pred, nn.Module) else None
+    parts = [f"{base} predictor {compiled}" if compiled else f"{base} eager"]
+    if device == "cpu" and dtype == torch.float32 and FUSED_LINEAR_GELU and (not compiled or "failed" in compiled):
         parts.append("Linear+GELU fused (oneDNN)")
     int8 = [m for m in model.modules() if isinstance(m, W8A8Linear)]
     if int8:

@@ -209,8 +209,13 @@ class WorldModelNet(nn.Module):
         window = self.tokens(z0.visual[:, -hist:], z0.proprio[:, -hist:], hist_act).flatten(1, 2)
         vis_out, prop_out = [z0.visual[:, -1]], [z0.proprio[:, -1]]
         max_tokens = self.num_hist * P
+        predict = self.predictor
+        if not torch.is_grad_enabled() and not self.training:
+            from mbq.kernels.compiled import compiled_predictor  # opt-in: MBQ_COMPILE
+
+            predict = compiled_predictor(self.predictor) or predict
         for t in range(H):
-            y = self.predictor(window)[:, -P:]  # the prediction made by the last frame
+            y = predict(window)[:, -P:]  # the prediction made by the last frame
             vis_out.append(y[..., :Dv])
             prop_out.append(y[:, 0, Dv : Dv + Dp])
             if t + 1 < H:

@@ -1,0 +1,156 @@
+"""The compiled rollout path: the predictor through `torch.compile` (Inductor), opt-in.
+
+`MBQ_COMPILE` chooses it (read at each rollout, so a study's workers inherit it):
+
+    off                (default) eager PyTorch, with the oneDNN Linear+GELU fusion of mbq.model.fused
+    inductor           torch.compile(predictor), Inductor's default mode: it fuses the element-wise
+                       passes (LayerNorm, residual adds, GELU, bias) into generated C++ loops
+    inductor-freezing  the same with Inductor's freezing: weights become constants, so it can also
+                       pre-pack them for oneDNN and fold the Linear + pointwise pairs
+    inductor-autotune  freezing and mode="max-autotune-no-cudagraphs" (benchmarks GEMM choices)
+
+Why opt-in (README, measured figures): on the AMD EPYC development machine (2 cores, AVX2 only)
+`inductor-freezing` ran one CEM step's rollouts of the default model in 0.89x the CPU time of eager,
+but compiling took minutes on the loaded machine, in every process that compiles (each study worker),
+which a study of minutes does not win back. Outputs are not bit-identical to eager (Inductor sums in
+another order; max difference 1.2e-6 on the default model's latents): the documented tolerance is
+COMPILED_ATOL on latents, and tests/test_compiled.py checks that a planning problem gives the same
+outcome and actions within it.
+
+Compiled artefacts are cached twice: in this process per predictor module (a weak map, so a
+variant's copy compiles once however many cells it plans; a weight changed in place recompiles), and
+on disk by Inductor's own FX-graph cache (TORCHINDUCTOR_CACHE_DIR, default under /tmp), which a
+later process with the same graph reuses. Compilation that fails (no C compiler, an unsupported op,
+a torch without Inductor) prints one warning line and leaves that predictor on the eager path.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import threading
+import weakref
+from typing import Callable
+
+import torch
+from torch import nn
+
+from mbq.errors import ConfigError
+
+MODES = ("off", "inductor", "inductor-freezing", "inductor-autotune")
+COMPILED_ATOL = 1e-4  # latents of compiled vs eager rollouts (documented tolerance)
+
+_lock = threading.Lock()
+_cache: "weakref.WeakKeyDictionary[nn.Module, tuple[tuple, Callable | None]]" = weakref.WeakKeyDictionary()
+_warned: set[str] = set()
+
+
+def compile_mode() -> str:
+    """MBQ_COMPILE's value (default 'off'); ConfigError for an unknown one, listing the valid ones."""
+    mode = os.environ.get("MBQ_COMPILE", "off").strip().lower() or "off"
+    if mode not in MODES:
+        raise ConfigError(f"MBQ_COMPILE={mode!r} is not a compile mode; valid: {', '.join(MODES)}")
+    return mode
+
+
+def _stamp(module: nn.Module) -> tuple:
+    # in-place changes to a weight bump its version counter: a frozen graph must not keep stale weights
+    return tuple((id(t), t._version) for t in list(module.parameters()) + list(module.buffers()))
+
+
+def _compile(module: nn.Module, mode: str) -> Callable:
+    options = {"freezing": mode != "inductor"}
+    if mode == "inductor-autotune":
+        return torch.compile(module, mode="max-autotune-no-cudagraphs", options=options)
+    return torch.compile(module, options=options)
+
+
+def _warn(what: str, e: BaseException) -> None:
+    if what in _warned:
+        return
+    _warned.add(what)
+    msg = str(e).strip().splitlines()[0][:200] if str(e).strip() else type(e).__name__
+    sys.stderr.write(f"warning: torch.compile of the {what} failed ({type(e).__name__}: {msg}); mbq uses the eager path\n")
+    sys.stderr.flush()
+
+
+def compiled_predictor(module: nn.Module, mode: str | None = None) -> Callable | None:
+    """The compiled callable for `module` under `mode` (default: MBQ_COMPILE), or None for eager
+    (mode off, or compilation failed before). Compiles lazily: the first call of the result compiles."""
+    mode = compile_mode() if mode is None else mode
+    if mode == "off":
+        return None
+    key = (mode, _stamp(module))
+    with _lock:
+        got = _cache.get(module)
+        if got is not None and got[0] == key:
+            return got[1]
+        fn = _Guarded(module, _compile(module, mode), mode)
+        _cache[module] = (key, fn)
+        return fn
+
+
+class _Guarded:
+    """Calls the compiled module; the first call (compilation) under a lock, and any failure falls
+    back to the eager module for good, with one warning line."""
+
+    def __init__(self, module: nn.Module, compiled: Callable, mode: str):
+        self._module = weakref.ref(module)
+        self._compiled = compiled
+        self.mode = mode
+        self._ready = False
+        self._broken = False
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        module = self._module()
+        if self._broken or module is None:
+            return module(x)
+        if not self._ready:
+            with _lock:
+                if not self._ready and not self._broken:
+                    try:
+                        out = self._compiled(x)
+                        self._ready = True
+                        return out
+                    except Exception as e:  # noqa: BLE001 - torch raises many kinds (no compiler, lowering, C++ build)
+                        self._broken = True
+                        _warn("predictor", e)
+            if self._broken:
+                return module(x)
+        try:
+            return self._compiled(x)
+        except Exception as e:  # noqa: BLE001 - a recompilation for a new shape can fail the same ways
+            self._broken = True
+            _warn("predictor", e)
+            return module(x)
+
+
+def compiled_status(module: nn.Module) -> str | None:
+    """How `module`'s rollouts run under MBQ_COMPILE: None (eager, mode off), 'inductor...' (compiled,
+    or to be compiled on first use), or '... failed, eager' once compilation has failed."""
+    mode = compile_mode()
+    if mode == "off":
+        return None
+    got = _cache.get(module)
+    fn = None if got is None else got[1]
+    if isinstance(fn, _Guarded) and fn._broken:
+        return f"eager (torch.compile {mode} failed)"
+    return f"compiled ({mode})"
+
+
+def forget() -> None:
+    """Drop compiled predictors and warnings of this process (for tests)."""
+    with _lock:
+        _cache.clear()
+        _warned.clear()
+
+
+def inductor_available() -> bool:
+    """Whether Inductor can build CPU kernels here (it needs a C++ compiler)."""
+    try:
+        from torch._inductor import cpp_builder
+
+        cpp_builder.get_cpp_compiler()
+        return True
+    except Exception:  # noqa: BLE001 - a missing compiler raises RuntimeError or a torch-specific error
+        return False
