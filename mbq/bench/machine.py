@@ -1,38 +1,33 @@
-"""What a benchmark ran on: CPU model, cores, torch version and threads, the accelerator if any."""
+"""What a benchmark ran on: CPU model and vector extensions, cores, torch and oneDNN versions,
+threads, the accelerator if any, and the load average while it ran (mbq.kernels.machine holds the
+parts shared with the machine record stored with every run)."""
 
 from __future__ import annotations
 
 import os
-import platform
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 
 import torch
 
+from mbq.kernels.machine import cpu_model, machine_record, usable_cores
 
-def cpu_model() -> str:
-    """The CPU's model name (from /proc/cpuinfo on Linux, else platform.processor())."""
+__all__ = ["MachineInfo", "cpu_model", "load_average", "machine_info", "usable_cores"]
+
+
+def load_average() -> tuple[float, float, float] | None:
+    """The OS's 1, 5 and 15 minute load averages (None where the OS has none)."""
     try:
-        with open("/proc/cpuinfo", encoding="utf-8") as f:
-            for line in f:
-                if line.lower().startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine() or "unknown"
-
-
-def usable_cores() -> int:
-    """CPU cores this process may run on (its affinity mask where the OS has one)."""
-    try:
-        return len(os.sched_getaffinity(0))
+        return tuple(round(x, 2) for x in os.getloadavg())  # type: ignore[return-value]
     except (AttributeError, OSError):
-        return os.cpu_count() or 1
+        return None
 
 
 @dataclass(frozen=True)
 class MachineInfo:
     """cpu: model name; cores: usable cores; torch: version; threads: torch intra-op threads;
-    device: 'cpu' or the CUDA device name; capability: torch's CPU vector capability (e.g. AVX512)."""
+    device: 'cpu' or the CUDA device name; capability: torch's CPU dispatch level (e.g. AVX2);
+    vector: the CPU's own vector extensions (AVX2, AVX-512, AMX, VNNI...); onednn: oneDNN version;
+    load: load averages when the description was taken."""
 
     cpu: str
     cores: int
@@ -41,9 +36,17 @@ class MachineInfo:
     device: str
     capability: str
     python: str
+    vector: tuple[str, ...] = ()
+    onednn: str = ""
+    load: tuple[float, float, float] | None = None
+    extra: dict = field(default_factory=dict)
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+    def record(self, kernel_path: str = "") -> dict:
+        """The machine record (as stored with runs) for this description."""
+        return {**machine_record(kernel_path, self.device), "threads": self.threads}
 
 
 def machine_info(device: str = "cpu") -> MachineInfo:
@@ -51,16 +54,16 @@ def machine_info(device: str = "cpu") -> MachineInfo:
     dev = "cpu"
     if str(device).startswith("cuda") and torch.cuda.is_available():
         dev = torch.cuda.get_device_name(torch.device(device))
-    try:
-        cap = torch.backends.cpu.get_cpu_capability()
-    except (AttributeError, RuntimeError):
-        cap = "unknown"
+    rec = machine_record()
     return MachineInfo(
         cpu=cpu_model(),
         cores=usable_cores(),
         torch=torch.__version__,
         threads=torch.get_num_threads(),
         device=dev,
-        capability=str(cap),
-        python=platform.python_version(),
+        capability=rec["torch_capability"],
+        python=rec["python"],
+        vector=tuple(rec["vector"]),
+        onednn=rec["onednn"],
+        load=load_average(),
     )

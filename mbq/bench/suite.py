@@ -17,7 +17,11 @@ child process so its peak memory is its own; see mbq.bench.child):
 6. the peak resident memory of a real `mbq plan` at bA (fp32, 10 episodes), in a child process;
 7. the projected wall time of the `paper` study: its distinct cells (two names of one configuration
    run once) x episodes x the measured fp32 seconds per episode of the cell's budget. Fake-quantized
-   rtn variants compute exactly what fp32 computes, so fp32's time per episode stands for them.
+   rtn variants compute exactly what fp32 computes, so fp32's time per episode stands for them;
+8. seconds per bA episode of the full DINO-WM shape (random weights), fp32 and each quantized kernel
+   path that passes its probe here, projected from one timed model step (mbq.bench.episode);
+9. the three targets of issue 22 side by side (`BenchReport.targets`): rollouts >= 55 % of the
+   matmul peak, the `paper` study <= 8 minutes, the DINO-WM episode beside the original's 45 s.
 
 `quick=True` shrinks everything (tiny budgets, 2 episodes, three variants, a 256^3 matmul) for tests;
 its figures say nothing about speed.
@@ -37,6 +41,7 @@ from typing import Callable
 
 import torch
 
+from mbq.bench.episode import EpisodeCost, episode_cost
 from mbq.bench.machine import MachineInfo, machine_info
 from mbq.bench.measure import RolloutRate, Throughput, matmul_peak, matmul_rates, rollout_rate, rollout_ratio, throughput
 from mbq.errors import ConfigError, InputError, MbqError
@@ -50,6 +55,22 @@ QUICK_BUDGETS = {
     "bB": Budget("bB_quick", goal_H=3, opt_steps=1, max_iter=2, samples=32, topk=4),
 }
 CHILD_TIMEOUT_S = 3600
+TARGET_ROLLOUT_FRACTION = 0.55  # issue 22: rollouts vs the fp32 2048^3 matmul peak
+TARGET_STUDY_S = 8 * 60  # issue 22: the `paper` study on 2 cores
+
+
+@dataclass(frozen=True)
+class Target:
+    """One target: what, the measured figure in words, the goal, met (None: nothing to meet), why."""
+
+    name: str
+    measured: str
+    goal: str
+    met: bool | None
+    why: str = ""
+
+    def to_dict(self) -> dict:
+        return asdict(self)
 LOAD_ROUNDS = 7  # interleaved rounds of artifact loads (best of each)
 
 
@@ -112,6 +133,38 @@ class BenchReport:
     notes: list[str] = field(default_factory=list)
     # the same rollouts in one episode's layout (samples sequences): what the per-episode loop runs
     rollout_one: RolloutRate | None = None
+    episode: EpisodeCost | None = None  # seconds per bA episode of the DINO-WM shape, per kernel path
+
+    def targets(self) -> list[Target]:
+        """The three targets of issue 22, measured in this run (module docstring, item 9)."""
+        out = []
+        frac, cpu_frac = self.rollout_fraction, self.rollout_cpu_fraction
+        ok = frac >= TARGET_ROLLOUT_FRACTION
+        out.append(Target(
+            "rollouts / fp32 2048^3 matmul peak (this model)", f"{frac:.1%} wall, {cpu_frac:.1%} per CPU second",
+            f">= {TARGET_ROLLOUT_FRACTION:.0%}", None if self.quick else ok,
+            "" if ok else "the rest of a rollout is element-wise work (LayerNorm, softmax, residual adds), "
+            "attention over 16 tokens and small GEMMs (68 wide) that run below the peak of a 2048^3 product"))
+        p = self.projection
+        if p is not None:
+            best = p.idle_seconds if p.idle_seconds is not None else p.seconds
+            ok = best <= TARGET_STUDY_S
+            idle = "" if p.idle_seconds is None else f"{p.idle_seconds / 60:.1f} min on {p.cores} cores of our own (CPU time / cores), "
+            out.append(Target(
+                f"`{p.study}` study projected ({p.episodes} episodes)", f"{idle}{p.seconds / 60:.1f} min at this run's load",
+                f"<= {TARGET_STUDY_S / 60:.0f} min", None if self.quick else ok,
+                "" if ok else f"fp32 planning takes {p.s_per_episode.get('bA', float('nan')):.2f} s per bA episode here; "
+                f"{TARGET_STUDY_S / max(p.episodes, 1):.2f} s per episode (wall, all workers) would meet it"))
+        e = self.episode
+        if e is not None:
+            f, q = e.fp32, e.fastest_quantized
+            fs = "-" if f is None or f.s_per_episode is None else f"{f.s_per_episode:,.0f} s"
+            qs = "none measured" if q is None else f"{q.s_per_episode:,.0f} s ({q.path})"
+            ratio = "" if f is None or not f.s_per_episode else f"; fp32 is {f.s_per_episode / e.original_s:,.1f}x the original's time"
+            out.append(Target(f"{e.model}: s per {e.budget} episode on this CPU", f"fp32 {fs}, fastest quantized {qs}",
+                              f"the original: {e.original_s:.0f} s/episode on an M4 GPU", None,
+                              f"projected from one timed model step{ratio}"))
+        return out
 
     @property
     def rollout_batching_gain(self) -> float | None:
@@ -163,6 +216,8 @@ class BenchReport:
             "w8a8_plan_ratio": self.w8a8_plan_ratio(),
             "plan_peak_rss_bytes": self.plan_peak_rss_bytes,
             "projection": None if self.projection is None else self.projection.to_dict(),
+            "episode": None if self.episode is None else self.episode.to_dict(),
+            "targets": [t.to_dict() for t in self.targets()],
             "notes": list(self.notes),
         }
 
@@ -370,12 +425,46 @@ def run_bench(
         cpu_ep = {"bA": t_a.batched_cpu_s / t_a.episodes, "bB": t_b.batched_cpu_s / t_b.episodes}
         cores = min(torch.get_num_threads(), machine_info("cpu").cores)
         proj = project_study(study, model, s_ep, cpu_ep, cores)
+        say("DINO-WM shape: one model step per kernel path")
+        episode = dinowm_episode_cost(quick=quick, progress=say)
         if quick:
             notes.append("--quick: tiny budgets and 2 episodes; the figures show the code runs, not its speed")
     return BenchReport(
         machine=machine_info("cpu"), model=desc, quick=quick, episodes=n, throughput=[t_a, t_b], matmul_peak=peak,
         matmul_peak_cpu=peak_cpu, rollout=roll, rollout_one=roll_one, variants=rows, w8a8_rollout_ratio=ratio, plan_peak_rss_bytes=rss, projection=proj, notes=notes,
+        episode=episode,
     )
+
+
+def dinowm_episode_cost(model_ref: str = "dinowm", *, quick: bool = False, progress: Callable[[str], None] | None = None) -> EpisodeCost:
+    """Seconds per bA episode of the full DINO-WM shape (random weights), per kernel path
+    (mbq.bench.episode). quick: the tiny preset under a tiny budget, to check the code runs."""
+    from mbq.model import build_model
+
+    if quick:
+        return episode_cost(build_model("tiny", seed=0).eval(), "preset tiny (--quick)", QUICK_BUDGETS["bA"],
+                            rows=8, repeat=0, progress=progress)
+    model, _, desc, _ = resolve_bench_model(model_ref, None)
+    return episode_cost(model, desc, get_budget("bA"), progress=progress)
+
+
+@dataclass(frozen=True)
+class EpisodeReport:
+    """`mbq bench --model dinowm`: the machine and the DINO-WM episode's cost per kernel path."""
+
+    machine: MachineInfo
+    episode: EpisodeCost
+    notes: list[str] = field(default_factory=list)
+
+    def to_dict(self) -> dict:
+        return {"machine": self.machine.to_dict(), "episode": self.episode.to_dict(), "notes": list(self.notes)}
+
+
+def run_episode_bench(model_ref: str = "dinowm", *, quick: bool = False,
+                      progress: Callable[[str], None] | None = None) -> EpisodeReport:
+    """Only item 8 of the module docstring, for a large model (`mbq bench --model dinowm`)."""
+    cost = dinowm_episode_cost(model_ref, quick=quick, progress=progress)
+    return EpisodeReport(machine_info("cpu"), cost)
 
 
 @dataclass(frozen=True)
@@ -424,6 +513,10 @@ def run_gpu_bench(
 
 __all__ = [
     "BenchReport",
+    "EpisodeReport",
+    "Target",
+    "dinowm_episode_cost",
+    "run_episode_bench",
     "GpuReport",
     "StudyProjection",
     "VariantRow",

@@ -32,8 +32,40 @@ def _ratio(x: float | None, fmt: str = "{:.2f}x") -> str:
 
 def _machine_lines(m) -> list[str]:
     dev = "" if m.device == "cpu" else f", device {m.device}"
-    return [f"machine: {m.cpu} ({m.cores} cores, {m.capability}){dev}",
-            f"torch {m.torch}, {m.threads} threads, Python {m.python}"]
+    vec = ", ".join(m.vector) if m.vector else "no vector extensions reported"
+    load = "" if m.load is None else f"; load average {m.load[0]:.2f} / {m.load[1]:.2f} / {m.load[2]:.2f} (1 / 5 / 15 min)"
+    dnn = f", oneDNN {m.onednn}" if m.onednn else ""
+    return [f"machine: {m.cpu} ({m.cores} cores; {vec}; torch dispatch {m.capability}){dev}{load}",
+            f"torch {m.torch}{dnn}, {m.threads} threads, Python {m.python}"]
+
+
+def _render_episode(e) -> None:
+    t = Table(title=f"{e.model}: seconds per {e.budget} episode on this CPU ({e.cem_steps} CEM steps at max_iter, "
+                    f"{e.episode_flops / 1e12:,.1f} TFLOP of rollouts; projected from one timed model step)",
+              title_justify="left")
+    for col in ("path", "kernel path", "s/episode", "vs the original's 45 s", "model step"):
+        t.add_column(col, justify="left" if col in ("path", "kernel path") else "right")
+    for p in e.paths:
+        if p.s_per_episode is None:
+            t.add_row(p.path, p.kernel_path, "-", p.verdict, "-")
+        else:
+            t.add_row(p.path, p.kernel_path, f"{p.s_per_episode:,.1f}", f"{p.s_per_episode / e.original_s:,.1f}x",
+                      f"{p.step_s:.3f} s ({p.rows} sequences)")
+    console.print(t)
+    console.print(f"  encoder: {e.encode_s:.3f} s per episode (included); the rtn variants (uniform_int8, "
+                  "uniform_int4, ...) compute the fp32 function, so they take fp32's time")
+
+
+def _render_targets(rep) -> None:
+    t = Table(title="Targets (issue 22), measured in this run on the machine above", title_justify="left")
+    for col in ("target", "measured", "goal", "verdict"):
+        t.add_column(col)
+    for x in rep.targets():
+        verdict = {True: "met", False: "MISSED", None: "-"}[x.met]
+        if rep.quick and x.met is None:
+            verdict = "n/a (--quick)"
+        t.add_row(x.name, x.measured, x.goal, verdict + (f": {x.why}" if x.why and x.met is not True else ""))
+    console.print(t)
 
 
 def _render_cpu(rep) -> None:
@@ -92,6 +124,9 @@ def _render_cpu(rep) -> None:
         if p.idle_seconds is not None:
             console.print(f"  from CPU time: {p.cpu_seconds / 60:.1f} CPU min = {p.idle_seconds / 60:.1f} min "
                           f"on {p.cores} cores of our own (if the threads scale)")
+    if rep.episode is not None:
+        _render_episode(rep.episode)
+    _render_targets(rep)
 
 
 def _render_gpu(rep) -> None:
@@ -110,7 +145,7 @@ def _render_gpu(rep) -> None:
 
 
 def bench(
-    model: Annotated[str, typer.Option("--model", "-m", envvar="MBQ_MODEL", help="'default', a checkpoint path, or a preset name (tiny, wall-small, dinowm: random weights).")] = "default",
+    model: Annotated[str, typer.Option("--model", "-m", envvar="MBQ_MODEL", help="'default', a checkpoint path, or a preset name (tiny, wall-small: random weights); dinowm: only seconds per bA episode of the DINO-WM shape per kernel path.")] = "default",
     device: Annotated[Device, typer.Option("--device", help="Where to plan: cpu, or cuda (fp32 and fp16 at bA).")] = Device.cpu,
     quick: Annotated[bool, typer.Option("--quick", help="Tiny budgets, 2 episodes, 3 variants: checks the code runs.")] = False,
     as_json: Annotated[bool, typer.Option("--json", help="Print the result record as JSON instead of tables.")] = False,
@@ -118,10 +153,13 @@ def bench(
     threads: Annotated[int, typer.Option("--threads", min=0, max=1024, help="torch threads (0: leave torch's default).")] = 0,
 ) -> None:
     """Measure planner throughput, batching, the rollout FLOP rate, and per variant load time, planning
-    time, peak memory and disk size (the README's "Measured figures" table lists them)."""
+    time, peak memory and disk size; then seconds per bA episode of the DINO-WM shape per kernel path,
+    and the three performance targets with the machine's description (the README's "Measured
+    figures" table lists them). --model dinowm measures only the DINO-WM episode."""
     import torch
 
     from mbq.bench import check_device, run_bench, run_gpu_bench
+    from mbq.bench.suite import run_episode_bench
 
     check_device(device.value)
     if threads:
@@ -134,12 +172,18 @@ def bench(
     with status:
         if device is Device.cuda:
             rep = run_gpu_bench(model, quick=quick, episodes=episodes, progress=say)
+        elif model == "dinowm":
+            rep = run_episode_bench(model, quick=quick, progress=say)
         else:
             rep = run_bench(model, quick=quick, episodes=episodes, progress=say)
     if as_json:
         typer.echo(json.dumps(rep.to_dict(), indent=1, sort_keys=True))
     elif device is Device.cuda:
         _render_gpu(rep)
+    elif model == "dinowm":
+        for line in _machine_lines(rep.machine):
+            console.print(line)
+        _render_episode(rep.episode)
     else:
         _render_cpu(rep)
 

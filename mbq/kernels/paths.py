@@ -29,9 +29,11 @@ def kernel_path(model: nn.Module) -> str:
     pred = getattr(model, "predictor", None)
     compiled = compiled_status(pred) if isinstance(pred, nn.Module) else None
     parts = [f"{base} predictor {compiled}" if compiled else f"{base} eager"]
-    if device == "cpu" and dtype == torch.float32 and FUSED_LINEAR_GELU and (not compiled or "failed" in compiled):
-        parts.append("Linear+GELU fused (oneDNN)")
     int8 = [m for m in model.modules() if isinstance(m, W8A8Linear)]
+    plain_mlp = any(type(m) is nn.Linear for m in model.modules())
+    if (device == "cpu" and dtype == torch.float32 and FUSED_LINEAR_GELU and plain_mlp and not int8
+            and (not compiled or "failed" in compiled)):
+        parts.append("Linear+GELU fused (oneDNN)")
     if int8:
         if device != "cpu":
             parts.append(f"w8a8: {len(int8)} int8 layers (torch._int_mm where CUDA allows)")
