@@ -88,6 +88,17 @@ def test_quick_bench_end_to_end_json():
     assert d["plan_peak_rss_bytes"] > 50 * 2**20
     assert d["projection"]["study"] == "paper" and d["projection"]["seconds"] > 0
     assert d["projection"]["cpu_seconds"] > 0 and d["projection"]["idle_seconds"] > 0
+    # the DINO-WM episode part (tiny under --quick): fp32 and w8a8 timed, the other paths probed
+    ep = {p["path"]: p for p in d["episode"]["paths"]}
+    assert set(ep) == {"fp32", "w8a8", "weight_int8", "bf16"}
+    assert ep["fp32"]["s_per_episode"] > 0 and ep["fp32"]["kernel_path"].startswith("fp32 eager")
+    assert "w8a8: " in ep["w8a8"]["kernel_path"] and ep["w8a8"]["s_per_episode"] > 0
+    for name in ("weight_int8", "bf16"):  # timed where the probe passed, else the verdict says why
+        assert (ep[name]["s_per_episode"] or 0) > 0 or ep[name]["verdict"].startswith("refused by its probe")
+    names = [t["name"] for t in d["targets"]]
+    assert len(names) == 3 and "matmul peak" in names[0] and "paper" in names[1] and "episode" in names[2]
+    assert all(t["met"] is None for t in d["targets"])  # --quick measures nothing worth a verdict
+    assert d["machine"]["vector"] is not None and "load" in d["machine"] and "onednn" in d["machine"]
 
 
 def test_quick_bench_prints_the_tables():
@@ -95,7 +106,8 @@ def test_quick_bench_prints_the_tables():
     assert res.exit_code == 0, res.output
     out = res.stdout
     for key in ("machine:", "torch ", "threads", "episodes/min", "batched / loop", "matmul peak", "fraction",
-                "peak RSS MiB", "load / fp32", "in one episode's layout", "w8a8 vs fp32", "mbq plan at bA_quick", "study 'paper' projected"):
+                "peak RSS MiB", "load / fp32", "in one episode's layout", "w8a8 vs fp32", "mbq plan at bA_quick", "study 'paper' projected",
+                "load average", "oneDNN", "seconds per bA_quick episode", "Targets (issue 22)", "n/a (--quick)"):
         assert key in out, key
     assert "w8a8" in out and "uniform_int4" in out
 
@@ -108,6 +120,23 @@ def test_gpu_comparison_code_path_runs_on_the_cpu():
     assert rep.fp32.episodes == rep.fp16.episodes == 1 and rep.budget == "bA_quick"
     assert rep.fp32.batched_s > 0 and rep.fp16.batched_s > 0 and rep.matmul_peak > 0
     assert set(rep.to_dict()) >= {"fp32", "fp16", "machine", "model"}
+
+
+def test_targets_say_missed_with_the_figure():
+    from mbq.bench.machine import machine_info
+    from mbq.bench.measure import RolloutRate
+    from mbq.bench.suite import BenchReport, StudyProjection
+
+    roll = RolloutRate(3000, 9, int(40e9), 1.0, 1.0)  # 40 GFLOP/s against a 100 GFLOP/s peak
+    proj = StudyProjection("paper", 61, 65, 610, 1200.0, {"bA": 1.9, "bB": 2.5}, 1800.0, 2)
+    rep = BenchReport(machine_info(), "m", False, 10, [], 100e9, roll, 100e9, projection=proj)
+    t = rep.targets()
+    assert [x.met for x in t] == [False, False]
+    assert t[0].measured.startswith("40.0% wall") and t[0].why
+    assert "15.0 min on 2 cores" in t[1].measured and "1.90 s per bA episode" in t[1].why
+    rep2 = BenchReport(machine_info(), "m", False, 10, [], 100e9, RolloutRate(3000, 9, int(60e9), 1.0, 1.0), 100e9,
+                       projection=StudyProjection("paper", 61, 65, 610, 400.0, {"bA": 0.6}, 600.0, 2))
+    assert [x.met for x in rep2.targets()] == [True, True]
 
 
 def test_bench_core_stays_free_of_front_end_modules():
