@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# The full-size DINO-WM-shaped model on one GPU: seconds per episode at bA for fp32 and fp16 compute,
+# The full-size DINO-WM-shaped model on one GPU: seconds per episode at bA for fp32, fp16, and fp16 with
+# the predictor through torch.compile (Inductor; one warning line and eager where it cannot compile),
 # 10 episodes each after a one-episode warm-up, random weights (timing only; the success rate means
 # nothing). For comparison with the original study's 45 s per episode on an M4 laptop.
 #

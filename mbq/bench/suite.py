@@ -479,11 +479,15 @@ class GpuReport:
     fp16: Throughput
     matmul_peak: float
     notes: list[str] = field(default_factory=list)
+    # fp16 with the predictor through torch.compile (Inductor), and the kernel path it really took
+    fp16_compiled: Throughput | None = None
+    compiled_path: str = ""
 
     def to_dict(self) -> dict:
         return {"machine": self.machine.to_dict(), "model": self.model, "budget": self.budget,
                 "episodes": self.episodes, "fp32": self.fp32.to_dict(), "fp16": self.fp16.to_dict(),
-                "matmul_peak": self.matmul_peak, "notes": list(self.notes)}
+                "fp16_compiled": None if self.fp16_compiled is None else self.fp16_compiled.to_dict(),
+                "compiled_path": self.compiled_path, "matmul_peak": self.matmul_peak, "notes": list(self.notes)}
 
 
 def run_gpu_bench(
@@ -506,9 +510,17 @@ def run_gpu_bench(
         say(f"{label}: warm-up, then {n} episodes at {budget.name}")
         throughput(m, budget, specs[:1])
         out[label] = throughput(m, budget, specs)
+    from mbq.kernels.compiled import compile_env
+    from mbq.kernels.paths import kernel_path
+
+    with compile_env("inductor"):  # the warm-up compiles; a failure leaves it eager, with one warning line
+        say(f"fp16, predictor compiled: warm-up, then {n} episodes at {budget.name}")
+        throughput(m, budget, specs[:1])
+        compiled = throughput(m, budget, specs)
+        cpath = kernel_path(m)
     peak = matmul_peak(str(dev), 256 if quick else 4096)
     return GpuReport(machine_info(str(dev)), desc, budget.name, n, out["fp32"], out["fp16"], peak,
-                     [note] if note else [])
+                     [note] if note else [], compiled, cpath)
 
 
 __all__ = [

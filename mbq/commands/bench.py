@@ -138,7 +138,10 @@ def _render_gpu(rep) -> None:
     t = Table(title="GPU planning", title_justify="left")
     for col in ("compute", "s/episode", "episodes/min", "success"):
         t.add_column(col, justify="left" if col == "compute" else "right")
-    for label, r in (("fp32", rep.fp32), ("fp16", rep.fp16)):
+    rows = [("fp32", rep.fp32), ("fp16", rep.fp16)]
+    if rep.fp16_compiled is not None:
+        rows.append((f"fp16, {rep.compiled_path}", rep.fp16_compiled))
+    for label, r in rows:
         t.add_row(label, f"{r.s_per_episode:.2f}", f"{r.episodes_per_min:.1f}", f"{r.success_rate:.2f}")
     console.print(t)
     console.print(f"fp32 matmul peak {rep.matmul_peak / 1e12:.2f} TFLOP/s (the original: 45 s/episode on an M4)")

@@ -30,7 +30,8 @@ import os
 import sys
 import threading
 import weakref
-from typing import Callable
+from contextlib import contextmanager
+from typing import Callable, Iterator
 
 import torch
 from torch import nn
@@ -123,6 +124,22 @@ class _Guarded:
             self._broken = True
             _warn("predictor", e)
             return module(x)
+
+
+@contextmanager
+def compile_env(mode: str) -> Iterator[None]:
+    """Set MBQ_COMPILE to `mode` inside the block (restored after): for benchmarks comparing paths."""
+    if mode not in MODES:
+        raise ConfigError(f"{mode!r} is not a compile mode; valid: {', '.join(MODES)}")
+    old = os.environ.get("MBQ_COMPILE")
+    os.environ["MBQ_COMPILE"] = mode
+    try:
+        yield
+    finally:
+        if old is None:
+            os.environ.pop("MBQ_COMPILE", None)
+        else:
+            os.environ["MBQ_COMPILE"] = old
 
 
 def compiled_status(module: nn.Module) -> str | None:
