@@ -513,11 +513,13 @@ def run_gpu_bench(
     from mbq.kernels.compiled import compile_env
     from mbq.kernels.paths import kernel_path
 
-    with compile_env("inductor"):  # the warm-up compiles; a failure leaves it eager, with one warning line
-        say(f"fp16, predictor compiled: warm-up, then {n} episodes at {budget.name}")
-        throughput(m, budget, specs[:1])
-        compiled = throughput(m, budget, specs)
-        cpath = kernel_path(m)
+    compiled, cpath = None, ""
+    if dev.type == "cuda":  # on the CPU the compiled path is measured by `mbq bench` itself
+        with compile_env("inductor"):  # the warm-up compiles; a failure leaves it eager, with one warning line
+            say(f"fp16, predictor compiled: warm-up, then {n} episodes at {budget.name}")
+            throughput(m, budget, specs[:1])
+            compiled = throughput(m, budget, specs)
+            cpath = kernel_path(m)
     peak = matmul_peak(str(dev), 256 if quick else 4096)
     return GpuReport(machine_info(str(dev)), desc, budget.name, n, out["fp32"], out["fp16"], peak,
                      [note] if note else [], compiled, cpath)

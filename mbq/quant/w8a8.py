@@ -13,7 +13,9 @@ only how its weights are stored:
 - product: acc = q_x @ q_w^T in exact int32 arithmetic, y = acc * s_x[m] * s_w[o] + bias.
 
 The int32 product runs through `torch._int_mm` (oneDNN / AMX / VNNI kernels on CPU) where it is
-available. Where it is not (older torch, or a CUDA shape it refuses: K or N not a multiple of 8, or
+available and, on the CPU, where it passed its child-process probe at the layers' shapes on this
+machine (mbq.kernels.probe: on an AVX2-only AMD EPYC it ran at 0.02x the exact float product's
+speed, so there it is refused with one warning line). Where it is not (older torch, or a CUDA shape it refuses: K or N not a multiple of 8, or
 M <= 16), the fallback computes the same exact integers through a float matmul: every product of two
 int8 codes is at most 127^2 = 16129, so a K-term sum is exact in float32 while K * 16129 < 2^24
 (K <= 1040) and in float64 beyond. The two backends therefore give bit-identical accumulators.
