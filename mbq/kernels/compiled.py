@@ -17,7 +17,7 @@ another order; max difference 1.2e-6 on the default model's latents): the docume
 COMPILED_ATOL on latents, and tests/test_compiled.py checks that a planning problem gives the same
 outcome and actions within it.
 
-Compiled artefacts are cached twice: in this process per predictor module (a weak map, so a
+Compiled artefacts are cached twice: in this process per predictor module (the last 4, so a
 variant's copy compiles once however many cells it plans; a weight changed in place recompiles), and
 on disk by Inductor's own FX-graph cache (TORCHINDUCTOR_CACHE_DIR, default under /tmp), which a
 later process with the same graph reuses. Compilation that fails (no C compiler, an unsupported op,
@@ -30,6 +30,7 @@ import os
 import sys
 import threading
 import weakref
+from collections import OrderedDict
 from contextlib import contextmanager
 from typing import Callable, Iterator
 
@@ -42,7 +43,10 @@ MODES = ("off", "inductor", "inductor-freezing", "inductor-autotune")
 COMPILED_ATOL = 1e-4  # latents of compiled vs eager rollouts (documented tolerance)
 
 _lock = threading.Lock()
-_cache: "weakref.WeakKeyDictionary[nn.Module, tuple[tuple, Callable | None]]" = weakref.WeakKeyDictionary()
+# id(module) -> (module, key, compiled callable): a compiled module holds its module, so a weak map
+# would never let go; a small LRU bounds what a long-lived worker keeps (it caches 4 variants too)
+_CACHE_SIZE = 4
+_cache: "OrderedDict[int, tuple[nn.Module, tuple, Callable]]" = OrderedDict()
 _warned: set[str] = set()
 
 
@@ -83,11 +87,14 @@ def compiled_predictor(module: nn.Module, mode: str | None = None) -> Callable |
         return None
     key = (mode, _stamp(module))
     with _lock:
-        got = _cache.get(module)
-        if got is not None and got[0] == key:
-            return got[1]
+        got = _cache.get(id(module))
+        if got is not None and got[0] is module and got[1] == key:
+            _cache.move_to_end(id(module))
+            return got[2]
         fn = _Guarded(module, _compile(module, mode), mode)
-        _cache[module] = (key, fn)
+        _cache[id(module)] = (module, key, fn)
+        while len(_cache) > _CACHE_SIZE:
+            _cache.popitem(last=False)
         return fn
 
 
@@ -148,8 +155,8 @@ def compiled_status(module: nn.Module) -> str | None:
     mode = compile_mode()
     if mode == "off":
         return None
-    got = _cache.get(module)
-    fn = None if got is None else got[1]
+    got = _cache.get(id(module))
+    fn = None if got is None or got[0] is not module else got[2]
     if isinstance(fn, _Guarded) and fn._broken:
         return f"eager (torch.compile {mode} failed)"
     return f"compiled ({mode})"
