@@ -36,7 +36,7 @@ from mbq.registry.external import External, ImportSummary
 from mbq.registry.migrations import MIGRATIONS, SCHEMA_VERSION
 from mbq.registry.queries import Queries, RunSummary
 from mbq.registry.records import (EpisodeDetail, EpisodeInfo, GoalInfo, GoalSetInfo, RunInfo, StoredVariant,
-                                  pack_actions, unpack_actions)
+                                  pack_actions, run_machines, unpack_actions)
 from mbq.registry.results import Results
 from mbq.registry.runs import Runs
 from mbq.registry.util import BUSY_TIMEOUT_MS, RUN_STATES, DuplicateError, parse_time, utcnow
@@ -59,6 +59,7 @@ def open_registry(path: str | os.PathLike | None = None, readonly: bool = False)
 
 
 __all__ = [
+    "run_machines",
     "SCHEMA_VERSION",
     "MIGRATIONS",
     "BUSY_TIMEOUT_MS",

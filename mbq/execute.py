@@ -508,6 +508,14 @@ def build_variant_model(base_model: Any, resolved: Any) -> Any:
     return apply_variant(copy.deepcopy(base_model), resolved).eval()
 
 
+def run_machine_record(model: Any) -> dict:
+    """What is stored with a run about the machine planning it (mbq.kernels.machine_record), with
+    the kernel path `model` takes here."""
+    from mbq.kernels import kernel_path, machine_record
+
+    return machine_record(kernel_path(model))
+
+
 def compute_episodes(
     model: Any,
     tasks: Sequence[EpisodeTask],
@@ -719,6 +727,8 @@ def plan_setups(
             by_ep = {t.episode: t for t in unit.episodes}
             for e, r in zip(res.episodes, res.results):
                 on_episode(by_ep[e], r)
+            if getattr(res, "machine", None):  # which machine and kernel path planned it (issue 22)
+                reg.record_run_machine(res.run_id, res.machine)
             outcome.units_done += 1
             outcome.timings.append((unit, res))
             call("unit_done", unit, res, sum(bool(r.success) for r in res.results))

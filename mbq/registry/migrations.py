@@ -316,6 +316,12 @@ def _m8_episode_final_state_json(conn: sqlite3.Connection) -> None:
     )
 
 
+# Which machine planned a run (issue 22): runs planned before it say "not recorded"
+_M9_RUN_MACHINE = """
+ALTER TABLE runs ADD COLUMN machine_json TEXT
+"""
+
+
 # (version, name, SQL script or a function of the raw connection). Version i is reached by applying
 # migrations 1..i in order, all pending ones in one transaction.
 MIGRATIONS: tuple[tuple[int, str, Any], ...] = (
@@ -327,6 +333,7 @@ MIGRATIONS: tuple[tuple[int, str, Any], ...] = (
     (6, "goal_states_json", _M6_GOAL_STATES_JSON),
     (7, "sensitivities", _M7_SENSITIVITIES),
     (8, "episode_final_state_json", _m8_episode_final_state_json),
+    (9, "run_machine", _M9_RUN_MACHINE),
 )
 SCHEMA_VERSION = MIGRATIONS[-1][0]
 

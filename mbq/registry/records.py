@@ -21,6 +21,17 @@ def _state(text: str | None) -> tuple[float, ...] | None:
     return None if text is None else tuple(float(v) for v in json.loads(text))
 
 
+def run_machines(machine_json: str | None) -> list[dict[str, Any]]:
+    """runs.machine_json -> the list of machine records ([] when not recorded)."""
+    if not machine_json:
+        return []
+    try:
+        got = json.loads(machine_json)
+    except ValueError:
+        return []
+    return [m for m in got if isinstance(m, dict)] if isinstance(got, list) else []
+
+
 def pack_actions(actions: Any) -> bytes:
     """(T, 2) raw env actions -> the bytes stored in episodes.actions (float64, exact on replay)."""
     import numpy as np
@@ -60,6 +71,11 @@ class RunInfo:
     code_version: str | None
     error: str | None
     created_at: str
+    machine_json: str | None = None  # the machines that planned it (migration run_machine); see run_machines
+
+    @property
+    def machines(self) -> list[dict[str, Any]]:
+        return run_machines(self.machine_json)
 
     @classmethod
     def of(cls, row: Any) -> RunInfo:
@@ -68,7 +84,7 @@ class RunInfo:
             goal_set_id=row.goal_set_id, seed=row.seed, noise_rep=row.noise_rep, state=row.state,
             n_episodes=row.n_episodes, attempt=row.attempt, heartbeat=row.heartbeat, pid=row.pid, host=row.host,
             started_at=row.started_at, finished_at=row.finished_at, code_version=row.code_version,
-            error=row.error, created_at=row.created_at,
+            error=row.error, created_at=row.created_at, machine_json=getattr(row, "machine_json", None),
         )
 
 

@@ -231,6 +231,11 @@ class Results(Store):
                     {"name": gs.name, "env": gs.env, "layout": json.loads(gs.layout_json), "seeds": seeds, "n_goals": n, "sampler": gs.sampler}
                 )
             code_versions = sorted({v for v in s.exec(select(RunRow.code_version)) if v})
+            from mbq.registry.records import run_machines
+
+            machines: list[dict[str, Any]] = []
+            for mj in s.exec(select(RunRow.machine_json).where(RunRow.machine_json.is_not(None))):
+                machines += [m for m in run_machines(mj) if m not in machines]
             n_runs = s.exec(select(sa.func.count(RunRow.id))).one()
             n_done = s.exec(select(sa.func.count(RunRow.id)).where(RunRow.state == "done")).one()
             n_eps = s.exec(select(sa.func.count(EpisodeRow.id))).one()
@@ -253,6 +258,7 @@ class Results(Store):
             "mbq_version": __version__,
             "models": models,
             "code_versions": code_versions,
+            "machines": machines,  # distinct machine records of the runs (migration run_machine)
             "budgets": budgets,
             "budget_renames": renamed,  # name -> name before migration budget_rules
             "goal_sets": goal_sets,

@@ -150,6 +150,19 @@ class Runs(Store):
                 .values(heartbeat=utcnow())
             )
 
+    def record_run_machine(self, run_id: int, machine: dict[str, Any]) -> None:
+        """Add `machine` (mbq.kernels.machine_record) to the run's machines unless it is listed already."""
+        from mbq.registry.records import run_machines
+
+        with self.session() as s:
+            row = s.get(RunRow, run_id)
+            if row is None:
+                raise RegistryError(f"run {run_id} vanished from registry {self.path}")
+            have = run_machines(row.machine_json)
+            if machine not in have:
+                row.machine_json = _json(have + [dict(machine)])
+                s.add(row)
+
     def record_episode(
         self,
         run_id: int,

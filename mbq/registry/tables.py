@@ -119,6 +119,9 @@ class RunRow(SQLModel, table=True):
     code_version: str | None = None
     error: str | None = None
     created_at: str = Field(default_factory=utcnow)
+    # JSON list of the distinct machines that planned the run's episodes (mbq.kernels.machine_record:
+    # CPU, vector extensions, torch, oneDNN, kernel path); NULL before migration run_machine
+    machine_json: str | None = None
 
 
 class EpisodeRow(SQLModel, table=True):

@@ -76,6 +76,7 @@ class UnitResult:
     results: tuple[EpisodeResult, ...]
     wall_s: float  # the unit's wall time in the worker, model loading included
     worker: str  # host:pid that computed it
+    machine: dict | None = None  # mbq.kernels.machine_record of the worker, with the model's kernel path
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -147,12 +148,15 @@ def run_unit(unit: WorkUnit) -> UnitResult:
         torch.set_num_threads(unit.threads)
     model, base, budget = _unit_model(unit)
     results = plan_episodes(model, [e.spec() for e in unit.episodes], budget, reference_model=base)
+    from mbq.execute import run_machine_record  # noqa: PLC0415
+
     return UnitResult(
         run_id=unit.run_id,
         episodes=tuple(e.episode for e in unit.episodes),
         results=tuple(results),
         wall_s=time.perf_counter() - t0,
         worker=f"{socket.gethostname()}:{os.getpid()}",
+        machine=run_machine_record(model),
     )
 
 
