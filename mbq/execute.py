@@ -288,34 +288,13 @@ SHIPPED_MODELS = ("default", "pusht")  # names `--model` resolves to mbq/assets/
 
 
 def resolve_model(reg: Registry, ref: str) -> tuple[Any, str, str | None]:
-    """Load a model: a name recorded in the registry (its checkpoint path), a shipped model ('default',
-    'pusht': mbq/assets/<name>), or a checkpoint path.
+    """Load a model by the one `--model` rule (`mbq.model.resolve.resolve_model_ref`): a shipped model
+    ('default', 'pusht': mbq/assets/<name>), a checkpoint path, or a name recorded in the registry.
+    Returns (model, name to record, path)."""
+    from mbq.model.resolve import resolve_model_ref
 
-    Returns (model, name to record, path). A shipped name whose folder is missing is one clear error.
-    """
-    from mbq.model import SHIPPED_MODELS, load_model, shipped_model_path
-
-    if ref in SHIPPED_MODELS:
-        return load_model(ref), ref, str(shipped_model_path(ref))
-    if not Path(ref).exists():
-        known = reg.model_paths()
-        if ref in known:
-            return load_model(known[ref]), ref, known[ref]
-        shipped = shipped_model_path(ref)
-        if shipped is not None:
-            return load_model(shipped), ref, str(shipped)
-        if ref in SHIPPED_MODELS:
-            raise UnknownNameError(
-                "model", ref, ["default", *sorted(known)],
-                f"the shipped model {ref!r} is not in this installation (no mbq/assets/{ref}/model.json); "
-                "train one with `mbq train` and pass its checkpoint folder",
-            )
-        raise UnknownNameError(
-            "model", ref, [*sorted(SHIPPED_MODELS), *sorted(known)], "or a checkpoint folder / model.json written by `mbq train`"
-        )
-    path = Path(ref).resolve()
-    folder = path.parent if path.is_file() else path  # a checkpoint folder, or its model.json
-    return load_model(path), folder.name, str(folder)
+    choice = resolve_model_ref(ref, reg.model_paths)
+    return choice.model, choice.name, choice.path
 
 
 def check_model_fits(model: Any, task_name: str) -> None:

@@ -26,7 +26,7 @@ def pusht_model(tmp_path):
     from mbq.model import build_model, get_preset, save_checkpoint
     from mbq.model.world import Normalization
 
-    cfg = replace(get_preset("tiny"), name="tiny-pusht", proprio_dim=4)
+    cfg = replace(get_preset("tiny"), name="tiny-pusht", proprio_dim=4, task="pusht")
     norm = Normalization(pusht.ORIGINAL_ACTION_MEAN, pusht.ORIGINAL_ACTION_STD, pusht.ORIGINAL_PROPRIO_MEAN,
                          pusht.ORIGINAL_PROPRIO_STD)
     path = tmp_path / "tiny-pusht"
@@ -58,7 +58,7 @@ def test_pusht_goal_sets_are_planned_stored_and_read_back(pusht_model, tmp_path)
     assert len(runs) == 2 and all(s.run.state == "done" and s.goal_set == "pusht" for s in runs)
     for s, e in eps:
         final = np.array(json.loads(e.final_state_json))
-        goal = np.array(json.loads(goals[e.goal_id].goal_json))
+        goal = np.array(goals[e.goal_id].goal_state)
         assert e.task == "pusht" and final.shape == (7,) and (e.final_x, e.final_y) == tuple(final[:2])
         assert bool(e.success) == bool(pusht.is_success(final, goal))  # PushT's rule, at the iteration's end
         assert e.final_dist == pytest.approx(float(pusht.state_dist(final, goal)))

@@ -43,7 +43,20 @@ def tiny(tmp_path):
     return path
 
 
-def test_a_second_world_is_planned_stored_and_resumed_through_its_task_only(pointmass, tiny, tmp_path):
+@pytest.fixture()
+def tiny_pointmass(tmp_path):
+    from dataclasses import replace
+
+    from mbq.model import build_model, get_preset, save_checkpoint
+
+    path = tmp_path / "tiny-pointmass"  # the tiny shape, made for the point mass (its preset would say so)
+    save_checkpoint(build_model(replace(get_preset("tiny"), name="tiny-pointmass", task="pointmass"), seed=2), path)
+    # (seed 2: other weights than `tiny`, since a process caches a loaded model by its weight hash)
+    return path
+
+
+def test_a_second_world_is_planned_stored_and_resumed_through_its_task_only(pointmass, tiny_pointmass, tmp_path):
+    tiny = tiny_pointmass
     from mbq.env import Task
     from mbq.execute import ensure_goals, plan_cells
 

@@ -167,9 +167,10 @@ def _plan_in_process(units: Sequence[WorkUnit], on_episode: Any, max_batch: int)
     episodes are all done (wall_s: the sum of its episodes' batch shares, model loading not included)."""
     import socket  # noqa: PLC0415
 
-    from mbq.execute import compute_episodes  # noqa: PLC0415
+    from mbq.execute import compute_episodes, run_machine_record  # noqa: PLC0415
 
     model, base, budget = _unit_model(units[0])
+    machine = run_machine_record(model)
     left = {u.run_id: len(u.episodes) for u in units}
     got: dict[tuple[int, int], Any] = {}
     emitted: list[UnitResult] = []
@@ -184,7 +185,7 @@ def _plan_in_process(units: Sequence[WorkUnit], on_episode: Any, max_batch: int)
             u = next(x for x in units if x.run_id == task.run_id)
             res = tuple(got[(u.run_id, e.episode)] for e in u.episodes)
             emitted.append(UnitResult(u.run_id, tuple(e.episode for e in u.episodes), res,
-                                      float(sum(r.wall_time_s for r in res)), worker))
+                                      float(sum(r.wall_time_s for r in res)), worker, machine=machine))
 
     tasks = [e for u in units for e in u.episodes]
     # one planner call at a time, so the units it finished are handed on before the next call starts
