@@ -274,19 +274,6 @@ class PlanSetup:
         return sum(len(w.tasks) for w in self.work)
 
 
-def shipped_model_path(name: str) -> Path | None:
-    """The folder of a model shipped with mbq under mbq/assets/<name> ('default', 'pusht'), if present."""
-    from importlib import resources
-
-    if not name or "/" in name or "\\" in name or name.startswith("."):
-        return None
-    folder = Path(str(resources.files("mbq") / "assets" / name))
-    return folder if (folder / "model.json").exists() else None
-
-
-SHIPPED_MODELS = ("default", "pusht")  # names `--model` resolves to mbq/assets/<name>
-
-
 def resolve_model(reg: Registry, ref: str) -> tuple[Any, str, str | None]:
     """Load a model by the one `--model` rule (`mbq.model.resolve.resolve_model_ref`): a shipped model
     ('default', 'pusht': mbq/assets/<name>), a checkpoint path, or a name recorded in the registry.
@@ -905,7 +892,6 @@ __all__ = [
     "PlanSetup",
     "VariantWork",
     "MAX_GOALS",
-    "SHIPPED_MODELS",
     "build_variant_model",
     "check_goal_count",
     "check_model_fits",

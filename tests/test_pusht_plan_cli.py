@@ -100,7 +100,7 @@ def test_a_wall_model_on_pusht_goals_is_one_clear_error_and_writes_no_run(tmp_pa
 
 
 def test_pusht_studies_parse_and_refuse_clearly_without_the_pusht_model(tmp_path):
-    from mbq.execute import shipped_model_path
+    from mbq.model import shipped_model_path
     from mbq.study import load_study
 
     for name in ("pusht-demo", "pusht-paper"):
@@ -108,7 +108,7 @@ def test_pusht_studies_parse_and_refuse_clearly_without_the_pusht_model(tmp_path
         assert spec.model == "pusht" and spec.env == "pusht" and spec.goal_set == "pusht"
     assert len(load_study("pusht-paper").cells()) == 65
     r, out = _run("study", "show", "pusht-demo", "--db", str(tmp_path / "s.db"))
-    if shipped_model_path("pusht") is None:
+    if not (shipped_model_path("pusht") / "model.json").exists():
         assert r.exit_code == 1 and "pusht" in out and "mbq/assets/pusht" in out, r.output
     else:  # the shipped model has landed: the study resolves against it
         assert r.exit_code == 0, r.output
