@@ -268,12 +268,12 @@ def _machines(rr) -> list[dict]:
 
 
 def _machine_lines(rr) -> list[str]:
-    from mbq.kernels.machine import describe_machine
+    from mbq.kernels.machine import describe_machine, describe_threads
 
     ms = _machines(rr)
     if not ms:
         return ["machine: not recorded (planned before mbq recorded machines, or not planned yet)"]
-    return [f"machine: {describe_machine(m)}, {m.get('threads', '?')} threads; kernel path {m.get('kernel_path') or '-'}"
+    return [f"machine: {describe_machine(m)}, {describe_threads(m.get('threads'))}; kernel path {m.get('kernel_path') or '-'}"
             for m in ms]
 
 

@@ -113,6 +113,11 @@ def machine_record(kernel_path: str = "", device: str = "cpu") -> dict:
     return out
 
 
+def describe_threads(n: int | None) -> str:
+    """'1 thread', '2 threads', '? threads' (not recorded)."""
+    return "? threads" if n is None else f"{n} thread{'' if n == 1 else 's'}"
+
+
 def describe_machine(rec: dict) -> str:
     """One line for people: 'AMD EPYC 7B13 (2 cores; AVX2, FMA; torch 2.13.0+cpu AVX2, oneDNN 3.12.0)'."""
     vec = ", ".join(rec.get("vector") or []) or "no vector extensions reported"

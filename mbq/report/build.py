@@ -276,11 +276,11 @@ def provenance_items(inputs: ReportInputs, data: ReportData) -> list[tuple[str, 
         items.append(("Model", "not recorded (imported results)"))
     cv = prov.get("code_versions") or []
     items.append(("Code version", ", ".join(map(str, cv)) if cv else f"not recorded per run; report by mbq {__version__}"))
-    from mbq.kernels.machine import describe_machine
+    from mbq.kernels.machine import describe_machine, describe_threads
 
     machines = prov.get("machines") or []
     for m in machines:
-        items.append(("Machine", f"{describe_machine(m)}, {m.get('threads', '?')} threads; kernel path "
+        items.append(("Machine", f"{describe_machine(m)}, {describe_threads(m.get('threads'))}; kernel path "
                                  f"{m.get('kernel_path') or '-'}"))
     if not machines and models:
         items.append(("Machine", "not recorded (runs planned before mbq recorded machines)"))
