@@ -90,10 +90,10 @@ def test_quick_bench_end_to_end_json():
     assert d["projection"]["cpu_seconds"] > 0 and d["projection"]["idle_seconds"] > 0
     # the DINO-WM episode part (tiny under --quick): fp32 and w8a8 timed, the other paths probed
     ep = {p["path"]: p for p in d["episode"]["paths"]}
-    assert set(ep) == {"fp32", "w8a8", "weight_int8", "bf16"}
+    assert set(ep) == {"fp32", "w8a8", "weight_int8", "weight_int4", "bf16"}
     assert ep["fp32"]["s_per_episode"] > 0 and ep["fp32"]["kernel_path"].startswith("fp32 eager")
     assert "w8a8: " in ep["w8a8"]["kernel_path"] and ep["w8a8"]["s_per_episode"] > 0
-    for name in ("weight_int8", "bf16"):  # timed where the probe passed, else the verdict says why
+    for name in ("weight_int8", "weight_int4", "bf16"):  # timed where the probe passed, else the verdict says why
         assert (ep[name]["s_per_episode"] or 0) > 0 or ep[name]["verdict"].startswith("refused by its probe")
     names = [t["name"] for t in d["targets"]]
     assert len(names) == 3 and "matmul peak" in names[0] and "paper" in names[1] and "episode" in names[2]
@@ -132,11 +132,17 @@ def test_targets_say_missed_with_the_figure():
     rep = BenchReport(machine_info(), "m", False, 10, [], 100e9, roll, 100e9, projection=proj)
     t = rep.targets()
     assert [x.met for x in t] == [False, False]
-    assert t[0].measured.startswith("40.0% wall") and t[0].why
+    assert t[0].measured.startswith("eager 40.0% wall") and t[0].why and "compiled" not in t[0].measured
     assert "15.0 min on 2 cores" in t[1].measured and "1.90 s per bA episode" in t[1].why
     rep2 = BenchReport(machine_info(), "m", False, 10, [], 100e9, RolloutRate(3000, 9, int(60e9), 1.0, 1.0), 100e9,
                        projection=StudyProjection("paper", 61, 65, 610, 400.0, {"bA": 0.6}, 600.0, 2))
     assert [x.met for x in rep2.targets()] == [True, True]
+    from mbq.bench.suite import CompiledRollout
+
+    comp = CompiledRollout("inductor", RolloutRate(3000, 9, int(40e9), 0.8, 0.8), 60.0, "fp32 predictor compiled (inductor)")
+    rep3 = BenchReport(machine_info(), "m", False, 10, [], 100e9, roll, 100e9, rollout_compiled=comp)
+    assert "compiled (inductor, opt-in) 50.0% wall" in rep3.targets()[0].measured
+    assert rep3.to_dict()["rollout_compiled"]["speedup"] == pytest.approx(1.25)
 
 
 def test_bench_core_stays_free_of_front_end_modules():

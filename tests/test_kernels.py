@@ -94,3 +94,18 @@ def test_plan_records_the_machine_and_runs_show_prints_it(tmp_path, monkeypatch)
 
     with open_registry(tmp_path / "mbq.db") as reg:
         assert reg.provenance()["machines"] == machines
+
+
+@pytest.mark.skipif(not __import__("mbq.kernels.int4", fromlist=["available"]).available(),
+                    reason="this torch has no CPU int4 kernel")
+def test_int4_kernel_packs_groups_and_pads_odd_widths():
+    from mbq.kernels import checks, int4
+
+    g = torch.Generator().manual_seed(3)
+    for k in (64, 68, 404):  # 68 and 404 (mbq's and DINO-WM's predictor widths) are padded to 96 and 416
+        w, x = torch.randn(24, k, generator=g), torch.randn(10, k, generator=g)
+        packed, sz, deq = int4.pack(w)
+        assert deq.shape == w.shape and (deq - w).abs().max() <= (w.max() - w.min()) / 15  # 4-bit codes
+        y = int4.matmul(x, packed, sz, k, 24)
+        torch.testing.assert_close(y, torch.nn.functional.linear(x, deq), rtol=1e-4, atol=1e-4)
+    assert checks.weight_int4pack_mm([(16, 68, 24)])["ratio"] > 0

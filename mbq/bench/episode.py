@@ -12,7 +12,8 @@ counted (they are small beside these products).
 Paths measured: fp32 (the eager path, or the compiled one under MBQ_COMPILE); `w8a8` (int8 weights
 and activations, its products by torch._int_mm where that kernel passed its probe on this machine,
 else as exact float32 products); and, where their probes pass here, weight-only int8
-(`torch._weight_int8pack_mm`, float32 activations) and bf16. A path whose probe refused it is listed
+(`torch._weight_int8pack_mm`, float32 activations), weight-only int4 (`torch._weight_int4pack_mm_for_cpu`,
+groups of 32, float32 activations; mbq.kernels.int4) and bf16. A path whose probe refused it is listed
 with the verdict instead of a time. The rtn variants (uniform_int8, uniform_int4, ...) compute
 exactly the fp32 function at run time, so they take fp32's time.
 """
@@ -99,22 +100,55 @@ class WeightInt8Linear(nn.Module):
         return y.reshape(*x.shape[:-1], self.out_features)
 
 
+class WeightInt4Linear(nn.Module):
+    """Weight-only int4 Linear through torch._weight_int4pack_mm_for_cpu (mbq.kernels.int4: groups of
+    32 along K, float32 activations): used only where its probe passed on this machine."""
+
+    def __init__(self, linear: nn.Linear):
+        super().__init__()
+        from mbq.kernels import int4
+
+        packed, sz, _ = int4.pack(linear.weight)
+        self.register_buffer("packed", packed)
+        self.register_buffer("scales_zeros", sz)
+        self.bias = None if linear.bias is None else nn.Parameter(linear.bias.detach().clone(), requires_grad=False)
+        self.in_features, self.out_features = linear.in_features, linear.out_features
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        from mbq.kernels import int4
+
+        y = int4.matmul(x.reshape(-1, self.in_features), self.packed, self.scales_zeros, self.in_features,
+                        self.out_features)
+        if self.bias is not None:
+            y = y + self.bias.to(y.dtype)
+        return y.reshape(*x.shape[:-1], self.out_features)
+
+
 def _predictor_shapes(model, rows: int) -> list[tuple[int, int, int]]:
     m = rows * model.config.num_patches
     return sorted({(m, lin.in_features, lin.out_features) for lin in model.predictor.modules() if isinstance(lin, nn.Linear)})
 
 
-def _weight_int8(model):
+def _weight_only(model, layer: type[nn.Module]):
+    """A copy of `model` whose predictor Linears are `layer`s (weight-only kernels)."""
     out = copy.deepcopy(model)
     for name, mod in list(out.predictor.named_modules()):
         for leaf, child in list(mod.named_children()):
             if type(child) is nn.Linear:
-                setattr(mod, leaf, WeightInt8Linear(child))
+                setattr(mod, leaf, layer(child))
     return out
 
 
+# weight-only paths: name -> (the kernel probed first, the Linear that replaces the predictor's, label)
+WEIGHT_ONLY = {
+    "weight_int8": ("weight_int8pack_mm", WeightInt8Linear, "torch._weight_int8pack_mm (int8 weights, fp32 activations)"),
+    "weight_int4": ("weight_int4pack_mm", WeightInt4Linear,
+                    "torch._weight_int4pack_mm_for_cpu (int4 weights, groups of 32, fp32 activations)"),
+}
+
+
 def episode_cost(model, desc: str, budget: Budget, *, rows: int | None = None, repeat: int = 1,
-                 paths: tuple[str, ...] = ("fp32", "w8a8", "weight_int8", "bf16"), progress=None) -> EpisodeCost:
+                 paths: tuple[str, ...] = ("fp32", "w8a8", "weight_int8", "weight_int4", "bf16"), progress=None) -> EpisodeCost:
     """Project seconds per `budget` episode of `model` for each kernel path (module docstring).
 
     rows: sequences in the timed model step (default: two of the planner's CPU blocks per thread).
@@ -150,17 +184,17 @@ def episode_cost(model, desc: str, budget: Budget, *, rows: int | None = None, r
         m, refuse = model, None
         if name == "w8a8":
             m = apply_variant(model, resolve_variant("w8a8", model))
-        elif name == "weight_int8":
-            v = probe("weight_int8pack_mm", _predictor_shapes(model, PROBE_M // cfg.num_patches or 1), warn=False)
+        elif name in WEIGHT_ONLY:
+            kernel, layer, _ = WEIGHT_ONLY[name]
+            v = probe(kernel, _predictor_shapes(model, PROBE_M // cfg.num_patches or 1), warn=False)
             refuse = None if v.ok else f"refused by its probe: {v.status} ({v.detail})"
-            m = None if refuse else _weight_int8(model)
+            m = None if refuse else _weight_only(model, layer)
         elif name == "bf16":
             v = probe("bf16_linear", _predictor_shapes(model, PROBE_M // cfg.num_patches or 1), warn=False)
             refuse = None if v.ok else f"refused by its probe: {v.status} ({v.detail})"
             m = None if refuse else copy.deepcopy(model).to(torch.bfloat16)
         if refuse:
-            label = {"weight_int8": "torch._weight_int8pack_mm (int8 weights, fp32 activations)",
-                     "bf16": "bf16 F.linear"}[name]
+            label = WEIGHT_ONLY[name][2] if name in WEIGHT_ONLY else "bf16 F.linear"
             out.append(PathCost(name, label, None, None, rows, refuse))
             continue
         z = z0 if name != "bf16" else type(z0)(z0.visual.to(torch.bfloat16), z0.proprio.to(torch.bfloat16))

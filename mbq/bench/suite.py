@@ -115,6 +115,47 @@ class StudyProjection:
 
 
 @dataclass(frozen=True)
+class CompiledRollout:
+    """One CEM step's rollouts (the same inputs as `BenchReport.rollout`) with the predictor compiled:
+    mode, the best time, and the first call's wall time (compilation included)."""
+
+    mode: str
+    rate: RolloutRate
+    compile_s: float
+    path: str
+
+    def to_dict(self, eager: RolloutRate | None = None) -> dict:
+        out = {"mode": self.mode, **self.rate.to_dict(), "compile_s": self.compile_s, "path": self.path}
+        if eager is not None:
+            out["speedup"] = eager.seconds / self.rate.seconds
+        return out
+
+
+def compiled_rollout(model, budget: Budget, episodes: int, mode: str = "inductor", repeat: int = 3) -> CompiledRollout | None:
+    """`rollout_rate` under MBQ_COMPILE=mode, after one timed call that compiles; None where the
+    predictor stayed eager (no C++ compiler, or compilation failed with its one warning line)."""
+    import time
+
+    from mbq.bench.measure import planner_inputs
+    from mbq.kernels.compiled import compile_env, compiled_status, inductor_available
+    from mbq.kernels.paths import kernel_path
+
+    if not inductor_available():
+        return None
+    with compile_env(mode):
+        z0, acts = planner_inputs(model, budget, episodes)
+        t0 = time.perf_counter()
+        with torch.inference_mode():
+            model.rollout(z0, acts)
+        compile_s = time.perf_counter() - t0
+        status = compiled_status(model.predictor) or ""
+        if not status.startswith("compiled"):
+            return None
+        rate = rollout_rate(model, budget, episodes, repeat=repeat)
+        return CompiledRollout(mode, rate, compile_s, kernel_path(model))
+
+
+@dataclass(frozen=True)
 class BenchReport:
     """Everything `mbq bench` prints. Times in seconds, sizes in bytes, rates in FLOP/s."""
 
@@ -134,14 +175,19 @@ class BenchReport:
     # the same rollouts in one episode's layout (samples sequences): what the per-episode loop runs
     rollout_one: RolloutRate | None = None
     episode: EpisodeCost | None = None  # seconds per bA episode of the DINO-WM shape, per kernel path
+    # the same rollouts with the predictor compiled (MBQ_COMPILE, opt-in); None: not measured
+    rollout_compiled: "CompiledRollout | None" = None
 
     def targets(self) -> list[Target]:
         """The three targets of issue 22, measured in this run (module docstring, item 9)."""
         out = []
         frac, cpu_frac = self.rollout_fraction, self.rollout_cpu_fraction
         ok = frac >= TARGET_ROLLOUT_FRACTION
+        c = self.rollout_compiled
+        comp = "" if c is None else (f"; compiled ({c.mode}, opt-in) {c.rate.rate / self.matmul_peak:.1%} wall, "
+                                     f"{c.rate.cpu_rate / self.matmul_peak_cpu:.1%} per CPU second")
         out.append(Target(
-            "rollouts / fp32 2048^3 matmul peak (this model)", f"{frac:.1%} wall, {cpu_frac:.1%} per CPU second",
+            "rollouts / fp32 2048^3 matmul peak (this model)", f"eager {frac:.1%} wall, {cpu_frac:.1%} per CPU second{comp}",
             f">= {TARGET_ROLLOUT_FRACTION:.0%}", None if self.quick else ok,
             "" if ok else "the rest of a rollout is element-wise work (LayerNorm, softmax, residual adds), "
             "attention over 16 tokens and small GEMMs (68 wide) that run below the peak of a 2048^3 product"))
@@ -209,6 +255,7 @@ class BenchReport:
             "rollout_cpu_fraction": self.rollout_cpu_fraction,
             "rollout_one": None if self.rollout_one is None else self.rollout_one.to_dict(),
             "rollout_batching_gain": self.rollout_batching_gain,
+            "rollout_compiled": None if self.rollout_compiled is None else self.rollout_compiled.to_dict(self.rollout),
             "variants": [
                 {**v.to_dict(), "load_ratio_vs_fp32": self.load_ratio(v.variant)} for v in self.variants
             ],
@@ -405,6 +452,10 @@ def run_bench(
         peak, peak_cpu = matmul_rates("cpu", peak_n)
         roll = rollout_rate(model, budgets["bA"], n, repeat=1 if quick else 3)
         roll_one = rollout_rate(model, budgets["bA"], 1, repeat=1 if quick else 3)
+        comp = None
+        if not quick:
+            say("the same rollouts with the predictor compiled (MBQ_COMPILE=inductor; compiling takes a minute or two)")
+            comp = compiled_rollout(model, budgets["bA"], n)
         p2, c2 = matmul_rates("cpu", peak_n)  # best of before and after: drift on a shared machine
         peak, peak_cpu = max(peak, p2), max(peak_cpu, c2)
         rows: list[VariantRow] = []
@@ -432,7 +483,7 @@ def run_bench(
     return BenchReport(
         machine=machine_info("cpu"), model=desc, quick=quick, episodes=n, throughput=[t_a, t_b], matmul_peak=peak,
         matmul_peak_cpu=peak_cpu, rollout=roll, rollout_one=roll_one, variants=rows, w8a8_rollout_ratio=ratio, plan_peak_rss_bytes=rss, projection=proj, notes=notes,
-        episode=episode,
+        episode=episode, rollout_compiled=comp,
     )
 
 

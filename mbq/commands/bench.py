@@ -99,6 +99,13 @@ def _render_cpu(rep) -> None:
             f"{one.rate / 1e9:.1f} GFLOP/s = {one.rate / rep.matmul_peak:.1%} of the peak; batching "
             f"{ro.sequences // max(one.sequences, 1)} episodes raises the rollout rate {rep.rollout_batching_gain:.2f}x"
         )
+    c = rep.rollout_compiled
+    if c is not None:
+        console.print(
+            f"  with the predictor compiled (MBQ_COMPILE={c.mode}, opt-in; {c.path}): {c.rate.rate / 1e9:.1f} GFLOP/s = "
+            f"{c.rate.rate / rep.matmul_peak:.1%} of the peak, {c.rate.cpu_rate / rep.matmul_peak_cpu:.1%} per CPU second, "
+            f"{rep.rollout.seconds / c.rate.seconds:.2f}x eager's speed; the first call (compiling) took {c.compile_s:.0f} s"
+        )
 
     if rep.variants:
         v = Table(title="Variants (each in a fresh process)", title_justify="left")

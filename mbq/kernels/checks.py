@@ -89,6 +89,26 @@ def weight_int8pack_mm_bf16(shapes: Sequence[tuple[int, int, int]]) -> dict:
     return _weight_int8(shapes, torch.bfloat16, 2e-2)
 
 
+def weight_int4pack_mm(shapes: Sequence[tuple[int, int, int]]) -> dict:
+    """Weight-only int4 (groups of 32 along K, mbq.kernels.int4) with float32 activations vs float32
+    F.linear on the same dequantized weights."""
+    from mbq.kernels import int4
+
+    if not int4.available():
+        raise NotImplementedError("torch._weight_int4pack_mm_for_cpu is missing")
+
+    def make(m, k, n):
+        x, w = _inputs(m, k, n)
+        packed, sz, deq = int4.pack(w)
+
+        def close(got, want):
+            return bool(((got - want).abs().max() / want.abs().max().clamp(min=1e-6)) <= 1e-4)
+
+        return (lambda: int4.matmul(x, packed, sz, k, n), lambda: F.linear(x, deq), close)
+
+    return _total(shapes, make)
+
+
 def bf16_linear(shapes: Sequence[tuple[int, int, int]]) -> dict:
     """F.linear in bfloat16 vs float32."""
 

@@ -92,6 +92,8 @@ KERNELS: dict[str, Kernel] = {
                "float32 F.linear on the dequantized weights", "mbq.kernels.checks:weight_int8pack_mm"),
         Kernel("weight_int8pack_mm_bf16", "torch._weight_int8pack_mm (int8 weights, bf16 activations)",
                "float32 F.linear on the dequantized weights", "mbq.kernels.checks:weight_int8pack_mm_bf16"),
+        Kernel("weight_int4pack_mm", "torch._weight_int4pack_mm_for_cpu (int4 weights in groups of 32, float32 activations)",
+               "float32 F.linear on the dequantized weights", "mbq.kernels.checks:weight_int4pack_mm"),
         Kernel("bf16_linear", "F.linear in bfloat16", "float32 F.linear", "mbq.kernels.checks:bf16_linear"),
     )
 }
