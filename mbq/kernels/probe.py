@@ -1,4 +1,4 @@
-"""Kernel probes: try an int8 / bf16 kernel in a child process before mbq uses it on this machine.
+"""Kernel probes: try an int8 / int4 / bf16 kernel in a child process before mbq uses it on this machine.
 
 Why: the same torch build behaves very differently from one CPU to the next. On an AMD EPYC with
 AVX2 only (no AVX-512, AMX or VNNI), `torch._weight_int8pack_mm` with float32 activations ran about
