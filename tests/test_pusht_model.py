@@ -24,7 +24,7 @@ pytestmark = pytest.mark.slow
 
 # The weights `mbq train --preset pusht-small --seed 0 --threads 1 --out mbq/assets/pusht` made
 # (issue 21). Changing the shipped PushT model means changing this line.
-PUSHT_WEIGHT_HASH = "9f3d485e5787"
+PUSHT_WEIGHT_HASH = "829f8652d19d"
 
 
 @pytest.fixture(scope="module")
@@ -167,6 +167,8 @@ def test_the_shipped_pusht_model_loads_by_name_and_matches_its_pinned_hash():
     assert meta["weight_hash"].startswith(PUSHT_WEIGHT_HASH)
     assert meta["train_command"] == "mbq train --preset pusht-small --seed 0 --out mbq/assets/pusht --threads 1"
     assert m.config == PRESETS["pusht-small"] and m.config.task == "pusht"
+    # the shipped weights were made by today's recipe (a changed preset must ship a retrained model)
+    assert meta["metrics"]["train_config"] == json.loads(json.dumps(TRAIN_PRESETS["pusht-small"].to_dict()))
     # encoder and predictor of comparable quantizable size, 12 encoder blocks for the retention ladder
     c = param_counts(m)
     assert 0.5 <= c["encoder"]["linear"] / c["predictor"]["linear"] <= 2.0

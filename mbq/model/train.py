@@ -171,15 +171,17 @@ TRAIN_PRESETS: dict[str, TrainConfig] = {
     ),
     "dinowm": TrainConfig(pred_batch=32, enc_epochs=0),
     # PushT (issue 21): wall-dino's recipe on PushT. The corpus adds PushT frames at random states
-    # (not trajectories) to the generic pictures; the predictor trains on 1,000 trajectories of 50
-    # steps from `mbq data pusht`'s generator (70 % scripted pushing). Sized for about 12 minutes of
-    # CPU with one thread (the machine it was made on was shared by many sessions, at load 8-14).
+    # (not trajectories) to the generic pictures; the predictor trains on 2,000 trajectories of 50
+    # steps from `mbq data pusht`'s generator (70 % scripted pushing) for 15 epochs, then 1 epoch of
+    # the 3-step pass. Sized for about 35 minutes with one thread on the idle 2-core machine. (The
+    # first shipped version trained 3 + 0.3 epochs on 1,000 trajectories, cut to be measurable on a
+    # loaded machine: its predictor was far from converged and it planned 6 of 20 pusht_study goals.)
     "pusht-small": TrainConfig(
-        data=PushTDataSpec(episodes=1000, length=50, seed=0),
+        data=PushTDataSpec(episodes=2000, length=50, seed=0),
         enc_objective="dino",
         corpus=CorpusSpec(size=12800, wall=0.1, shapes=0.25, textures=0.2, noise=0.15, pusht=0.3, seed=0),
         dino=DinoSpec(ema_start=0.98), enc_epochs=1.0, enc_batch=64, enc_lr=2e-3,
-        pred_epochs=3.0, pred_batch=128, dec_batch=16, tune_epochs=0.3,
+        pred_epochs=15.0, pred_batch=128, dec_batch=16, tune_epochs=1.0,
     ),
     "pusht-tiny": TrainConfig(
         data=PushTDataSpec(episodes=24, length=12, seed=0),
