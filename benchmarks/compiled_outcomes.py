@@ -9,7 +9,7 @@ Plans the same paired Wall episodes (goals drawn as `mbq goals` draws them, CEM 
 process: eagerly, then with the predictor compiled (`MBQ_COMPILE=<mode>`, mbq.kernels.compiled).
 Prints per cell the successes both ways, how many episodes took identical actions, the largest
 action difference, and the process CPU seconds per episode both ways (the compiled figure excludes
-the first cell's compilation, which is printed on its own). Budgets are shipped names or a study's
+each variant's compilation per horizon, done on a one-episode warm-up and printed on its own). Budgets are shipped names or a study's
 own (`demoA`, `demoB` from the demo study). Figures only: nothing is asserted; tests/test_compiled.py
 holds the assertion on a small problem.
 """
@@ -28,7 +28,7 @@ from mbq.execute import draw_goals
 from mbq.kernels import compiled as kc
 from mbq.kernels.paths import kernel_path
 from mbq.model import load_model
-from mbq.plan import EpisodeSpec, episode_noise_seed, get_budget, plan_episodes
+from mbq.plan import Budget, EpisodeSpec, episode_noise_seed, get_budget, plan_episodes
 from mbq.quant import apply_variant, resolve_variant
 from mbq.study.spec import load_study
 
@@ -37,7 +37,8 @@ def _budget(name: str):
     for study in ("demo",):
         spec = load_study(study)
         if name in spec.budgets:
-            return spec.budgets[name]
+            b = spec.budgets[name]
+            return b if isinstance(b, Budget) else Budget.from_dict(name, b)
     return get_budget(name)
 
 
@@ -76,7 +77,7 @@ def main() -> None:
           f"{args.threads} thread(s), torch {torch.__version__}, load {os.getloadavg()[0]:.1f}", flush=True)
     rows = []
     totals = {"eager_cpu": 0.0, "compiled_cpu": 0.0, "episodes": 0, "same_success": 0, "same_actions": 0}
-    first = True
+    warmed: set = set()
     for budget in budgets:
         for vname, m in models.items():
             for seed in seeds:
@@ -84,12 +85,13 @@ def main() -> None:
                 os.environ["MBQ_COMPILE"] = "off"
                 eager, t_e = _plan(m, specs, budget)
                 os.environ["MBQ_COMPILE"] = args.mode
-                if first:  # compile once on a one-episode warm-up, timed on its own
+                if (vname, budget.goal_H) not in warmed:  # compile on a one-episode warm-up, timed on its own
                     w0 = time.perf_counter()
                     plan_episodes(m, specs[:1], budget)
-                    print(f"compiling ({args.mode}): {time.perf_counter() - w0:.1f} s wall; path: {kernel_path(m)}",
-                          flush=True)
-                    first = False
+                    what = "compiling" if not warmed else "compiling again (a new module or shape; Inductor's disk cache)"
+                    print(f"{what} ({args.mode}, {vname} at {budget.name}): {time.perf_counter() - w0:.1f} s wall "
+                          f"for a one-episode warm-up; path: {kernel_path(m)}", flush=True)
+                    warmed.add((vname, budget.goal_H))
                 comp, t_c = _plan(m, specs, budget)
                 os.environ["MBQ_COMPILE"] = "off"
                 same = [np.array_equal(np.asarray(a.actions), np.asarray(b.actions)) for a, b in zip(eager, comp)]
