@@ -72,6 +72,7 @@ def test_quick_bench_end_to_end_json():
     a, b = d["throughput"]
     assert a["budget"] == "bA_quick" and b["budget"] == "bB_quick"
     assert a["identical"] is True and a["loop_s"] > 0 and a["speedup"] > 0
+    assert 0 <= a["signals_rel_diff"] < 1e-3  # the signals' last bits may depend on the batch
     assert d["rollout"]["flops"] > 0 and 0 < d["rollout_fraction"] and d["matmul_peak"] > 0
     assert d["rollout_cpu_fraction"] > 0 and d["matmul_peak_cpu"] > 0
     one = d["rollout_one"]

@@ -142,7 +142,10 @@ class Throughput:
     """Planning `episodes` benchmark episodes under one budget.
 
     batched_s / batched_cpu_s: one batched plan_episodes call; loop_s: one call per episode in sequence
-    (None when not measured); identical: the two gave bit-identical outcomes (wall times aside).
+    (None when not measured); identical: the two gave bit-identical outcomes (success, steps, actions,
+    final states; wall times and divergence signals aside); signals_rel_diff: the largest relative
+    difference of a divergence signal between the two (the signals of episodes that finish together
+    are measured in one batched rollout, so a different batch can change their last bits).
     """
 
     budget: str
@@ -152,6 +155,7 @@ class Throughput:
     success_rate: float
     loop_s: float | None = None
     identical: bool | None = None
+    signals_rel_diff: float | None = None
 
     @property
     def episodes_per_min(self) -> float:
@@ -171,11 +175,28 @@ class Throughput:
                 "speedup": self.speedup}
 
 
+_SIGNAL_KEYS = ("signals", "div_visual_sq", "div_proprio_sq")
+
+
 def _outcome(r) -> tuple:
+    """An episode's outcome without its wall time and divergence signals."""
     d = r.to_dict()
-    d.pop("wall_time_s")
-    sig = tuple(sorted((k, None if v != v else v) for k, v in d.pop("signals").items()))
-    return tuple(sorted((k, tuple(v) if isinstance(v, list) else v) for k, v in d.items())) + sig
+    for k in ("wall_time_s", *_SIGNAL_KEYS):
+        d.pop(k, None)
+    return tuple(sorted((k, str(v)) for k, v in d.items()))
+
+
+def _signals(r) -> dict[str, float]:
+    d = r.to_dict()
+    out = {f"signals.{k}": v for k, v in d.get("signals", {}).items()}
+    out.update({k: d[k] for k in _SIGNAL_KEYS[1:] if k in d})
+    return {k: float(v) for k, v in out.items() if isinstance(v, (int, float)) and v == v}
+
+
+def _signal_rel_diff(a, b) -> float:
+    sa, sb = _signals(a), _signals(b)
+    diffs = [abs(sa[k] - sb[k]) / max(abs(sa[k]), abs(sb[k]), 1e-12) for k in sa.keys() & sb.keys()]
+    return max(diffs, default=0.0)
 
 
 def throughput(model, budget: Budget, specs: Sequence[EpisodeSpec], *, loop: bool = False) -> Throughput:
@@ -195,4 +216,6 @@ def throughput(model, budget: Budget, specs: Sequence[EpisodeSpec], *, loop: boo
         sync(device)
         loop_s = time.perf_counter() - t
         identical = all(_outcome(a) == _outcome(b) for a, b in zip(batched, looped))
-    return Throughput(budget.name, len(specs), wall, cpu, float(np.mean([r.success for r in batched])), loop_s, identical)
+        sig = max((_signal_rel_diff(a, b) for a, b in zip(batched, looped)), default=0.0)
+    return Throughput(budget.name, len(specs), wall, cpu, float(np.mean([r.success for r in batched])), loop_s, identical,
+                      None if not loop else sig)

@@ -80,6 +80,8 @@ def _render_cpu(rep) -> None:
         t.add_column(col, justify="right" if col != "budget" else "left")
     for r in rep.throughput:
         loop = "-" if r.loop_s is None else f"{r.loop_s:.1f} s" + ("" if r.identical else " (outcomes differ!)")
+        if r.signals_rel_diff:
+            loop += f", signals within {r.signals_rel_diff:.0e}"
         t.add_row(r.budget, f"{r.episodes_per_min:.1f}", f"{r.s_per_episode:.2f}", f"{r.batched_cpu_s / r.episodes:.2f}",
                   f"{r.success_rate:.2f}", loop, _ratio(r.speedup))
     console.print(t)
