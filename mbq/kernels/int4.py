@@ -29,15 +29,14 @@ def padded(k: int, multiple: int = GROUP) -> int:
 def pack(w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """(packed codes, scales and zeros, the dequantized (N, K) weight it stands for) of a float weight (N, K)."""
     n, k = w.shape
-    kp, np_ = padded(k), padded(n, N_MULTIPLE)
-    wp = F.pad(w.detach().float(), (0, kp - k, 0, np_ - n))
-    n_real, n = n, np_
-    g = wp.reshape(n, kp // GROUP, GROUP)
+    kp, npad = padded(k), padded(n, N_MULTIPLE)
+    wp = F.pad(w.detach().float(), (0, kp - k, 0, npad - n))
+    g = wp.reshape(npad, kp // GROUP, GROUP)
     lo, hi = g.amin(-1, keepdim=True), g.amax(-1, keepdim=True)
     scale = ((hi - lo) / 15).clamp(min=1e-8)
     q = ((g - lo) / scale).round().clamp(0, 15)
-    deq = (q * scale + lo).reshape(n, kp)[:n_real, :k]
-    packed = torch._convert_weight_to_int4pack_for_cpu(q.to(torch.int32).reshape(n, kp), 1)
+    deq = (q * scale + lo).reshape(npad, kp)[:n, :k]
+    packed = torch._convert_weight_to_int4pack_for_cpu(q.to(torch.int32).reshape(npad, kp), 1)
     sz = torch.stack([scale.squeeze(-1).t(), (lo + 8 * scale).squeeze(-1).t()], -1).contiguous()
     return packed, sz, deq
 
