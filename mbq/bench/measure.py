@@ -209,7 +209,7 @@ def throughput(model, budget: Budget, specs: Sequence[EpisodeSpec], *, loop: boo
     batched = plan_episodes(model, specs, budget, batches=list(range(len(specs))))
     sync(device)
     wall, cpu = time.perf_counter() - t, time.process_time() - c
-    loop_s = identical = None
+    loop_s = identical = sig = None
     if loop:
         t = time.perf_counter()
         looped = [plan_episodes(model, [s], budget)[0] for s in specs]
@@ -217,5 +217,4 @@ def throughput(model, budget: Budget, specs: Sequence[EpisodeSpec], *, loop: boo
         loop_s = time.perf_counter() - t
         identical = all(_outcome(a) == _outcome(b) for a, b in zip(batched, looped))
         sig = max((_signal_rel_diff(a, b) for a, b in zip(batched, looped)), default=0.0)
-    return Throughput(budget.name, len(specs), wall, cpu, float(np.mean([r.success for r in batched])), loop_s, identical,
-                      None if not loop else sig)
+    return Throughput(budget.name, len(specs), wall, cpu, float(np.mean([r.success for r in batched])), loop_s, identical, sig)
