@@ -1,7 +1,7 @@
 """The shipped PushT model's targets (issue 21): FP success at `pusht` beside the floor and the ceiling.
 
     .venv/bin/python benchmarks/pusht_model_targets.py [--model pusht] [--budget pusht] [--seed 1]
-        [--episodes 50] [--first 0] [--chunk N] [--threads 1] [--skip-model] [--skip-ceiling] [--json out.json]
+        [--episodes 50] [--first 0] [--chunk N] [--threads 1] [--skip-model] [--skip-ceiling] [--encoded] [--json out.json]
 
 Plans episodes first..first+N-1 of one seed, drawn as `mbq goals --env pusht` draws them (a goal 25
 env steps along a held-out scripted trajectory; CEM noise of goal set `pusht`), three ways under the
@@ -11,7 +11,10 @@ same budget, CEM/MPC and noise:
 - the random-policy floor (`mbq.plan.random_policy_episodes`);
 - the true-dynamics ceiling (`mbq.plan.oracle.PushTTrueDynamicsModel`: the real pymunk dynamics as
   the world model) in the model's action space (its action normalisation), so CEM's samples are the
-  same raw actions for both.
+  same raw actions for both;
+- with `--encoded`, also the true dynamics seen through the model's encoder
+  (`mbq.plan.oracle.PushTEncodedDynamicsModel`: real futures, the model's latent cost), which splits
+  the model's gap to the ceiling into the encoder's share and the predictor's.
 
 All episodes are one oracle batch (the `pusht` budget's batch oracle stop), as a study's run of those
 episodes is; `--chunk N` plans them instead in consecutive calls of N episodes, each its own oracle
@@ -33,7 +36,7 @@ import torch
 from mbq.env.pusht_data import draw_goal
 from mbq.model import load_model
 from mbq.plan import EpisodeSpec, episode_noise_seed, get_budget, plan_episodes, random_policy_episodes
-from mbq.plan.oracle import PushTTrueDynamicsModel
+from mbq.plan.oracle import PushTEncodedDynamicsModel, PushTTrueDynamicsModel
 
 GOAL_SET = "pusht"
 
@@ -62,6 +65,7 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--skip-model", action="store_true", help="only the floor and the ceiling")
     ap.add_argument("--skip-ceiling", action="store_true", help="only the model and the floor")
+    ap.add_argument("--encoded", action="store_true", help="also the true dynamics through the model's encoder")
     ap.add_argument("--json", default=None, help="also write the per-episode outcomes here")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -107,6 +111,8 @@ def main() -> None:
         oracle = PushTTrueDynamicsModel(norm.action_mean, norm.action_std, frameskip=model.frameskip,
                                         img_size=model.img_size)
         measure("ceiling", oracle, "true dynamics (ceiling), the model's action space")
+    if args.encoded:
+        measure("encoded", PushTEncodedDynamicsModel(model), "true dynamics, the model's encoder as the cost")
 
     if len(out.get("model_rows", ())) == n and len(out.get("ceiling_rows", ())) == n:
         m = sum(r["success"] for r in out["model_rows"]) / n

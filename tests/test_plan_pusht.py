@@ -61,3 +61,29 @@ def test_specs_are_checked_per_task():
     push = _spec([200, 200, 300, 300, 0, 0, 0], [220, 200, 300, 300, 0, 0, 0], 2)
     with pytest.raises(InputError, match="one world"):
         plan_episodes(PushTTrueDynamicsModel(img_size=16), [wall, push], TINY)
+
+
+def test_the_encoded_ceiling_is_the_models_latent_of_true_futures():
+    from mbq.model import WorldModelNet, get_preset
+    from mbq.plan.oracle import PushTEncodedDynamicsModel
+
+    torch.manual_seed(0)
+    net = WorldModelNet(get_preset("pusht-tiny")).eval()
+    m = PushTEncodedDynamicsModel(net)
+    s = np.array([[250.0, 440.0, 250.0, 300.0, 0.2, 0.0, 0.0], [80.0, 90.0, 400.0, 420.0, 5.0, 10.0, -3.0]])
+    img = torch.from_numpy(P.render_batch(s, net.img_size))
+    z0 = m.encode(img, torch.from_numpy(s))
+    with torch.no_grad():
+        ref = net.encode(img, torch.from_numpy(P.proprio(s)).float())
+    torch.testing.assert_close(z0.visual, ref.visual, rtol=0, atol=0)
+    a = torch.randn(2, 3, 10, generator=torch.Generator().manual_seed(0))
+    z = m.rollout(z0.expand_batch(2), a.repeat_interleave(2, 0))  # the planner's expanded batch
+    last = P.rollout_batch(s, m.denormalize_actions(a.double()).numpy())[:, -1]
+    with torch.no_grad():
+        want = net.encode(torch.from_numpy(P.render_batch(last, net.img_size)),
+                          torch.from_numpy(P.proprio(last)).float())
+    assert z.visual.shape[:2] == (4, 4)
+    torch.testing.assert_close(z.visual[::2, -1], want.visual[:, 0], rtol=0, atol=0)
+    torch.testing.assert_close(z.proprio[1::2, -1], want.proprio[:, 0], rtol=0, atol=0)
+    with pytest.raises(InputError, match="only from latents it encoded"):
+        m.rollout(type(z0)(z0.visual + 1.0, z0.proprio), a)

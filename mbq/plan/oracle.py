@@ -142,4 +142,54 @@ class PushTTrueDynamicsModel:
         return Latent(feats.new_zeros(*feats.shape[:2], 1, 1), feats)
 
 
-__all__ = ["PushTTrueDynamicsModel", "TrueDynamicsModel"]
+class PushTEncodedDynamicsModel(PushTTrueDynamicsModel):
+    """PushT's real dynamics seen through a learned model's encoder: the gap's split.
+
+    It rolls a plan out in the real world as `PushTTrueDynamicsModel` does, then renders every
+    frame at the model's resolution and encodes it with the model's own encoder and proprio
+    encoder, so the planner's cost is the model's latent objective on true futures. Planned beside
+    the model and the true-dynamics ceiling, it splits the model's gap: what it loses against the
+    ceiling is the encoder's (its latent distance does not lead to success), what the model loses
+    against it is the predictor's. The exact states behind encoded latents are kept keyed by their
+    visual features' bytes (an encoder is deterministic on one machine), from which `rollout` starts.
+    """
+
+    def __init__(self, model: Any):
+        norm = model.normalization
+        super().__init__(norm.action_mean, norm.action_std, frameskip=model.frameskip, img_size=model.img_size)
+        self.model = model
+
+    def _encode_states(self, states: np.ndarray) -> Latent:
+        """(B, T, 7) states -> the model's Latent of their renders, (B, T, P, Dv) and (B, T, Dp)."""
+        from mbq.env import pusht
+
+        b, t = states.shape[:2]
+        flat = states.reshape(b * t, pusht.STATE_DIM)
+        images = torch.from_numpy(pusht.render_batch(flat, self.img_size))
+        with torch.no_grad():
+            z = self.model.encode(images, torch.from_numpy(pusht.proprio(flat)).float())
+        return Latent(z.visual.reshape(b, t, *z.visual.shape[2:]), z.proprio.reshape(b, t, -1))
+
+    def encode(self, images: torch.Tensor, proprio: torch.Tensor) -> Latent:
+        from mbq.env import pusht
+
+        states = proprio.detach().double().cpu().numpy().reshape(-1, pusht.STATE_DIM)
+        if not np.array_equal(np.asarray(images.cpu()), pusht.render_batch(states, self.img_size)):
+            raise InputError("an image does not show the PushT state given with it")
+        z = self._encode_states(states[:, None])
+        for v, s in zip(z.visual[:, -1], states):
+            self._states[v.numpy().tobytes()] = s.copy()
+        return z
+
+    def rollout(self, z0: Latent, actions: torch.Tensor) -> Latent:
+        from mbq.env import pusht
+
+        try:
+            starts = np.stack([self._states[v.numpy().tobytes()] for v in z0.visual[:, -1].cpu()])
+        except KeyError:
+            raise InputError("PushTEncodedDynamicsModel.rollout starts only from latents it encoded") from None
+        raw = self.denormalize_actions(actions.double()).cpu().numpy()
+        return self._encode_states(pusht.rollout_batch(starts, raw)[:, :: self.frameskip])
+
+
+__all__ = ["PushTEncodedDynamicsModel", "PushTTrueDynamicsModel", "TrueDynamicsModel"]
