@@ -78,6 +78,10 @@ def test_quick_bench_end_to_end_json():
     one = d["rollout_one"]
     assert one["sequences"] * 2 == d["rollout"]["sequences"] and one["flops"] * 2 == d["rollout"]["flops"]
     assert d["rollout_batching_gain"] == pytest.approx(d["rollout"]["rate"] / one["rate"])
+    bd = d["breakdown"]  # one thread's profiled rollout, split by op kind
+    assert set(bd["seconds"]) == {"gemm", "attention", "layer_norm", "other ops", "between ops"}
+    assert bd["seconds"]["gemm"] > 0 and bd["seconds"]["attention"] > 0 and bd["seconds"]["layer_norm"] > 0
+    assert 0 < bd["gemm_flops"] < bd["flops"] == d["rollout"]["flops"] and bd["all_free_rate"] > bd["gemm_rate"]
     rows = {r["variant"]: r for r in d["variants"]}
     assert set(rows) == {"fp32", "uniform_int4", "w8a8"}
     assert rows["w8a8"]["method"] == "w8a8" and len({r["content_hash"] for r in rows.values()}) == 3
@@ -108,7 +112,7 @@ def test_quick_bench_prints_the_tables():
     out = res.stdout
     for key in ("machine:", "torch ", "threads", "episodes/min", "batched / loop", "matmul peak", "fraction",
                 "peak RSS MiB", "load / fp32", "in one episode's layout", "w8a8 vs fp32", "mbq plan at bA_quick", "study 'paper' projected",
-                "load average", "oneDNN", "seconds per bA_quick episode", "Targets (issue 22)", "n/a (--quick)"):
+                "load average", "oneDNN", "seconds per bA_quick episode", "where one thread's rollout time goes", "Targets (issue 22)", "n/a (--quick)"):
         assert key in out, key
     assert "w8a8" in out and "uniform_int4" in out
 
@@ -154,3 +158,25 @@ def test_bench_core_stays_free_of_front_end_modules():
             "print([m for m in ('typer', 'rich', 'sqlmodel', 'mbq.db', 'matplotlib') if m in sys.modules])")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "[]"
+
+
+def test_the_breakdown_says_what_fusing_could_give():
+    from mbq.bench.machine import machine_info
+    from mbq.bench.measure import RolloutBreakdown, RolloutRate
+    from mbq.bench.suite import BenchReport, StudyProjection
+
+    # 40 GFLOP/s against a 100 GFLOP/s peak; one thread: 0.6 s of GEMMs (36 GFLOP, 60 GFLOP/s) in 1.0 s
+    secs = {"gemm": 0.6, "attention": 0.2, "layer_norm": 0.1, "other ops": 0.05, "between ops": 0.05}
+    bd = RolloutBreakdown(secs, int(36e9), int(40e9))
+    assert bd.total_s == pytest.approx(1.0) and bd.share("attention") == pytest.approx(0.2)
+    assert bd.gemm_rate == pytest.approx(60e9) and bd.all_free_rate == pytest.approx(40e9 / 0.6)
+    proj = StudyProjection("paper", 61, 65, 610, 1200.0, {"bA": 1.9}, 1800.0, 2)
+    rep = BenchReport(machine_info(), "m", False, 10, [], 100e9, RolloutRate(3000, 9, int(40e9), 1.0, 1.0), 100e9,
+                      projection=proj, breakdown=bd)
+    roll, study = rep.targets()[:2]
+    # 55 % of the peak allows 40e9 / 55e9 = 0.727 s: the 0.4 s outside the GEMMs must shrink to 0.127 s
+    assert "60% of the peak" in roll.why and "would have to shrink by 68%" in roll.why and "attention 20%" in roll.why
+    assert "1.88x faster" in study.why and "at most 1.67x" in study.why  # 900 s of CPU per core vs 480 s
+    out = BenchReport(machine_info(), "m", False, 10, [], 100e9, RolloutRate(3000, 9, int(40e9), 1.0, 1.0), 100e9,
+                      breakdown=RolloutBreakdown({**secs, "gemm": 0.9}, int(36e9), int(40e9))).targets()[0]
+    assert "out of reach" in out.why  # 0.9 s of GEMMs already exceeds the 0.727 s the target allows

@@ -65,6 +65,14 @@ def figures_markdown(rec: dict[str, Any]) -> str:
         rows.append((f"the same rollouts with the predictor compiled (`MBQ_COMPILE={c['mode']}`, opt-in)",
                      f"{c['rate'] / rec['matmul_peak']:.1%} of the peak, {c['cpu_rate'] / rec['matmul_peak_cpu']:.1%} "
                      f"per CPU second ({c['speedup']:.2f}x eager's wall time); compiling took {c['compile_s']:.0f} s"))
+    bd = rec.get("breakdown")
+    if bd:
+        total = sum(bd["seconds"].values())
+        shares = ", ".join(f"{k} {v / total:.0%}" for k, v in bd["seconds"].items())
+        rows.append(("where one thread's rollout time goes (torch.profiler, self CPU time)",
+                     f"{shares}; the GEMMs alone run at {bd['gemm_rate'] / rec['matmul_peak_cpu']:.0%} of the peak per "
+                     f"CPU second, so with every other op free the rollouts would reach "
+                     f"{bd['all_free_rate'] / rec['matmul_peak_cpu']:.0%} ({total / bd['seconds']['gemm']:.2f}x faster)"))
     for v in rec.get("variants", ()):
         lr = v.get("load_ratio_vs_fp32")
         rows.append((f"variant `{v['variant']}` ({v['method']}), fresh process",

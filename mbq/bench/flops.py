@@ -39,6 +39,13 @@ def rollout_flops(cfg: ModelConfig, batch: int, horizon: int) -> int:
     return int(batch) * per_seq
 
 
+def rollout_attention_flops(cfg: ModelConfig, batch: int, horizon: int) -> int:
+    """The attention part of `rollout_flops` (Q K^T and A V); the rest is the Linear layers' GEMMs."""
+    p = cfg.predictor
+    ns = [min(t + 1, cfg.num_hist) * cfg.num_patches for t in range(horizon)]
+    return int(batch) * sum(p.depth * 4 * p.heads * n * n * p.dim_head for n in ns)
+
+
 def matmul_flops(n: int) -> int:
     """FLOPs of an n x n by n x n matrix product."""
     return 2 * n**3

@@ -7,7 +7,10 @@ here asserts a speed.
 
 from __future__ import annotations
 
+import contextlib
 import math
+import os
+import sys
 import time
 from dataclasses import asdict, dataclass
 from typing import Callable, Sequence
@@ -15,7 +18,7 @@ from typing import Callable, Sequence
 import numpy as np
 import torch
 
-from mbq.bench.flops import matmul_flops, rollout_flops
+from mbq.bench.flops import matmul_flops, rollout_attention_flops, rollout_flops
 from mbq.env import render_batch
 from mbq.plan import Budget, EpisodeSpec, plan_episodes
 from mbq.plan.bench import bench_specs
@@ -112,6 +115,95 @@ def rollout_rate(model, budget: Budget, episodes: int, repeat: int = 2) -> Rollo
         wall, cpu = best_time(lambda: model.rollout(z0, acts), repeat, device)
     cfg = model.config
     return RolloutRate(int(acts.shape[0]), budget.goal_H, rollout_flops(cfg, acts.shape[0], budget.goal_H), wall, cpu)
+
+
+# torch.profiler op names by kind (self CPU time; the wrappers aten::linear and aten::matmul count as GEMM)
+_GEMM_OPS = ("aten::addmm", "aten::mm", "aten::bmm", "aten::baddbmm", "aten::linear", "aten::matmul",
+             "mkldnn::_linear_pointwise", "aten::_int_mm", "aten::_weight_int8pack_mm", "aten::_weight_int4pack_mm_for_cpu")
+_ATTENTION_MARKS = ("scaled_dot_product", "flash_attention", "softmax")
+BREAKDOWN_KINDS = ("gemm", "attention", "layer_norm", "other ops", "between ops")
+
+
+def _op_kind(name: str) -> str:
+    if name in _GEMM_OPS:
+        return "gemm"
+    if any(m in name for m in _ATTENTION_MARKS):
+        return "attention"
+    return "layer_norm" if "layer_norm" in name else "other ops"
+
+
+@dataclass(frozen=True)
+class RolloutBreakdown:
+    """Where one thread's time goes in one CEM step's rollouts (the inputs of `rollout_rate`), from
+    torch.profiler's self CPU time per op: GEMMs (the Linear layers), attention, LayerNorm, the other
+    ops (residual adds, GELU where unfused, copies, concatenation) and the time between ops (Python,
+    dispatch, and the profiler's own overhead). seconds: kind -> seconds, summing to the profiled wall
+    time; gemm_flops / flops: the Linear layers' FLOPs and all counted FLOPs (mbq.bench.flops)."""
+
+    seconds: dict[str, float]
+    gemm_flops: int
+    flops: int
+
+    @property
+    def total_s(self) -> float:
+        return sum(self.seconds.values())
+
+    def share(self, kind: str) -> float:
+        return self.seconds[kind] / max(self.total_s, 1e-12)
+
+    @property
+    def gemm_rate(self) -> float:
+        """FLOP/s of the Linear layers' GEMMs alone, at the rollout's own shapes (one thread)."""
+        return self.gemm_flops / max(self.seconds["gemm"], 1e-12)
+
+    @property
+    def all_free_rate(self) -> float:
+        """The rollout's FLOP/s if everything but its GEMMs took no time: the most fusing the rest can give."""
+        return self.flops / max(self.seconds["gemm"], 1e-12)
+
+    def to_dict(self) -> dict:
+        return {"seconds": dict(self.seconds), "gemm_flops": self.gemm_flops, "flops": self.flops,
+                "gemm_rate": self.gemm_rate, "all_free_rate": self.all_free_rate}
+
+
+@contextlib.contextmanager
+def _quiet_stderr():
+    """Send file descriptor 2 to /dev/null for a while: torch's profiler writes two log lines there
+    from C++ at every start and stop, which no setting silences."""
+    sys.stderr.flush()
+    saved = os.dup(2)
+    try:
+        with open(os.devnull, "w") as null:
+            os.dup2(null.fileno(), 2)
+            yield
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+
+
+def rollout_breakdown(model, budget: Budget, episodes: int) -> RolloutBreakdown:
+    """Profile one CEM step's rollouts on one thread (after an unprofiled call); see RolloutBreakdown."""
+    from torch.profiler import ProfilerActivity, profile
+
+    z0, acts = planner_inputs(model, budget, episodes)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # the row blocks run in turn on this thread: one clean timeline
+    try:
+        with torch.inference_mode():
+            model.rollout(z0, acts)
+            with _quiet_stderr(), profile(activities=[ProfilerActivity.CPU]) as prof:
+                t = time.perf_counter()
+                model.rollout(z0, acts)
+                wall = time.perf_counter() - t
+    finally:
+        torch.set_num_threads(threads)
+    secs = dict.fromkeys(BREAKDOWN_KINDS, 0.0)
+    for ev in prof.key_averages():
+        secs[_op_kind(ev.key)] += ev.self_cpu_time_total / 1e6
+    secs["between ops"] = max(0.0, wall - sum(secs.values()))
+    cfg = model.config
+    flops = rollout_flops(cfg, acts.shape[0], budget.goal_H)
+    return RolloutBreakdown(secs, flops - rollout_attention_flops(cfg, acts.shape[0], budget.goal_H), flops)
 
 
 def rollout_ratio(models: Sequence, budget: Budget, episodes: int, repeat: int = 3) -> list[float]:

@@ -20,7 +20,10 @@ child process so its peak memory is its own; see mbq.bench.child):
    rtn variants compute exactly what fp32 computes, so fp32's time per episode stands for them;
 8. seconds per bA episode of the full DINO-WM shape (random weights), fp32 and each quantized kernel
    path that passes its probe here, projected from one timed model step (mbq.bench.episode);
-9. the three targets of issue 22 side by side (`BenchReport.targets`): rollouts >= 55 % of the
+9. where one thread's time goes in those rollouts (torch.profiler's self CPU time: GEMMs, attention,
+   LayerNorm, other ops, between ops), the GEMMs' own rate at the model's shapes, and so the most that
+   fusing every other op away could give (`RolloutBreakdown`);
+10. the three targets of issue 22 side by side (`BenchReport.targets`): rollouts >= 55 % of the
    matmul peak, the `paper` study <= 8 minutes, the DINO-WM episode beside the original's 45 s.
 
 `quick=True` shrinks everything (tiny budgets, 2 episodes, three variants, a 256^3 matmul) for tests;
@@ -43,7 +46,10 @@ import torch
 
 from mbq.bench.episode import EpisodeCost, episode_cost
 from mbq.bench.machine import MachineInfo, machine_info
-from mbq.bench.measure import RolloutRate, Throughput, matmul_peak, matmul_rates, rollout_rate, rollout_ratio, throughput
+from mbq.bench.measure import (
+    BREAKDOWN_KINDS, RolloutBreakdown, RolloutRate, Throughput, matmul_peak, matmul_rates, rollout_breakdown, rollout_rate, rollout_ratio,
+    throughput,
+)
 from mbq.errors import ConfigError, InputError, MbqError
 from mbq.plan import BUILTIN_BUDGETS, Budget, get_budget
 from mbq.plan.bench import bench_specs
@@ -177,9 +183,11 @@ class BenchReport:
     episode: EpisodeCost | None = None  # seconds per bA episode of the DINO-WM shape, per kernel path
     # the same rollouts with the predictor compiled (MBQ_COMPILE, opt-in); None: not measured
     rollout_compiled: "CompiledRollout | None" = None
+    # where one thread's rollout time goes (torch.profiler), and what fusing the non-GEMM work could give
+    breakdown: RolloutBreakdown | None = None
 
     def targets(self) -> list[Target]:
-        """The three targets of issue 22, measured in this run (module docstring, item 9)."""
+        """The three targets of issue 22, measured in this run (module docstring, item 10)."""
         out = []
         frac, cpu_frac = self.rollout_fraction, self.rollout_cpu_fraction
         ok = frac >= TARGET_ROLLOUT_FRACTION
@@ -189,8 +197,7 @@ class BenchReport:
         out.append(Target(
             "rollouts / fp32 2048^3 matmul peak (this model)", f"eager {frac:.1%} wall, {cpu_frac:.1%} per CPU second{comp}",
             f">= {TARGET_ROLLOUT_FRACTION:.0%}", None if self.quick else ok,
-            "" if ok else "the rest of a rollout is element-wise work (LayerNorm, softmax, residual adds), "
-            "attention over 16 tokens and small GEMMs (68 wide) that run below the peak of a 2048^3 product"))
+            "" if ok else self._rollout_gap()))
         p = self.projection
         if p is not None:
             best = p.idle_seconds if p.idle_seconds is not None else p.seconds
@@ -200,7 +207,8 @@ class BenchReport:
                 f"`{p.study}` study projected ({p.episodes} episodes)", f"{idle}{p.seconds / 60:.1f} min at this run's load",
                 f"<= {TARGET_STUDY_S / 60:.0f} min", None if self.quick else ok,
                 "" if ok else f"fp32 planning takes {p.s_per_episode.get('bA', float('nan')):.2f} s per bA episode here; "
-                f"{TARGET_STUDY_S / max(p.episodes, 1):.2f} s per episode (wall, all workers) would meet it"))
+                f"{TARGET_STUDY_S / max(p.episodes, 1):.2f} s per episode (wall, all workers) would meet it, "
+                f"{best / TARGET_STUDY_S:.2f}x faster{self._fusion_bound()}"))
         e = self.episode
         if e is not None:
             f, q = e.fp32, e.fastest_quantized
@@ -211,6 +219,26 @@ class BenchReport:
                               f"the original: {e.original_s:.0f} s/episode on an M4 GPU", None,
                               f"projected from one timed model step{ratio}"))
         return out
+
+    def _rollout_gap(self) -> str:
+        """Why the rollouts miss the target, from the measured breakdown."""
+        b = self.breakdown
+        if b is None:
+            return "no breakdown measured"
+        rest = b.total_s - b.seconds["gemm"]
+        allowed = b.flops / (TARGET_ROLLOUT_FRACTION * self.matmul_peak_cpu) - b.seconds["gemm"]
+        parts = ", ".join(f"{k} {b.share(k):.0%}" for k in BREAKDOWN_KINDS if k != "gemm")
+        gap = (f"the other {rest / b.total_s:.0%} ({parts}) would have to shrink by {1 - allowed / rest:.0%}"
+               if allowed > 0 else "even with all the rest free the target is out of reach")
+        return (f"one thread spends {b.share('gemm'):.0%} of a rollout in the Linear layers' GEMMs, which run at "
+                f"{b.gemm_rate / self.matmul_peak_cpu:.0%} of the peak at the model's shapes; {gap}")
+
+    def _fusion_bound(self) -> str:
+        b = self.breakdown
+        if b is None:
+            return ""
+        return (f"; fusing away every op but the GEMMs would make the rollouts at most {b.total_s / b.seconds['gemm']:.2f}x "
+                "faster (one thread, measured), and planning is more than its rollouts")
 
     @property
     def rollout_batching_gain(self) -> float | None:
@@ -256,6 +284,7 @@ class BenchReport:
             "rollout_one": None if self.rollout_one is None else self.rollout_one.to_dict(),
             "rollout_batching_gain": self.rollout_batching_gain,
             "rollout_compiled": None if self.rollout_compiled is None else self.rollout_compiled.to_dict(self.rollout),
+            "breakdown": None if self.breakdown is None else self.breakdown.to_dict(),
             "variants": [
                 {**v.to_dict(), "load_ratio_vs_fp32": self.load_ratio(v.variant)} for v in self.variants
             ],
@@ -452,6 +481,8 @@ def run_bench(
         peak, peak_cpu = matmul_rates("cpu", peak_n)
         roll = rollout_rate(model, budgets["bA"], n, repeat=1 if quick else 3)
         roll_one = rollout_rate(model, budgets["bA"], 1, repeat=1 if quick else 3)
+        say("where one thread's rollout time goes (torch.profiler)")
+        breakdown = rollout_breakdown(model, budgets["bA"], n)
         comp = None
         if not quick:
             say("the same rollouts with the predictor compiled (MBQ_COMPILE=inductor; compiling takes a minute or two)")
@@ -483,7 +514,7 @@ def run_bench(
     return BenchReport(
         machine=machine_info("cpu"), model=desc, quick=quick, episodes=n, throughput=[t_a, t_b], matmul_peak=peak,
         matmul_peak_cpu=peak_cpu, rollout=roll, rollout_one=roll_one, variants=rows, w8a8_rollout_ratio=ratio, plan_peak_rss_bytes=rss, projection=proj, notes=notes,
-        episode=episode, rollout_compiled=comp,
+        episode=episode, rollout_compiled=comp, breakdown=breakdown,
     )
 
 

@@ -101,6 +101,14 @@ def _render_cpu(rep) -> None:
             f"{one.rate / 1e9:.1f} GFLOP/s = {one.rate / rep.matmul_peak:.1%} of the peak; batching "
             f"{ro.sequences // max(one.sequences, 1)} episodes raises the rollout rate {rep.rollout_batching_gain:.2f}x"
         )
+    b = rep.breakdown
+    if b is not None:
+        shares = ", ".join(f"{k} {b.share(k):.0%}" for k in b.seconds)
+        console.print(
+            f"  where one thread's rollout time goes (torch.profiler): {shares}; the GEMMs alone "
+            f"{b.gemm_rate / 1e9:.1f} GFLOP/s = {b.gemm_rate / rep.matmul_peak_cpu:.0%} of the peak per CPU second; "
+            f"with every other op free: {b.all_free_rate / rep.matmul_peak_cpu:.0%} ({b.total_s / b.seconds['gemm']:.2f}x faster)"
+        )
     c = rep.rollout_compiled
     if c is not None:
         console.print(
