@@ -30,7 +30,6 @@ file. Metadata: the generator's settings and a sha256 content hash over the tens
 
 from __future__ import annotations
 
-import hashlib
 import json
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -54,7 +53,8 @@ from mbq.env.wall import (
     sample_layout,
     step_batch,
 )
-from mbq.errors import IntegrityError, InputError
+from mbq.env.datafile import content_hash, read_tensors, write_tensors
+from mbq.errors import InputError
 
 FORMAT = "mbq-wall-dataset"
 FORMAT_VERSION = "1"
@@ -163,17 +163,6 @@ class WallDataset:
             "proprio_mean": self.stats.proprio_mean,
             "proprio_std": self.stats.proprio_std,
         }
-
-
-def content_hash(tensors: dict[str, np.ndarray]) -> str:
-    """sha256 over the tensors in name order: name, dtype, shape and little-endian bytes of each."""
-    h = hashlib.sha256()
-    for name in sorted(tensors):
-        a = np.ascontiguousarray(tensors[name])
-        a = a.astype(a.dtype.newbyteorder("<"), copy=False)
-        h.update(f"{name}|{a.dtype.str}|{list(a.shape)}|".encode())
-        h.update(a.tobytes())
-    return h.hexdigest()
 
 
 def _step_lengths(rng: np.random.Generator, size: tuple[int, ...]) -> np.ndarray:
@@ -339,45 +328,12 @@ def generate_dataset(
 
 def save_dataset(ds: WallDataset, path: str | Path) -> str:
     """Write the dataset as one safetensors file with its content hash in the metadata; returns the hash."""
-    from safetensors.numpy import save_file
-
-    tensors = {k: np.ascontiguousarray(v) for k, v in ds._tensors().items()}
-    digest = content_hash(tensors)
-    meta = dict(ds.meta)
-    meta["content_hash"] = digest
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".partial")
-    save_file(tensors, str(tmp), metadata=meta)
-    tmp.replace(path)
-    return digest
+    return write_tensors(ds._tensors(), dict(ds.meta), path)
 
 
 def load_dataset(path: str | Path) -> WallDataset:
     """Read a dataset written by `save_dataset`; IntegrityError when it is not one or fails its hash."""
-    from safetensors import safe_open
-
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(f"dataset file {path} does not exist; make one with 'mbq data wall --out {path}'")
-    try:
-        with safe_open(str(path), framework="np") as f:
-            meta = dict(f.metadata() or {})
-            tensors = {k: f.get_tensor(k) for k in f.keys()}
-    except Exception as e:  # safetensors raises its own error types and OSError for broken headers
-        raise IntegrityError(f"{path} is not a readable safetensors dataset ({type(e).__name__}: {e})") from None
-    if meta.get("format") != FORMAT:
-        raise IntegrityError(f"{path} is not an mbq Wall dataset (format {meta.get('format')!r})")
-    missing = [k for k in _TENSORS if k not in tensors]
-    if missing:
-        raise IntegrityError(f"{path} lacks the tensors {missing}")
-    stored = meta.get("content_hash", "")
-    actual = content_hash({k: tensors[k] for k in _TENSORS})
-    if stored != actual:
-        raise IntegrityError(
-            f"{path} fails its content hash (stored {stored[:12] or 'none'}, computed {actual[:12]}): the file "
-            "was changed or damaged; generate it again with 'mbq data wall'"
-        )
+    tensors, meta = read_tensors(path, FORMAT, _TENSORS, "Wall", "mbq data wall")
     stats = NormStats(*(tensors[k] for k in ("action_mean", "action_std", "proprio_mean", "proprio_std")))
     return WallDataset(
         visual=tensors["visual"],

@@ -33,8 +33,6 @@ past it for a moment) is replaced by the next draw from the same Generator.
 
 from __future__ import annotations
 
-import hashlib
-import json
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -45,7 +43,8 @@ import numpy as np
 
 from mbq import __version__
 from mbq.env import pusht as P
-from mbq.errors import IntegrityError, InputError
+from mbq.env.datafile import content_hash, read_tensors, write_tensors
+from mbq.errors import InputError
 
 FORMAT = "mbq-pusht-dataset"
 FORMAT_VERSION = "1"
@@ -155,17 +154,6 @@ class PushTDataset:
              "moved": self.moved}
         t.update({k: getattr(self.stats, k) for k in self.stats.__dataclass_fields__})
         return t
-
-
-def content_hash(tensors: dict[str, np.ndarray]) -> str:
-    """sha256 over the tensors in name order: name, dtype, shape and little-endian bytes of each."""
-    h = hashlib.sha256()
-    for name in sorted(tensors):
-        a = np.ascontiguousarray(tensors[name])
-        a = a.astype(a.dtype.newbyteorder("<"), copy=False)
-        h.update(f"{name}|{a.dtype.str}|{list(a.shape)}|".encode())
-        h.update(a.tobytes())
-    return h.hexdigest()
 
 
 def _rot(angle: np.ndarray) -> np.ndarray:
@@ -318,40 +306,12 @@ def generate_dataset(
 
 def save_dataset(ds: PushTDataset, path: str | Path) -> str:
     """Write the dataset as one safetensors file with its content hash in the metadata; returns the hash."""
-    from safetensors.numpy import save_file
-
-    tensors = {k: np.ascontiguousarray(v) for k, v in ds._tensors().items()}
-    digest = content_hash(tensors)
-    meta = dict(ds.meta)
-    meta["content_hash"] = digest
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".partial")
-    save_file(tensors, str(tmp), metadata=meta)
-    tmp.replace(path)
-    return digest
+    return write_tensors(ds._tensors(), dict(ds.meta), path)
 
 
 def load_dataset(path: str | Path) -> PushTDataset:
     """Read a dataset written by `save_dataset`; IntegrityError when it is not one or fails its hash."""
-    from safetensors import safe_open
-
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(f"dataset file {path} does not exist; make one with 'mbq data pusht --out {path}'")
-    try:
-        with safe_open(str(path), framework="np") as f:
-            meta = dict(f.metadata() or {})
-            tensors = {k: f.get_tensor(k) for k in f.keys()}
-    except Exception as e:  # safetensors raises its own error types and OSError for broken headers
-        raise IntegrityError(f"{path} is not a readable safetensors dataset ({type(e).__name__}: {e})") from None
-    if meta.get("format") != FORMAT:
-        raise IntegrityError(f"{path} is not an mbq PushT dataset (format {meta.get('format')!r})")
-    missing = [k for k in _TENSORS if k not in tensors]
-    if missing:
-        raise IntegrityError(f"{path} lacks the tensors {missing}")
-    if meta.get("content_hash", "") != content_hash({k: tensors[k] for k in _TENSORS}):
-        raise IntegrityError(f"{path} fails its content hash: the file was changed or damaged; generate it again")
+    tensors, meta = read_tensors(path, FORMAT, _TENSORS, "PushT", "mbq data pusht")
     stats = PushTStats(*(tensors[k] for k in ("action_mean", "action_std", "proprio_mean", "proprio_std", "state_mean", "state_std")))
     return PushTDataset(
         visual=tensors["visual"], states=tensors["states"], actions=tensors["actions"],
