@@ -52,3 +52,34 @@ def test_compiled_and_eager_plan_alike(monkeypatch, capfd):
         np.testing.assert_allclose(np.asarray(a.actions), np.asarray(b.actions), atol=kc.COMPILED_ATOL, rtol=0)
         assert abs(a.final_dist - b.final_dist) <= 1e-3
     kc.forget()
+
+
+@needs_inductor
+@pytest.mark.parametrize("mode", [m for m in kc.MODES if m != "off"])
+def test_every_compile_mode_compiles(mode, capfd):
+    kc.forget()
+    lin = torch.nn.Sequential(torch.nn.LayerNorm(8), torch.nn.Linear(8, 4)).eval()
+    x = torch.randn(5, 8, generator=torch.Generator().manual_seed(0))
+    fn = kc.compiled_predictor(lin, mode)
+    with torch.inference_mode():
+        ref, got = lin(x), fn(x)
+    assert "warning" not in capfd.readouterr().err  # compiled, not the eager fallback
+    assert torch.allclose(got, ref, atol=kc.COMPILED_ATOL, rtol=0)
+    kc.forget()
+
+
+def test_a_refused_compile_falls_back_to_eager_with_one_warning(monkeypatch, capfd):
+    kc.forget()
+
+    def refuse(*a, **k):
+        raise RuntimeError("no compiling today")
+
+    monkeypatch.setattr(torch, "compile", refuse)
+    lin = torch.nn.Linear(3, 2).eval()
+    x = torch.ones(4, 3)
+    fn = kc.compiled_predictor(lin, "inductor")
+    with torch.inference_mode():
+        assert torch.equal(fn(x), lin(x)) and torch.equal(fn(x), lin(x))
+    err = capfd.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("warning: torch.compile of the predictor failed (RuntimeError: no compiling today)")
+    kc.forget()

@@ -64,10 +64,21 @@ def _stamp(module: nn.Module) -> tuple:
 
 
 def _compile(module: nn.Module, mode: str) -> Callable:
+    """torch.compile(module) under `mode`, or, where torch.compile itself refuses, a callable that
+    raises that error at its first call (so `_Guarded` falls back to eager with one warning line)."""
     options = {"freezing": mode != "inductor"}
-    if mode == "inductor-autotune":
-        return torch.compile(module, mode="max-autotune-no-cudagraphs", options=options)
-    return torch.compile(module, options=options)
+    if mode == "inductor-autotune":  # torch.compile takes a mode or options, not both: spell the mode out
+        from torch._inductor import list_mode_options
+
+        options.update(list_mode_options("max-autotune-no-cudagraphs"))
+    try:
+        return torch.compile(module, options=options)
+    except Exception as e:  # noqa: BLE001 - a torch without Inductor, an unknown option
+
+        def refused(x: torch.Tensor, _e: Exception = e) -> torch.Tensor:
+            raise _e
+
+        return refused
 
 
 def _warn(what: str, e: BaseException) -> None:
