@@ -10,9 +10,11 @@
     inductor-autotune  freezing and mode="max-autotune-no-cudagraphs" (benchmarks GEMM choices)
 
 Why opt-in (README, measured figures): on the AMD EPYC development machine (2 cores, AVX2 only)
-`inductor-freezing` ran one CEM step's rollouts of the default model in 0.89x the CPU time of eager,
-but compiling took minutes on the loaded machine, in every process that compiles (each study worker),
-which a study of minutes does not win back. Outputs are not bit-identical to eager (Inductor sums in
+no mode beats eager on one CEM step's rollouts of the default model. Measured in one process with one
+thread, the other core busy: `inductor-freezing` 1.00x eager's wall time, `inductor-autotune` 1.00x
+(22-25 s to compile); `mbq bench` measures `inductor` at 0.92x. Compiling costs that time again in
+every process that compiles (each study worker), which a study of minutes does not win back.
+Outputs are not bit-identical to eager (Inductor sums in
 another order; max difference 1.2e-6 on the default model's latents): the documented tolerance is
 COMPILED_ATOL on latents, and tests/test_compiled.py checks that a planning problem gives the same
 outcome and actions within it.
