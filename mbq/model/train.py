@@ -177,11 +177,11 @@ TRAIN_PRESETS: dict[str, TrainConfig] = {
     # first shipped version trained 3 + 0.3 epochs on 1,000 trajectories, cut to be measurable on a
     # loaded machine: its predictor was far from converged and it planned 6 of 20 pusht_study goals.)
     "pusht-small": TrainConfig(
-        data=PushTDataSpec(episodes=2000, length=50, seed=0),
+        data=PushTDataSpec(episodes=4000, length=50, seed=0),
         enc_objective="dino",
         corpus=CorpusSpec(size=12800, wall=0.1, shapes=0.25, textures=0.2, noise=0.15, pusht=0.3, seed=0),
         dino=DinoSpec(ema_start=0.98), enc_epochs=1.0, enc_batch=64, enc_lr=2e-3,
-        pred_epochs=15.0, pred_batch=128, dec_batch=16, tune_epochs=1.0,
+        pred_epochs=10.0, pred_batch=128, dec_batch=16, tune_epochs=1.0,
     ),
     "pusht-tiny": TrainConfig(
         data=PushTDataSpec(episodes=24, length=12, seed=0),
