@@ -12,6 +12,7 @@ from torch.utils.flop_counter import FlopCounterMode
 from typer.testing import CliRunner
 
 from mbq.bench import machine_info, project_study, rollout_flops
+from mbq.bench.flops import rollout_attention_flops
 from mbq.bench.suite import check_device
 from mbq.cli import app
 from mbq.errors import ConfigError
@@ -35,6 +36,9 @@ def test_analytic_rollout_flops_equal_torchs_count(num_hist, horizon):
     with torch.inference_mode(), sdpa_kernel(SDPBackend.MATH), counter:
         m.rollout(z0, acts)
     assert counter.get_total_flops() == rollout_flops(cfg, 40, horizon)
+    # the attention part: the math backend's batched products (Q K^T and A V); the rest are the Linears
+    bmm = sum(n for op, n in counter.get_flop_counts()["Global"].items() if "bmm" in str(op))
+    assert bmm == rollout_attention_flops(cfg, 40, horizon) > 0
 
 
 def test_paper_projection_counts_each_configuration_once():
