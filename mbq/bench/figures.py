@@ -68,7 +68,9 @@ def figures_markdown(rec: dict[str, Any]) -> str:
     bd = rec.get("breakdown")
     if bd:
         total = sum(bd["seconds"].values())
-        shares = ", ".join(f"{k} {v / total:.0%}" for k, v in bd["seconds"].items())
+        order = ("gemm", "attention", "layer_norm", "other ops", "between ops")  # mbq.bench.measure.BREAKDOWN_KINDS
+        shares = ", ".join(f"{k} {bd['seconds'][k] / total:.0%}" for k in sorted(bd["seconds"], key=lambda k: (
+            order.index(k) if k in order else len(order), k)))
         rows.append(("where one thread's rollout time goes (torch.profiler, self CPU time)",
                      f"{shares}; the GEMMs alone run at {bd['gemm_rate'] / rec['matmul_peak_cpu']:.0%} of the peak per "
                      f"CPU second, so with every other op free the rollouts would reach "

@@ -291,16 +291,21 @@ def _signal_rel_diff(a, b) -> float:
     return max(diffs, default=0.0)
 
 
-def throughput(model, budget: Budget, specs: Sequence[EpisodeSpec], *, loop: bool = False) -> Throughput:
-    """Plan `specs` in one batched call (and, if loop, once more one episode per call) and time both."""
+def throughput(model, budget: Budget, specs: Sequence[EpisodeSpec], *, loop: bool = False, repeat: int = 1) -> Throughput:
+    """Plan `specs` in one batched call, `repeat` times, keeping the fastest (and, if loop, once more one
+    episode per call) and time both. Planning is deterministic, so every repeat gives the same outcomes."""
     specs = list(specs)
     device = _model_device(model)
-    t, c = time.perf_counter(), time.process_time()
-    # each episode its own oracle batch (oracle_stop = "batch"), as in the per-episode loop below, so the
-    # two compare like with like; the other modes ignore the labels
-    batched = plan_episodes(model, specs, budget, batches=list(range(len(specs))))
-    sync(device)
-    wall, cpu = time.perf_counter() - t, time.process_time() - c
+    wall = cpu = math.inf
+    for _ in range(max(1, repeat)):
+        t, c = time.perf_counter(), time.process_time()
+        # each episode its own oracle batch (oracle_stop = "batch"), as in the per-episode loop below, so
+        # the two compare like with like; the other modes ignore the labels
+        batched = plan_episodes(model, specs, budget, batches=list(range(len(specs))))
+        sync(device)
+        w, cp = time.perf_counter() - t, time.process_time() - c
+        if w < wall:
+            wall, cpu = w, cp
     loop_s = identical = sig = None
     if loop:
         t = time.perf_counter()

@@ -3,7 +3,8 @@
 What it measures (all in one process, except the per-variant rows, each of which runs in a fresh
 child process so its peak memory is its own; see mbq.bench.child):
 
-1. planner throughput at bA and bB: one batched `plan_episodes` call over `episodes` episodes;
+1. planner throughput at bA and bB: one batched `plan_episodes` call over `episodes` episodes (the
+   faster of two runs);
 2. at bA, the same episodes once more with one call per episode (the per-episode loop): the ratio,
    and whether both gave bit-identical outcomes;
 3. one CEM step's predictor rollouts (episodes x samples sequences of goal_H steps): FLOPs counted
@@ -473,9 +474,10 @@ def run_bench(
         say("warming up")
         throughput(model, budgets["bA"], specs[:1])
         say(f"planner at {budgets['bA'].name}: batched, then the per-episode loop")
-        t_a = throughput(model, budgets["bA"], specs, loop=True)
+        reps = 1 if quick else 2  # best of two: the first run on a machine just freed can be much slower
+        t_a = throughput(model, budgets["bA"], specs, loop=True, repeat=reps)
         say(f"planner at {budgets['bB'].name}")
-        t_b = throughput(model, budgets["bB"], specs)
+        t_b = throughput(model, budgets["bB"], specs, repeat=reps)
         say("matmul peak and rollout FLOP rate")
         peak_n = 256 if quick else 2048
         peak, peak_cpu = matmul_rates("cpu", peak_n)
