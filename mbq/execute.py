@@ -738,12 +738,16 @@ def plan_setups(
                             reg.close_run_if_complete(rid, release=True)
                             beat.discard(rid)
                     units = more
-    except KeyboardInterrupt:
-        # every run of the request, not only the heartbeat's list: a Ctrl-C can land between a claim
-        # and its `beat.add`; release_runs closes only the runs this process really holds
-        release_runs(reg, outcome.run_ids, "pending")
-        raise Interrupted(f"interrupted after committing {outcome.planned} episode(s); the runs are resumable: {resume_hint}") from None
     except BaseException as e:
+        # A Ctrl-C is a KeyboardInterrupt, or, where it landed inside a library that cleans up on the
+        # way out (SQLAlchemy closing a transaction), that library's error; the latched request tells.
+        if isinstance(e, KeyboardInterrupt) or (interrupt.requested() and isinstance(e, Exception)
+                                                and not isinstance(e, MbqError)):
+            # every run of the request, not only the heartbeat's list: a Ctrl-C can land between a
+            # claim and its `beat.add`; release_runs closes only the runs this process really holds
+            release_runs(reg, outcome.run_ids, "pending")
+            raise Interrupted(f"interrupted after committing {outcome.planned} episode(s); the runs are resumable: "
+                              f"{resume_hint}") from None
         release_runs(reg, outcome.run_ids, "failed", f"{type(e).__name__}: {e}")
         if isinstance(e, MbqError) or not isinstance(e, Exception):
             raise

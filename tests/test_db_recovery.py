@@ -141,3 +141,40 @@ def test_a_ctrl_c_inside_commit_after_the_database_committed_is_still_a_ctrl_c(r
     finally:
         sa.event.remove(Session, "after_commit", interrupt)
     assert fired and reg.run(run_id).error == "written before the interrupt"
+
+
+def test_an_error_raised_while_a_ctrl_c_is_latched_is_the_interruption(tmp_path):
+    """A Ctrl-C that lands inside SQLAlchemy's clean-up can surface as its own error ("This transaction
+    is closed", seen under load): with the request latched, planning ends as interrupted, the runs it
+    held back to pending and what it committed kept; without a request the same error is a failure."""
+    from mbq import interrupt
+    from mbq.errors import Interrupted, MbqError
+    from mbq.execute import plan_cells
+    from mbq.model import build_model, save_checkpoint
+    from mbq.plan import Budget
+
+    model = str(save_checkpoint(build_model("tiny"), tmp_path / "tiny-model"))
+    budget = Budget("tinyx", goal_H=2, opt_steps=1, max_iter=1, samples=8, topk=2, oracle_stop="none")
+
+    class hook:  # the progress object: after the first episode is committed, the error strikes
+        def __init__(self, latch):
+            self.latch = latch
+
+        def advance(self, *args):
+            if self.latch:
+                interrupt.request()
+            raise sa.exc.ResourceClosedError("This transaction is closed")
+
+    reg = open_registry(tmp_path / "a.db")
+    try:
+        with pytest.raises(Interrupted, match=r"interrupted after committing 1 episode\(s\)"):
+            plan_cells(reg, model_ref=model, variants=["fp32"], budget=budget, seeds=[1], n_episodes=2,
+                       progress=hook(True))
+    finally:
+        interrupt.clear()
+    assert [r.run.state for r in reg.run_summaries()] == ["pending"] and len(reg.episode_records()) == 1
+    other = open_registry(tmp_path / "b.db")
+    with pytest.raises(MbqError, match="planning failed .ResourceClosedError"):
+        plan_cells(other, model_ref=model, variants=["fp32"], budget=budget, seeds=[1], n_episodes=2,
+                   progress=hook(False))
+    assert [r.run.state for r in other.run_summaries()] == ["failed"]

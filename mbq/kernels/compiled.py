@@ -12,7 +12,7 @@
 Why opt-in (README, measured figures): on the AMD EPYC development machine (2 cores, AVX2 only)
 no mode beats eager on one CEM step's rollouts of the default model. Measured in one process with one
 thread, the other core busy: `inductor-freezing` 1.00x eager's wall time, `inductor-autotune` 1.00x
-(22-25 s to compile); `mbq bench` measures `inductor` at 0.92x. Compiling costs that time again in
+(22-25 s to compile); `mbq bench` measured `inductor` at 0.83x to 1.07x in three runs. Compiling costs that time again in
 every process that compiles (each study worker), which a study of minutes does not win back.
 Outputs are not bit-identical to eager (Inductor sums in
 another order; max difference 1.2e-6 on the default model's latents): the documented tolerance is
