@@ -172,7 +172,7 @@ def bench(
     episodes: Annotated[int | None, typer.Option("--episodes", "-n", min=1, max=1000, help="Episodes per run (default 10; 2 with --quick).")] = None,
     threads: Annotated[int, typer.Option("--threads", min=0, max=1024, help="torch threads (0: leave torch's default).")] = 0,
 ) -> None:
-    """Measure planner throughput, batching, the rollout FLOP rate (eager and, outside --quick, compiled), and per variant load time, planning
+    """Measure planner throughput, batching, the rollout FLOP rate (eager and, outside --quick, compiled) with where one thread's rollout time goes (GEMMs, attention, LayerNorm, other ops, between ops), and per variant load time, planning
     time, peak memory and disk size; then seconds per bA episode of the DINO-WM shape per kernel path,
     and the three performance targets with the machine's description (the README's "Measured
     figures" table lists them). --model dinowm measures only the DINO-WM episode."""
