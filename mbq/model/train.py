@@ -171,11 +171,11 @@ TRAIN_PRESETS: dict[str, TrainConfig] = {
     ),
     "dinowm": TrainConfig(pred_batch=32, enc_epochs=0),
     # PushT (issue 21): wall-dino's recipe on PushT. The corpus adds PushT frames at random states
-    # (not trajectories) to the generic pictures; the predictor trains on 2,000 trajectories of 50
-    # steps from `mbq data pusht`'s generator (70 % scripted pushing) for 15 epochs, then 1 epoch of
-    # the 3-step pass. Sized for about 35 minutes with one thread on the idle 2-core machine. (The
-    # first shipped version trained 3 + 0.3 epochs on 1,000 trajectories, cut to be measurable on a
-    # loaded machine: its predictor was far from converged and it planned 6 of 20 pusht_study goals.)
+    # (not trajectories) to the generic pictures; the predictor trains on 4,000 trajectories of 50
+    # steps from `mbq data pusht`'s generator (70 % scripted pushing) for 10 epochs, then 1 epoch of
+    # the 3-step pass: 38 minutes with one thread on the 2-core machine. (The first shipped version
+    # trained 3 + 0.3 epochs on 1,000 trajectories and planned 6 of 20 pusht_study goals; the second,
+    # 15 + 1 epochs on 2,000, planned 7 of 20, its predictor short of data: train loss below held-out.)
     "pusht-small": TrainConfig(
         data=PushTDataSpec(episodes=4000, length=50, seed=0),
         enc_objective="dino",
