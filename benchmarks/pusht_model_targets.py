@@ -68,6 +68,16 @@ def main() -> None:
     ap.add_argument("--encoded", action="store_true", help="also the true dynamics through the model's encoder")
     ap.add_argument("--json", default=None, help="also write the per-episode outcomes here")
     args = ap.parse_args()
+    if args.json:  # one clear line now, not a traceback after an hour of planning
+        from pathlib import Path
+
+        from mbq.commands.common import check_writable_file
+        from mbq.errors import InputError
+
+        try:
+            check_writable_file(Path(args.json), "--json")
+        except InputError as e:
+            raise SystemExit(f"error: {e}") from None
     torch.set_num_threads(args.threads)
     model = load_model(args.model)
     budget = get_budget(args.budget)

@@ -15,6 +15,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from mbq.bench.measure import BREAKDOWN_KINDS
 from mbq.errors import InputError
 
 START, END = "<!-- figures:start -->", "<!-- figures:end -->"
@@ -68,9 +69,7 @@ def figures_markdown(rec: dict[str, Any]) -> str:
     bd = rec.get("breakdown")
     if bd:
         total = sum(bd["seconds"].values())
-        order = ("gemm", "attention", "layer_norm", "other ops", "between ops")  # mbq.bench.measure.BREAKDOWN_KINDS
-        shares = ", ".join(f"{k} {bd['seconds'][k] / total:.0%}" for k in sorted(bd["seconds"], key=lambda k: (
-            order.index(k) if k in order else len(order), k)))
+        shares = ", ".join(f"{k} {bd['seconds'][k] / total:.0%}" for k in BREAKDOWN_KINDS if k in bd["seconds"])
         rows.append(("where one thread's rollout time goes (torch.profiler, self CPU time)",
                      f"{shares}; the GEMMs alone run at {bd['gemm_rate'] / rec['matmul_peak_cpu']:.0%} of the peak per "
                      f"CPU second, so with every other op free the rollouts would reach "

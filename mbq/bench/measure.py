@@ -161,6 +161,11 @@ class RolloutBreakdown:
         """The rollout's FLOP/s if everything but its GEMMs took no time: the most fusing the rest can give."""
         return self.flops / max(self.seconds["gemm"], 1e-12)
 
+    @property
+    def max_speedup(self) -> float:
+        """How much faster the rollouts would be with everything but their GEMMs free."""
+        return self.total_s / max(self.seconds["gemm"], 1e-12)
+
     def to_dict(self) -> dict:
         return {"seconds": dict(self.seconds), "gemm_flops": self.gemm_flops, "flops": self.flops,
                 "gemm_rate": self.gemm_rate, "all_free_rate": self.all_free_rate}

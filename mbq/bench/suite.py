@@ -238,7 +238,7 @@ class BenchReport:
         b = self.breakdown
         if b is None:
             return ""
-        return (f"; fusing away every op but the GEMMs would make the rollouts at most {b.total_s / b.seconds['gemm']:.2f}x "
+        return (f"; fusing away every op but the GEMMs would make the rollouts at most {b.max_speedup:.2f}x "
                 "faster (one thread, measured), and planning is more than its rollouts")
 
     @property

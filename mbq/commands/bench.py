@@ -107,7 +107,7 @@ def _render_cpu(rep) -> None:
         console.print(
             f"  where one thread's rollout time goes (torch.profiler): {shares}; the GEMMs alone "
             f"{b.gemm_rate / 1e9:.1f} GFLOP/s = {b.gemm_rate / rep.matmul_peak_cpu:.0%} of the peak per CPU second; "
-            f"with every other op free: {b.all_free_rate / rep.matmul_peak_cpu:.0%} ({b.total_s / b.seconds['gemm']:.2f}x faster)"
+            f"with every other op free: {b.all_free_rate / rep.matmul_peak_cpu:.0%} ({b.max_speedup:.2f}x faster)"
         )
     c = rep.rollout_compiled
     if c is not None:

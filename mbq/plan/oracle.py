@@ -112,13 +112,17 @@ class PushTTrueDynamicsModel:
         r = self.ANGLE_RADIUS
         return np.concatenate([s[..., 0:4], r * np.cos(s[..., 4:5]), r * np.sin(s[..., 4:5])], axis=-1)
 
-    def encode(self, images: torch.Tensor, proprio: torch.Tensor) -> Latent:
+    def _checked_states(self, images: torch.Tensor, proprio: torch.Tensor) -> np.ndarray:
+        """The (B, 7) states the planner passed as proprio; InputError unless each image is their render."""
         from mbq.env import pusht
 
         states = proprio.detach().double().cpu().numpy().reshape(-1, pusht.STATE_DIM)
-        expected = pusht.render_batch(states, self.img_size)
-        if not np.array_equal(np.asarray(images.cpu()), expected):
+        if not np.array_equal(np.asarray(images.cpu()), pusht.render_batch(states, self.img_size)):
             raise InputError("an image does not show the PushT state given with it")
+        return states
+
+    def encode(self, images: torch.Tensor, proprio: torch.Tensor) -> Latent:
+        states = self._checked_states(images, proprio)
         feats = self._features(states)
         for f, s in zip(feats, states):
             self._states[f.tobytes()] = s.copy()
@@ -171,11 +175,7 @@ class PushTEncodedDynamicsModel(PushTTrueDynamicsModel):
         return Latent(z.visual.reshape(b, t, *z.visual.shape[2:]), z.proprio.reshape(b, t, -1))
 
     def encode(self, images: torch.Tensor, proprio: torch.Tensor) -> Latent:
-        from mbq.env import pusht
-
-        states = proprio.detach().double().cpu().numpy().reshape(-1, pusht.STATE_DIM)
-        if not np.array_equal(np.asarray(images.cpu()), pusht.render_batch(states, self.img_size)):
-            raise InputError("an image does not show the PushT state given with it")
+        states = self._checked_states(images, proprio)
         z = self._encode_states(states[:, None])
         for v, s in zip(z.visual[:, -1], states):
             self._states[v.numpy().tobytes()] = s.copy()
