@@ -42,6 +42,16 @@ def test_seeded_and_scripted_pushes_move_the_block(small):
     assert st.proprio_mean.tolist() == st.state_mean[[0, 1, 5, 6]].tolist()
 
 
+def test_rendering_in_worker_processes_gives_the_same_dataset():
+    # 52 x 21 = 1,092 frames: two render blocks, so two spawned workers each render one
+    one = D.generate_dataset(52, 20, seed=5, img_size=16)
+    two = D.generate_dataset(52, 20, seed=5, img_size=16, workers=2)
+    assert two.content_hash == one.content_hash
+    np.testing.assert_array_equal(two.visual, one.visual)
+    with pytest.raises(InputError, match="workers"):
+        D.generate_dataset(2, 3, workers=0)
+
+
 def test_moved_block_detects_pose_changes():
     s = np.zeros((3, 4, 7))
     s[:, :, 2:4] = 200.0
@@ -81,7 +91,7 @@ def test_goals_are_25_steps_along_a_held_out_trajectory():
 
 def test_cli_data_pusht(tmp_path):
     out = tmp_path / "p.safetensors"
-    r = CliRunner().invoke(app, ["data", "pusht", "-n", "4", "-T", "6", "--img-size", "16", "-o", str(out)])
+    r = CliRunner().invoke(app, ["data", "pusht", "-n", "4", "-T", "6", "--img-size", "16", "--workers", "1", "-o", str(out)])
     assert r.exit_code == 0, r.output
     assert "episodes that move the block:" in r.output and out.is_file()
     assert D.load_dataset(out).n_episodes == 4

@@ -39,6 +39,13 @@ def test_list_shows_the_shipped_studies_with_their_declared_size():
     assert re.search(r"paper\W+65\W+650\W", out), out
 
 
+def test_run_help_names_every_shipped_study():
+    r, out = _invoke("study", "run", "--help")
+    assert r.exit_code == 0, r.output
+    for name in ("allocate", "demo", "paper", "pusht-demo", "pusht-paper", "rules", "strict"):
+        assert name in out, name
+
+
 def test_show_collapses_equal_configurations(tmp_path):
     study = make_tiny_study(tmp_path)
     r, out = _invoke("study", "show", str(study))

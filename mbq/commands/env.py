@@ -7,6 +7,7 @@ used here only, never by the core.
 from __future__ import annotations
 
 import json
+import os
 import time
 from pathlib import Path
 from typing import Annotated, Optional
@@ -344,6 +345,10 @@ def data_pusht(
         float,
         typer.Option("--scripted-share", min=0.0, max=1.0, help="Share of episodes from the scripted pushing policy (the rest: random actions)."),
     ] = 0.7,
+    workers: Annotated[
+        Optional[int],
+        typer.Option("--workers", min=1, help="Processes that render the frames (default: one per CPU core); the data is the same for any number."),
+    ] = None,
 ) -> None:
     """Generate PushT trajectories (random actions and a scripted policy that pushes the block) with images and statistics."""
     from mbq.env.pusht_data import generate_dataset, save_dataset
@@ -365,7 +370,10 @@ def data_pusht(
                 tasks[stage] = progress.add_task(stage, total=total)
             progress.update(tasks[stage], completed=done)
 
-        ds = generate_dataset(episodes, length, seed, img_size=img_size, scripted_share=scripted_share, progress=report)
+        ds = generate_dataset(
+            episodes, length, seed, img_size=img_size, scripted_share=scripted_share, progress=report,
+            workers=workers or os.cpu_count() or 1,
+        )
         digest = save_dataset(ds, out)
     m, st = ds.meta, ds.stats
     n_s, n_r = int(m["scripted"]), episodes - int(m["scripted"])

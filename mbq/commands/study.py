@@ -11,6 +11,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 from mbq.commands.common import DEFAULT_DB, DbOption, console
+from mbq.study.spec import list_shipped_studies  # light (tomllib, no torch): --help stays fast
 
 study_app = typer.Typer(
     name="study",
@@ -18,7 +19,9 @@ study_app = typer.Typer(
     no_args_is_help=True,
 )
 
-StudyArg = Annotated[str, typer.Argument(help="A shipped study (allocate, demo, paper, rules, strict) or a path to a study .toml file.")]
+StudyArg = Annotated[
+    str, typer.Argument(help=f"A shipped study ({', '.join(list_shipped_studies())}) or a path to a study .toml file.")
+]
 OutOpt = Annotated[
     Optional[Path],
     typer.Option("--out", "-o", file_okay=False, help="Output folder for stats, frontier and report (default ./study-NAME)."),

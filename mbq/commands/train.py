@@ -80,7 +80,8 @@ def train(
         if data is not None and data.exists():
             ds = load_dataset(data)
         else:
-            ds = generate_data(tc.data, cfg.img_size, progress)
+            # PushT frames render in one process per torch thread (the same data for any number).
+            ds = generate_data(tc.data, cfg.img_size, progress, workers=torch.get_num_threads())
             if data is not None:
                 save_dataset(ds, data)
         trajectories = training_trajectories(tc.data, cfg.img_size, base=ds)

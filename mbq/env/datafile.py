@@ -18,7 +18,7 @@ def content_hash(tensors: dict[str, np.ndarray]) -> str:
         a = np.ascontiguousarray(tensors[name])
         a = a.astype(a.dtype.newbyteorder("<"), copy=False)
         h.update(f"{name}|{a.dtype.str}|{list(a.shape)}|".encode())
-        h.update(a.tobytes())
+        h.update(memoryview(a))  # the bytes without a copy (a dataset can be gigabytes)
     return h.hexdigest()
 
 

@@ -231,6 +231,35 @@ def simulate(rng: np.random.Generator, scripted: np.ndarray, length: int) -> tup
     return states, actions
 
 
+def render_frames(
+    frames: np.ndarray, img_size: int, workers: int = 1, progress: Callable[[int, int], None] | None = None,
+) -> np.ndarray:
+    """P.render_batch over (M, 7) states in blocks of 1024 frames, in `workers` processes when > 1
+    (spawned, so no parent state such as torch's thread pools is inherited); progress(done, total)."""
+    report = progress or (lambda done, total: None)
+    total = frames.shape[0]
+    visual = np.empty((total, img_size, img_size, 3), dtype=np.uint8)
+    blocks = [(lo, min(total, lo + 1024)) for lo in range(0, total, 1024)]
+    if workers <= 1 or len(blocks) <= 1:
+        for lo, hi in blocks:
+            visual[lo:hi] = P.render_batch(frames[lo:hi], img_size)
+            report(hi, total)
+        return visual
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    done = 0
+    ctx = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=min(int(workers), len(blocks)), mp_context=ctx) as pool:
+        futures = {pool.submit(P.render_batch, frames[lo:hi], img_size): (lo, hi) for lo, hi in blocks}
+        for fut in as_completed(futures):
+            lo, hi = futures[fut]
+            visual[lo:hi] = fut.result()
+            done += hi - lo
+            report(done, total)
+    return visual
+
+
 def moved_block(states: np.ndarray) -> np.ndarray:
     """(N, T+1, 7) -> (N,) bool: the block left its start pose by > 1 px or > 0.01 rad at some step."""
     s = np.asarray(states, np.float64)
@@ -247,12 +276,16 @@ def generate_dataset(
     img_size: int = P.DEFAULT_IMG_SIZE,
     scripted_share: float = DEFAULT_SCRIPTED_SHARE,
     progress: ProgressFn | None = None,
+    workers: int = 1,
 ) -> PushTDataset:
     """Generate a PushT dataset (pure; `save_dataset` writes it).
 
     episodes N >= 1, length T >= 1 actions per episode (T + 1 frames), seed: the only randomness,
     img_size: image side, scripted_share in [0, 1]: the share of scripted-pushing episodes (the rest take
     random actions). progress(stage, done, total): stages "simulate" (steps) and "render" (frames).
+    workers: processes that render the frames (rendering is most of the time; the simulation stays in
+    this process). Rendering is a pure function of the states, so any number of workers gives the same
+    dataset, byte for byte.
     """
     for name, v, lo in (("episodes", episodes, 1), ("length", length, 1), ("seed", seed, 0)):
         if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
@@ -260,6 +293,8 @@ def generate_dataset(
     if not (isinstance(scripted_share, (int, float)) and 0.0 <= float(scripted_share) <= 1.0):
         raise InputError(f"scripted_share must be a number in [0, 1], got {scripted_share!r}")
     P._check_img_size(img_size)
+    if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1:
+        raise InputError(f"workers must be an integer >= 1, got {workers!r}")
     report = progress or (lambda stage, done, total: None)
     rng = np.random.default_rng(int(seed))
     n, t_len = int(episodes), int(length)
@@ -269,13 +304,7 @@ def generate_dataset(
     states, actions = simulate(rng, scripted, t_len)
     report("simulate", n, n)
     moved = moved_block(states)
-    frames = states.reshape(-1, P.STATE_DIM)
-    visual = np.empty((frames.shape[0], img_size, img_size, 3), dtype=np.uint8)
-    block = 1024
-    for lo in range(0, frames.shape[0], block):
-        hi = min(frames.shape[0], lo + block)
-        visual[lo:hi] = P.render_batch(frames[lo:hi], img_size)
-        report("render", hi, frames.shape[0])
+    visual = render_frames(states.reshape(-1, P.STATE_DIM), img_size, workers, lambda done, total: report("render", done, total))
     import pymunk
 
     meta = {
@@ -346,5 +375,5 @@ def draw_goal(seed: int, episode: int, goal_steps: int = GOAL_STEPS, length: int
 
 __all__ = [
     "PushTDataset", "PushTStats", "compute_stats", "draw_goal", "generate_dataset", "load_dataset",
-    "moved_block", "save_dataset", "simulate",
+    "moved_block", "render_frames", "save_dataset", "simulate",
 ]

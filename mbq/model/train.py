@@ -171,17 +171,18 @@ TRAIN_PRESETS: dict[str, TrainConfig] = {
     ),
     "dinowm": TrainConfig(pred_batch=32, enc_epochs=0),
     # PushT (issue 21): wall-dino's recipe on PushT. The corpus adds PushT frames at random states
-    # (not trajectories) to the generic pictures; the predictor trains on 4,000 trajectories of 50
-    # steps from `mbq data pusht`'s generator (70 % scripted pushing) for 10 epochs, then 1 epoch of
-    # the 3-step pass: 38 minutes with one thread on the 2-core machine. (The first shipped version
-    # trained 3 + 0.3 epochs on 1,000 trajectories and planned 6 of 20 pusht_study goals; the second,
-    # 15 + 1 epochs on 2,000, planned 7 of 20, its predictor short of data: train loss below held-out.)
+    # (not trajectories) to the generic pictures; the predictor trains on 8,000 trajectories of 50
+    # steps from `mbq data pusht`'s generator (70 % scripted pushing) for 6 epochs, then 1 epoch of
+    # the multi-step pass over the planner's horizon (5 model steps): sized for 2 threads on the 2-core
+    # machine. (Earlier shipped versions: 3 + 0.3 epochs on 1,000 trajectories; 15 + 1 on 2,000;
+    # 10 + 1 epochs of a 3-step pass on 4,000 with one thread, whose train loss was still below its
+    # held-out loss.)
     "pusht-small": TrainConfig(
-        data=PushTDataSpec(episodes=4000, length=50, seed=0),
+        data=PushTDataSpec(episodes=8000, length=50, seed=0),
         enc_objective="dino",
         corpus=CorpusSpec(size=12800, wall=0.1, shapes=0.25, textures=0.2, noise=0.15, pusht=0.3, seed=0),
         dino=DinoSpec(ema_start=0.98), enc_epochs=1.0, enc_batch=64, enc_lr=2e-3,
-        pred_epochs=10.0, pred_batch=128, dec_batch=16, tune_epochs=1.0,
+        pred_epochs=6.0, pred_batch=128, dec_batch=16, tune_epochs=1.0, tune_steps=5,
     ),
     "pusht-tiny": TrainConfig(
         data=PushTDataSpec(episodes=24, length=12, seed=0),
@@ -264,9 +265,12 @@ class TrainResult:
     wall_time_s: float
 
 
-def generate_data(spec: DataSpec | PushTDataSpec, img_size: int, progress: Progress | None = None) -> Any:
+def generate_data(
+    spec: DataSpec | PushTDataSpec, img_size: int, progress: Progress | None = None, workers: int = 1,
+) -> Any:
     """An mbq.env.data.WallDataset generated to a DataSpec (fixed layout W=32, D=30), or an
-    mbq.env.pusht_data.PushTDataset to a PushTDataSpec."""
+    mbq.env.pusht_data.PushTDataset to a PushTDataSpec (its frames rendered by `workers` processes;
+    the same data for any number)."""
     report = progress or (lambda *a: None)
     if isinstance(spec, PushTDataSpec):
         from mbq.env.pusht_data import generate_dataset as pusht_dataset
@@ -274,6 +278,7 @@ def generate_data(spec: DataSpec | PushTDataSpec, img_size: int, progress: Progr
         return pusht_dataset(
             episodes=spec.episodes, length=spec.length, seed=spec.seed, img_size=img_size,
             scripted_share=spec.scripted_share, progress=lambda stage, done, total: report("data", done, total, {}),
+            workers=workers,
         )
     from mbq.env.data import generate_dataset
 

@@ -125,7 +125,7 @@ def list_shipped_studies() -> list[str]:
 
 
 def load_study(ref: str | Path) -> StudySpec:
-    """Load a study by shipped name (`demo`, `paper`, `rules`, `strict`) or by path to a TOML file."""
+    """Load a study by shipped name (`list_shipped_studies`: `demo`, `paper`, `pusht-demo`, ...) or by path to a TOML file."""
     path = Path(ref)
     # A bare name is a shipped study unless a file of that name exists (a folder called `paper` in the
     # working directory, such as a study's own output, must not hide the shipped `paper`).
