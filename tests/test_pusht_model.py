@@ -131,7 +131,8 @@ def test_mbq_train_trains_the_pusht_preset_and_refuses_wall_data(tmp_path):
 
 
 def test_mbq_train_of_the_pusht_path_gives_the_same_weights_in_fresh_processes(tmp_path):
-    # the shipped model's command, on the tiny preset of the same code path, twice in new interpreters
+    # the shipped model's command (torch's default there: 2 threads on 2 cores), on the tiny preset of the
+    # same code path, twice in new interpreters
     import subprocess
     import sys
     from pathlib import Path
@@ -141,7 +142,7 @@ def test_mbq_train_of_the_pusht_path_gives_the_same_weights_in_fresh_processes(t
     for k in range(2):
         out = tmp_path / f"run{k}"
         subprocess.run(
-            [sys.executable, "-m", "mbq", "train", "--preset", "pusht-tiny", "--seed", "0", "--threads", "1",
+            [sys.executable, "-m", "mbq", "train", "--preset", "pusht-tiny", "--seed", "0", "--threads", "2",
              "--epochs", "1", "--out", str(out)], cwd=root, check=True, capture_output=True, text=True,
         )
         hashes.append(read_metadata(out)["weight_hash"])
