@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 from pathlib import Path
 
@@ -51,7 +52,7 @@ def main() -> None:
     sizes = {m.config.img_size for _, m in models}
     if len(sizes) != 1 or any(m.config.task != "pusht" for _, m in models):
         ap.error("every model must be a PushT model with the same image size")
-    ds = generate_dataset(args.episodes, args.steps * 5, args.seed, img_size=sizes.pop(), workers=2)
+    ds = generate_dataset(args.episodes, args.steps * 5, args.seed, img_size=sizes.pop(), workers=os.cpu_count() or 1)
     data = Trajectories.from_pusht_dataset(ds)
     print(f"{args.episodes} fresh trajectories of {args.steps * 5} steps (seed {args.seed}), drawn in {time.perf_counter() - t0:.0f} s")
     out = {"episodes": args.episodes, "seed": args.seed, "dataset_hash": ds.content_hash, "models": {}}

@@ -214,6 +214,19 @@ def test_every_figure_keeps_its_text_on_the_canvas_and_apart(data):
     assert built == 8
 
 
+def test_one_budget_figures_keep_their_legends_on_the_narrow_canvas(data):
+    """With one budget a figure is one panel wide; a legend laid out in one row ran off both edges."""
+    from mbq.report.labels import text_problems
+
+    one = [p for p in data.points if p.budget == "bA"]
+    for fn in (F.bit_ladder_figure, F.frontier_figure, F.allocation_map_figure):
+        fig = fn(one)
+        assert text_problems(fig) == [], fn.__name__
+        import matplotlib.pyplot as plt
+
+        plt.close(fig)
+
+
 def test_text_problems_sees_clipped_and_overlapping_text():
     import matplotlib.pyplot as plt
 

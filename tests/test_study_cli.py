@@ -43,7 +43,8 @@ def test_run_help_names_every_shipped_study():
     r, out = _invoke("study", "run", "--help")
     assert r.exit_code == 0, r.output
     for name in ("allocate", "demo", "paper", "pusht-demo", "pusht-paper", "rules", "strict"):
-        assert name in out, name
+        # a whole name, not part of another ("demo" inside "pusht-demo")
+        assert re.search(rf"(?<![\w-]){re.escape(name)}(?![\w-])", out), name
 
 
 def test_show_collapses_equal_configurations(tmp_path):

@@ -36,7 +36,7 @@ def train(
         Optional[float], typer.Option("--epochs", min=0.01, help="Predictor epochs of the one-step pass (default: the preset's; a preset's multi-step pass follows).")
     ] = None,
     threads: Annotated[
-        Optional[int], typer.Option("--threads", min=1, help="torch CPU threads (default: torch's choice).")
+        Optional[int], typer.Option("--threads", min=1, help="torch CPU threads (default: torch's choice); generated PushT frames render in as many processes.")
     ] = None,
 ) -> None:
     """Train a world model: self-supervised encoder, then predictor and decoder on frozen latents."""

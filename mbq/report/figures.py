@@ -65,6 +65,18 @@ def _panels(n: int, axes, width_per: float = 3.4, height: float = 2.9, sharey: b
     return fig, list(ax[0])
 
 
+def _fit_width(fig, make, ncol: int):
+    """The legend `make(ncol)` draws, remade with fewer columns until it is no wider than `fig` (a
+    one-panel figure is narrow). Measured with the figure's renderer, so the fonts' real widths count."""
+    renderer = fig.canvas.get_renderer()
+    while True:
+        legend = make(ncol)
+        if ncol <= 1 or legend.get_window_extent(renderer).width <= fig.bbox.width:
+            return legend
+        legend.remove()
+        ncol -= 1
+
+
 def _family_legend(ax, families: Sequence[str], *, pareto: bool = False, loc="lower right", hollow=False, **kw):
     handles = [
         Line2D([], [], linestyle="none", marker=palette.family_style(f).marker, color=palette.family_style(f).color,
@@ -75,7 +87,9 @@ def _family_legend(ax, families: Sequence[str], *, pareto: bool = False, loc="lo
     if pareto:
         handles.append(Line2D([], [], linestyle="--", marker="o", color="#222222", markerfacecolor="none",
                               markersize=9, lw=0.8, label="Pareto frontier"))
-    return ax.legend(handles=handles, loc=loc, frameon=False, **kw)
+    fig = ax if isinstance(ax, Figure) else ax.figure
+    ncol = kw.pop("ncol", 1)
+    return _fit_width(fig, lambda n: ax.legend(handles=handles, loc=loc, frameon=False, ncol=n, **kw), ncol)
 
 
 def _errorbar(ax: Axes, x, y, lo, hi, *, color, marker, size=5.0, gid=None, **kw):
@@ -283,7 +297,8 @@ def retention_figure(points: Sequence[FrontierPoint], ax: Axes | None = None, *,
         ax.set_xlabel("encoder blocks kept at full precision (%)")
         _success_axis(ax)
         ax.set_title(n_text(ladder), fontsize=6.5, color="#444444")
-        fig.legend(handles=handles, frameon=False, loc="outside lower center", ncol=min(3, len(handles)))
+        _fit_width(fig, lambda n: fig.legend(handles=handles, frameon=False, loc="outside lower center", ncol=n),
+                   min(3, len(handles)))
     return fig
 
 
@@ -325,7 +340,7 @@ def bit_ladder_figure(points: Sequence[FrontierPoint], axes=None, *, interval: s
                           label=palette.family_style(f).label, markersize=5) for f in ("uniform", "mixed")]
         if any(full.values()):
             handles.append(Line2D([], [], color="#000000", ls="--", label="full precision (band: CI)"))
-        fig.legend(handles=handles, frameon=False, loc="outside lower center", ncol=len(handles))
+        _fit_width(fig, lambda n: fig.legend(handles=handles, frameon=False, loc="outside lower center", ncol=n), len(handles))
     return fig
 
 
@@ -394,8 +409,8 @@ def allocation_map_figure(points: Sequence[FrontierPoint], axes=None) -> Figure:
                    for s in size_ticks(smax)]
         handles.append(Line2D([], [], ls="none", marker="o", markersize=9, markerfacecolor="none",
                               markeredgecolor="#111111", label="Pareto (ring)"))
-        fig.legend(handles=handles, frameon=False, loc="outside lower center", ncol=len(handles), fontsize=7.5,
-                   columnspacing=1.6)
+        _fit_width(fig, lambda n: fig.legend(handles=handles, frameon=False, loc="outside lower center", ncol=n,
+                                             fontsize=7.5, columnspacing=1.6), len(handles))
     return fig
 
 
@@ -476,7 +491,8 @@ def difficulty_figure(bins: Sequence[Any], families: dict[str, str] | None = Non
                 if l not in labels:
                     handles.append(h)
                     labels.append(l)
-        fig.legend(handles, labels, loc="outside lower center", ncol=min(len(labels), 5), frameon=False)
+        _fit_width(fig, lambda n: fig.legend(handles, labels, loc="outside lower center", ncol=n, frameon=False),
+                   min(len(labels), 5))
     return fig
 
 
