@@ -52,6 +52,27 @@ def test_rendering_in_worker_processes_gives_the_same_dataset():
         D.generate_dataset(2, 3, workers=0)
 
 
+def test_bursts_of_random_actions_replace_pushes_only_when_asked_for():
+    def scripted_steps(ds):
+        norms = np.linalg.norm(ds.actions.astype(np.float64), axis=-1)
+        return norms[ds.scripted.astype(bool)]
+
+    # scripted steps are capped at 25 px plus 3 px of noise; random ones (N(0, 20 px) per axis) are not
+    pushes = D.generate_dataset(40, 30, seed=6, img_size=16, scripted_share=1.0)
+    bursts = D.generate_dataset(40, 30, seed=6, img_size=16, scripted_share=1.0, burst_share=1.0)
+    assert scripted_steps(pushes).max() < 0.42 and "burst_share" not in pushes.meta
+    assert (scripted_steps(bursts) > 0.45).mean() > 0.01 and bursts.meta["burst_share"] == "1.0"
+    # a burst starts at a contact point, so it still moves the block in most episodes
+    assert bursts.moved.mean() > 0.5
+    # b = 0 draws nothing extra: the data of earlier versions, byte for byte
+    assert D.generate_dataset(12, 20, seed=3, img_size=16, scripted_share=0.5, burst_share=0.0).content_hash == (
+        D.generate_dataset(12, 20, seed=3, img_size=16, scripted_share=0.5).content_hash
+    )
+    for bad in (-0.1, 1.5, True):
+        with pytest.raises(InputError, match="burst_share"):
+            D.generate_dataset(2, 3, burst_share=bad)
+
+
 def test_moved_block_detects_pose_changes():
     s = np.zeros((3, 4, 7))
     s[:, :, 2:4] = 200.0
@@ -86,6 +107,7 @@ def test_goals_are_25_steps_along_a_held_out_trajectory():
     assert states[0, g["offset"]].tolist() == g["start"].astype(np.float32).tolist()
     replay = P.rollout_batch(g["start"][None], actions[:, g["offset"] : g["offset"] + 25].astype(np.float64))
     assert replay[0, -1].tolist() == g["goal"].astype(np.float32).tolist()
+    np.testing.assert_array_equal(g["actions"], actions[0, g["offset"] : g["offset"] + 25])
     P.check_states(np.stack([g["start"], g["goal"]]))
 
 
@@ -97,6 +119,11 @@ def test_cli_data_pusht(tmp_path):
     assert D.load_dataset(out).n_episodes == 4
     bad = CliRunner().invoke(app, ["data", "pusht", "--scripted-share", "1.5"])
     assert bad.exit_code != 0
+    burst = tmp_path / "b.safetensors"
+    r = CliRunner().invoke(app, ["data", "pusht", "-n", "4", "-T", "6", "--img-size", "16", "--workers", "1",
+                                 "--burst-share", "0.5", "-o", str(burst)])
+    assert r.exit_code == 0, r.output
+    assert D.load_dataset(burst).meta["burst_share"] == "0.5"
 
 
 def test_cli_env_render_pusht(tmp_path):

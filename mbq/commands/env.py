@@ -349,6 +349,14 @@ def data_pusht(
         Optional[int],
         typer.Option("--workers", min=1, help="Processes that render the frames (default: one per CPU core); the data is the same for any number."),
     ] = None,
+    burst_share: Annotated[
+        float,
+        typer.Option(
+            "--burst-share", min=0.0, max=1.0,
+            help="Share of the scripted policy's contacts followed by a burst of random actions instead of a push "
+            "(glancing contacts like the planner's samples; the pusht-small preset's data uses 0.5).",
+        ),
+    ] = 0.0,
 ) -> None:
     """Generate PushT trajectories (random actions and a scripted policy that pushes the block) with images and statistics."""
     from mbq.env.pusht_data import generate_dataset, save_dataset
@@ -372,7 +380,7 @@ def data_pusht(
 
         ds = generate_dataset(
             episodes, length, seed, img_size=img_size, scripted_share=scripted_share, progress=report,
-            workers=workers or os.cpu_count() or 1,
+            workers=workers or os.cpu_count() or 1, burst_share=burst_share,
         )
         digest = save_dataset(ds, out)
     m, st = ds.meta, ds.stats

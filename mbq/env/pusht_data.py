@@ -10,6 +10,11 @@ its own trajectories in the faithful world (mbq.env.pusht), from two policies, m
   along the inward normal towards 25 px inside the point for 3..9 steps, re-reading the point from the
   block's current pose every step; then pick another point. A step's offset is capped at 25 px, Gaussian
   noise of sd 0.03 (3 px) is added, and an approach that takes over 20 steps gives up and picks anew.
+  With ``burst_share`` b > 0, each arrival at a contact point is followed, with probability b, by a
+  burst of random actions (the random policy's, for as many steps as the push would take) instead of
+  the push: glancing and sliding contacts of the kind the planner's sampled action sequences make
+  near the block, which deliberate pushes along a normal never show. b = 0 (the default) draws
+  nothing extra, so its data is the data of earlier versions, byte for byte.
 
 Start states are drawn in the original's reset ranges (agent x, y in 50..449, block x, y in 100..399,
 angle 2 pi N(0, 1) - pi, velocities 0) from the same numpy Generator. An episode "moves the block" when
@@ -172,10 +177,11 @@ def _pick_contacts(rng: np.random.Generator, n: int) -> tuple[np.ndarray, np.nda
 class _Pusher:
     """The scripted pushing policy for N episodes (see the module docstring)."""
 
-    def __init__(self, rng: np.random.Generator, n: int):
-        self.rng, self.n = rng, n
+    def __init__(self, rng: np.random.Generator, n: int, burst_share: float = 0.0):
+        self.rng, self.n, self.burst_share = rng, n, float(burst_share)
         self.point, self.normal = _pick_contacts(rng, n)
         self.phase = np.zeros(n, dtype=np.int8)  # 0: approach, 1: push
+        self.burst = np.zeros(n, dtype=bool)  # this contact's push is a burst of random actions
         self.left = np.zeros(n, dtype=np.int64)
         self.age = np.zeros(n, dtype=np.int64)
 
@@ -188,11 +194,16 @@ class _Pusher:
         arrived = (self.phase == 0) & (np.linalg.norm(p - approach, axis=1) < 6.0)
         self.left = np.where(arrived, self.rng.integers(*PUSH_STEPS, size=self.n), self.left)
         self.phase = np.where(arrived, 1, self.phase)
+        if self.burst_share > 0.0:  # drawn only when asked for: b = 0 keeps the earlier streams
+            self.burst = np.where(arrived, self.rng.uniform(size=self.n) < self.burst_share, self.burst)
         target = np.where((self.phase == 1)[:, None], c_w - n_w * PUSH_DEPTH, approach)
         offset = (np.clip(target, TARGET_LO, TARGET_HI) - p) / P.ACTION_SCALE
         norm = np.linalg.norm(offset, axis=1, keepdims=True)
         offset = offset * np.minimum(1.0, MAX_OFFSET / np.maximum(norm, 1e-12))
         offset = offset + self.rng.normal(0.0, POLICY_NOISE, size=offset.shape)
+        if self.burst_share > 0.0:
+            bursting = ((self.phase == 1) & self.burst)[:, None]
+            offset = np.where(bursting, _random_actions(self.rng, states), offset)
         self.left = np.where(self.phase == 1, self.left - 1, self.left)
         self.age = np.where(self.phase == 0, self.age + 1, 0)
         redo = ((self.phase == 1) & (self.left <= 0)) | ((self.phase == 0) & (self.age > APPROACH_TIMEOUT))
@@ -213,13 +224,16 @@ def _draw_starts(rng: np.random.Generator, n: int) -> np.ndarray:
     return np.stack([P._draw_state_rng(rng) for _ in range(n)])
 
 
-def simulate(rng: np.random.Generator, scripted: np.ndarray, length: int) -> tuple[np.ndarray, np.ndarray]:
-    """Trajectories of N episodes (scripted (N,) bool picks the policy): states float32 (N, T+1, 7) and
-    the float32 actions (N, T, 2) that produced them; all draws from `rng`."""
+def simulate(
+    rng: np.random.Generator, scripted: np.ndarray, length: int, burst_share: float = 0.0,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Trajectories of N episodes (scripted (N,) bool picks the policy; burst_share: see the module
+    docstring): states float32 (N, T+1, 7) and the float32 actions (N, T, 2) that produced them; all
+    draws from `rng`."""
     n = scripted.shape[0]
     starts = _draw_starts(rng, n)
     worlds = P.PushTWorlds(starts)
-    pusher = _Pusher(rng, n)
+    pusher = _Pusher(rng, n, burst_share)
     states = np.empty((n, length + 1, P.STATE_DIM), dtype=np.float32)
     actions = np.empty((n, length, 2), dtype=np.float32)
     states[:, 0] = worlds.states
@@ -277,12 +291,14 @@ def generate_dataset(
     scripted_share: float = DEFAULT_SCRIPTED_SHARE,
     progress: ProgressFn | None = None,
     workers: int = 1,
+    burst_share: float = 0.0,
 ) -> PushTDataset:
     """Generate a PushT dataset (pure; `save_dataset` writes it).
 
     episodes N >= 1, length T >= 1 actions per episode (T + 1 frames), seed: the only randomness,
     img_size: image side, scripted_share in [0, 1]: the share of scripted-pushing episodes (the rest take
-    random actions). progress(stage, done, total): stages "simulate" (steps) and "render" (frames).
+    random actions), burst_share in [0, 1]: the share of the scripted policy's contacts followed by a
+    burst of random actions instead of a push (module docstring). progress(stage, done, total): stages "simulate" (steps) and "render" (frames).
     workers: processes that render the frames (rendering is most of the time; the simulation stays in
     this process). Rendering is a pure function of the states, so any number of workers gives the same
     dataset, byte for byte.
@@ -292,6 +308,8 @@ def generate_dataset(
             raise InputError(f"{name} must be an integer >= {lo}, got {v!r}")
     if not (isinstance(scripted_share, (int, float)) and 0.0 <= float(scripted_share) <= 1.0):
         raise InputError(f"scripted_share must be a number in [0, 1], got {scripted_share!r}")
+    if isinstance(burst_share, bool) or not (isinstance(burst_share, (int, float)) and 0.0 <= float(burst_share) <= 1.0):
+        raise InputError(f"burst_share must be a number in [0, 1], got {burst_share!r}")
     P._check_img_size(img_size)
     if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1:
         raise InputError(f"workers must be an integer >= 1, got {workers!r}")
@@ -301,7 +319,7 @@ def generate_dataset(
     scripted = np.zeros(n, dtype=bool)
     scripted[rng.permutation(n)[: int(round(float(scripted_share) * n))]] = True
     report("simulate", 0, n)
-    states, actions = simulate(rng, scripted, t_len)
+    states, actions = simulate(rng, scripted, t_len, float(burst_share))
     report("simulate", n, n)
     moved = moved_block(states)
     visual = render_frames(states.reshape(-1, P.STATE_DIM), img_size, workers, lambda done, total: report("render", done, total))
@@ -317,6 +335,7 @@ def generate_dataset(
         "seed": str(int(seed)),
         "img_size": str(img_size),
         "scripted_share": repr(float(scripted_share)),
+        **({"burst_share": repr(float(burst_share))} if burst_share else {}),
         "scripted": str(int(scripted.sum())),
         "moved": str(int(moved.sum())),
         "moved_scripted": str(int((moved & scripted).sum())),
@@ -352,7 +371,8 @@ def draw_goal(seed: int, episode: int, goal_steps: int = GOAL_STEPS, length: int
     """Start and goal states of paired episode (seed, episode), the original's dset way (module docstring).
 
     Returns {"start": (7,) float64, "goal": (7,) float64, "offset": int, "moved": bool (the replay moved
-    the block)}. The start is the held-out trajectory's stored state (planning applies it, one substep).
+    the block), "actions": (goal_steps, 2) float64, the replayed actions (env units) that lead from start
+    to goal}. The start is the held-out trajectory's stored state (planning applies it, one substep).
     """
     if seed < 0 or episode < 0:
         raise InputError(f"seeds and episodes must be >= 0 (got seed {seed}, episode {episode})")
@@ -369,7 +389,10 @@ def draw_goal(seed: int, episode: int, goal_steps: int = GOAL_STEPS, length: int
             P.check_states(np.stack([start, goal]))
         except InputError:
             continue
-        return {"start": start, "goal": goal, "offset": offset, "moved": bool(moved_block(replay)[0])}
+        return {
+            "start": start, "goal": goal, "offset": offset, "moved": bool(moved_block(replay)[0]),
+            "actions": actions[0, offset : offset + goal_steps].astype(np.float64),
+        }
     raise InputError(f"no valid PushT goal for seed {seed}, episode {episode} in {_GOAL_TRIES} draws")
 
 

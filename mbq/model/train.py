@@ -98,6 +98,7 @@ class PushTDataSpec:
     length: int = 50  # env steps (actions) per trajectory
     seed: int = 0
     scripted_share: float = 0.7
+    burst_share: float = 0.0  # scripted contacts followed by random actions instead of a push
 
     @property
     def task(self) -> str:
@@ -278,7 +279,7 @@ def generate_data(
         return pusht_dataset(
             episodes=spec.episodes, length=spec.length, seed=spec.seed, img_size=img_size,
             scripted_share=spec.scripted_share, progress=lambda stage, done, total: report("data", done, total, {}),
-            workers=workers,
+            workers=workers, burst_share=spec.burst_share,
         )
     from mbq.env.data import generate_dataset
 

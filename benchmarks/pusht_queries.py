@@ -1,0 +1,143 @@
+"""PushT world models on the planner's own questions (issue 21's model choice, beside pusht_heldout.py).
+
+    .venv/bin/python benchmarks/pusht_queries.py MODEL [MODEL ...] [--seed 2] [--episodes 40]
+        [--samples 300] [--topk 30] [--near-std 0.5] [--budget pusht] [--threads N] [--json out.json]
+
+Each MODEL is 'pusht' (the shipped PushT model) or a checkpoint folder. Episodes are drawn as `mbq goals
+--env pusht` draws them (a goal 25 env steps along a held-out scripted trajectory), from a seed other
+than the evaluation's (seed 1), and every model costs two sets of candidate plans the way CEM does
+(last-frame objective, the budget's alpha) beside the true dynamics seen through that model's own
+encoder (mbq.plan.oracle.PushTEncodedDynamicsModel; mbq.plan.agreement.rank_agreement):
+
+- ``cem0``: CEM's first step, N(0, var_scale^2) in the model's normalised action space;
+- ``near``: around the goal trajectory's own actions (a plan known to reach the goal), N(a*, near_std^2):
+  the region later CEM steps search.
+
+Per set it prints the mean Spearman correlation of the model's cost with the encoded true cost, the
+share of the true top-k the model's top-k holds, and what the model's picks do in the real world: the
+share of its top-k (and of its single best) that succeed by the task's rule, beside the encoded truth's
+top-k and all candidates. The noise is drawn once from --seed, so every model sees the same normalised
+candidates (each mapped through its own action statistics, as CEM's are). Figures only: nothing is asserted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from mbq.commands.common import check_writable_file
+from mbq.env import pusht as P
+from mbq.env.pusht_data import draw_goal
+from mbq.errors import InputError
+from mbq.model import load_model
+from mbq.plan import get_budget
+from mbq.plan.agreement import rank_agreement
+from mbq.plan.oracle import PushTEncodedDynamicsModel
+
+
+def _encode_both(model, enc, states: np.ndarray):
+    images = torch.from_numpy(P.render_batch(states, model.img_size))
+    with torch.no_grad():
+        z = model.encode(images, torch.from_numpy(P.proprio(states)).float())
+    return z, enc.encode(images, torch.from_numpy(states))
+
+
+def _true_outcomes(model, starts, goals, cand) -> tuple[np.ndarray, np.ndarray]:
+    """(E, S) success and state distance of every candidate executed in the real world."""
+    e, s = cand.shape[:2]
+    raw = model.denormalize_actions(cand.reshape(e * s, *cand.shape[2:]).double()).numpy()
+    final = P.rollout_batch(np.repeat(starts, s, axis=0), raw)[:, -1]
+    g = np.repeat(goals, s, axis=0)
+    return P.is_success(final, g).reshape(e, s), P.state_dist(final, g).reshape(e, s)
+
+
+def evaluate(model, goals: list[dict], noise: torch.Tensor, budget, near_std: float, topk: int) -> dict:
+    starts = np.stack([g["start"] for g in goals])
+    ends = np.stack([g["goal"] for g in goals])
+    enc = PushTEncodedDynamicsModel(model)
+    z0, r0 = _encode_both(model, enc, starts)
+    zg, rg = _encode_both(model, enc, ends)
+    h = budget.goal_H
+    a_star = model.normalize_actions(torch.from_numpy(np.stack([g["actions"] for g in goals])).float())
+    sets = {
+        "cem0": torch.cat([torch.zeros_like(noise[:, :1]), budget.var_scale * noise[:, 1:]], dim=1),
+        "near": a_star[:, None] + torch.cat([torch.zeros_like(noise[:, :1]), near_std * noise[:, 1:]], dim=1),
+    }
+    out = {}
+    for name, cand in sets.items():
+        assert cand.shape[2] == h
+        ag = rank_agreement(model, z0, zg, enc, r0, rg, cand, budget.alpha, topk)
+        ok, dist = _true_outcomes(model, starts, ends, cand)
+        pick = lambda idx: np.take_along_axis(ok, idx, axis=1)  # noqa: E731
+        out[name] = {
+            "rho": float(np.nanmean(ag.rho)),
+            "topk_overlap": float(ag.topk_overlap.mean()),
+            "success_model_topk": float(pick(ag.model_topk).mean()),
+            "success_model_best": float(pick(ag.model_topk[:, :1]).mean()),
+            "success_encoded_topk": float(pick(ag.ref_topk).mean()),
+            "success_encoded_best": float(pick(ag.ref_topk[:, :1]).mean()),
+            "success_all": float(ok.mean()),
+            "dist_model_topk": float(np.take_along_axis(dist, ag.model_topk, axis=1).mean()),
+            "dist_encoded_topk": float(np.take_along_axis(dist, ag.ref_topk, axis=1).mean()),
+        }
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("models", nargs="+", help="'pusht' or checkpoint folders")
+    ap.add_argument("--seed", type=int, default=2, help="goal seed (the planning targets use seed 1)")
+    ap.add_argument("--episodes", type=int, default=40)
+    ap.add_argument("--samples", type=int, default=300)
+    ap.add_argument("--topk", type=int, default=30)
+    ap.add_argument("--near-std", type=float, default=0.5)
+    ap.add_argument("--budget", default="pusht")
+    ap.add_argument("--threads", type=int, default=None)
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args()
+    try:
+        if args.episodes < 1 or args.samples < 2 or not 1 <= args.topk <= args.samples or args.near_std <= 0:
+            raise InputError("need --episodes >= 1, --samples >= 2, 1 <= --topk <= --samples and --near-std > 0")
+        if args.json:
+            check_writable_file(Path(args.json), "--json")
+        budget = get_budget(args.budget)
+        models = [(ref, load_model(ref)) for ref in args.models]
+        if any(m.config.task != "pusht" for _, m in models):
+            raise InputError("every model must be a PushT model")
+    except InputError as e:
+        raise SystemExit(f"error: {e}") from None
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    goals = [draw_goal(args.seed, e) for e in range(args.episodes)]
+    a_dim = models[0][1].frameskip * models[0][1].action_dim
+    gen = torch.Generator().manual_seed(args.seed)
+    noise = torch.randn((args.episodes, args.samples, budget.goal_H, a_dim), generator=gen)
+    print(f"{args.episodes} episodes of seed {args.seed}, {args.samples} candidates each, top {args.topk}, budget {budget.name}")
+    result = {"seed": args.seed, "episodes": args.episodes, "samples": args.samples, "topk": args.topk,
+              "near_std": args.near_std, "budget": budget.name, "models": {}}
+    head = "set   rho    top-k overlap  success: model top-k  model best  encoded top-k  encoded best  all   dist: model  encoded"
+    for ref, model in models:
+        t0 = time.perf_counter()
+        r = evaluate(model, goals, noise, budget, args.near_std, args.topk)
+        wh = model.info.get("weight_hash", "")
+        result["models"][ref] = {"weight_hash": wh, **r}
+        print(f"\n{ref} ({wh[:12]}), {time.perf_counter() - t0:.0f} s\n{head}")
+        for name, m in r.items():
+            print(
+                f"{name:<5} {m['rho']:>5.3f}  {m['topk_overlap']:>13.3f}  {m['success_model_topk']:>21.3f}  "
+                f"{m['success_model_best']:>10.3f}  {m['success_encoded_topk']:>13.3f}  {m['success_encoded_best']:>12.3f}  "
+                f"{m['success_all']:>4.3f}  {m['dist_model_topk']:>11.1f}  {m['dist_encoded_topk']:>7.1f}"
+            )
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(result, f, indent=1)
+        print(f"\nwrote {args.json}")
+
+
+if __name__ == "__main__":
+    main()
