@@ -6,8 +6,8 @@
 Each MODEL is 'pusht' (the shipped PushT model) or a checkpoint folder. Episodes are drawn as `mbq goals
 --env pusht` draws them (a goal 25 env steps along a held-out scripted trajectory), from a seed other
 than the evaluation's (seed 1), and every model costs two sets of candidate plans the way CEM does
-(last-frame objective, the budget's alpha) beside the true dynamics seen through that model's own
-encoder (mbq.plan.oracle.PushTEncodedDynamicsModel; mbq.plan.agreement.rank_agreement):
+(last-frame objective, the budget's alpha) beside their true futures (pymunk, replayed from the
+start) rendered and encoded by that model's own encoder (mbq.plan.agreement):
 
 - ``cem0``: CEM's first step, N(0, var_scale^2) in the model's normalised action space;
 - ``near``: around the goal trajectory's own actions (a plan known to reach the goal), N(a*, near_std^2):
@@ -36,43 +36,45 @@ from mbq.env.pusht_data import draw_goal
 from mbq.errors import InputError
 from mbq.model import load_model
 from mbq.plan import get_budget
-from mbq.plan.agreement import rank_agreement
-from mbq.plan.oracle import PushTEncodedDynamicsModel
+from mbq.plan.agreement import candidate_costs, rank_agreement
+from mbq.plan.cem import last_frame_cost
+from mbq.plan.protocol import Latent
 
 
-def _encode_both(model, enc, states: np.ndarray):
-    images = torch.from_numpy(P.render_batch(states, model.img_size))
-    with torch.no_grad():
-        z = model.encode(images, torch.from_numpy(P.proprio(states)).float())
-    return z, enc.encode(images, torch.from_numpy(states))
-
-
-def _true_outcomes(model, starts, goals, cand) -> tuple[np.ndarray, np.ndarray]:
-    """(E, S) success and state distance of every candidate executed in the real world."""
-    e, s = cand.shape[:2]
-    raw = model.denormalize_actions(cand.reshape(e * s, *cand.shape[2:]).double()).numpy()
-    final = P.rollout_batch(np.repeat(starts, s, axis=0), raw)[:, -1]
-    g = np.repeat(goals, s, axis=0)
-    return P.is_success(final, g).reshape(e, s), P.state_dist(final, g).reshape(e, s)
+def _encode(model, states: np.ndarray):
+    """The model's Latent (T = 1) of the renders of (B, 7) states, in blocks of 4,096 frames."""
+    parts = []
+    for lo in range(0, states.shape[0], 4096):
+        st = states[lo : lo + 4096]
+        with torch.no_grad():
+            parts.append(model.encode(torch.from_numpy(P.render_batch(st, model.img_size)), torch.from_numpy(P.proprio(st)).float()))
+    return Latent(torch.cat([z.visual for z in parts]), torch.cat([z.proprio for z in parts]))
 
 
 def evaluate(model, goals: list[dict], noise: torch.Tensor, budget, near_std: float, topk: int) -> dict:
+    """Both candidate sets, costed by the model and by their true futures through its encoder."""
     starts = np.stack([g["start"] for g in goals])
     ends = np.stack([g["goal"] for g in goals])
-    enc = PushTEncodedDynamicsModel(model)
-    z0, r0 = _encode_both(model, enc, starts)
-    zg, rg = _encode_both(model, enc, ends)
-    h = budget.goal_H
+    z0, zg = _encode(model, starts), _encode(model, ends)
     a_star = model.normalize_actions(torch.from_numpy(np.stack([g["actions"] for g in goals])).float())
+    zero = torch.zeros_like(noise[:, :1])
     sets = {
-        "cem0": torch.cat([torch.zeros_like(noise[:, :1]), budget.var_scale * noise[:, 1:]], dim=1),
-        "near": a_star[:, None] + torch.cat([torch.zeros_like(noise[:, :1]), near_std * noise[:, 1:]], dim=1),
+        "cem0": torch.cat([zero, budget.var_scale * noise[:, 1:]], dim=1),
+        "near": a_star[:, None] + torch.cat([zero, near_std * noise[:, 1:]], dim=1),
     }
     out = {}
     for name, cand in sets.items():
-        assert cand.shape[2] == h
-        ag = rank_agreement(model, z0, zg, enc, r0, rg, cand, budget.alpha, topk)
-        ok, dist = _true_outcomes(model, starts, ends, cand)
+        e, s = cand.shape[:2]
+        model_cost = candidate_costs(model, z0, zg, cand, budget.alpha)
+        # the true futures (the original's replay from each start), encoded at their last frame only:
+        # the last-frame objective reads nothing else
+        raw = model.denormalize_actions(cand.reshape(e * s, *cand.shape[2:]).double()).numpy()
+        final = P.rollout_batch(np.repeat(starts, s, axis=0), raw)[:, -1]
+        zf = _encode(model, final)
+        true_cost = last_frame_cost(zf, zg, budget.alpha, s).double().numpy()
+        ag = rank_agreement(model_cost, true_cost, topk)
+        g = np.repeat(ends, s, axis=0)
+        ok, dist = P.is_success(final, g).reshape(e, s), P.state_dist(final, g).reshape(e, s)
         pick = lambda idx: np.take_along_axis(ok, idx, axis=1)  # noqa: E731
         out[name] = {
             "rho": float(np.nanmean(ag.rho)),

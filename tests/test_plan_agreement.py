@@ -9,7 +9,7 @@ import torch
 from mbq.env import rollout_batch
 from mbq.errors import InputError
 from mbq.model import build_model
-from mbq.plan.agreement import rank_agreement
+from mbq.plan.agreement import candidate_costs, rank_agreement
 from mbq.plan.oracle import TrueDynamicsModel
 
 REF = build_model("tiny", seed=0)
@@ -28,7 +28,8 @@ def test_a_model_agrees_with_itself_and_its_costs_are_the_planners_objective():
     m = TrueDynamicsModel(REF)
     starts, goals = np.array([[10.0, 20.0], [20.0, 40.0]]), np.array([[20.0, 25.0], [8.0, 30.0]])
     cand = _candidates(2, 40)
-    ag = rank_agreement(m, _latent(m, starts), _latent(m, goals), m, _latent(m, starts), _latent(m, goals), cand, 1.0, 5)
+    cost = candidate_costs(m, _latent(m, starts), _latent(m, goals), cand, 1.0)
+    ag = rank_agreement(cost, cost.copy(), 5)
     np.testing.assert_array_equal(ag.rho, [1.0, 1.0])
     np.testing.assert_array_equal(ag.topk_overlap, [1.0, 1.0])
     np.testing.assert_array_equal(ag.model_topk, ag.ref_topk)
@@ -42,20 +43,25 @@ def test_a_model_agrees_with_itself_and_its_costs_are_the_planners_objective():
 def test_goals_on_opposite_sides_give_reversed_rankings():
     # start in the left room; the model's goal lies left of it, the reference's right of it
     m = TrueDynamicsModel(REF)
-    start = _latent(m, [[16.0, 30.0]])
-    ag = rank_agreement(m, start, _latent(m, [[4.0, 30.0]]), m, start, _latent(m, [[28.0, 30.0]]), _candidates(1, 200), 1.0, 20)
+    start, cand = _latent(m, [[16.0, 30.0]]), _candidates(1, 200)
+    left = candidate_costs(m, start, _latent(m, [[4.0, 30.0]]), cand, 1.0)
+    ag = rank_agreement(left, candidate_costs(m, start, _latent(m, [[28.0, 30.0]]), cand, 1.0), 20)
     assert ag.rho[0] < -0.5 and ag.topk_overlap[0] <= 0.1
+    # a constant row has no ranking: nan, not a number that looks like agreement
+    assert np.isnan(rank_agreement(np.ones((1, 5)), np.arange(5.0)[None], 2).rho[0])
 
 
 def test_bad_shapes_are_one_clear_error():
     m = TrueDynamicsModel(REF)
     z = _latent(m, [[16.0, 30.0]])
     with pytest.raises(InputError, match="topk"):
-        rank_agreement(m, z, z, m, z, z, _candidates(1, 10), 1.0, 11)
+        rank_agreement(np.zeros((1, 10)), np.zeros((1, 10)), 11)
+    with pytest.raises(InputError, match="one shape"):
+        rank_agreement(np.zeros((1, 10)), np.zeros((2, 10)), 3)
     with pytest.raises(InputError, match="episodes"):
-        rank_agreement(m, z, z, m, z, z, _candidates(2, 10), 1.0, 3)
+        candidate_costs(m, z, z, _candidates(2, 10), 1.0)
     with pytest.raises(InputError, match="candidates"):
-        rank_agreement(m, z, z, m, z, z, _candidates(1, 10)[0], 1.0, 3)
+        candidate_costs(m, z, z, _candidates(1, 10)[0], 1.0)
 
 
 def test_the_pusht_queries_benchmark_runs_on_the_shipped_model(tmp_path):

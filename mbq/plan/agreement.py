@@ -4,8 +4,8 @@ A planner never asks a world model to replay the data's own actions: CEM asks it
 of sampled action sequences by their last-frame cost. Held-out rollout error on the data's actions
 measures something else, and on PushT a model with a clearly lower held-out error did not plan
 better (issue 21). `rank_agreement` measures the planner's question directly: the model and a
-reference (the true dynamics seen through the same encoder, `mbq.plan.oracle.PushTEncodedDynamicsModel`,
-so both costs live in one latent space) each cost the same candidates, and per episode it reports the
+reference (for PushT, the true futures seen through the same encoder, so both costs live in one
+latent space; `candidate_costs` costs them under any WorldModel) each cost the same candidates, and per episode it reports the
 Spearman rank correlation of the two costs and the share of the reference's top-k that the model's
 top-k holds (CEM keeps the top k as its elites).
 
@@ -42,33 +42,29 @@ class Agreement:
     ref_topk: np.ndarray
 
 
-def _costs(model: WorldModel, z0: Latent, zg: Latent, candidates: torch.Tensor, alpha: float) -> np.ndarray:
+def candidate_costs(model: WorldModel, z0: Latent, zg: Latent, candidates: torch.Tensor, alpha: float) -> np.ndarray:
+    """(E, S) last-frame costs of `candidates` (E, S, H, A), normalised model actions, rolled out by
+    `model` from z0 towards zg (Latents of E episodes, T = 1), as CEM costs its samples."""
+    if candidates.ndim != 4:
+        raise InputError(f"candidates must be (episodes, samples, horizon, action), got {tuple(candidates.shape)}")
     e, s = candidates.shape[:2]
+    for name, z in (("z0", z0), ("zg", zg)):
+        if z.visual.shape[0] != e:
+            raise InputError(f"{name} holds {z.visual.shape[0]} episodes, the candidates {e}")
     with torch.no_grad():
         pred = model.rollout(z0.expand_batch(s), candidates.reshape(e * s, *candidates.shape[2:]))
         return last_frame_cost(pred, zg, alpha, s).double().cpu().numpy()
 
 
-def rank_agreement(
-    model: WorldModel, z0: Latent, zg: Latent,
-    reference: WorldModel, r0: Latent, rg: Latent,
-    candidates: torch.Tensor, alpha: float, topk: int,
-) -> Agreement:
-    """Cost `candidates` (E, S, H, A), normalised model actions, under both models.
-
-    z0, zg: the model's Latents of the E start and goal observations (T = 1); r0, rg: the
-    reference's. alpha: the budget's proprio weight; topk: the elite count (1 <= topk <= S).
-    """
-    if candidates.ndim != 4:
-        raise InputError(f"candidates must be (episodes, samples, horizon, action), got {tuple(candidates.shape)}")
-    e, s = candidates.shape[:2]
+def rank_agreement(model_cost: np.ndarray, ref_cost: np.ndarray, topk: int) -> Agreement:
+    """Compare two (E, S) cost tables over the same candidates (`candidate_costs` of the model and
+    of the reference); topk: the elite count (1 <= topk <= S)."""
+    mc, rc = np.asarray(model_cost, np.float64), np.asarray(ref_cost, np.float64)
+    if mc.ndim != 2 or mc.shape != rc.shape:
+        raise InputError(f"cost tables must be (episodes, samples) of one shape, got {mc.shape} and {rc.shape}")
+    e, s = mc.shape
     if not 1 <= topk <= s:
         raise InputError(f"topk must be in [1, {s}], got {topk}")
-    for name, z in (("z0", z0), ("zg", zg), ("r0", r0), ("rg", rg)):
-        if z.visual.shape[0] != e:
-            raise InputError(f"{name} holds {z.visual.shape[0]} episodes, the candidates {e}")
-    mc = _costs(model, z0, zg, candidates, alpha)
-    rc = _costs(reference, r0, rg, candidates, alpha)
     rho = np.full(e, np.nan)
     for i in range(e):
         if np.ptp(mc[i]) > 0 and np.ptp(rc[i]) > 0:
@@ -79,4 +75,4 @@ def rank_agreement(
     return Agreement(mc, rc, rho, overlap, mt, rt)
 
 
-__all__ = ["Agreement", "rank_agreement"]
+__all__ = ["Agreement", "candidate_costs", "rank_agreement"]
