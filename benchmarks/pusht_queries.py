@@ -13,10 +13,11 @@ start) rendered and encoded by that model's own encoder (mbq.plan.agreement):
 - ``near``: around the goal trajectory's own actions (a plan known to reach the goal), N(a*, near_std^2):
   the region later CEM steps search.
 
-Per set it prints the mean Spearman correlation of the model's cost with the encoded true cost, the
-share of the true top-k the model's top-k holds, and what the model's picks do in the real world: the
-share of its top-k (and of its single best) that succeed by the task's rule, beside the encoded truth's
-top-k and all candidates. The noise is drawn once from --seed, so every model sees the same normalised
+Per set it prints the mean Spearman correlation of the model's cost with the encoded true cost (and of
+each term alone: the visual term, and the proprio term, the agent's), the share of the true top-k the
+model's top-k holds, and what the model's picks do in the real world: the share of its top-k (and of its
+single best) that succeed by the task's rule, beside the top-k of the model's proprio term alone (what
+the agent's position alone would pick), the encoded truth's top-k and all candidates. The noise is drawn once from --seed, so every model sees the same normalised
 candidates (each mapped through its own action statistics, as CEM's are). Figures only: nothing is asserted.
 """
 
@@ -37,7 +38,7 @@ from mbq.errors import InputError
 from mbq.model import load_model
 from mbq.plan import get_budget
 from mbq.plan.agreement import candidate_costs, rank_agreement
-from mbq.plan.cem import last_frame_cost
+from mbq.plan.cem import last_frame_cost_parts
 from mbq.plan.protocol import Latent
 
 
@@ -65,22 +66,26 @@ def evaluate(model, goals: list[dict], noise: torch.Tensor, budget, near_std: fl
     out = {}
     for name, cand in sets.items():
         e, s = cand.shape[:2]
-        model_cost = candidate_costs(model, z0, zg, cand, budget.alpha)
+        mv, mp = candidate_costs(model, z0, zg, cand)
         # the true futures (the original's replay from each start), encoded at their last frame only:
         # the last-frame objective reads nothing else
         raw = model.denormalize_actions(cand.reshape(e * s, *cand.shape[2:]).double()).numpy()
         final = P.rollout_batch(np.repeat(starts, s, axis=0), raw)[:, -1]
-        zf = _encode(model, final)
-        true_cost = last_frame_cost(zf, zg, budget.alpha, s).double().numpy()
-        ag = rank_agreement(model_cost, true_cost, topk)
+        tv, tp = (t.double().numpy() for t in last_frame_cost_parts(_encode(model, final), zg, s))
+        a = budget.alpha
+        ag = rank_agreement(mv + a * mp, tv + a * tp, topk)
         g = np.repeat(ends, s, axis=0)
         ok, dist = P.is_success(final, g).reshape(e, s), P.state_dist(final, g).reshape(e, s)
         pick = lambda idx: np.take_along_axis(ok, idx, axis=1)  # noqa: E731
+        agent_only = np.argsort(mp, axis=1, kind="stable")[:, :topk]
         out[name] = {
             "rho": float(np.nanmean(ag.rho)),
+            "rho_visual": float(np.nanmean(rank_agreement(mv, tv, topk).rho)),
+            "rho_proprio": float(np.nanmean(rank_agreement(mp, tp, topk).rho)),
             "topk_overlap": float(ag.topk_overlap.mean()),
             "success_model_topk": float(pick(ag.model_topk).mean()),
             "success_model_best": float(pick(ag.model_topk[:, :1]).mean()),
+            "success_model_proprio_topk": float(pick(agent_only).mean()),
             "success_encoded_topk": float(pick(ag.ref_topk).mean()),
             "success_encoded_best": float(pick(ag.ref_topk[:, :1]).mean()),
             "success_all": float(ok.mean()),
@@ -122,7 +127,10 @@ def main() -> None:
     print(f"{args.episodes} episodes of seed {args.seed}, {args.samples} candidates each, top {args.topk}, budget {budget.name}")
     result = {"seed": args.seed, "episodes": args.episodes, "samples": args.samples, "topk": args.topk,
               "near_std": args.near_std, "budget": budget.name, "models": {}}
-    head = "set   rho    top-k overlap  success: model top-k  model best  encoded top-k  encoded best  all   dist: model  encoded"
+    head = (
+        "set   rho (visual, proprio)  top-k overlap  success: model top-k  model best  model proprio top-k  "
+        "encoded top-k  encoded best  all   state dist: model  encoded"
+    )
     for ref, model in models:
         t0 = time.perf_counter()
         r = evaluate(model, goals, noise, budget, args.near_std, args.topk)
@@ -131,9 +139,10 @@ def main() -> None:
         print(f"\n{ref} ({wh[:12]}), {time.perf_counter() - t0:.0f} s\n{head}")
         for name, m in r.items():
             print(
-                f"{name:<5} {m['rho']:>5.3f}  {m['topk_overlap']:>13.3f}  {m['success_model_topk']:>21.3f}  "
-                f"{m['success_model_best']:>10.3f}  {m['success_encoded_topk']:>13.3f}  {m['success_encoded_best']:>12.3f}  "
-                f"{m['success_all']:>4.3f}  {m['dist_model_topk']:>11.1f}  {m['dist_encoded_topk']:>7.1f}"
+                f"{name:<5} {m['rho']:.3f} ({m['rho_visual']:.3f}, {m['rho_proprio']:.3f})  {m['topk_overlap']:>13.3f}  "
+                f"{m['success_model_topk']:>21.3f}  {m['success_model_best']:>10.3f}  {m['success_model_proprio_topk']:>19.3f}  "
+                f"{m['success_encoded_topk']:>13.3f}  {m['success_encoded_best']:>12.3f}  {m['success_all']:>4.3f}  "
+                f"{m['dist_model_topk']:>17.1f}  {m['dist_encoded_topk']:>7.1f}"
             )
     if args.json:
         with open(args.json, "w") as f:

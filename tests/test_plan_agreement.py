@@ -28,7 +28,8 @@ def test_a_model_agrees_with_itself_and_its_costs_are_the_planners_objective():
     m = TrueDynamicsModel(REF)
     starts, goals = np.array([[10.0, 20.0], [20.0, 40.0]]), np.array([[20.0, 25.0], [8.0, 30.0]])
     cand = _candidates(2, 40)
-    cost = candidate_costs(m, _latent(m, starts), _latent(m, goals), cand, 1.0)
+    visual, cost = candidate_costs(m, _latent(m, starts), _latent(m, goals), cand)
+    assert not visual.any()  # this model's latent has no visual part
     ag = rank_agreement(cost, cost.copy(), 5)
     np.testing.assert_array_equal(ag.rho, [1.0, 1.0])
     np.testing.assert_array_equal(ag.topk_overlap, [1.0, 1.0])
@@ -44,8 +45,8 @@ def test_goals_on_opposite_sides_give_reversed_rankings():
     # start in the left room; the model's goal lies left of it, the reference's right of it
     m = TrueDynamicsModel(REF)
     start, cand = _latent(m, [[16.0, 30.0]]), _candidates(1, 200)
-    left = candidate_costs(m, start, _latent(m, [[4.0, 30.0]]), cand, 1.0)
-    ag = rank_agreement(left, candidate_costs(m, start, _latent(m, [[28.0, 30.0]]), cand, 1.0), 20)
+    left = candidate_costs(m, start, _latent(m, [[4.0, 30.0]]), cand)[1]
+    ag = rank_agreement(left, candidate_costs(m, start, _latent(m, [[28.0, 30.0]]), cand)[1], 20)
     assert ag.rho[0] < -0.5 and ag.topk_overlap[0] <= 0.1
     # a constant row has no ranking: nan, not a number that looks like agreement
     assert np.isnan(rank_agreement(np.ones((1, 5)), np.arange(5.0)[None], 2).rho[0])
@@ -59,9 +60,9 @@ def test_bad_shapes_are_one_clear_error():
     with pytest.raises(InputError, match="one shape"):
         rank_agreement(np.zeros((1, 10)), np.zeros((2, 10)), 3)
     with pytest.raises(InputError, match="episodes"):
-        candidate_costs(m, z, z, _candidates(2, 10), 1.0)
+        candidate_costs(m, z, z, _candidates(2, 10))
     with pytest.raises(InputError, match="candidates"):
-        candidate_costs(m, z, z, _candidates(1, 10)[0], 1.0)
+        candidate_costs(m, z, z, _candidates(1, 10)[0])
 
 
 def test_the_pusht_queries_benchmark_runs_on_the_shipped_model(tmp_path):
@@ -78,6 +79,7 @@ def test_the_pusht_queries_benchmark_runs_on_the_shipped_model(tmp_path):
     res = json.loads(out.read_text())["models"]["pusht"]
     for name in ("cem0", "near"):
         m = res[name]
+        assert all(-1.0 <= m[k] <= 1.0 for k in ("rho", "rho_visual", "rho_proprio"))
         assert -1.0 <= m["rho"] <= 1.0 and 0.0 <= m["topk_overlap"] <= 1.0 and 0.0 <= m["success_all"] <= 1.0
     assert "near" in r.stdout and "rho" in r.stdout
     bad = subprocess.run([*args, "--json", "/proc/q.json"], capture_output=True, text=True, timeout=300)

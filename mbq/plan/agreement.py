@@ -21,7 +21,7 @@ import torch
 from scipy import stats
 
 from mbq.errors import InputError
-from mbq.plan.cem import last_frame_cost
+from mbq.plan.cem import last_frame_cost_parts
 from mbq.plan.protocol import Latent, WorldModel
 
 
@@ -42,9 +42,10 @@ class Agreement:
     ref_topk: np.ndarray
 
 
-def candidate_costs(model: WorldModel, z0: Latent, zg: Latent, candidates: torch.Tensor, alpha: float) -> np.ndarray:
-    """(E, S) last-frame costs of `candidates` (E, S, H, A), normalised model actions, rolled out by
-    `model` from z0 towards zg (Latents of E episodes, T = 1), as CEM costs its samples."""
+def candidate_costs(model: WorldModel, z0: Latent, zg: Latent, candidates: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
+    """The visual and the (unweighted) proprio term of the last-frame cost, each (E, S), of
+    `candidates` (E, S, H, A), normalised model actions, rolled out by `model` from z0 towards zg
+    (Latents of E episodes, T = 1), as CEM costs its samples: CEM's cost is visual + alpha x proprio."""
     if candidates.ndim != 4:
         raise InputError(f"candidates must be (episodes, samples, horizon, action), got {tuple(candidates.shape)}")
     e, s = candidates.shape[:2]
@@ -53,7 +54,8 @@ def candidate_costs(model: WorldModel, z0: Latent, zg: Latent, candidates: torch
             raise InputError(f"{name} holds {z.visual.shape[0]} episodes, the candidates {e}")
     with torch.no_grad():
         pred = model.rollout(z0.expand_batch(s), candidates.reshape(e * s, *candidates.shape[2:]))
-        return last_frame_cost(pred, zg, alpha, s).double().cpu().numpy()
+        cost_v, cost_p = last_frame_cost_parts(pred, zg, s)
+    return cost_v.double().cpu().numpy(), cost_p.double().cpu().numpy()
 
 
 def rank_agreement(model_cost: np.ndarray, ref_cost: np.ndarray, topk: int) -> Agreement:

@@ -60,15 +60,19 @@ def last_frame_cost(pred: Latent, goal: Latent, alpha: float, samples: int) -> t
     goal: Latent with batch E and T = 1. Returns the cost, shape (E, S):
     mean over (P, Dv) of the squared visual error + alpha * mean over Dp of the squared proprio error.
     """
+    cost_v, cost_p = last_frame_cost_parts(pred, goal, samples)
+    return cost_v + alpha * cost_p
+
+
+def last_frame_cost_parts(pred: Latent, goal: Latent, samples: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The two terms of `last_frame_cost` (its visual and its unweighted proprio term), each (E, S)."""
     e = goal.visual.shape[0]
     # Reshape instead of expanding the goal, so no (E*S, P, Dv) copy of it is materialised.
     v = pred.visual[:, -1].reshape(e, samples, *pred.visual.shape[2:])
     p = pred.proprio[:, -1].reshape(e, samples, pred.proprio.shape[-1])
     gv = goal.visual[:, -1].unsqueeze(1)
     gp = goal.proprio[:, -1].unsqueeze(1)
-    cost_v = (v - gv).square().flatten(2).mean(dim=2)
-    cost_p = (p - gp).square().mean(dim=2)
-    return cost_v + alpha * cost_p
+    return (v - gv).square().flatten(2).mean(dim=2), (p - gp).square().mean(dim=2)
 
 
 def draw_candidates(
