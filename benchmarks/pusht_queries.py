@@ -17,7 +17,9 @@ Per set it prints the mean Spearman correlation of the model's cost with the enc
 each term alone: the visual term, and the proprio term, the agent's), the share of the true top-k the
 model's top-k holds, and what the model's picks do in the real world: the share of its top-k (and of its
 single best) that succeed by the task's rule, beside the top-k of the model's proprio term alone (what
-the agent's position alone would pick), the encoded truth's top-k and all candidates. The noise is drawn once from --seed, so every model sees the same normalised
+the agent's position alone would pick), the encoded truth's top-k and all candidates; and how well the
+model's visual term, and the true futures', rank by the block's true distance to its goal. `--steps H`
+(1..5) asks about H-step plans instead, towards the state H model steps along the goal trajectory. The noise is drawn once from --seed, so every model sees the same normalised
 candidates (each mapped through its own action statistics, as CEM's are). Figures only: nothing is asserted.
 """
 
@@ -76,12 +78,15 @@ def evaluate(model, goals: list[dict], noise: torch.Tensor, budget, near_std: fl
         ag = rank_agreement(mv + a * mp, tv + a * tp, topk)
         g = np.repeat(ends, s, axis=0)
         ok, dist = P.is_success(final, g).reshape(e, s), P.state_dist(final, g).reshape(e, s)
+        block = np.linalg.norm(final[:, 2:4] - g[:, 2:4], axis=1).reshape(e, s)
         pick = lambda idx: np.take_along_axis(ok, idx, axis=1)  # noqa: E731
         agent_only = np.argsort(mp, axis=1, kind="stable")[:, :topk]
         out[name] = {
             "rho": float(np.nanmean(ag.rho)),
             "rho_visual": float(np.nanmean(rank_agreement(mv, tv, topk).rho)),
             "rho_proprio": float(np.nanmean(rank_agreement(mp, tp, topk).rho)),
+            "rho_visual_block": float(np.nanmean(rank_agreement(mv, block, topk).rho)),
+            "rho_true_visual_block": float(np.nanmean(rank_agreement(tv, block, topk).rho)),
             "topk_overlap": float(ag.topk_overlap.mean()),
             "success_model_topk": float(pick(ag.model_topk).mean()),
             "success_model_best": float(pick(ag.model_topk[:, :1]).mean()),
@@ -104,12 +109,16 @@ def main() -> None:
     ap.add_argument("--topk", type=int, default=30)
     ap.add_argument("--near-std", type=float, default=0.5)
     ap.add_argument("--budget", default="pusht")
+    ap.add_argument("--steps", type=int, default=None, help="model steps per candidate (default: the budget's horizon); "
+                    "the goal is then the state that many model steps along the goal trajectory")
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
     try:
         if args.episodes < 1 or args.samples < 2 or not 1 <= args.topk <= args.samples or args.near_std <= 0:
             raise InputError("need --episodes >= 1, --samples >= 2, 1 <= --topk <= --samples and --near-std > 0")
+        if args.steps is not None and not 1 <= args.steps <= 5:
+            raise InputError("--steps must be in 1..5 (the goal trajectory holds 5 model steps)")
         if args.json:
             check_writable_file(Path(args.json), "--json")
         budget = get_budget(args.budget)
@@ -120,13 +129,19 @@ def main() -> None:
         raise SystemExit(f"error: {e}") from None
     if args.threads:
         torch.set_num_threads(args.threads)
+    fs = models[0][1].frameskip
     goals = [draw_goal(args.seed, e) for e in range(args.episodes)]
-    a_dim = models[0][1].frameskip * models[0][1].action_dim
+    steps = args.steps or budget.goal_H
+    for g in goals:  # a shorter horizon: the goal that many model steps along the same replay
+        if steps * fs < len(g["actions"]):
+            g["actions"] = g["actions"][: steps * fs]
+            g["goal"] = P.rollout_batch(g["start"][None], g["actions"][None])[0, -1].astype(np.float64)
     gen = torch.Generator().manual_seed(args.seed)
-    noise = torch.randn((args.episodes, args.samples, budget.goal_H, a_dim), generator=gen)
-    print(f"{args.episodes} episodes of seed {args.seed}, {args.samples} candidates each, top {args.topk}, budget {budget.name}")
+    noise = torch.randn((args.episodes, args.samples, steps, fs * models[0][1].action_dim), generator=gen)
+    print(f"{args.episodes} episodes of seed {args.seed}, {args.samples} candidates of {steps} model steps each, "
+          f"top {args.topk}, budget {budget.name}")
     result = {"seed": args.seed, "episodes": args.episodes, "samples": args.samples, "topk": args.topk,
-              "near_std": args.near_std, "budget": budget.name, "models": {}}
+              "near_std": args.near_std, "budget": budget.name, "steps": steps, "models": {}}
     head = (
         "set   rho (visual, proprio)  top-k overlap  success: model top-k  model best  model proprio top-k  "
         "encoded top-k  encoded best  all   state dist: model  encoded"
@@ -144,6 +159,9 @@ def main() -> None:
                 f"{m['success_encoded_topk']:>13.3f}  {m['success_encoded_best']:>12.3f}  {m['success_all']:>4.3f}  "
                 f"{m['dist_model_topk']:>17.1f}  {m['dist_encoded_topk']:>7.1f}"
             )
+        for name, m in r.items():
+            print(f"{name}: rank correlation with the block's true distance to its goal: model visual term "
+                  f"{m['rho_visual_block']:.3f}, true futures' visual term {m['rho_true_visual_block']:.3f}")
     if args.json:
         with open(args.json, "w") as f:
             json.dump(result, f, indent=1)

@@ -79,8 +79,9 @@ def test_the_pusht_queries_benchmark_runs_on_the_shipped_model(tmp_path):
     res = json.loads(out.read_text())["models"]["pusht"]
     for name in ("cem0", "near"):
         m = res[name]
-        assert all(-1.0 <= m[k] <= 1.0 for k in ("rho", "rho_visual", "rho_proprio"))
+        assert all(-1.0 <= m[k] <= 1.0 for k in ("rho", "rho_visual", "rho_proprio", "rho_visual_block", "rho_true_visual_block"))
         assert -1.0 <= m["rho"] <= 1.0 and 0.0 <= m["topk_overlap"] <= 1.0 and 0.0 <= m["success_all"] <= 1.0
     assert "near" in r.stdout and "rho" in r.stdout
-    bad = subprocess.run([*args, "--json", "/proc/q.json"], capture_output=True, text=True, timeout=300)
-    assert bad.returncode == 1 and bad.stderr.strip().startswith("error:") and len(bad.stderr.strip().splitlines()) == 1
+    for extra in (["--json", "/proc/q.json"], ["--steps", "6"]):
+        bad = subprocess.run([*args, *extra], capture_output=True, text=True, timeout=300)
+        assert bad.returncode == 1 and bad.stderr.strip().startswith("error:") and len(bad.stderr.strip().splitlines()) == 1
