@@ -354,7 +354,7 @@ def data_pusht(
         typer.Option(
             "--burst-share", min=0.0, max=1.0,
             help="Share of the scripted policy's contacts followed by a burst of random actions instead of a push "
-            "(glancing contacts like the planner's samples; the pusht-small preset's data uses 0.5).",
+            "(glancing and sliding contacts like the planner's samples; 0 gives earlier versions' data).",
         ),
     ] = 0.0,
 ) -> None:

@@ -177,7 +177,8 @@ TRAIN_PRESETS: dict[str, TrainConfig] = {
     # the multi-step pass over the planner's horizon (5 model steps): sized for 2 threads on the 2-core
     # machine. (Earlier shipped versions: 3 + 0.3 epochs on 1,000 trajectories; 15 + 1 on 2,000;
     # 10 + 1 epochs of a 3-step pass on 4,000 with one thread, whose train loss was still below its
-    # held-out loss.)
+    # held-out loss.) Tried and not adopted: burst_share 0.5 (the same ranking of CEM's candidates in
+    # benchmarks/pusht_queries.py and the same 25/50 at `pusht`; README).
     "pusht-small": TrainConfig(
         data=PushTDataSpec(episodes=8000, length=50, seed=0),
         enc_objective="dino",
