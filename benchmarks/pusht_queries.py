@@ -19,8 +19,9 @@ model's top-k holds, and what the model's picks do in the real world: the share 
 single best) that succeed by the task's rule, beside the top-k of the model's proprio term alone (what
 the agent's position alone would pick), the encoded truth's top-k and all candidates; and how well the
 model's visual term, and the true futures', rank by the block's true distance to its goal. `--steps H`
-(1..5) asks about H-step plans instead, towards the state H model steps along the goal trajectory. The noise is drawn once from --seed, so every model sees the same normalised
-candidates (each mapped through its own action statistics, as CEM's are). Figures only: nothing is asserted.
+(1..5) asks about H-step plans instead, towards the state H model steps along the goal trajectory.
+The noise is drawn once from --seed, so every model sees the same normalised candidates (each mapped
+through its own action statistics, as CEM's are). Figures only: nothing is asserted.
 """
 
 from __future__ import annotations
@@ -50,7 +51,8 @@ def _encode(model, states: np.ndarray):
     for lo in range(0, states.shape[0], 4096):
         st = states[lo : lo + 4096]
         with torch.no_grad():
-            parts.append(model.encode(torch.from_numpy(P.render_batch(st, model.img_size)), torch.from_numpy(P.proprio(st)).float()))
+            images = torch.from_numpy(P.render_batch(st, model.img_size))
+            parts.append(model.encode(images, torch.from_numpy(P.proprio(st)).float()))
     return Latent(torch.cat([z.visual for z in parts]), torch.cat([z.proprio for z in parts]))
 
 
@@ -109,8 +111,11 @@ def main() -> None:
     ap.add_argument("--topk", type=int, default=30)
     ap.add_argument("--near-std", type=float, default=0.5)
     ap.add_argument("--budget", default="pusht")
-    ap.add_argument("--steps", type=int, default=None, help="model steps per candidate (default: the budget's horizon); "
-                    "the goal is then the state that many model steps along the goal trajectory")
+    ap.add_argument(
+        "--steps", type=int, default=None,
+        help="model steps per candidate (default: the budget's horizon); the goal is then the state that "
+        "many model steps along the goal trajectory",
+    )
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--json", default=None)
     args = ap.parse_args()

@@ -298,7 +298,8 @@ def generate_dataset(
     episodes N >= 1, length T >= 1 actions per episode (T + 1 frames), seed: the only randomness,
     img_size: image side, scripted_share in [0, 1]: the share of scripted-pushing episodes (the rest take
     random actions), burst_share in [0, 1]: the share of the scripted policy's contacts followed by a
-    burst of random actions instead of a push (module docstring). progress(stage, done, total): stages "simulate" (steps) and "render" (frames).
+    burst of random actions instead of a push (module docstring). progress(stage, done, total): stages
+    "simulate" (steps) and "render" (frames).
     workers: processes that render the frames (rendering is most of the time; the simulation stays in
     this process). Rendering is a pure function of the states, so any number of workers gives the same
     dataset, byte for byte.
@@ -308,7 +309,9 @@ def generate_dataset(
             raise InputError(f"{name} must be an integer >= {lo}, got {v!r}")
     if not (isinstance(scripted_share, (int, float)) and 0.0 <= float(scripted_share) <= 1.0):
         raise InputError(f"scripted_share must be a number in [0, 1], got {scripted_share!r}")
-    if isinstance(burst_share, bool) or not (isinstance(burst_share, (int, float)) and 0.0 <= float(burst_share) <= 1.0):
+    if isinstance(burst_share, bool) or not (
+        isinstance(burst_share, (int, float)) and 0.0 <= float(burst_share) <= 1.0
+    ):
         raise InputError(f"burst_share must be a number in [0, 1], got {burst_share!r}")
     P._check_img_size(img_size)
     if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1:

@@ -5,9 +5,9 @@ of sampled action sequences by their last-frame cost. Held-out rollout error on 
 measures something else, and on PushT a model with a clearly lower held-out error did not plan
 better (issue 21). `rank_agreement` measures the planner's question directly: the model and a
 reference (for PushT, the true futures seen through the same encoder, so both costs live in one
-latent space; `candidate_costs` costs them under any WorldModel) each cost the same candidates, and per episode it reports the
-Spearman rank correlation of the two costs and the share of the reference's top-k that the model's
-top-k holds (CEM keeps the top k as its elites).
+latent space; `candidate_costs` costs them under any WorldModel) each cost the same candidates, and
+per episode it reports the Spearman rank correlation of the two costs and the share of the
+reference's top-k that the model's top-k holds (CEM keeps the top k as its elites).
 
 Pure: the caller draws the candidates (explicit randomness) and encodes the observations.
 """
@@ -42,7 +42,9 @@ class Agreement:
     ref_topk: np.ndarray
 
 
-def candidate_costs(model: WorldModel, z0: Latent, zg: Latent, candidates: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
+def candidate_costs(
+    model: WorldModel, z0: Latent, zg: Latent, candidates: torch.Tensor,
+) -> tuple[np.ndarray, np.ndarray]:
     """The visual and the (unweighted) proprio term of the last-frame cost, each (E, S), of
     `candidates` (E, S, H, A), normalised model actions, rolled out by `model` from z0 towards zg
     (Latents of E episodes, T = 1), as CEM costs its samples: CEM's cost is visual + alpha x proprio."""
