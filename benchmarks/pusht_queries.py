@@ -37,7 +37,7 @@ import torch
 from mbq.commands.common import check_writable_file
 from mbq.env import pusht as P
 from mbq.env.pusht_data import draw_goal
-from mbq.errors import InputError
+from mbq.errors import InputError, MbqError
 from mbq.model import load_model
 from mbq.plan import get_budget
 from mbq.plan.agreement import candidate_costs, rank_agreement
@@ -130,7 +130,7 @@ def main() -> None:
         models = [(ref, load_model(ref)) for ref in args.models]
         if any(m.config.task != "pusht" for _, m in models):
             raise InputError("every model must be a PushT model")
-    except InputError as e:
+    except MbqError as e:
         raise SystemExit(f"error: {e}") from None
     if args.threads:
         torch.set_num_threads(args.threads)

@@ -24,7 +24,7 @@ from pathlib import Path
 import torch
 
 from mbq.commands.common import check_writable_dir
-from mbq.errors import InputError
+from mbq.errors import InputError, MbqError
 from mbq.model import load_model, save_checkpoint
 from mbq.model.train import (
     TRAIN_PRESETS, PushTDataSpec, Trajectories, _Cached, _encode_all, _train_predictor, generate_data,
@@ -35,8 +35,7 @@ PRESET = "pusht-small"
 FRESH_SEED = 11
 
 
-def _continue(model_ref: str, episodes: int, epochs: float, lr: float, workers: int):
-    model = load_model(model_ref)
+def _continue(model, episodes: int, epochs: float, lr: float, workers: int):
     tc = TRAIN_PRESETS[PRESET]
     data = Trajectories.from_pusht_dataset(
         generate_data(PushTDataSpec(episodes=episodes, length=tc.data.length, seed=FRESH_SEED), model.img_size, workers=workers)
@@ -53,7 +52,7 @@ def _continue(model_ref: str, episodes: int, epochs: float, lr: float, workers: 
     for p in model.parameters():
         p.requires_grad_(True)
     model.eval()
-    return model, data.content_hash, {"probe": f"continued {model_ref}", **metrics}
+    return model, data.content_hash, {"probe": f"continued {model.info.get('weight_hash', '')[:12]}", **metrics}
 
 
 def main() -> None:
@@ -74,14 +73,17 @@ def main() -> None:
             if v is not None and not v > 0:
                 raise InputError(f"--{name.replace('_', '-')} must be > 0")
         check_writable_dir(Path(args.out), "--out")
-    except InputError as e:
+        start = load_model(args.continue_from) if args.continue_from else None
+        if start is not None and start.config.task != "pusht":
+            raise InputError(f"--continue-from {args.continue_from} is not a PushT model")
+    except MbqError as e:
         raise SystemExit(f"error: {e}") from None
     torch.set_num_threads(args.threads)
     t0 = time.perf_counter()
     tc = TRAIN_PRESETS[PRESET]
-    if args.continue_from:
+    if start is not None:
         model, data_hash, metrics = _continue(
-            args.continue_from, args.episodes, args.tune_epochs, args.tune_lr or tc.tune_lr, args.threads
+            start, args.episodes, args.tune_epochs, args.tune_lr or tc.tune_lr, args.threads
         )
     else:
         tc = replace(tc, data=replace(tc.data, episodes=args.episodes), pred_lr=args.pred_lr or tc.pred_lr)
