@@ -1,12 +1,15 @@
 """Small-scale probes of the pusht-small recipe (issue 21), to be judged by pusht_queries.py and pusht_heldout.py.
 
     .venv/bin/python benchmarks/pusht_recipe_probe.py --out DIR [--episodes 2000] [--pred-lr 1e-3] [--threads 1]
+        [--pred-depth D] [--pred-heads H] [--pred-dim-head K] [--pred-mlp M]
     .venv/bin/python benchmarks/pusht_recipe_probe.py --out DIR --continue-from MODEL --tune-epochs 2
         [--episodes 2000] [--tune-lr 3e-4] [--threads 2]
 
 The first form trains the preset's whole recipe (`mbq.model.train.train_world_model`) on `--episodes`
-trajectories of the preset's data seed instead of 8,000, with the predictor's learning rate replaced:
-a recipe change measured in a fraction of a full run's 40 minutes. Two probes with the same
+trajectories of the preset's data seed instead of 8,000, with the predictor's learning rate, and with
+`--pred-*` its shape (depth, attention heads and their width, MLP width; the token width is the
+encoder's plus the proprio and action embeddings', so it stays), replaced: a recipe change measured in
+a fraction of a full run's 40 minutes. Two probes with the same
 `--episodes` share their encoder (the split and the encoder's batches come from the same seeded
 generator), so their latent figures compare. The second form continues MODEL's predictor with
 `--tune-epochs` more epochs of the multi-step pass (the preset's tune_steps) on `--episodes` fresh
@@ -25,7 +28,7 @@ import torch
 
 from mbq.commands.common import check_writable_dir
 from mbq.errors import InputError, MbqError
-from mbq.model import load_model, save_checkpoint
+from mbq.model import get_preset, load_model, save_checkpoint
 from mbq.model.train import (
     TRAIN_PRESETS, PushTDataSpec, Trajectories, _Cached, _encode_all, _train_predictor, generate_data,
     train_world_model,
@@ -64,8 +67,16 @@ def main() -> None:
     ap.add_argument("--tune-epochs", type=float, default=2.0)
     ap.add_argument("--tune-lr", type=float, default=None, help="default: the preset's tune_lr")
     ap.add_argument("--threads", type=int, default=1)
+    for name in ("depth", "heads", "dim-head", "mlp"):
+        ap.add_argument(f"--pred-{name}", type=int, default=None, help=f"predictor {name} (default: the preset's)")
     args = ap.parse_args()
     try:
+        shape = {k: v for k, v in (("depth", args.pred_depth), ("heads", args.pred_heads),
+                                   ("dim_head", args.pred_dim_head), ("mlp_dim", args.pred_mlp)) if v is not None}
+        if shape and args.continue_from:
+            raise InputError("--pred-depth/--pred-heads/--pred-dim-head/--pred-mlp build a new model: not with --continue-from")
+        cfg = get_preset(PRESET)
+        cfg = replace(cfg, predictor=replace(cfg.predictor, **shape)) if shape else cfg
         if args.episodes < 20 or args.threads < 1 or args.tune_epochs <= 0:
             raise InputError("need --episodes >= 20, --threads >= 1 and --tune-epochs > 0")
         for name in ("pred_lr", "tune_lr"):
@@ -88,7 +99,9 @@ def main() -> None:
     else:
         tc = replace(tc, data=replace(tc.data, episodes=args.episodes), pred_lr=args.pred_lr or tc.pred_lr)
         data = Trajectories.from_pusht_dataset(generate_data(tc.data, 64, workers=args.threads))
-        r = train_world_model(PRESET, data, config=tc, seed=0)
+        p = cfg.predictor
+        print(f"predictor: depth {p.depth}, {p.heads} heads of {p.dim_head}, MLP {p.mlp_dim}; lr {tc.pred_lr:g}")
+        r = train_world_model(cfg, data, config=tc, seed=0)
         model, data_hash, metrics = r.model, r.dataset_hash, r.metrics
         roll = metrics["rollout"]
         print(f"held out: one-step loss {metrics['predictor_val_loss']:.5f}; agent error after each model step (px) "
