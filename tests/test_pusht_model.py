@@ -23,9 +23,9 @@ from mbq.model.train import TRAIN_PRESETS, PushTDataSpec, Trajectories, train_wo
 
 pytestmark = pytest.mark.slow
 
-# The weights `mbq train --preset pusht-small --seed 0 --out mbq/assets/pusht` made (two threads)
+# The weights `mbq train --preset pusht-small --seed 0 --out mbq/assets/pusht --threads 2` made
 # (issue 21). Changing the shipped PushT model means changing this line.
-PUSHT_WEIGHT_HASH = "3311f7505975"
+PUSHT_WEIGHT_HASH = "28518dd037b1"
 
 
 @pytest.fixture(scope="module")
@@ -168,7 +168,7 @@ def test_the_shipped_pusht_model_loads_by_name_and_matches_its_pinned_hash():
     assert weight_hash(m.state_dict()) == meta["weight_hash"]
     assert meta["weight_hash"].startswith(PUSHT_WEIGHT_HASH)
     # the README's command (trained into a scratch folder and copied here: --out changes no weight)
-    assert re.fullmatch(r"mbq train --preset pusht-small --seed 0 --out \S+", meta["train_command"])
+    assert re.fullmatch(r"mbq train --preset pusht-small --seed 0 --out \S+( --threads 2)?", meta["train_command"])
     assert m.config == PRESETS["pusht-small"] and m.config.task == "pusht"
     # the shipped weights were made by today's recipe (a changed preset must ship a retrained model)
     assert meta["metrics"]["train_config"] == json.loads(json.dumps(TRAIN_PRESETS["pusht-small"].to_dict()))

@@ -177,14 +177,17 @@ TRAIN_PRESETS: dict[str, TrainConfig] = {
     # the multi-step pass over the planner's horizon (5 model steps): sized for 2 threads on the 2-core
     # machine. (Earlier shipped versions: 3 + 0.3 epochs on 1,000 trajectories; 15 + 1 on 2,000;
     # 10 + 1 epochs of a 3-step pass on 4,000 with one thread, whose train loss was still below its
-    # held-out loss.) Tried and not adopted: burst_share 0.5 (the same ranking of CEM's candidates in
-    # benchmarks/pusht_queries.py and the same 25/50 at `pusht`; README).
+    # held-out loss; then this recipe at the default predictor rate 1e-3.) The predictor's rate 5e-3
+    # was chosen by benchmarks/pusht_recipe_probe.py on 2,000 trajectories and adopted because the
+    # full model ranks CEM's candidates better in benchmarks/pusht_queries.py (README), not by any
+    # planning outcome. Tried and not adopted: burst_share 0.5 (the same ranking of CEM's candidates
+    # and the same 25/50 at `pusht` as at rate 1e-3; README).
     "pusht-small": TrainConfig(
         data=PushTDataSpec(episodes=8000, length=50, seed=0),
         enc_objective="dino",
         corpus=CorpusSpec(size=12800, wall=0.1, shapes=0.25, textures=0.2, noise=0.15, pusht=0.3, seed=0),
         dino=DinoSpec(ema_start=0.98), enc_epochs=1.0, enc_batch=64, enc_lr=2e-3,
-        pred_epochs=6.0, pred_batch=128, dec_batch=16, tune_epochs=1.0, tune_steps=5,
+        pred_epochs=6.0, pred_batch=128, pred_lr=5e-3, dec_batch=16, tune_epochs=1.0, tune_steps=5,
     ),
     "pusht-tiny": TrainConfig(
         data=PushTDataSpec(episodes=24, length=12, seed=0),
