@@ -8,10 +8,10 @@
 The first form trains the preset's whole recipe (`mbq.model.train.train_world_model`) on `--episodes`
 trajectories of the preset's data seed instead of 8,000, with the predictor's learning rate, and with
 `--pred-*` its shape (depth, attention heads and their width, MLP width; the token width is the
-encoder's plus the proprio and action embeddings', so it stays), replaced: a recipe change measured in
-a fraction of a full run's 40 minutes. Two probes with the same
-`--episodes` share their encoder (the split and the encoder's batches come from the same seeded
-generator), so their latent figures compare. The second form continues MODEL's predictor with
+encoder's plus the proprio and action embeddings', so it stays), replaced: a recipe change measured
+in a fraction of a full run's 40 minutes. Two probes with the same `--episodes` share their encoder
+(the split and the encoder's batches come from the same seeded generator), so their latent figures
+compare. The second form continues MODEL's predictor with
 `--tune-epochs` more epochs of the multi-step pass (the preset's tune_steps) on `--episodes` fresh
 trajectories (data seed 11, which no preset trains on), keeping its encoder and statistics. Either
 writes a checkpoint folder (not a shipped model: no train command is recorded). Figures only.
