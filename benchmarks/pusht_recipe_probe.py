@@ -67,12 +67,12 @@ def main() -> None:
     ap.add_argument("--tune-epochs", type=float, default=2.0)
     ap.add_argument("--tune-lr", type=float, default=None, help="default: the preset's tune_lr")
     ap.add_argument("--threads", type=int, default=1)
-    for name in ("depth", "heads", "dim-head", "mlp"):
-        ap.add_argument(f"--pred-{name}", type=int, default=None, help=f"predictor {name} (default: the preset's)")
+    shape_flags = {"depth": "--pred-depth", "heads": "--pred-heads", "dim_head": "--pred-dim-head", "mlp_dim": "--pred-mlp"}
+    for field, flag in shape_flags.items():
+        ap.add_argument(flag, dest=field, type=int, default=None, help=f"the predictor's {field} (default: the preset's)")
     args = ap.parse_args()
     try:
-        shape = {k: v for k, v in (("depth", args.pred_depth), ("heads", args.pred_heads),
-                                   ("dim_head", args.pred_dim_head), ("mlp_dim", args.pred_mlp)) if v is not None}
+        shape = {f: getattr(args, f) for f in shape_flags if getattr(args, f) is not None}
         if shape and args.continue_from:
             raise InputError("--pred-depth/--pred-heads/--pred-dim-head/--pred-mlp build a new model: not with --continue-from")
         cfg = get_preset(PRESET)
