@@ -1,12 +1,13 @@
 """Small-scale probes of the pusht-small recipe (issue 21), to be judged by pusht_queries.py and pusht_heldout.py.
 
     .venv/bin/python benchmarks/pusht_recipe_probe.py --out DIR [--episodes 2000] [--pred-lr 1e-3] [--threads 1]
-        [--pred-depth D] [--pred-heads H] [--pred-dim-head K] [--pred-mlp M]
+        [--pred-epochs E] [--tune-lr R] [--pred-depth D] [--pred-heads H] [--pred-dim-head K] [--pred-mlp M]
     .venv/bin/python benchmarks/pusht_recipe_probe.py --out DIR --continue-from MODEL --tune-epochs 2
         [--episodes 2000] [--tune-lr 3e-4] [--threads 2]
 
 The first form trains the preset's whole recipe (`mbq.model.train.train_world_model`) on `--episodes`
-trajectories of the preset's data seed instead of 8,000, with the predictor's learning rate, and with
+trajectories of the preset's data seed instead of 8,000, with the predictor's learning rate, the one-step
+pass's epochs and the multi-step pass's rate (`--pred-epochs`, `--tune-lr`) where given, and with
 `--pred-*` its shape (depth, attention heads and their width, MLP width; the token width is the
 encoder's plus the proprio and action embeddings', so it stays), replaced: a recipe change measured
 in a fraction of a full run's 40 minutes. Two probes with the same `--episodes` share their encoder
@@ -63,6 +64,7 @@ def main() -> None:
     ap.add_argument("--out", required=True, help="checkpoint folder to write")
     ap.add_argument("--episodes", type=int, default=2000)
     ap.add_argument("--pred-lr", type=float, default=None, help="predictor learning rate (default: the preset's)")
+    ap.add_argument("--pred-epochs", type=float, default=None, help="epochs of the one-step pass (default: the preset's)")
     ap.add_argument("--continue-from", default=None, help="a PushT model whose predictor to continue")
     ap.add_argument("--tune-epochs", type=float, default=2.0)
     ap.add_argument("--tune-lr", type=float, default=None, help="default: the preset's tune_lr")
@@ -79,7 +81,9 @@ def main() -> None:
         cfg = replace(cfg, predictor=replace(cfg.predictor, **shape)) if shape else cfg
         if args.episodes < 20 or args.threads < 1 or args.tune_epochs <= 0:
             raise InputError("need --episodes >= 20, --threads >= 1 and --tune-epochs > 0")
-        for name in ("pred_lr", "tune_lr"):
+        if args.pred_epochs is not None and args.continue_from:
+            raise InputError("--pred-epochs sets the one-step pass of a new model: not with --continue-from")
+        for name in ("pred_lr", "pred_epochs", "tune_lr"):
             v = getattr(args, name)
             if v is not None and not v > 0:
                 raise InputError(f"--{name.replace('_', '-')} must be > 0")
@@ -97,10 +101,14 @@ def main() -> None:
             start, args.episodes, args.tune_epochs, args.tune_lr or tc.tune_lr, args.threads
         )
     else:
-        tc = replace(tc, data=replace(tc.data, episodes=args.episodes), pred_lr=args.pred_lr or tc.pred_lr)
+        tc = replace(
+            tc, data=replace(tc.data, episodes=args.episodes), pred_lr=args.pred_lr or tc.pred_lr,
+            pred_epochs=args.pred_epochs or tc.pred_epochs, tune_lr=args.tune_lr or tc.tune_lr,
+        )
         data = Trajectories.from_pusht_dataset(generate_data(tc.data, 64, workers=args.threads))
         p = cfg.predictor
-        print(f"predictor: depth {p.depth}, {p.heads} heads of {p.dim_head}, MLP {p.mlp_dim}; lr {tc.pred_lr:g}")
+        print(f"predictor: depth {p.depth}, {p.heads} heads of {p.dim_head}, MLP {p.mlp_dim}; lr {tc.pred_lr:g}, "
+              f"{tc.pred_epochs:g} epochs; 5-step pass lr {tc.tune_lr:g}")
         r = train_world_model(cfg, data, config=tc, seed=0)
         model, data_hash, metrics = r.model, r.dataset_hash, r.metrics
         roll = metrics["rollout"]
