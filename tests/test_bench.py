@@ -184,3 +184,16 @@ def test_the_breakdown_says_what_fusing_could_give():
     out = BenchReport(machine_info(), "m", False, 10, [], 100e9, RolloutRate(3000, 9, int(40e9), 1.0, 1.0), 100e9,
                       breakdown=RolloutBreakdown({**secs, "gemm": 0.9}, int(36e9), int(40e9))).targets()[0]
     assert "out of reach" in out.why  # 0.9 s of GEMMs already exceeds the 0.727 s the target allows
+
+
+def test_throughput_repeats_time_both_ways_and_keep_the_fastest():
+    from mbq.bench.measure import throughput
+    from mbq.bench.suite import QUICK_BUDGETS, bench_specs
+
+    model = build_model("tiny", seed=0).eval()
+    one = throughput(model, QUICK_BUDGETS["bA"], bench_specs(1), loop=True, repeat=1)
+    two = throughput(model, QUICK_BUDGETS["bA"], bench_specs(1), loop=True, repeat=2)
+    for t in (one, two):
+        assert t.identical is True and t.loop_s > 0 and t.batched_s > 0 and t.signals_rel_diff < 1e-3
+    assert two.success_rate == one.success_rate  # planning is deterministic across repeats
+    assert throughput(model, QUICK_BUDGETS["bA"], bench_specs(1), repeat=2).loop_s is None

@@ -238,9 +238,10 @@ def _once(m, z0: Latent, acts: torch.Tensor, device) -> tuple[float, float]:
 class Throughput:
     """Planning `episodes` benchmark episodes under one budget.
 
-    batched_s / batched_cpu_s: one batched plan_episodes call; loop_s: one call per episode in sequence
-    (None when not measured); identical: the two gave bit-identical outcomes (success, steps, actions,
-    final states; wall times and divergence signals aside); signals_rel_diff: the largest relative
+    batched_s / batched_cpu_s: one batched plan_episodes call (the fastest of the repeats); loop_s: one
+    call per episode in sequence (the fastest of as many; None when not measured); identical: the two
+    gave bit-identical outcomes in every repeat (success, steps, actions, final states; wall times and
+    divergence signals aside); signals_rel_diff: the largest relative
     difference of a divergence signal between the two (the signals of episodes that finish together
     are measured in one batched rollout, so a different batch can change their last bits).
     """
@@ -297,11 +298,14 @@ def _signal_rel_diff(a, b) -> float:
 
 
 def throughput(model, budget: Budget, specs: Sequence[EpisodeSpec], *, loop: bool = False, repeat: int = 1) -> Throughput:
-    """Plan `specs` in one batched call, `repeat` times, keeping the fastest (and, if loop, once more one
-    episode per call) and time both. Planning is deterministic, so every repeat gives the same outcomes."""
+    """Plan `specs` in one batched call (and, if loop, one episode per call) `repeat` times and time both,
+    keeping the fastest of each. The two alternate within each repeat, so a slow spell of the machine
+    meets both alike and the ratio compares best with best. Planning is deterministic, so every repeat
+    gives the same outcomes."""
     specs = list(specs)
     device = _model_device(model)
     wall = cpu = math.inf
+    loop_s = identical = sig = None
     for _ in range(max(1, repeat)):
         t, c = time.perf_counter(), time.process_time()
         # each episode its own oracle batch (oracle_stop = "batch"), as in the per-episode loop below, so
@@ -311,12 +315,12 @@ def throughput(model, budget: Budget, specs: Sequence[EpisodeSpec], *, loop: boo
         w, cp = time.perf_counter() - t, time.process_time() - c
         if w < wall:
             wall, cpu = w, cp
-    loop_s = identical = sig = None
-    if loop:
-        t = time.perf_counter()
-        looped = [plan_episodes(model, [s], budget)[0] for s in specs]
-        sync(device)
-        loop_s = time.perf_counter() - t
-        identical = all(_outcome(a) == _outcome(b) for a, b in zip(batched, looped))
-        sig = max((_signal_rel_diff(a, b) for a, b in zip(batched, looped)), default=0.0)
+        if loop:
+            t = time.perf_counter()
+            looped = [plan_episodes(model, [s], budget)[0] for s in specs]
+            sync(device)
+            loop_s = min(loop_s or math.inf, time.perf_counter() - t)
+            same = all(_outcome(a) == _outcome(b) for a, b in zip(batched, looped))
+            identical = same and identical is not False
+            sig = max([_signal_rel_diff(a, b) for a, b in zip(batched, looped)] + [sig or 0.0])
     return Throughput(budget.name, len(specs), wall, cpu, float(np.mean([r.success for r in batched])), loop_s, identical, sig)
