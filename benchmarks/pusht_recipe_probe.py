@@ -1,18 +1,19 @@
 """Small-scale probes of the pusht-small recipe (issue 21), to be judged by pusht_queries.py and pusht_heldout.py.
 
     .venv/bin/python benchmarks/pusht_recipe_probe.py --out DIR [--episodes 2000] [--pred-lr 1e-3] [--threads 1]
-        [--pred-epochs E] [--tune-lr R] [--pred-depth D] [--pred-heads H] [--pred-dim-head K] [--pred-mlp M]
+        [--pred-epochs E] [--tune-epochs E] [--tune-lr R]
+        [--pred-depth D] [--pred-heads H] [--pred-dim-head K] [--pred-mlp M]
     .venv/bin/python benchmarks/pusht_recipe_probe.py --out DIR --continue-from MODEL --tune-epochs 2
         [--episodes 2000] [--tune-lr 3e-4] [--threads 2]
 
 The first form trains the preset's whole recipe (`mbq.model.train.train_world_model`) on `--episodes`
-trajectories of the preset's data seed instead of 8,000, with the predictor's learning rate, the one-step
-pass's epochs and the multi-step pass's rate (`--pred-epochs`, `--tune-lr`) where given, and with
-`--pred-*` its shape (depth, attention heads and their width, MLP width; the token width is the
-encoder's plus the proprio and action embeddings', so it stays), replaced: a recipe change measured
-in a fraction of a full run's 40 minutes. Two probes with the same `--episodes` share their encoder
-(the split and the encoder's batches come from the same seeded generator), so their latent figures
-compare. The second form continues MODEL's predictor with
+trajectories of the preset's data seed instead of 8,000, with the predictor's learning rate, the
+one-step pass's epochs and the multi-step pass's epochs and rate (`--pred-epochs`, `--tune-epochs`,
+`--tune-lr`) where given, and with `--pred-*` its shape (depth, attention heads and their width, MLP
+width; the token width is the encoder's plus the proprio and action embeddings', so it stays),
+replaced: a recipe change measured in a fraction of a full run's 40 minutes. Two probes with the
+same `--episodes` share their encoder (the split and the encoder's batches come from the same seeded
+generator), so their latent figures compare. The second form continues MODEL's predictor with
 `--tune-epochs` more epochs of the multi-step pass (the preset's tune_steps) on `--episodes` fresh
 trajectories (data seed 11, which no preset trains on), keeping its encoder and statistics. Either
 writes a checkpoint folder (not a shipped model: no train command is recorded). Figures only.
@@ -66,7 +67,8 @@ def main() -> None:
     ap.add_argument("--pred-lr", type=float, default=None, help="predictor learning rate (default: the preset's)")
     ap.add_argument("--pred-epochs", type=float, default=None, help="epochs of the one-step pass (default: the preset's)")
     ap.add_argument("--continue-from", default=None, help="a PushT model whose predictor to continue")
-    ap.add_argument("--tune-epochs", type=float, default=2.0)
+    ap.add_argument("--tune-epochs", type=float, default=None,
+                    help="epochs of the multi-step pass (default: 2 with --continue-from, else the preset's)")
     ap.add_argument("--tune-lr", type=float, default=None, help="default: the preset's tune_lr")
     ap.add_argument("--threads", type=int, default=1)
     shape_flags = {"depth": "--pred-depth", "heads": "--pred-heads", "dim_head": "--pred-dim-head", "mlp_dim": "--pred-mlp"}
@@ -79,6 +81,8 @@ def main() -> None:
             raise InputError("--pred-depth/--pred-heads/--pred-dim-head/--pred-mlp build a new model: not with --continue-from")
         cfg = get_preset(PRESET)
         cfg = replace(cfg, predictor=replace(cfg.predictor, **shape)) if shape else cfg
+        if args.tune_epochs is None:
+            args.tune_epochs = 2.0 if args.continue_from else TRAIN_PRESETS[PRESET].tune_epochs
         if args.episodes < 20 or args.threads < 1 or args.tune_epochs <= 0:
             raise InputError("need --episodes >= 20, --threads >= 1 and --tune-epochs > 0")
         if args.pred_epochs is not None and args.continue_from:
@@ -104,11 +108,12 @@ def main() -> None:
         tc = replace(
             tc, data=replace(tc.data, episodes=args.episodes), pred_lr=args.pred_lr or tc.pred_lr,
             pred_epochs=args.pred_epochs or tc.pred_epochs, tune_lr=args.tune_lr or tc.tune_lr,
+            tune_epochs=args.tune_epochs,
         )
         data = Trajectories.from_pusht_dataset(generate_data(tc.data, 64, workers=args.threads))
         p = cfg.predictor
         print(f"predictor: depth {p.depth}, {p.heads} heads of {p.dim_head}, MLP {p.mlp_dim}; lr {tc.pred_lr:g}, "
-              f"{tc.pred_epochs:g} epochs; 5-step pass lr {tc.tune_lr:g}")
+              f"{tc.pred_epochs:g} epochs; 5-step pass {tc.tune_epochs:g} epochs at lr {tc.tune_lr:g}")
         r = train_world_model(cfg, data, config=tc, seed=0)
         model, data_hash, metrics = r.model, r.dataset_hash, r.metrics
         roll = metrics["rollout"]
