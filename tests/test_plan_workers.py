@@ -10,8 +10,8 @@ import signal
 import pytest
 from typer.testing import CliRunner
 
-from helpers.fault_common import (assert_consistent, error_lines, n_episodes, outcomes, plan_cmd, planned_now, query, run,
-                          start, tiny_env, wait_until)
+from helpers.fault_common import (assert_consistent, default_sigint, error_lines, n_episodes, outcomes, plan_cmd,
+                                  planned_now, query, run, start, tiny_env, wait_until)
 from mbq.cli import app
 from helpers.study_tiny import stored_episodes
 
@@ -49,7 +49,7 @@ def test_ctrl_c_with_workers_is_one_line_and_the_runs_resume(tmp_path):
     import subprocess
 
     p = subprocess.Popen(args, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                         start_new_session=True)
+                         start_new_session=True, preexec_fn=default_sigint)
     try:
         # once the workers are planning (the runs are claimed), before every run is back
         hit = wait_until(lambda: query(db, "SELECT COUNT(*) FROM runs WHERE state = 'running'") not in ([], [(0,)]),

@@ -6,6 +6,7 @@ from __future__ import annotations
 import hashlib
 import os
 import shutil
+import signal
 import sqlite3
 import subprocess
 import sys
@@ -74,8 +75,16 @@ def run(args, env, timeout: float = 300) -> subprocess.CompletedProcess:
     return subprocess.run(args, env=env, capture_output=True, text=True, timeout=timeout)
 
 
+def default_sigint() -> None:
+    """Popen's preexec_fn: the child gets Ctrl-C's default disposition. A test suite started as a
+    background job of a non-interactive shell inherits SIGINT ignored, and a Python started with
+    SIGINT ignored never installs its KeyboardInterrupt handler, so a real Ctrl-C would do nothing."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def start(args, env) -> subprocess.Popen:
-    return subprocess.Popen(args, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    return subprocess.Popen(args, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=default_sigint)
 
 
 def query(db: Path, sql: str, params=()) -> list[tuple]:
