@@ -17,7 +17,7 @@ from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 from typer.testing import CliRunner
 
-from helpers.fault_common import BUDGET_TOML
+from helpers.fault_common import BUDGET_TOML, default_sigint
 from mbq.cli import app
 from mbq.errors import MbqError
 
@@ -533,7 +533,7 @@ def test_an_early_ctrl_c_is_one_line_and_exit_1(cli_home, tmp_path_factory, whic
     env = dict(os.environ, MBQ_MODEL=str(cli_home / "tiny-model"), MBQ_DB=str(d / "r.db"),
                MBQ_BUDGETS=str(cli_home / "budgets.toml"), OMP_NUM_THREADS="1")
     p = subprocess.Popen([sys.executable, "-m", "mbq", *EARLY[which]], cwd=d, env=env, stdout=subprocess.PIPE,
-                         stderr=subprocess.PIPE, text=True)
+                         stderr=subprocess.PIPE, text=True, preexec_fn=default_sigint)
     try:
         time.sleep(delay)
         p.send_signal(signal.SIGINT)
