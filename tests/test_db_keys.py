@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import json
 import math
+import sqlite3
 
 import pytest
 
 from mbq.db import DuplicateError, open_registry
-from mbq.errors import RegistryError, UnknownNameError
+from mbq.errors import IntegrityError, RegistryError, UnknownNameError
 
 
 def _goal(seed, episode):
@@ -102,3 +104,21 @@ def test_goals_are_never_overwritten(tmp_path):
     assert [g.start_x for g in reg.goals("wall")] == [10.0, 10.0, 10.0]
     with pytest.raises(RegistryError, match="another --name"):
         reg.add_goals("wall", "wall", {"W": 20, "D": 30}, "t", [_goal(2, 0)])
+
+
+def test_the_same_weights_with_another_config_are_refused_and_nothing_changes(tmp_path):
+    reg = open_registry(tmp_path / "r.db")
+    cfg = {"name": "tiny", "task": "wall", "frameskip": 5, "encoder": {"dim": 48, "depth": 2}}
+    mid = reg.upsert_model("tiny", "a" * 64, config=cfg)
+    # the same config again, under another preset name, naming a setting the stored one lacks, or
+    # none at all: the same model
+    assert reg.upsert_model("tiny", "a" * 64, config=dict(cfg)) == mid
+    assert reg.upsert_model("tiny", "a" * 64, config={**cfg, "name": "renamed"}) == mid
+    assert reg.upsert_model("tiny", "a" * 64, config={**cfg, "added_later": 1}) == mid
+    assert reg.upsert_model("other-name", "a" * 64) == mid
+    for other, named in (({**cfg, "frameskip": 3}, "frameskip"), ({**cfg, "encoder": {"dim": 48, "depth": 3}}, "encoder.depth")):
+        with pytest.raises(IntegrityError, match=rf"another config \({named} differ\)"):
+            reg.upsert_model("copy", "a" * 64, config=other)
+    with sqlite3.connect(tmp_path / "r.db") as con:
+        ((name, stored),) = con.execute("SELECT name, config_json FROM models").fetchall()
+    assert name == "tiny" and json.loads(stored) == cfg

@@ -31,7 +31,7 @@ BUDGET_HASHES = {
     "dinowm_anystep": "97e3a9444344fb59f0be91c3997042831a863640b1d8ba857c3c35acce2c5904",
     "pusht": "a94d0528d1c662b336a0e6f31a6cd07c8f03831e540170739977131375bb344b",
     "pusht_study": "944899c73bace07416a876b4dff1932f5eaa6f353f9370b60998aa167519fbc7",
-    "allocate:allocA": "7882861a8629713b4f17ce899610281b2c7385669e76d81ef1922d9579c888bc",
+    "allocate:demoA": "7882861a8629713b4f17ce899610281b2c7385669e76d81ef1922d9579c888bc",
     "demo:demoA": "7882861a8629713b4f17ce899610281b2c7385669e76d81ef1922d9579c888bc",
     "pusht-demo:pushtdemo": "d1b4aedaf9681b3b07c374ff89f075ef126ef1d69f1096f9db03473c2ef286ed",
     "demo:demoB": "3f6736ea8483d2fbe7e8c485d3a5e319f10a3b78d399979a7588ae7dbbd86058",
@@ -104,6 +104,14 @@ def _variant_hashes(model) -> dict[str, str]:
 
 def test_every_shipped_budget_keeps_its_hash():
     assert {n: b.content_hash for n, b in _shipped_budgets().items()} == BUDGET_HASHES
+
+
+def test_the_shipped_studies_share_one_registry(tmp_path):
+    # a registry refuses one setting under two names (and two settings under one), so every shipped
+    # study must run beside every other in one registry
+    with open_registry(tmp_path / "r.db") as reg:
+        for key, b in _shipped_budgets().items():
+            reg.upsert_budget(b.name, b.settings(), b.content_hash)
 
 
 def test_every_shipped_variant_keeps_its_hash(default_model):

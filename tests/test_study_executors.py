@@ -67,3 +67,27 @@ def test_unreachable_scheduler_is_one_clear_error():
     ex = DaskExecutor("tcp://127.0.0.1:9", timeout_s=1.0)
     with pytest.raises(ConfigError, match="cannot reach the Dask scheduler"):
         ex.connect()
+
+
+def test_the_model_cache_keeps_two_checkpoints_with_the_same_weights_but_another_config_apart(tmp_path):
+    import dataclasses
+
+    from mbq.model import build_model, save_checkpoint, weight_hash
+    from mbq.model.config import get_preset
+    from mbq.plan import get_budget
+    from mbq.quant import resolve_variant
+    from mbq.study.executors import WorkUnit, _unit_model
+
+    cfg = get_preset("tiny")
+    other = dataclasses.replace(cfg, encoder=dataclasses.replace(cfg.encoder, ln_eps=1e-3))
+    a, b = build_model(cfg, seed=1), build_model(other, seed=1)
+    whash = weight_hash(a.state_dict())
+    assert weight_hash(b.state_dict()) == whash  # ln_eps is config only: the same weights
+    variant = resolve_variant("uniform_int4", a).to_json()
+    budget = get_budget("bA").to_dict()
+    models = {}
+    for name, m in (("a", a), ("b", b)):
+        unit = WorkUnit(0, name, str(save_checkpoint(m, tmp_path / name)), whash, variant, budget, ())
+        models[name] = _unit_model(unit)[0]
+    assert models["a"].config.encoder.ln_eps == cfg.encoder.ln_eps
+    assert models["b"].config.encoder.ln_eps == 1e-3  # its own, not the first folder's cached variant

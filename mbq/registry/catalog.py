@@ -9,7 +9,7 @@ from typing import Any, Iterable, Sequence
 from sqlmodel import select
 
 from mbq import __version__
-from mbq.errors import RegistryError, UnknownNameError
+from mbq.errors import IntegrityError, RegistryError, UnknownNameError
 from mbq.records import match_name
 from mbq.registry.connection import Store
 from mbq.registry.records import GoalInfo, GoalSetInfo, StoredVariant
@@ -21,13 +21,26 @@ class Catalog(Store):
     """What runs refer to: models, variants, budgets, goal sets (and sensitivity measurements)."""
 
     def upsert_model(self, name: str, weight_hash: str, path: str | None = None, config: dict | None = None) -> int:
-        """The id of the model with this weight hash, recording it first if new."""
+        """The id of the model with this weight hash, recording it first if new.
+
+        The registry names a model by its weights, so a checkpoint whose weights are registered with
+        another config (a setting both record, such as frameskip or the task, differs) is refused
+        rather than counted as the registered model.
+        """
         with self.session() as s:
             row = s.exec(select(ModelRow).where(ModelRow.weight_hash == weight_hash)).first()
             if row is None:
                 row = ModelRow(name=name, weight_hash=weight_hash, path=path, config_json=_json(config or {}))
                 s.add(row)
                 s.flush()
+            elif config:
+                differ = _config_differences(json.loads(row.config_json or "{}"), json.loads(_json(config)))
+                if differ:
+                    raise IntegrityError(
+                        f"model {name!r} has the weights of registered model {row.name!r} "
+                        f"({weight_hash[:12]}) but another config ({', '.join(differ)} differ); "
+                        "the registry tells models apart by their weights: use another registry (--db) for it"
+                    )
             return row.id
 
     def upsert_variant(
@@ -239,3 +252,15 @@ class Catalog(Store):
             layout = json.loads(gs.layout_json or "{}")
             return [GoalInfo.of(g, layout) for g in s.exec(q.order_by(GoalRow.seed, GoalRow.episode))]
 
+
+def _config_differences(stored: dict, given: dict, prefix: str = "") -> list[str]:
+    """Dotted names of the settings both configs record with different values (a setting only one
+    records, as when a later mbq adds one, is no difference; nor is the preset's name, a label)."""
+    out: list[str] = []
+    for k in sorted(set(stored) & set(given) - ({"name"} if not prefix else set())):
+        a, b = stored[k], given[k]
+        if isinstance(a, dict) and isinstance(b, dict):
+            out += _config_differences(a, b, f"{prefix}{k}.")
+        elif a != b:
+            out.append(f"{prefix}{k}")
+    return out

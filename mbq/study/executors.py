@@ -84,7 +84,7 @@ class UnitResult:
 # ----------------------------------------------------------------------------------------------------
 
 _models: dict[tuple[str, str], nn.Module] = {}
-_variants: OrderedDict[tuple[str, str], nn.Module] = OrderedDict()
+_variants: OrderedDict[tuple[str, str, str], nn.Module] = OrderedDict()
 
 
 def remember_model(path: str, weight_hash: str, model: Any) -> None:
@@ -111,7 +111,9 @@ def _base_model(path: str, expected_hash: str):
 
 
 def _variant_model(unit: WorkUnit, base: nn.Module, resolved: ResolvedVariant) -> nn.Module:
-    key = (unit.weight_hash, resolved.content_hash)
+    # keyed by the checkpoint's path too: two folders with the same weights may differ in config
+    # (frameskip, task), and each variant is built from its own folder's model
+    key = (unit.model_path, unit.weight_hash, resolved.content_hash)
     if key in _variants:
         _variants.move_to_end(key)
         return _variants[key]
