@@ -5,6 +5,7 @@ and gives the episodes a fresh registry gives; `mbq quantize` records its artifa
 from __future__ import annotations
 
 import json
+import math
 import shutil
 import sqlite3
 from pathlib import Path
@@ -123,6 +124,7 @@ def test_a_registry_of_the_previous_release_opens_keeps_everything_and_resumes_l
     for key, e in rows.items():  # migration 8 filled the new columns from the old ones, exactly
         assert e.task == "wall" and json.loads(e.final_state_json) == list(finals[key])
         assert (e.final_x, e.final_y) == finals[key]
+    planned_before = stored_episodes(old)  # the old release's, perhaps on another CPU
 
     budgets = tmp_path / "budgets.toml"
     budgets.write_text(T1)
@@ -135,7 +137,18 @@ def test_a_registry_of_the_previous_release_opens_keeps_everything_and_resumes_l
         assert [s.run.state for s in reg.run_summaries()] == ["done", "done"]
         assert len(reg.model_paths()) == 1  # the rebuilt tiny model is the one the old release recorded
     resumed, fresh = stored_episodes(old), stored_episodes(tmp_path / "fresh.db")
-    assert len(fresh) == 6 and resumed == fresh  # the old release's episodes and the resumed ones alike
+    assert len(fresh) == 6 and resumed.keys() == fresh.keys() and len(planned_before) == 4
+    for key, f in fresh.items():  # the old release's episodes and the resumed ones alike
+        r = resumed[key]
+        if key not in planned_before:  # planned here, like the fresh ones: bit-identical
+            assert r == f
+            continue
+        # The fixture was planned on another machine. Its outcomes are the same to the bit, but a
+        # CPU with other vector kernels (AVX2 against AVX-512) sums the latent distances of the
+        # divergence signals in another order: those agree to 1e-6, not to the last bit.
+        assert r[:8] == f[:8], key
+        assert [n for n, _ in r[8]] == [n for n, _ in f[8]], key
+        assert all(math.isclose(a, b, rel_tol=1e-6) for (_, a), (_, b) in zip(r[8], f[8])), key
 
 
 def test_quantize_records_its_artifact_so_the_study_does_not_quantize_again(tmp_path):
