@@ -723,20 +723,25 @@ def plan_setups(
                     interrupt.check()
                     # Another process may have raised a held run's target (asked for more episodes) and
                     # left the run to us because we hold it: plan up to that target before letting go.
-                    held = sorted({u.run_id for u in units})
+                    # Closing a complete run and reading its target are one transaction, so a raise
+                    # lands either before (planned here) or after (it reopens the done run for the
+                    # process that raised it); a raise between a check and a release would be lost.
                     more = []
-                    for rid in held:
+                    for rid in sorted({u.run_id for u in units}):
+                        if reg.close_run_if_complete(rid):
+                            beat.discard(rid)
+                            continue
                         st, vw = owner[rid]
                         missing = _missing_tasks(reg, st.goal_set, rid, st.budget.oracle_stop == "batch", st.task)
+                        if not missing:  # incomplete with nothing to plan (no goal for it): back to pending
+                            reg.close_run_if_complete(rid, release=True)
+                            beat.discard(rid)
+                            continue
                         committed.difference_update({(t.run_id, t.episode) for t in missing})
                         more += work_units(st, vw, missing)
                     if more:
                         total += sum(len(u.episodes) for u in more)
                         call("start", total)
-                    for rid in held:
-                        if rid not in {u.run_id for u in more}:
-                            reg.close_run_if_complete(rid, release=True)
-                            beat.discard(rid)
                     units = more
     except BaseException as e:
         # A Ctrl-C is a KeyboardInterrupt, or, where it landed inside a library that cleans up on the

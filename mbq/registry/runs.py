@@ -93,15 +93,20 @@ class Runs(Store):
         """Mark a run `done` when all its target episodes are stored; returns whether it is complete.
 
         release=True (the caller held the run): an incomplete run goes back to `pending`.
+        The target and the stored episodes are read and the state written in one write transaction,
+        so a target another process raises meanwhile (`get_or_create_run`) lands either before (the
+        run is incomplete) or after (it finds the run done and reopens it), never in between.
         """
-        run = self.run(run_id)
-        stored = self.stored_episodes(run_id)
-        complete = all(e in stored for e in range(run.n_episodes))
-        if complete:
-            if run.state != "done" or release:
-                self.finish_run(run_id, "done")
-        elif release:
-            self.finish_run(run_id, "pending")
+        with self.session() as s:
+            row = s.get(RunRow, run_id)
+            if row is None:
+                raise UnknownNameError("run", str(run_id), [str(i) for i in s.exec(select(RunRow.id))])
+            stored = set(s.exec(select(EpisodeRow.episode).where(EpisodeRow.run_id == run_id)))
+            complete = all(e in stored for e in range(row.n_episodes))
+            if complete and (row.state != "done" or release):
+                self._finish(s, row, "done")
+            elif not complete and release:
+                self._finish(s, row, "pending")
         return complete
 
     def claim_run(self, run_id: int, grace_s: float, code_version: str | None = None) -> tuple[bool, str]:
@@ -229,16 +234,18 @@ class Runs(Store):
             raise ValueError(f"cannot finish a run as {state!r}")
         with self.session() as s:
             row = s.get(RunRow, run_id)
-            if row is None:
-                return
-            row.state = state
-            row.error = error
-            row.pid = None
-            row.heartbeat = None
-            row.finished_at = utcnow() if state in ("done", "failed") else None
-            s.add(row)
-            if state == "done":
-                self._store_run_signals(s, run_id)
+            if row is not None:
+                self._finish(s, row, state, error)
+
+    def _finish(self, s: Session, row: RunRow, state: str, error: str | None = None) -> None:
+        row.state = state
+        row.error = error
+        row.pid = None
+        row.heartbeat = None
+        row.finished_at = utcnow() if state in ("done", "failed") else None
+        s.add(row)
+        if state == "done":
+            self._store_run_signals(s, row.id)
 
     @staticmethod
     def _store_run_signals(s: Session, run_id: int) -> None:
