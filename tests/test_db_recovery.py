@@ -180,40 +180,32 @@ def test_an_error_raised_while_a_ctrl_c_is_latched_is_the_interruption(tmp_path)
     assert [r.run.state for r in other.run_summaries()] == ["failed"]
 
 
+
 _OTHER_PROCESS = """
 import sys
 from mbq.db import open_registry
 from mbq.execute import ensure_goals
-from mbq.registry.tables import RunRow
+from mbq.registry.tables import GoalSetRow, RunRow
 
 reg = open_registry(sys.argv[1])
 run_id, n = int(sys.argv[2]), int(sys.argv[3])
 with reg.read() as s:
     row = s.get(RunRow, run_id)
-ensure_goals(reg, "wall", [row.seed], n)
+    goal_set = s.get(GoalSetRow, row.goal_set_id).name
+ensure_goals(reg, goal_set, [row.seed], n)
 reg.get_or_create_run(row.model_id, row.variant_id, row.budget_id, row.goal_set_id, row.seed, n, row.noise_rep)
 ok, note = reg.claim_run(run_id, 300.0)
 print("claimed" if ok else "busy: " + note)
 """
 
 
-def test_a_target_raised_just_as_the_holder_closes_its_run_is_planned_by_someone(tmp_path):
-    # Another `mbq plan` (a real second process) asks for 3 episodes of a cell this process holds
-    # with a target of 2, at the worst moment: the holder has stored its 2 and is about to close the
-    # run. The other process is told the run is busy and leaves it, so the holder must plan the third.
-    from mbq.execute import plan_cells
-    from mbq.model import build_model, save_checkpoint
-    from mbq.plan import Budget
-
-    model = str(save_checkpoint(build_model("tiny"), tmp_path / "tiny-model"))
-    budget = Budget("tinyx", goal_H=2, opt_steps=1, max_iter=1, samples=8, topk=2, oracle_stop="none")
-    db = tmp_path / "r.db"
-    reg = open_registry(db)
-    close, said = reg.close_run_if_complete, []
+def _raise_the_target_at_close(reg, db, said):
+    """Make `reg` call a real second process, the moment it is about to close a held run with episodes
+    0 and 1 stored, that asks for 3 episodes of that cell and tries to claim it (what it heard: `said`)."""
+    close = reg.close_run_if_complete
 
     def close_after_the_other_raises(run_id, release=False):
-        run = reg.run(run_id)
-        if not said and run.state == "running" and reg.stored_episodes(run_id) == {0, 1}:
+        if not said and reg.run(run_id).state == "running" and reg.stored_episodes(run_id) == {0, 1}:
             r = subprocess.run([sys.executable, "-c", _OTHER_PROCESS, str(db), str(run_id), "3"],
                                capture_output=True, text=True, timeout=120)
             assert r.returncode == 0, r.stderr
@@ -221,8 +213,64 @@ def test_a_target_raised_just_as_the_holder_closes_its_run_is_planned_by_someone
         return close(run_id, release)
 
     reg.close_run_if_complete = close_after_the_other_raises
-    plan_cells(reg, model_ref=model, variants=["fp32"], budget=budget, seeds=[1], n_episodes=2)
-    assert len(said) == 1 and said[0].startswith("busy: being planned by pid")
+
+
+def _assert_planned_up_to_three(reg, said):
+    assert len(said) == 1 and said[0].startswith("busy: being planned by pid")  # so it left the run to us
     (summary,) = reg.run_summaries()
     assert summary.run.n_episodes == 3 and summary.run.state == "done"
     assert sorted(e.episode for e, _ in reg.episode_rows(summary.run.id)) == [0, 1, 2]
+
+
+def test_a_target_raised_just_as_the_holder_closes_its_run_is_planned_by_the_holder(tmp_path):
+    # Another `mbq plan` asks for 3 episodes of a cell this process holds with a target of 2, at the
+    # worst moment: the holder has stored its 2 and is about to close the run. The other is told the
+    # run is busy and leaves it, so the holder must plan the third.
+    from mbq.execute import plan_cells
+    from mbq.model import build_model, save_checkpoint
+    from mbq.plan import Budget
+
+    model = str(save_checkpoint(build_model("tiny"), tmp_path / "tiny-model"))
+    budget = Budget("tinyx", goal_H=2, opt_steps=1, max_iter=1, samples=8, topk=2, oracle_stop="none")
+    db, said = tmp_path / "r.db", []
+    reg = open_registry(db)
+    _raise_the_target_at_close(reg, db, said)
+    plan_cells(reg, model_ref=model, variants=["fp32"], budget=budget, seeds=[1], n_episodes=2)
+    _assert_planned_up_to_three(reg, said)
+
+
+@pytest.mark.parametrize("workers", [0, 1])
+def test_a_study_run_plans_a_target_raised_meanwhile_too(tmp_path, workers):
+    from helpers.study_tiny import make_tiny_study
+    from mbq.study import load_study
+    from mbq.study.executors import LocalExecutor, SerialExecutor
+    from mbq.study.runner import resolve_study, run_study
+
+    text = """
+[study]
+name = "raised"
+description = "tests"
+model = "tiny-model"
+episodes = 2
+
+[budgets.t1]
+goal_H = 2
+opt_steps = 1
+max_iter = 1
+samples = 8
+topk = 2
+oracle_stop = "none"
+
+[[stage]]
+name = "one"
+budgets = ["t1"]
+seeds = [1]
+variants = ["fp32"]
+"""
+    study = make_tiny_study(tmp_path, text)
+    db, said = tmp_path / "r.db", []
+    reg = open_registry(db)
+    _raise_the_target_at_close(reg, db, said)
+    executor = LocalExecutor(workers, threads=1) if workers else SerialExecutor()
+    run_study(reg, resolve_study(load_study(study), reg), tmp_path / "out", executor=executor, analyse=False)
+    _assert_planned_up_to_three(reg, said)
