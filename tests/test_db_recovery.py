@@ -241,32 +241,13 @@ def test_a_target_raised_just_as_the_holder_closes_its_run_is_planned_by_the_hol
 
 @pytest.mark.parametrize("workers", [0, 1])
 def test_a_study_run_plans_a_target_raised_meanwhile_too(tmp_path, workers):
-    from helpers.study_tiny import make_tiny_study
+    from helpers.study_tiny import TINY_STUDY, make_tiny_study
     from mbq.study import load_study
     from mbq.study.executors import LocalExecutor, SerialExecutor
     from mbq.study.runner import resolve_study, run_study
 
-    text = """
-[study]
-name = "raised"
-description = "tests"
-model = "tiny-model"
-episodes = 2
-
-[budgets.t1]
-goal_H = 2
-opt_steps = 1
-max_iter = 1
-samples = 8
-topk = 2
-oracle_stop = "none"
-
-[[stage]]
-name = "one"
-budgets = ["t1"]
-seeds = [1]
-variants = ["fp32"]
-"""
+    # the tiny study's header and budgets (t1: no oracle stop), one cell of it
+    text = TINY_STUDY.split("[[stage]]")[0] + '[[stage]]\nname = "one"\nbudgets = ["t1"]\nseeds = [1]\nvariants = ["fp32"]\n'
     study = make_tiny_study(tmp_path, text)
     db, said = tmp_path / "r.db", []
     reg = open_registry(db)
