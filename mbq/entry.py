@@ -68,6 +68,8 @@ def main() -> None:
         # otherwise turn its exit code into -2 (seen right after `mbq plan --workers` finished).
         if signal.getsignal(signal.SIGINT) is interrupt.on_sigint:
             signal.signal(signal.SIGINT, signal.SIG_IGN)
+        # Nor may a press's pending retry timer outlive it (exit status -14, seen with `mbq runs list`).
+        interrupt.disarm()
 
 
 if __name__ == "__main__":  # pragma: no cover

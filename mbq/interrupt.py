@@ -71,6 +71,18 @@ def _retry(signum, frame) -> None:
         _raise_when_safe(frame)
 
 
+def disarm() -> None:
+    """Cancel a pending retry of `_raise_when_safe` (the command is over). Interpreter shutdown resets
+    Python's signal handlers to the default, and a retry timer that fires after that kills the process
+    with SIGALRM (exit status -14) instead of letting it end with its own code."""
+    try:
+        if hasattr(signal, "setitimer") and signal.getsignal(signal.SIGALRM) is _retry:
+            signal.setitimer(signal.ITIMER_REAL, 0)
+            signal.signal(signal.SIGALRM, signal.SIG_IGN)
+    except ValueError:  # not the main thread: it never armed one
+        pass
+
+
 def request() -> None:
     """Record a stop request (called by the SIGINT handler)."""
     _state["requested"] = True

@@ -49,3 +49,32 @@ def test_nothing_is_raised_without_a_request():
         pass
     interrupt.check()
     assert not interrupt.requested()
+
+
+_PENDING_RETRY_AT_EXIT = """
+import signal, sys, time
+from mbq import entry, interrupt
+
+# a press that landed inside an import armed the retry timer (as _raise_when_safe does), and the
+# command then ended before it fired
+signal.signal(signal.SIGALRM, interrupt._retry)
+signal.setitimer(signal.ITIMER_REAL, 1.0)
+sys.argv = ["mbq", "--version"]
+try:
+    entry.main()
+except SystemExit:
+    pass
+signal.signal(signal.SIGALRM, signal.SIG_DFL)  # what interpreter shutdown does to Python's handlers
+time.sleep(1.5)
+print("exited with its own code")
+"""
+
+
+@pytest.mark.skipif(not hasattr(signal, "setitimer"), reason="no interval timers on this platform")
+def test_a_pending_retry_timer_does_not_outlive_the_command():
+    # seen in the early Ctrl-C fuzz test: `mbq runs list` ended by SIGALRM (exit status -14)
+    import subprocess
+    import sys
+
+    r = subprocess.run([sys.executable, "-c", _PENDING_RETRY_AT_EXIT], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0 and "exited with its own code" in r.stdout, (r.returncode, r.stderr)
