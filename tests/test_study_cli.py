@@ -211,3 +211,27 @@ def test_a_folder_named_like_a_shipped_study_does_not_hide_it(tmp_path, monkeypa
     assert r.exit_code == 0, r.output
     (tmp_path / "mine").write_text(TINY_STUDY)  # a file without a suffix is still read as a file
     assert load_study("mine").cells()
+
+
+def test_the_study_steps_are_counted_once_each_whatever_the_report_formats(tmp_path):
+    # the CLI prints "[i/6] step": with two report formats the report step was said twice ("[7/6]")
+    class Steps:
+        def __init__(self):
+            self.names = []
+
+        def step(self, name, detail=""):
+            self.names.append(name)
+
+        def plan_start(self, *args):
+            pass
+
+        unit_done = note = plan_start
+
+    text = TINY_STUDY.split("[[stage]]")[0] + '[[stage]]\nname = "one"\nbudgets = ["t1"]\nseeds = [1]\nvariants = ["fp32"]\n'
+    study = make_tiny_study(tmp_path, text)
+    steps = Steps()
+    with open_registry(tmp_path / "r.db") as reg:
+        out = run_study(reg, resolve_study(load_study(study), reg), tmp_path / "out", executor=SerialExecutor(),
+                        progress=steps, formats=["markdown", "latex"])
+    assert steps.names == ["goals", "quantize", "plan", "stats", "frontier", "report"]
+    assert len(out.report_main) == 2

@@ -570,8 +570,8 @@ def _analyse(reg, rs, out_dir: Path, formats, outcome: StudyOutcome, say, report
 
     t = time.perf_counter()
     report_dir = rs.spec.report_dir(out_dir)
+    say("report", f"{' and '.join(formats)} in {report_dir}")  # one step, whatever the formats
     for fmt in formats:
-        say("report", f"{fmt} in {report_dir}")
         res = build_report(inputs, report_dir, fmt)
         outcome.report_files += res.files
         if res.main is not None:
