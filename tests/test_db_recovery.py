@@ -180,7 +180,6 @@ def test_an_error_raised_while_a_ctrl_c_is_latched_is_the_interruption(tmp_path)
     assert [r.run.state for r in other.run_summaries()] == ["failed"]
 
 
-
 _OTHER_PROCESS = """
 import sys
 from mbq.db import open_registry
@@ -241,14 +240,12 @@ def test_a_target_raised_just_as_the_holder_closes_its_run_is_planned_by_the_hol
 
 @pytest.mark.parametrize("workers", [0, 1])
 def test_a_study_run_plans_a_target_raised_meanwhile_too(tmp_path, workers):
-    from helpers.study_tiny import TINY_STUDY, make_tiny_study
+    from helpers.study_tiny import make_tiny_study, one_cell_study
     from mbq.study import load_study
     from mbq.study.executors import LocalExecutor, SerialExecutor
     from mbq.study.runner import resolve_study, run_study
 
-    # the tiny study's header and budgets (t1: no oracle stop), one cell of it
-    text = TINY_STUDY.split("[[stage]]")[0] + '[[stage]]\nname = "one"\nbudgets = ["t1"]\nseeds = [1]\nvariants = ["fp32"]\n'
-    study = make_tiny_study(tmp_path, text)
+    study = make_tiny_study(tmp_path, one_cell_study())
     db, said = tmp_path / "r.db", []
     reg = open_registry(db)
     _raise_the_target_at_close(reg, db, said)

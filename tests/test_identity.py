@@ -110,7 +110,7 @@ def test_the_shipped_studies_share_one_registry(tmp_path):
     # a registry refuses one setting under two names (and two settings under one), so every shipped
     # study must run beside every other in one registry
     with open_registry(tmp_path / "r.db") as reg:
-        for key, b in _shipped_budgets().items():
+        for b in _shipped_budgets().values():
             reg.upsert_budget(b.name, b.settings(), b.content_hash)
 
 

@@ -20,7 +20,7 @@ from mbq.study import load_study
 from mbq.study.executors import SerialExecutor
 from mbq.execute import plan_cells
 from mbq.study.runner import resolve_study, run_study, study_inputs
-from helpers.study_tiny import N_CELLS, N_DECLARED, N_EPISODES, TINY_STUDY, make_tiny_study, stored_episodes
+from helpers.study_tiny import N_CELLS, N_DECLARED, N_EPISODES, TINY_STUDY, make_tiny_study, one_cell_study, stored_episodes
 
 runner = CliRunner()
 
@@ -227,8 +227,7 @@ def test_the_study_steps_are_counted_once_each_whatever_the_report_formats(tmp_p
 
         unit_done = note = plan_start
 
-    text = TINY_STUDY.split("[[stage]]")[0] + '[[stage]]\nname = "one"\nbudgets = ["t1"]\nseeds = [1]\nvariants = ["fp32"]\n'
-    study = make_tiny_study(tmp_path, text)
+    study = make_tiny_study(tmp_path, one_cell_study())
     steps = Steps()
     with open_registry(tmp_path / "r.db") as reg:
         out = run_study(reg, resolve_study(load_study(study), reg), tmp_path / "out", executor=SerialExecutor(),

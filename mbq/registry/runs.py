@@ -80,10 +80,7 @@ class Runs(Store):
     def run(self, run_id: int) -> RunInfo:
         """The run with this id (UnknownNameError listing the stored ids otherwise)."""
         with self.read() as s:
-            row = s.get(RunRow, run_id)
-            if row is None:
-                raise UnknownNameError("run", str(run_id), [str(i) for i in s.exec(select(RunRow.id))])
-            return RunInfo.of(row)
+            return RunInfo.of(_run_row(s, run_id))
 
     def stored_episodes(self, run_id: int) -> set[int]:
         with self.read() as s:
@@ -98,9 +95,7 @@ class Runs(Store):
         run is incomplete) or after (it finds the run done and reopens it), never in between.
         """
         with self.session() as s:
-            row = s.get(RunRow, run_id)
-            if row is None:
-                raise UnknownNameError("run", str(run_id), [str(i) for i in s.exec(select(RunRow.id))])
+            row = _run_row(s, run_id)
             stored = set(s.exec(select(EpisodeRow.episode).where(EpisodeRow.run_id == run_id)))
             complete = all(e in stored for e in range(row.n_episodes))
             if complete and (row.state != "done" or release):
@@ -286,3 +281,10 @@ class Runs(Store):
                     recovered.append(row.id)
         return recovered
 
+
+def _run_row(s: Session, run_id: int) -> RunRow:
+    """The run's row in session `s` (UnknownNameError listing the stored ids otherwise)."""
+    row = s.get(RunRow, run_id)
+    if row is None:
+        raise UnknownNameError("run", str(run_id), [str(i) for i in s.exec(select(RunRow.id))])
+    return row

@@ -53,6 +53,11 @@ b = "uniform_int4"
 N_DECLARED, N_CELLS, N_EPISODES = 12, 8, 16
 
 
+def one_cell_study() -> str:
+    """The tiny study's header and budgets (t1: no oracle stop) with one cell: fp32 at t1, seed 1."""
+    return TINY_STUDY.split("[[stage]]")[0] + '[[stage]]\nname = "one"\nbudgets = ["t1"]\nseeds = [1]\nvariants = ["fp32"]\n'
+
+
 def make_tiny_study(folder: Path, text: str = TINY_STUDY) -> Path:
     """Write the tiny model checkpoint and the study file into `folder`; returns the study file."""
     from mbq.model import build_model, save_checkpoint
