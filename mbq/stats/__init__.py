@@ -49,6 +49,9 @@ _EXPORTS = {
     "PowerResult": "mbq.stats.power",
     "required_units": "mbq.stats.power",
     "sign_test_power": "mbq.stats.power",
+    "SequentialDesign": "mbq.stats.sequential",
+    "SequentialResult": "mbq.stats.sequential",
+    "sequential_test": "mbq.stats.sequential",
     "RunLevelCI": "mbq.stats.runlevel",
     "run_level_ci": "mbq.stats.runlevel",
     "run_level_summary": "mbq.stats.runlevel",
@@ -56,7 +59,10 @@ _EXPORTS = {
     "has_noise_reps": "mbq.stats.variance",
     "variance_components": "mbq.stats.variance",
     "variance_split": "mbq.stats.variance",
+    "BASELINE": "mbq.stats.study",
     "StudyRow": "mbq.stats.study",
+    "baseline_comparisons": "mbq.stats.study",
+    "baseline_table": "mbq.stats.study",
     "StudyTable": "mbq.stats.study",
     "default_comparisons": "mbq.stats.study",
     "study_table": "mbq.stats.study",
@@ -115,9 +121,11 @@ if TYPE_CHECKING:
         sign_test_p,
     )
     from mbq.stats.power import PowerResult, required_units, sign_test_power
+    from mbq.stats.sequential import SequentialDesign, SequentialResult, sequential_test
     from mbq.stats.runlevel import RunLevelCI, run_level_ci, run_level_summary
     from mbq.stats.variance import VarianceSplit, has_noise_reps, variance_components, variance_split
-    from mbq.stats.study import StudyRow, StudyTable, default_comparisons, study_table
+    from mbq.stats.study import (BASELINE, StudyRow, StudyTable, baseline_comparisons, baseline_table,
+                                 default_comparisons, study_table)
     from mbq.stats.units import (
         DUPLICATE_RULE,
         POOLED,
@@ -189,7 +197,13 @@ __all__ = [
     "PairedUnits",
     "PowerResult",
     "RunLevelCI",
+    "SequentialDesign",
+    "SequentialResult",
+    "sequential_test",
+    "BASELINE",
     "StudyRow",
+    "baseline_comparisons",
+    "baseline_table",
     "StudyTable",
     "VariantIndex",
     "bootstrap_mean_ci",
