@@ -17,6 +17,14 @@ study budget (`pusht_study`), under the original's rules only. Users add budgets
     success_at = "iteration_end"  # optional: "iteration_end" (default, the original's) or "any_step"
     oracle_stop = "none"  # optional: "none" (default), "batch" (the original's) or "episode"
     frameskip = 5         # optional, default 5 (must equal the model's frameskip)
+    planner = "cem"       # optional: "cem" (default), "gd" (DINO-WM's gradient planner) or "mppi"
+
+The gradient planner (`planner = "gd"`, mbq.plan.gd) reads `lr` (default 1.0), `action_noise` (0.003),
+`sample_type` ("randn" or "zero") and `eval_every` (10); it plans one action sequence per episode, so
+`samples`, `topk` and `var_scale` must stay at their defaults. MPPI (`planner = "mppi"`, mbq.plan.mppi)
+reads `samples`, `topk` (its elites), `var_scale`, `temperature` (0.5), `momentum` (0.1), `min_std`
+(0.05) and `max_std` (2.0). A setting of another planner than the budget's must stay at its default
+(`ConfigError` otherwise), so one budget never carries settings it does not use.
 
 A file without a `[budgets]` table may also list the budgets as top-level tables (`[tiny]`).
 
@@ -54,15 +62,41 @@ from mbq.records import budget_rules as rules_of  # noqa: F401  (re-exported by 
 from mbq.records import legacy_budget_settings as legacy_settings  # noqa: F401
 
 _NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.\-]{0,63}$")
-_INT_FIELDS = ("goal_H", "opt_steps", "max_iter", "samples", "topk", "frameskip")
-_FLOAT_FIELDS = ("var_scale", "alpha")
+_INT_FIELDS = ("goal_H", "opt_steps", "max_iter", "samples", "topk", "frameskip", "eval_every")
+_FLOAT_FIELDS = ("var_scale", "alpha", "lr", "action_noise", "temperature", "momentum", "min_std", "max_std")
 # Upper bounds catch typos (a horizon of 9000) before they turn into hours of planning.
-_LIMITS = {"goal_H": 1000, "opt_steps": 10_000, "max_iter": 10_000, "samples": 1_000_000, "topk": 1_000_000, "frameskip": 100}
+_LIMITS = {"goal_H": 1000, "opt_steps": 10_000, "max_iter": 10_000, "samples": 1_000_000, "topk": 1_000_000, "frameskip": 100, "eval_every": 10_000}
 _HASH_VERSION = 2
 SUCCESS_AT = ("iteration_end", "any_step")
 ORACLE_STOP = ("none", "batch", "episode")
-# Settings added after hash version 2, with the default under which they are left out of the hash.
-_ADDED_LATER: dict[str, Any] = {}
+PLANNERS = ("cem", "gd", "mppi")
+SAMPLE_TYPES = ("randn", "zero")
+# Settings added after hash version 2, with the default under which they are left out of the hash
+# (and out of `settings()`): every budget made before planners existed keeps its hash and its
+# stored settings. The defaults are the originals': DINO-WM's GD (conf/planner/mpc_gd.yaml:
+# lr 1, action_noise 0.003, sample_type randn, eval_every 10) and TD-MPC2's MPPI (temperature 0.5,
+# min_std 0.05, max_std 2) with TD-MPC's momentum 0.1.
+_PLANNER_DEFAULTS: dict[str, Any] = {
+    "planner": "cem",
+    "lr": 1.0,
+    "action_noise": 0.003,
+    "sample_type": "randn",
+    "eval_every": 10,
+    "temperature": 0.5,
+    "momentum": 0.1,
+    "min_std": 0.05,
+    "max_std": 2.0,
+}
+_ADDED_LATER: dict[str, Any] = dict(_PLANNER_DEFAULTS)
+# The settings each planner reads besides the shared ones (goal_H, opt_steps, max_iter, alpha, the
+# judging rules, frameskip); every other planner-specific setting must hold its default.
+PLANNER_SETTINGS: dict[str, tuple[str, ...]] = {
+    "cem": ("samples", "topk", "var_scale"),
+    "gd": ("lr", "action_noise", "sample_type", "eval_every"),
+    "mppi": ("samples", "topk", "var_scale", "temperature", "momentum", "min_std", "max_std"),
+}
+_SPECIFIC = ("samples", "topk", "var_scale", "lr", "action_noise", "sample_type", "eval_every",
+             "temperature", "momentum", "min_std", "max_std")
 
 
 @dataclass(frozen=True)
@@ -83,6 +117,14 @@ class Budget:
         oracle_stop: ground-truth early stop of CEM: "none", "batch" (stop once every episode of the
             planned batch succeeds in the real environment) or "episode" (each episode on its own).
         frameskip: env steps per model action; must match the world model.
+        planner: "cem" (mbq.plan.cem), "gd" (DINO-WM's gradient planner, mbq.plan.gd) or "mppi"
+            (mbq.plan.mppi); `opt_steps` counts each planner's optimisation steps.
+        lr, action_noise, sample_type, eval_every: the gradient planner's step size, the std of the
+            Gaussian noise added to the actions after each step, its initial actions ("randn": N(0, 1);
+            "zero": the normalised zero env action) and how often (in steps) it consults the oracle.
+        temperature, momentum, min_std, max_std: MPPI's weighting of the elites (weights
+            exp(-(cost - best cost) / temperature)), the share of the previous mean kept at each step,
+            and the bounds of its std.
     """
 
     name: str
@@ -96,6 +138,15 @@ class Budget:
     success_at: str = "iteration_end"
     oracle_stop: str = "none"
     frameskip: int = 5
+    planner: str = "cem"
+    lr: float = 1.0
+    action_noise: float = 0.003
+    sample_type: str = "randn"
+    eval_every: int = 10
+    temperature: float = 0.5
+    momentum: float = 0.1
+    min_std: float = 0.05
+    max_std: float = 2.0
 
     def __post_init__(self) -> None:
         where = f"budget {self.name!r}"
@@ -132,12 +183,38 @@ class Budget:
             raise ConfigError(f"{where}: topk must be >= 2 so the elites' std is defined (got {self.topk})")
         if self.topk > self.samples:
             raise ConfigError(f"{where}: topk ({self.topk}) must not exceed samples ({self.samples})")
+        if self.planner not in PLANNERS:
+            raise ConfigError(f"{where}: planner must be one of {', '.join(PLANNERS)} (got {self.planner!r})")
+        if self.sample_type not in SAMPLE_TYPES:
+            raise ConfigError(f"{where}: sample_type must be one of {', '.join(SAMPLE_TYPES)} (got {self.sample_type!r})")
+        if self.lr <= 0:
+            raise ConfigError(f"{where}: lr must be > 0 (got {self.lr})")
+        if self.action_noise < 0:
+            raise ConfigError(f"{where}: action_noise must be >= 0 (got {self.action_noise})")
+        if self.temperature <= 0:
+            raise ConfigError(f"{where}: temperature must be > 0 (got {self.temperature})")
+        if not 0 <= self.momentum < 1:
+            raise ConfigError(f"{where}: momentum must be in [0, 1) (got {self.momentum})")
+        if not 0 < self.min_std <= self.max_std:
+            raise ConfigError(f"{where}: need 0 < min_std <= max_std (got {self.min_std}, {self.max_std})")
+        defaults = {f.name: f.default for f in fields(self)}
+        stray = [k for k in _SPECIFIC if k not in PLANNER_SETTINGS[self.planner] and getattr(self, k) != defaults[k]]
+        if stray:
+            raise ConfigError(
+                f"{where}: {', '.join(stray)} {'is' if len(stray) == 1 else 'are'} not read by the "
+                f"{self.planner} planner (it reads {', '.join(PLANNER_SETTINGS[self.planner])}); remove "
+                f"{'it' if len(stray) == 1 else 'them'} or set planner"
+            )
 
     def settings(self) -> dict[str, Any]:
-        """The settings without the name (what the content hash covers)."""
+        """The settings without the name (what the content hash covers).
+
+        The planner settings (added after hash version 2, so also in `_ADDED_LATER`) appear only where
+        they differ from their default, so a CEM budget's settings are what they were before planners existed.
+        """
         d = asdict(self)
         d.pop("name")
-        return d
+        return {k: v for k, v in d.items() if not (k in _PLANNER_DEFAULTS and v == _PLANNER_DEFAULTS[k])}
 
     @property
     def content_hash(self) -> str:
@@ -157,9 +234,14 @@ class Budget:
         """Env steps executed per MPC iteration (goal_H model actions x frameskip)."""
         return self.goal_H * self.frameskip
 
+    @property
+    def rollouts_per_step(self) -> int:
+        """Action sequences each episode pushes through the model per optimisation step."""
+        return 1 if self.planner == "gd" else self.samples
+
     def to_dict(self) -> dict[str, Any]:
-        """JSON-ready dict including the name."""
-        return asdict(self)
+        """JSON-ready dict including the name (later settings at their default left out, as in `settings`)."""
+        return {"name": self.name, **self.settings()}
 
     @classmethod
     def from_dict(cls, name: str, table: Mapping[str, Any], where: str | None = None) -> "Budget":
@@ -225,6 +307,26 @@ BUILTIN_BUDGETS.update(
         )
     }
 )
+
+
+# Budgets of the other planners, under the original's rules (success at iteration end, batch oracle
+# stop); kept apart from BUILTIN_BUDGETS (the CEM budgets) and found by `get_budget` and `budget_names`:
+# - `gd_dinowm`: DINO-WM's conf/planner/mpc_gd.yaml on the Wall defaults' horizon (goal_H 5, lr 1,
+#   action_noise 0.003, randn initial actions, 1000 gradient steps, the oracle every 10), max_iter 10 as
+#   `dinowm`;
+# - `gd_bA`: the gradient planner at about bA's cost per episode (bA's horizon and MPC iterations);
+# - `mppi_bA`: MPPI at exactly bA's cost (bA's horizon, samples, elites, steps and iterations).
+PLANNER_BUDGETS: dict[str, Budget] = {
+    b.name: b
+    for b in (
+        Budget("gd_dinowm", goal_H=5, opt_steps=1000, max_iter=10, planner="gd", eval_every=10,
+               success_at="iteration_end", oracle_stop="batch"),
+        Budget("gd_bA", goal_H=9, opt_steps=30, max_iter=2, planner="gd", eval_every=10,
+               success_at="iteration_end", oracle_stop="batch"),
+        Budget("mppi_bA", goal_H=9, opt_steps=2, max_iter=2, planner="mppi",
+               success_at="iteration_end", oracle_stop="batch"),
+    )
+}
 
 
 def budgets_from_tables(tables: Mapping[str, Any], source: str = "<budgets>") -> dict[str, Budget]:
@@ -294,8 +396,9 @@ def _table_line(text: str, prefix: str, name: str) -> int | None:
 
 
 def budget_names(extra: Mapping[str, Budget] | None = None) -> list[str]:
-    """Built-in names first, then user names."""
-    return list(BUILTIN_BUDGETS) + [n for n in (extra or {}) if n not in BUILTIN_BUDGETS]
+    """Built-in (CEM) names first, then user names; the other planners' shipped budgets are
+    `PLANNER_BUDGETS` (named in the hint of an unknown-budget error)."""
+    return list(BUILTIN_BUDGETS) + [n for n in (extra or {}) if n not in BUILTIN_BUDGETS and n not in PLANNER_BUDGETS]
 
 
 def get_budget(name: str, extra: Mapping[str, Budget] | None = None) -> Budget:
@@ -306,11 +409,15 @@ def get_budget(name: str, extra: Mapping[str, Budget] | None = None) -> Budget:
     UnknownNameError listing the valid names.
     """
     extra = dict(extra or {})
+    shipped = {**BUILTIN_BUDGETS, **PLANNER_BUDGETS}
     for n, b in extra.items():
-        if n in BUILTIN_BUDGETS and b.content_hash != BUILTIN_BUDGETS[n].content_hash:
+        if n in shipped and b.content_hash != shipped[n].content_hash:
             raise ConfigError(f"user budget {n!r} redefines the built-in budget of that name; pick another name")
-    if name in BUILTIN_BUDGETS:
-        return BUILTIN_BUDGETS[name]
+    if name in shipped:
+        return shipped[name]
     if name in extra:
         return extra[name]
-    raise UnknownNameError("budget", name, budget_names(extra), "or define it in a budget TOML file")
+    raise UnknownNameError(
+        "budget", name, budget_names(extra),
+        f"other planners' shipped budgets: {', '.join(PLANNER_BUDGETS)}; or define it in a budget TOML file",
+    )

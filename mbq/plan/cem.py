@@ -84,7 +84,9 @@ def draw_candidates(
     shape (S - 1, H, A), so an episode's candidates never depend on the other episodes.
     """
     e, h, a = mean.shape
-    noise = torch.stack([torch.randn((samples - 1, h, a), generator=g, dtype=torch.float32) for g in generators])
+    noise = torch.stack(
+        [torch.randn((samples - 1, h, a), generator=g, dtype=torch.float32, device="cpu") for g in generators]
+    )
     noise = noise.to(device=mean.device, dtype=mean.dtype)
     rest = mean.unsqueeze(1) + std.unsqueeze(1) * noise
     return torch.cat([mean.unsqueeze(1), rest], dim=1)
@@ -108,6 +110,39 @@ def _rollout_min_batch(model: WorldModel, z0: Latent, actions: torch.Tensor) -> 
     return Latent(out.visual[:n], out.proprio[:n])
 
 
+def _episodes_per_call(model: WorldModel, horizon: int, samples: int) -> int | None:
+    """Episodes whose candidates one rollout call may take within the device's memory (the model's
+    optional `rows_per_call(horizon)`); None: no limit (the CPU without --max-memory)."""
+    rows = getattr(model, "rows_per_call", None)
+    limit = rows(horizon) if callable(rows) else None
+    return None if limit is None else max(1, int(limit) // samples)
+
+
+def candidate_costs(
+    model: WorldModel, z0: Latent, z_goal: Latent, it: torch.Tensor, cand: torch.Tensor, alpha: float,
+    episodes_per_call: int | None = None,
+) -> torch.Tensor:
+    """The objective of every candidate of the episodes `it`: (Ea, S).
+
+    z0, z_goal: Latents of all E episodes (batch E); it: (Ea,) indices of the episodes planned;
+    cand: (Ea, S, H, A) candidates. The episodes go through the model `episodes_per_call` at a time
+    (None: all at once), and only the costs are kept, so the memory of the predicted frames is
+    bounded by one call's; each row's rollout does not depend on the call it is in, so neither does
+    any cost.
+    """
+    ea, s, h, a = cand.shape
+    per = ea if episodes_per_call is None else max(1, min(ea, int(episodes_per_call)))
+    parts = []
+    for lo in range(0, ea, per):
+        sub = it[lo : lo + per]
+        n = sub.shape[0]
+        z_start = Latent(z0.visual[sub], z0.proprio[sub]).expand_batch(s)
+        pred = _rollout_min_batch(model, z_start, cand[lo : lo + n].reshape(n * s, h, a))
+        parts.append(last_frame_cost(pred, Latent(z_goal.visual[sub], z_goal.proprio[sub]), alpha, s))
+        del pred
+    return parts[0] if len(parts) == 1 else torch.cat(parts)
+
+
 def cem_plan(
     model: WorldModel,
     z0: Latent,
@@ -119,6 +154,7 @@ def cem_plan(
     oracle: Oracle | None = None,
     groups: Sequence[int] | np.ndarray | None = None,
     init_mean: torch.Tensor | None = None,
+    zero_action: torch.Tensor | None = None,
 ) -> CEMResult:
     """Optimise goal_H-step plans for E episodes together.
 
@@ -132,6 +168,8 @@ def cem_plan(
     groups: optional (E,) group labels: an episode stops only once every still-optimising episode of
         its group is reported successful (the original's all-of-the-batch rule); None = per episode.
     init_mean: optional (E, H, A) warm start (default zeros).
+    zero_action: (A,) the normalised zero env action; part of the Planner protocol, unused by CEM
+        (its mean starts at 0 in the normalised space, as the original's does).
     Returns a CEMResult; actions has shape (E, goal_H, A).
     """
     e = z_goal.visual.shape[0]
@@ -141,6 +179,7 @@ def cem_plan(
     dev, dt = z_goal.visual.device, z_goal.visual.dtype
     mean = torch.zeros((e, h, action_dim), device=dev, dtype=dt) if init_mean is None else init_mean.clone()
     std = torch.full((e, h, action_dim), float(budget.var_scale), device=dev, dtype=dt)
+    episodes_per_call = _episodes_per_call(model, h, s)
     active = np.ones(e, dtype=bool)
     steps_run = np.zeros(e, dtype=np.int64)
     stopped = np.zeros(e, dtype=bool)
@@ -154,9 +193,7 @@ def cem_plan(
             break
         it = torch.from_numpy(idx).to(dev)
         cand = draw_candidates(mean[it], std[it], [generators[i] for i in idx], s)  # (Ea, S, H, A)
-        z_start = Latent(z0.visual[it], z0.proprio[it]).expand_batch(s)
-        pred = _rollout_min_batch(model, z_start, cand.reshape(idx.size * s, h, action_dim))
-        cost = last_frame_cost(pred, Latent(z_goal.visual[it], z_goal.proprio[it]), budget.alpha, s)  # (Ea, S)
+        cost = candidate_costs(model, z0, z_goal, it, cand, budget.alpha, episodes_per_call)  # (Ea, S)
         best = torch.topk(cost, k, dim=1, largest=False, sorted=True)
         elites = torch.gather(cand, 1, best.indices[:, :, None, None].expand(-1, -1, h, action_dim))
         mean[it] = elites.mean(dim=1)

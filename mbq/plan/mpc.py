@@ -1,6 +1,7 @@
 """Batched model-predictive control over a world (a `mbq.env.Task`: the Wall, PushT): `plan_episodes`.
 
-All episodes of a call are planned together: each MPC iteration runs one batched CEM (all episodes
+All episodes of a call are planned together: each MPC iteration runs one batched call of the budget's
+planner (`Budget.planner`: CEM, DINO-WM's gradient planner or MPPI, mbq.plan.planners; all episodes
 and all their candidates through the world model at once) and steps the environment for all episodes
 through the task's batch simulator (`Task.simulate`: for the Wall `mbq.env.step_batch`; for PushT one
 pymunk world per episode, kept from the start across iterations, as the original replays all actions
@@ -11,7 +12,8 @@ it returns one `EpisodeResult` per episode and, if asked, hands each result to a
 the episode is finished (so a caller can commit it).
 
 MPC (reference: dino-wm.md section 3), per iteration:
-1. encode the current observation, plan goal_H model actions with a fresh CEM (mean 0);
+1. encode the current observation, plan goal_H model actions with a fresh planner call (CEM's and
+   MPPI's mean 0, GD's actions per its sample_type);
 2. execute ALL of them (goal_H * frameskip env steps in the task's worlds);
 3. judge success by the budget's `success_at`: "iteration_end" (the original's rule) on the state
    reached at the end of the iteration; "any_step" at the first env step within 4.5 pixels of the
@@ -62,6 +64,7 @@ from mbq.env.base import BatchSim, Task
 from mbq.errors import ConfigError, InputError
 from mbq.plan.budgets import Budget
 from mbq.plan.cem import MIN_BATCH, cem_plan
+from mbq.plan.planners import Planner, get_planner
 from mbq.plan.protocol import Latent, WorldModel
 from mbq.records import SIGNALS
 
@@ -164,8 +167,9 @@ class EpisodeResult:
     wall_time_s: this episode's share of the batched call's wall time: every phase's time is split
         evenly among the episodes it served, so the shares of a batch add up to its wall time.
     forward_passes: predictor forward passes spent on this episode, counted per candidate and
-        predicted frame (samples x goal_H per CEM step run).
-    cem_steps: CEM optimisation steps run in total (smaller than mpc_iters * opt_steps after oracle stops).
+        predicted frame (samples x goal_H per CEM or MPPI step run, goal_H per gradient step, whose
+        backward pass is not counted).
+    cem_steps: the planner's optimisation steps run in total (the name is CEM's) (smaller than mpc_iters * opt_steps after oracle stops).
     final_state: (x, y) of the final state (its first two numbers: the agent's position on PushT).
     final_state_full: the whole final state (the task's state vector).
     actions: the raw env actions executed, one (ax, ay) per env step (env_steps of them); replayed from
@@ -409,6 +413,7 @@ class _MPCRun:
         h, fs, ad = b.goal_H, self.amap.fs, self.amap.ad
         # env steps between two success tests: every step, or once at the iteration's end
         self._judge_every = 1 if b.success_at == "any_step" else h * fs
+        planner = _planner_for(b.planner)
         already = np.flatnonzero(self.succeeded)  # started inside the goal radius: nothing to plan
         if already.size:
             self._finish(already)
@@ -422,7 +427,7 @@ class _MPCRun:
             else:
                 obs = self._render(self.state[act], act)
                 z_cur = _encode_blocked(model, obs, self._proprio(self.state[act]), self.device)
-            out = cem_plan(
+            out = planner(
                 model,
                 z_cur,
                 Latent(self.z_goal.visual[act], self.z_goal.proprio[act]),
@@ -431,6 +436,7 @@ class _MPCRun:
                 action_dim=self.amap.width,
                 oracle=None if b.oracle_stop == "none" else self._oracle_for(act),
                 groups=self.groups[act] if b.oracle_stop == "batch" else None,
+                zero_action=self.amap.norm_zero,
             )
             self.cem_steps[act] += out.steps_run
             raw = self.amap.to_raw(model, out.actions)  # (Ea, H*fs, 2)
@@ -488,7 +494,7 @@ class _MPCRun:
                 mpc_iters=int(self.mpc_iters[i]),
                 env_steps=int(self.env_steps[i]),
                 wall_time_s=float(self.wall_time[i]),
-                forward_passes=int(self.cem_steps[i]) * b.samples * b.goal_H,
+                forward_passes=int(self.cem_steps[i]) * b.rollouts_per_step * b.goal_H,
                 final_state=(float(self.state[i, 0]), float(self.state[i, 1])),
                 final_state_full=tuple(float(v) for v in self.state[i]),
                 signals={
@@ -506,6 +512,11 @@ class _MPCRun:
             self.results[i] = r
             if self.callback is not None:
                 self.callback(int(i), r)
+
+
+def _planner_for(name: str) -> Planner:
+    """The budget's planner; CEM is looked up in this module at call time (tests observe its calls)."""
+    return cem_plan if name == "cem" else get_planner(name)
 
 
 def _task_of(specs: Sequence[EpisodeSpec]) -> Task:
@@ -585,7 +596,7 @@ def random_policy_episodes(model: WorldModel, specs: Sequence[EpisodeSpec], budg
     per_iter = budget.goal_H * int(model.frameskip)
     with torch.inference_mode():
         noise = torch.stack(
-            [torch.randn((n_act, width), generator=torch.Generator().manual_seed(s.noise_seed)) for s in specs]
+            [torch.randn((n_act, width), generator=torch.Generator().manual_seed(s.noise_seed), device="cpu") for s in specs]
         )
         raw = model.denormalize_actions((noise * budget.var_scale).to(device)).double().cpu().numpy()
     task = _task_of(specs)

@@ -1,0 +1,97 @@
+"""MPPI (`planner = "mppi"`) in the world model's normalised action space, batched over episodes.
+
+The form TD-MPC2 uses (and stable-worldmodel's port of it), with TD-MPC's momentum on the mean:
+- mean = 0, std = var_scale per episode and action entry;
+- each of `opt_steps` steps draws `samples` candidates per episode (candidate 0 the mean itself, the
+  others mean + std * N(0, 1), from the episode's own generator, as CEM's), scores them with the same
+  last-frame objective as CEM, and keeps the `topk` cheapest as elites;
+- the elites are weighted exponentially, w ∝ exp(-(cost - best elite cost) / temperature) (TD-MPC2's
+  exp(temperature' * (value - max value)) with value = -cost and temperature' = 1 / temperature);
+- the new mean is the weighted mean of the elites blended with the old one,
+  mean <- momentum * mean + (1 - momentum) * weighted mean; the new std is the weighted std of the
+  elites about the weighted mean, clamped to [min_std, max_std];
+- the plan is the final mean (TD-MPC2 samples one elite by its weight when acting; mbq keeps the mean
+  so that a plan is a deterministic function of the episode's draws, like CEM's).
+The oracle early stop works as CEM's: after every step but the last, on the current means.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import numpy as np
+import torch
+
+from mbq.plan.budgets import Budget
+from mbq.plan.cem import CEMResult, Oracle, _rollout_min_batch, draw_candidates, last_frame_cost
+from mbq.plan.planners import oracle_stops
+from mbq.plan.protocol import Latent, WorldModel
+
+
+def mppi_update(
+    mean: torch.Tensor, elites: torch.Tensor, elite_cost: torch.Tensor, budget: Budget
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """One MPPI update of (mean, std) from the elites.
+
+    mean: (E, H, A) the current mean; elites: (E, K, H, A); elite_cost: (E, K).
+    Returns (new mean (E, H, A), new std (E, H, A)).
+    """
+    c = elite_cost.to(elites.dtype)
+    w = torch.exp(-(c - c.min(dim=1, keepdim=True).values) / budget.temperature)
+    w = (w / w.sum(dim=1, keepdim=True))[:, :, None, None]  # (E, K, 1, 1)
+    wmean = (w * elites).sum(dim=1)
+    std = ((w * (elites - wmean.unsqueeze(1)).square()).sum(dim=1)).sqrt()
+    std = std.clamp(budget.min_std, budget.max_std)
+    return budget.momentum * mean + (1.0 - budget.momentum) * wmean, std
+
+
+def mppi_plan(
+    model: WorldModel,
+    z0: Latent,
+    z_goal: Latent,
+    generators: Sequence[torch.Generator],
+    budget: Budget,
+    *,
+    action_dim: int,
+    oracle: Oracle | None = None,
+    groups: Sequence[int] | np.ndarray | None = None,
+    zero_action: torch.Tensor | None = None,
+) -> CEMResult:
+    """Optimise goal_H-step plans for E episodes together by MPPI (arguments as `mbq.plan.cem.cem_plan`).
+
+    zero_action is part of the Planner protocol and unused (the mean starts at 0, as CEM's).
+    Returns a PlanResult (CEMResult) with actions (E, goal_H, A), the final means.
+    """
+    e = z_goal.visual.shape[0]
+    if len(generators) != e or z0.visual.shape[0] != e:
+        raise ValueError(f"mppi_plan: {e} goals, {z0.visual.shape[0]} observations, {len(generators)} generators")
+    s, k, h = budget.samples, budget.topk, budget.goal_H
+    dev, dt = z_goal.visual.device, z_goal.visual.dtype
+    mean = torch.zeros((e, h, action_dim), device=dev, dtype=dt)
+    std = torch.full((e, h, action_dim), float(budget.var_scale), device=dev, dtype=dt)
+    active = np.ones(e, dtype=bool)
+    steps_run = np.zeros(e, dtype=np.int64)
+    stopped = np.zeros(e, dtype=bool)
+    final_cost = np.full(e, np.nan)
+    grp = None if groups is None else np.asarray(groups)
+    if grp is not None and grp.shape != (e,):
+        raise ValueError(f"mppi_plan: {e} episodes but {grp.shape} group labels")
+    for step in range(budget.opt_steps):
+        idx = np.flatnonzero(active)
+        if idx.size == 0:
+            break
+        it = torch.from_numpy(idx).to(dev)
+        cand = draw_candidates(mean[it], std[it], [generators[i] for i in idx], s)  # (Ea, S, H, A)
+        z_start = Latent(z0.visual[it], z0.proprio[it]).expand_batch(s)
+        pred = _rollout_min_batch(model, z_start, cand.reshape(idx.size * s, h, action_dim))
+        cost = last_frame_cost(pred, Latent(z_goal.visual[it], z_goal.proprio[it]), budget.alpha, s)  # (Ea, S)
+        best = torch.topk(cost, k, dim=1, largest=False, sorted=True)
+        elites = torch.gather(cand, 1, best.indices[:, :, None, None].expand(-1, -1, h, action_dim))
+        mean[it], std[it] = mppi_update(mean[it], elites, best.values, budget)
+        steps_run[idx] += 1
+        final_cost[idx] = best.values[:, 0].double().cpu().numpy()
+        if oracle is not None and step < budget.opt_steps - 1:
+            ok = oracle_stops(np.asarray(oracle(mean[it], idx), dtype=bool), idx, grp)
+            stopped[idx[ok]] = True
+            active[idx[ok]] = False
+    return CEMResult(actions=mean, steps_run=steps_run, oracle_stopped=stopped, final_cost=final_cost)
