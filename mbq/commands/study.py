@@ -116,6 +116,8 @@ def study_show(study: StudyArg, out: OutOpt = None, db: DbOption = DEFAULT_DB) -
                   f"{status.cells_done(rs)} of {len(rs.cells)}")
     for line in _estimate_lines(rs, status, summaries):
         console.print(line)
+    if spec.comparisons:
+        console.print(_design_table(rs, summaries))
     if status.complete(rs):
         console.print(f"complete: the report in {_out(out, spec.name)} is up to date")
     elif status.cells_done(rs) == len(rs.cells):
@@ -160,6 +162,39 @@ def _estimate_lines(rs, status, summaries) -> list[str]:
         out.append(f"{unknown:,} episodes have no estimate (their budget's settings are unknown here and nothing "
                    "was measured at it)")
     return out
+
+
+def _design_table(rs, summaries) -> Table:
+    """Per declared comparison and budget: its design, the pairs it needs and what they cost in time."""
+    from mbq.estimate import duration, estimate_cell
+    from mbq.study.design import plan_comparisons
+
+    plans = plan_comparisons(rs.spec, rs.cells, {n: v.content_hash for n, v in rs.variants.items()})
+    t = Table(title="declared comparisons (pre-registered; every other comparison the report shows is exploratory)",
+              caption="pairs needed: one fixed exact sign test reaching the wanted power at delta and the "
+                      "discordance prior (mbq.stats.power); time: planning both variants' episodes of those "
+                      "pairs in one process (mbq.estimate); looks: pairs at each look of --sequential")
+    for c in ("comparison", "delta", "alpha", "power wanted", "discordance", "pairs needed", "time",
+              "planned", "power planned", "cap", "looks"):
+        t.add_column(c, justify="left" if c in ("comparison", "looks") else "right", overflow="fold")
+    for p in plans:
+        c = p.comparison
+        secs = None
+        if p.pairs_needed:
+            ests = [estimate_cell(summaries, rs.budgets[p.budget], model_hash=rs.weight_hash,
+                                  variant_hash=rs.variants[v].content_hash, budgets=rs.budgets) for v in (c.a, c.b)]
+            if all(e is not None for e in ests):
+                secs = p.pairs_needed * sum(e.seconds_per_episode for e in ests)
+        pw = "-" if p.power_planned is None else f"{p.power_planned:.0%}" + (" (under 80 %)" if p.power_planned < 0.8 else "")
+        t.add_row(p.label, _g(c.delta), f"{c.alpha:g}", f"{c.power:.0%}", _g(c.discordance),
+                  "-" if p.pairs_needed is None else str(p.pairs_needed) + (f" ({p.note})" if p.note else ""),
+                  "-" if secs is None else duration(secs), str(p.pairs_planned), pw,
+                  "-" if p.cap is None else str(p.cap), ", ".join(map(str, p.looks)) or "-")
+    return t
+
+
+def _g(x) -> str:
+    return "-" if x is None else f"{x:g}"
 
 
 class _RichStudyProgress:

@@ -144,3 +144,44 @@ def required_units(
         f"power {power} is not reached within {max_units} paired units for delta={delta}, "
         f"discordance={discordance}; raise --max-units or plan for a larger effect"
     )
+
+
+# The difference and discordance a row's power is computed for when its comparison declares none: the
+# size of effect the shipped studies ask about (a 0.2 difference in success rate) at about a quarter of
+# pairs discordant, as in the paper study's comparisons.
+DEFAULT_DELTA = 0.2
+DEFAULT_DISCORDANCE = 0.25
+ADEQUATE_POWER = 0.8
+
+
+@dataclass(frozen=True)
+class RowPower(Result):
+    """The power a comparison's pairs had, for the declared difference or the stated default."""
+
+    n_units: int
+    delta: float
+    discordance: float
+    alpha: float
+    power: float
+    declared: bool  # False: DEFAULT_DELTA / DEFAULT_DISCORDANCE
+
+    @property
+    def adequate(self) -> bool:
+        return self.power >= ADEQUATE_POWER
+
+    def words(self) -> str:
+        """'' when adequate, else a sentence a table can print beside the number."""
+        if self.adequate:
+            return ""
+        src = "declared" if self.declared else "default"
+        return (f"underpowered: {self.n_units} pairs had {self.power:.0%} power for a {self.delta:g} difference "
+                f"({src}, discordance {self.discordance:g}); 'not significant' here does not mean no effect")
+
+
+def row_power(n_units: int, delta: float | None = None, discordance: float | None = None,
+              alpha: float = 0.05) -> RowPower:
+    """Exact sign-test power of n_units pairs at (delta, discordance); None = the stated defaults."""
+    declared = delta is not None and discordance is not None
+    d = float(delta) if declared else DEFAULT_DELTA
+    q = float(discordance) if declared else DEFAULT_DISCORDANCE
+    return RowPower(int(n_units), d, q, alpha, sign_test_power(int(n_units), d, q, alpha), declared)

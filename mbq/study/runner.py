@@ -236,7 +236,7 @@ def study_inputs(reg: Registry, rs: ResolvedStudy, *, seed: int = 0, n_resamples
     kw = {} if n_resamples is None else {"n_resamples": n_resamples}
     return ReportInputs(
         episodes=episodes, runs=runs, variants=variants, provenance=reg.provenance(),
-        comparisons=[(c.a, c.b) for c in rs.spec.comparisons], budgets=None,
+        comparisons=list(dict.fromkeys((c.a, c.b) for c in rs.spec.comparisons)), budgets=None,
         title=f"mbq study {rs.spec.name}" + (f": {rs.spec.description}" if rs.spec.description else ""),
         source="mbq", seed=seed, **kw,
     )

@@ -24,6 +24,16 @@ A study file is TOML::
     [[comparison]]                # optional; default: the study's standard comparisons
     a = "mixed_int4"
     b = "uniform_int4"
+    budget = "bA"                 # optional: one budget (default: every budget both are planned at)
+    delta = 0.2                   # optional design: smallest difference of interest (success rate)
+    alpha = 0.05                  #   two-sided level (default 0.05)
+    power = 0.8                   #   power wanted at delta (default 0.8)
+    discordance = 0.25            #   prior discordance rate (share of pairs exactly one succeeds)
+    max_pairs = 120               #   cap on pairs (default: the last look, else the pairs needed)
+    looks = [30, 60, 90, 120]     #   pairs at each look of `mbq study run --sequential`
+
+A comparison declared in the study file is a declared (pre-registered) question; the report marks
+every other comparison it shows as exploratory. `delta` and `discordance` go together.
 
     [report]
     formats = ["markdown"]        # "markdown" and/or "latex"
@@ -75,8 +85,26 @@ class Stage:
 
 @dataclass(frozen=True)
 class Comparison:
+    """A declared comparison A vs B, optionally with its design (see the module docstring)."""
+
     a: str
     b: str
+    budget: str | None = None
+    delta: float | None = None
+    alpha: float = 0.05
+    power: float = 0.8
+    discordance: float | None = None
+    max_pairs: int | None = None
+    looks: tuple[int, ...] = ()
+
+    @property
+    def designed(self) -> bool:
+        """A smallest difference and a discordance prior are declared (power and pairs can be computed)."""
+        return self.delta is not None and self.discordance is not None
+
+    @property
+    def label(self) -> str:
+        return f"{self.a} vs {self.b}" + (f" @ {self.budget}" if self.budget else "")
 
 
 @dataclass(frozen=True)
@@ -187,8 +215,12 @@ def parse_study(text: str, source: str = "<string>") -> StudySpec:
     comps = []
     for i, c in enumerate(data.get("comparison", []) or []):
         c = _table(c, f"{where}: comparison {i + 1}")
-        _only_keys(c, {"a", "b"}, f"{where}: comparison {i + 1}")
-        comps.append(Comparison(_name(c.get("a"), f"{where}: comparison {i + 1}.a"), _name(c.get("b"), f"{where}: comparison {i + 1}.b")))
+        comps.append(_comparison(c, f"{where}: comparison {i + 1}"))
+    names = {b for st in stages for b in st.budgets}
+    for i, c in enumerate(comps):
+        if c.budget is not None and c.budget not in names:
+            raise ConfigError(f"{where}: comparison {i + 1}.budget: {c.budget!r} is not a budget of the study's "
+                              f"stages; valid: {', '.join(sorted(names))}")
     report = _table(data.get("report", {}), f"{where}: [report]")
     _only_keys(report, {"formats", "out"}, f"{where}: [report]")
     formats = tuple(_str_or_list(report.get("formats", ["markdown"]), f"{where}: [report].formats", str))
@@ -209,6 +241,42 @@ def parse_study(text: str, source: str = "<string>") -> StudySpec:
         source=source,
         env=env,
     )
+
+
+_COMPARISON_KEYS = {"a", "b", "budget", "delta", "alpha", "power", "discordance", "max_pairs", "looks"}
+
+
+def _comparison(c: dict, w: str) -> Comparison:
+    _only_keys(c, _COMPARISON_KEYS, w)
+    a, b = _name(c.get("a"), f"{w}.a"), _name(c.get("b"), f"{w}.b")
+    if a == b:
+        raise ConfigError(f"{w}: a and b are the same variant {a!r}")
+    budget = _name(c["budget"], f"{w}.budget") if "budget" in c else None
+    delta = _fraction(c["delta"], f"{w}.delta") if "delta" in c else None
+    disc = _fraction(c["discordance"], f"{w}.discordance") if "discordance" in c else None
+    if (delta is None) != (disc is None):
+        raise ConfigError(f"{w}: give delta and discordance together (the smallest difference and the prior "
+                          "discordance rate the pairs needed are computed from)")
+    if delta is not None and delta > disc:
+        raise ConfigError(f"{w}: delta {delta} cannot exceed the discordance rate {disc} (a difference needs "
+                          "discordant pairs)")
+    alpha = _fraction(c.get("alpha", 0.05), f"{w}.alpha", open_hi=True)
+    power = _fraction(c.get("power", 0.8), f"{w}.power", open_hi=True)
+    looks: tuple[int, ...] = ()
+    if "looks" in c:
+        looks = tuple(_pos_int(n, f"{w}.looks", hi=1_000_000) for n in _str_or_list(c["looks"], f"{w}.looks", int))
+        if any(y <= x for x, y in zip(looks, looks[1:])):
+            raise ConfigError(f"{w}.looks: pair counts must increase (got {list(looks)})")
+    max_pairs = _pos_int(c["max_pairs"], f"{w}.max_pairs", hi=1_000_000) if "max_pairs" in c else None
+    if looks and max_pairs is not None and looks[-1] > max_pairs:
+        raise ConfigError(f"{w}: the last look ({looks[-1]} pairs) is beyond max_pairs ({max_pairs})")
+    return Comparison(a, b, budget, delta, alpha, power, disc, max_pairs, looks)
+
+
+def _fraction(v: Any, where: str, open_hi: bool = False) -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not (0 < v < 1 or (v == 1 and not open_hi)):
+        raise ConfigError(f"{where}: expected a number in (0, {'1)' if open_hi else '1]'} (got {v!r})")
+    return float(v)
 
 
 def _only_keys(d: dict, allowed: set[str], where: str) -> None:
