@@ -70,8 +70,8 @@ def test_full_latex_report_compiles(own_db, tmp_path):
     needed = (out / "tables" / "episodes-needed.tex").read_text()
     assert "paired episodes" in needed and "power" in needed
     figs = re.findall(r"\\includegraphics\[[^]]*\]\{figures/([a-z-]+)\.pdf\}", tex)
-    assert sorted(figs) == sorted(["frontier", "budget-sensitivity", "retention", "difficulty", "mechanistic",
-                                   "bit-ladder", "allocation-map", "forest"])
+    assert sorted(figs) == sorted(["baseline-forest", "frontier", "budget-sensitivity", "retention", "difficulty",
+                                   "mechanistic", "bit-ladder", "allocation-map", "forest"])
     for f in figs:
         assert (out / "figures" / f"{f}.pdf").stat().st_size > 3000
     assert r"\section{Provenance}" in tex
@@ -99,7 +99,7 @@ def test_markdown_report_with_png_figures(full_db, tmp_path):
     assert r.exit_code == 0, r.output
     md = (out / "report.md").read_text()
     imgs = re.findall(r"!\[[^]]*\]\((figures/[a-z-]+\.png)\)", md)
-    assert len(imgs) == 8
+    assert len(imgs) == 9  # the baseline forest plot first
     for rel in imgs:
         png = out / rel
         assert png.stat().st_size > 5000

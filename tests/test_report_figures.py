@@ -211,7 +211,7 @@ def test_every_figure_keeps_its_text_on_the_canvas_and_apart(data):
 
         plt.close(fig)
         built += 1
-    assert built == 8
+    assert built == 9
 
 
 def test_one_budget_figures_keep_their_legends_on_the_narrow_canvas(data):

@@ -58,9 +58,29 @@ def _difficulty_fig(d: ReportData):
     return F.difficulty_figure(sub, d.families)
 
 
+def _other_entries(d: ReportData):
+    entries = d.paired_entries()
+    if not entries:
+        d.study  # raises Missing naming the command that would produce a default comparison
+        raise Missing("every comparison the study declares is one with the baseline (in the first table)")
+    return entries
+
+
 def _forest(d: ReportData):
-    rows = [r.result for r in d.study.rows] + list(d.declared_results())
-    return F.forest_figure(rows, d.families)
+    entries = _other_entries(d)
+    return F.forest_figure([r for r, _ in entries], d.families, p_holm=[p for _, p in entries])
+
+
+def _baseline_forest(d: ReportData):
+    rows = d.baseline()
+    return F.forest_figure([r.result for r in rows], d.families, p_holm=[r.p_holm for r in rows])
+
+
+def _paired_table(d: ReportData):
+    entries = _other_entries(d)
+    st = d.study_or_none()
+    defaults = list(st.rows) if st is not None else []
+    return T.paired_effects_table(defaults, [r for r, _ in entries[len(defaults):]])
 
 
 def _need(fn, note):
@@ -74,6 +94,13 @@ def _need(fn, note):
 
 
 PIECES: tuple[Piece, ...] = (
+    Piece("baseline-effects", "table", "Against the baseline", "Against the baseline.",
+          lambda d: T.baseline_effects_table(d.baseline(), d.inputs.baseline)),
+    Piece("baseline-forest", "figure", "Against the baseline",
+          "Each variant's paired success difference against the baseline (variant − baseline) on the start-goal "
+          "pairs both have, with Tango score intervals; right: delta [CI], the sign-test p Holm-adjusted over "
+          "these comparisons together, and the number of pairs.",
+          _need(_baseline_forest, "plan the baseline and a quantized variant on the same goals")),
     Piece("core-outcomes", "table", "Outcomes", "Core outcomes.", lambda d: T.core_outcomes_table(d.points)),
     Piece("frontier", "figure", "Outcomes",
           "Success against model size per budget, every variant labelled; {bars}; rings: Pareto-optimal variants "
@@ -101,12 +128,12 @@ PIECES: tuple[Piece, ...] = (
           "0% is uniform INT4, 100% predictor-only INT4; {bars}.",
           _need(lambda d: F.retention_figure(d.points, interval=d.interval),
                 "run `mbq plan --variant ret25_tail --variant ret50_tail --variant ret75_tail --budget bA`")),
-    Piece("paired-effects", "table", "Paired effects", "Paired effects.",
-          lambda d: T.paired_effects_table(d.study.rows, d.declared_results())),
+    Piece("paired-effects", "table", "Paired effects", "Paired effects.", _paired_table),
     Piece("forest", "figure", "Paired effects",
           "Paired success differences (A − B) on the start-goal pairs both variants have, with Tango score "
           "intervals (they keep their coverage with few discordant pairs and never collapse to zero width); "
-          "right: delta [CI], exact sign-test p and the number of pairs.",
+          "right: delta [CI], the exact sign-test p Holm-adjusted within its family (the default comparisons; "
+          "the declared ones) and the number of pairs.",
           _need(_forest, "run two variants on the same goals")),
     Piece("episodes-needed", "table", "Paired effects", "Episodes needed.",
           lambda d: T.episodes_needed_table(d.episodes_needed)),
@@ -128,7 +155,7 @@ PIECES: tuple[Piece, ...] = (
 )
 
 PIECE_KEYS = tuple(p.key for p in PIECES)
-SECTION_ORDER = ("Outcomes", "Bit widths", "Bit allocation", "Paired effects", "Noise", "Size fairness",
+SECTION_ORDER = ("Against the baseline", "Outcomes", "Bit widths", "Bit allocation", "Paired effects", "Noise", "Size fairness",
                  "Strict replication", "Difficulty", "Mechanism")
 
 

@@ -3,7 +3,7 @@
 `mbq.report.build.PIECES` defines what each piece is; a test keeps the two in step.
 """
 
-TABLES = ("core-outcomes", "frontier-table", "paired-effects", "episodes-needed", "noise-split", "size-fairness",
+TABLES = ("baseline-effects", "core-outcomes", "frontier-table", "paired-effects", "episodes-needed", "noise-split", "size-fairness",
           "matchups", "difficulty-bins")
-FIGURES = ("frontier", "bit-ladder", "budget-sensitivity", "allocation-map", "retention", "forest", "difficulty",
+FIGURES = ("baseline-forest", "frontier", "bit-ladder", "budget-sensitivity", "allocation-map", "retention", "forest", "difficulty",
            "mechanistic")

@@ -52,6 +52,7 @@ class ReportInputs:
     title: str = "mbq study report"
     source: str | None = None  # which registry source the records came from, for the provenance
     rep_episodes: Sequence[EpisodeRecord] = ()  # every planner-noise rep (only when some rep > 0), for the noise split
+    baseline: str = stats.BASELINE  # every variant is compared paired against this one first
 
 
 class ReportData:
@@ -135,6 +136,77 @@ class ReportData:
         if not self.episodes:
             raise Missing(f"no per-episode outcomes (only run-level ones): run {PLAN_HINT} "
                           f"or import per-episode outcomes with {IMPORT_HINT}")
+
+    @cached_property
+    def baseline_rows(self) -> list[Any]:
+        """Every variant against the baseline (fp32 unless declared), per budget, Holm over these rows.
+
+        StudyRows ordered by budget, then as the outcome tables order variants; empty when the baseline
+        has no episodes."""
+        self._need_episodes()
+        from mbq.report.figures import budget_sort_key, variant_sort_key
+
+        table = stats.baseline_table(self.episodes, self.index, baseline=self.inputs.baseline, seed=self.inputs.seed,
+                                     n_resamples=self.inputs.n_resamples, level=self.inputs.level)
+        pts = {(p.variant_hash, p.budget): p for p in self.points}
+
+        def key(row):
+            r = row.result
+            p = pts.get((r.hash_a, r.budget))
+            return (budget_sort_key(r.budget), variant_sort_key(p) if p is not None else (99,), r.variant_a)
+
+        return sorted(table.rows, key=key)
+
+    def baseline(self) -> list[Any]:
+        """`baseline_rows`, or Missing naming the command that plans the baseline beside the others."""
+        rows = self.baseline_rows
+        if not rows:
+            base = self.inputs.baseline
+            have = self.index.get(base) is not None and any(
+                r.variant_hash == self.index.get(base).content_hash for r in self.episodes)
+            why = (f"{base} has no episode at a budget where another variant has" if have
+                   else f"{base} has no per-episode results")
+            raise Missing(f"no variant is paired with the baseline: {why}; plan it on the same goals, e.g. "
+                          f"{self.plan_hint([base])}")
+        return rows
+
+    def plan_hint(self, variants: Sequence[str] | None = None, budget: str | None = None) -> str:
+        """A `mbq plan` line for this registry: its own world's goal set, model and budget.
+
+        A hint names the goal set and model of the records at hand, so running it adds to this study
+        (a bare `--budget bA` would make a Wall goal set in a PushT registry)."""
+        prov = self.inputs.provenance or {}
+        names = list(variants) if variants else ["fp32", "uniform_int4", "mixed_int4"]
+        budgets = sorted({r.budget for r in self.episodes} | {r.budget for r in self._runs_in})
+        bud = budget or (budgets[0] if budgets else "bA")
+        parts = ["mbq plan"] + [f"--variant {v}" for v in names] + [f"--budget {bud}"]
+        goal_sets = [g.get("name") for g in prov.get("goal_sets") or [] if g.get("name")]
+        if len(goal_sets) == 1:
+            parts.append(f"--goals {goal_sets[0]}")
+        models = [m.get("name") for m in prov.get("models") or [] if m.get("name")]
+        if len(models) == 1:
+            parts.append(f"--model {models[0]}")
+        return "`" + " ".join(parts) + "`"
+
+    def paired_entries(self) -> list[tuple[Any, float | None]]:
+        """(PairedResult, Holm p) of the comparisons after the baseline ones: the study's defaults (Holm
+        over them), then its declared comparisons (Holm over those); a pair already in the baseline
+        table is not repeated."""
+        base = {(r.result.hash_a, r.result.hash_b, r.result.budget) for r in self.baseline_rows}
+        st = self.study_or_none()
+        rows = [(r.result, r.p_holm) for r in st.rows] if st is not None else []
+        extra = [r for r in self.declared_results()
+                 if (r.hash_a, r.hash_b, r.budget) not in base and (r.hash_b, r.hash_a, r.budget) not in base]
+        from mbq.stats.multiple import holm
+
+        return rows + list(zip(extra, holm([r.stats.p_sign for r in extra]) if extra else []))
+
+    def study_or_none(self) -> stats.StudyTable | None:
+        """`study`, or None when it has nothing to show."""
+        try:
+            return self.study
+        except Missing:
+            return None
 
     @cached_property
     def study(self) -> stats.StudyTable:
@@ -333,8 +405,9 @@ class ReportData:
 
     @cached_property
     def episodes_needed(self) -> list[tuple[str, int, int, float]]:
-        """(budget, discordant pairs, pairs, discordance rate) over the default comparisons' shared units."""
-        rows = [r.result for r in self.study.rows] + list(self.declared_results())
+        """(budget, discordant pairs, pairs, discordance rate) over the shared units of every comparison the
+        report shows: each variant against the baseline, the defaults and the declared ones."""
+        rows = [r.result for r in self.baseline_rows] + [r for r, _ in self.paired_entries()]
         out: dict[str, list[int]] = {}
         for r in rows:
             c = out.setdefault(r.budget, [0, 0])
@@ -343,7 +416,8 @@ class ReportData:
         res = [(b, k, n, k / n) for b, (k, n) in out.items() if n > 0 and k > 0]
         if not res:
             raise Missing("no paired comparison has a discordant pair yet, so the discordance rate that sets "
-                          "the episodes a difference needs is unknown; plan two variants on the same goals")
+                          "the episodes a difference needs is unknown (every pair of variants agreed on every "
+                          f"shared goal); plan more episodes, e.g. {self.plan_hint()} with more seeds")
         from mbq.report.figures import budget_sort_key
 
         return sorted(res, key=lambda t: budget_sort_key(t[0]))

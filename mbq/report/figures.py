@@ -580,16 +580,22 @@ def mechanistic_figure(
 # --- (8) forest plot ------------------------------------------------------------------------------------
 
 
-def forest_figure(results: Sequence[Any], families: dict[str, str] | None = None, ax: Axes | None = None) -> Figure:
+def forest_figure(results: Sequence[Any], families: dict[str, str] | None = None, ax: Axes | None = None, *,
+                  p_holm: Sequence[float | None] | None = None) -> Figure:
     """Paired deltas (A - B success) with their score CIs, one row per comparison and budget.
 
     Each CI has end caps, so a narrow one stays visible; colour follows variant A's family and a legend
-    names the families; the right-hand column gives delta [CI], the sign-test p and the pairs n.
+    names the families; the right-hand column gives delta [CI], the p and the pairs n.
 
     Args:
         results: mbq.stats.paired.PairedResult objects, in display order (top to bottom).
         families: variant hash -> family (row colour follows variant A).
+        p_holm: (len(results),) Holm-adjusted p per result, printed instead of the raw sign-test p (the
+            report always passes them: a raw p beside many comparisons overstates the evidence).
     """
+    if p_holm is not None and len(p_holm) != len(results):
+        raise ValueError("forest plot: one Holm p per result")
+    adj = {id(r): p for r, p in zip(results, p_holm)} if p_holm is not None else {}
     rows = [r for r in results if r.stats.delta is not None]
     if not rows:
         raise ValueError("forest plot: no comparison with paired units")
@@ -626,7 +632,8 @@ def forest_figure(results: Sequence[Any], families: dict[str, str] | None = None
         # numbers as a right-hand column, outside the data area, so they never collide with whiskers
         for y, r in zip(ys, rows):
             s = r.stats
-            ax.annotate(f"{s.delta:+.2f} [{s.ci_low:+.2f}, {s.ci_high:+.2f}]  p{_p(s.p_sign)}  n={s.n_units}",
+            p_txt = f"p(Holm){_p(adj[id(r)])}" if adj.get(id(r)) is not None else f"p{_p(s.p_sign)}"
+            ax.annotate(f"{s.delta:+.2f} [{s.ci_low:+.2f}, {s.ci_high:+.2f}]  {p_txt}  n={s.n_units}",
                         (1.0, y), xycoords=("axes fraction", "data"), xytext=(6, 0), textcoords="offset points",
                         va="center", ha="left", fontsize=6.5, family="monospace")
         _family_legend(fig, fams, loc="outside lower center", ncol=min(4, len(set(fams))),

@@ -11,7 +11,7 @@ from typing import Any, Sequence
 from mbq.report.frontier import FrontierPoint
 from mbq.report.render import Interval, Num, Table
 
-TABLE_KEYS = ("core-outcomes", "paired-effects", "size-fairness", "matchups", "difficulty-bins", "frontier-table",
+TABLE_KEYS = ("baseline-effects", "core-outcomes", "paired-effects", "size-fairness", "matchups", "difficulty-bins", "frontier-table",
               "episodes-needed", "noise-split")
 
 def level_text(level: float) -> str:
@@ -183,6 +183,40 @@ def paired_effects_table(study_rows: Sequence[Any], extra: Sequence[Any] = ()) -
     )
 
 
+def baseline_effects_table(study_rows: Sequence[Any], baseline: str = "fp32") -> Table:
+    """Every variant against the baseline on shared start-goal pairs: the report's first answer.
+
+    Args:
+        study_rows: mbq.stats.study.StudyRow objects of kind "vs_baseline" (A = the variant, B = the
+            baseline), Holm-adjusted over these rows together.
+        baseline: the baseline's name, for the header and notes.
+    """
+    rows, rules = [], set()
+    for i, row in enumerate(study_rows):
+        res, s = row.result, row.result.stats
+        rows.append([
+            res.budget, res.variant_a, s.n_units, Num(s.success_a), Num(s.success_b), Num(s.delta, 3),
+            Interval(s.ci_low, s.ci_high, 3), s.a_only, s.b_only, Num(row.p_holm, kind="p"),
+        ])
+        if i + 1 < len(study_rows) and study_rows[i + 1].result.budget != res.budget:
+            rules.add(i)
+    level = study_rows[0].result.stats.level if study_rows else 0.95
+    return Table(
+        key="baseline-effects",
+        title=f"Against {baseline}",
+        caption=f"What each variant costs against {baseline}: paired success differences on the start-goal pairs "
+                f"both have.",
+        columns=["Budget", "Variant", "Pairs", "Success", f"{baseline}", f"Delta (variant - {baseline})",
+                 f"{level_text(level)} CI", "Variant only", f"{baseline} only", "p (Holm)"],
+        rows=rows,
+        align="ll" + "r" * 8,
+        rules_after=frozenset(rules),
+        notes=(paired_note(level), f"p (Holm): the sign-test p adjusted over every comparison of this table "
+               f"together (each variant against {baseline} at each budget); a negative delta is what "
+               "quantizing costs."),
+    )
+
+
 def size_fairness_table(pairs: Sequence[tuple[FrontierPoint, FrontierPoint, Any]], tolerance: float) -> Table:
     """Near-size variants side by side: sizes, then success of each and the delta on their shared units.
 
@@ -317,7 +351,8 @@ def episodes_needed_table(rows: Sequence[tuple[str, int, int, float]], deltas: S
         columns=["Budget", "Discordant/pairs", "Discordance"] + [f"n for {d:.0%}" for d in deltas],
         rows=out,
         align="lrr" + "r" * len(deltas),
-        notes=(sentence + " Discordance: share of the default comparisons' shared pairs where exactly one variant "
+        notes=(sentence + " Discordance: share of the shared pairs of the report's comparisons (each variant against "
+               "the baseline, then the others) where exactly one variant "
                "succeeded; n: the smallest number of paired episodes whose exact power reaches 80% "
                "(mbq stats power --delta D --discordance Q); – where the difference exceeds the discordance.",),
     )

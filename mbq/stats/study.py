@@ -4,6 +4,9 @@ Comparisons (A vs B, per budget where both have results):
 - mixed_intB vs uniform_intB for every bit width B present;
 - every asymmetric variant (family "asymmetric", e.g. e6p4) vs uniform_int4 and vs mixed_int4.
 Holm's adjustment runs over all rows of the table together (one family of tests).
+
+The baseline comparisons (`baseline_table`) are a family of their own: every variant against the
+unquantized baseline (fp32 unless a study declares another), per budget, Holm over those rows.
 """
 
 from __future__ import annotations
@@ -26,6 +29,9 @@ class StudyRow(Result):
     kind: str  # "mixed_vs_uniform" or "asymmetric"
     result: PairedResult
     p_holm: float
+
+
+BASELINE = "fp32"
 
 
 @dataclass(frozen=True)
@@ -88,3 +94,52 @@ def study_table(
     ]
     adj = holm([r.stats.p_sign for _, r in results])
     return StudyTable(tuple(StudyRow(k, r, p) for (k, r), p in zip(results, adj)))
+
+
+def baseline_comparisons(
+    episodes: Sequence[EpisodeRecord], index: VariantIndex, baseline: str = BASELINE,
+    budgets: Sequence[str] | None = None,
+) -> list[tuple[str, VariantInfo, VariantInfo, str]]:
+    """("vs_baseline", variant, baseline, budget) for every other variant planned at a budget with the baseline.
+
+    Variants come in the index's order; a second name of the baseline's configuration is not compared
+    with itself. Empty when the baseline is unknown or has no results.
+    """
+    single_source(episodes)
+    kept, _ = dedupe_episodes(episodes)
+    base = index.get(baseline)
+    if base is None:
+        return []
+    present: dict[str, set[str]] = {}
+    for r in kept:
+        present.setdefault(r.budget, set()).add(r.variant_hash)
+    out = []
+    for bud in budgets_of(kept) if budgets is None else list(budgets):
+        have = present.get(bud, set())
+        if base.content_hash not in have:
+            continue
+        seen = {base.content_hash}
+        for v in index.variants:
+            if v.content_hash in have and v.content_hash not in seen:
+                seen.add(v.content_hash)
+                out.append(("vs_baseline", v, base, bud))
+    return out
+
+
+def baseline_table(
+    episodes: Sequence[EpisodeRecord],
+    index: VariantIndex,
+    *,
+    baseline: str = BASELINE,
+    budgets: Sequence[str] | None = None,
+    seed: int = DEFAULT_SEED,
+    n_resamples: int = DEFAULT_RESAMPLES,
+    level: float = DEFAULT_LEVEL,
+) -> StudyTable:
+    """Every variant against the baseline (A = variant, B = baseline), Holm over these rows together."""
+    comps = baseline_comparisons(episodes, index, baseline, budgets)
+    results = [paired_result(episodes, a, b, bud, seed=seed, n_resamples=n_resamples, level=level)
+               for _, a, b, bud in comps]
+    adj = holm([r.stats.p_sign for r in results])
+    return StudyTable(tuple(StudyRow("vs_baseline", r, p) for r, p in zip(results, adj)),
+                      adjustment=f"holm over the comparisons with {baseline}")
