@@ -12,6 +12,7 @@ The implementation lives in the package `mbq.registry`, one module per concern:
 - `registry.runs`       runs: cells, claims, heartbeats, episodes, closing, crash recovery
 - `registry.queries`    run summaries and the records that the statistics and the report read
 - `registry.external`   results imported from other pipelines
+- `registry.studies`    study files as first met (content hash before any episode), sequential looks
 - `registry.util`       timestamps, canonical JSON, small helpers
 
 Natural unique keys (run = model x variant x budget x goal set x seed x noise rep; episode = run x index;
@@ -39,11 +40,12 @@ from mbq.registry.records import (EpisodeDetail, EpisodeInfo, GoalInfo, GoalSetI
                                   pack_actions, run_machines, unpack_actions)
 from mbq.registry.results import Results
 from mbq.registry.runs import Runs
+from mbq.registry.studies import LookInfo, Studies, StudyFileInfo
 from mbq.registry.util import BUSY_TIMEOUT_MS, RUN_STATES, DuplicateError, parse_time, utcnow
 from mbq.stats.signals import RUN_SIGNALS
 
 
-class Registry(Catalog, Runs, Queries, Results, External, Store):
+class Registry(Catalog, Runs, Queries, Results, External, Studies, Store):
     """A handle on one registry file. Cheap to create; holds a SQLAlchemy engine."""
 
 
@@ -73,6 +75,8 @@ __all__ = [
     "GoalInfo",
     "GoalSetInfo",
     "ImportSummary",
+    "LookInfo",
+    "StudyFileInfo",
     "Registry",
     "RunInfo",
     "RunSummary",

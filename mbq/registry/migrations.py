@@ -322,6 +322,33 @@ ALTER TABLE runs ADD COLUMN machine_json TEXT
 """
 
 
+# Study files as first met and the looks of sequential comparisons (issue 36)
+_M10_STUDY_FILES = """
+CREATE TABLE study_files (
+    id INTEGER PRIMARY KEY,
+    name TEXT NOT NULL,
+    content_hash TEXT NOT NULL,
+    text TEXT NOT NULL,
+    source TEXT,
+    episodes_before INTEGER NOT NULL DEFAULT 0,
+    created_at TEXT NOT NULL,
+    UNIQUE (name, content_hash)
+);
+CREATE TABLE sequential_looks (
+    id INTEGER PRIMARY KEY,
+    study_file_id INTEGER NOT NULL REFERENCES study_files(id),
+    comparison TEXT NOT NULL,
+    look INTEGER NOT NULL,
+    pairs INTEGER NOT NULL,
+    a_only INTEGER NOT NULL,
+    b_only INTEGER NOT NULL,
+    decision TEXT NOT NULL,
+    created_at TEXT NOT NULL,
+    UNIQUE (study_file_id, comparison, look)
+);
+"""
+
+
 # (version, name, SQL script or a function of the raw connection). Version i is reached by applying
 # migrations 1..i in order, all pending ones in one transaction.
 MIGRATIONS: tuple[tuple[int, str, Any], ...] = (
@@ -334,6 +361,7 @@ MIGRATIONS: tuple[tuple[int, str, Any], ...] = (
     (7, "sensitivities", _M7_SENSITIVITIES),
     (8, "episode_final_state_json", _m8_episode_final_state_json),
     (9, "run_machine", _M9_RUN_MACHINE),
+    (10, "study_files", _M10_STUDY_FILES),
 )
 SCHEMA_VERSION = MIGRATIONS[-1][0]
 

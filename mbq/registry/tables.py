@@ -230,3 +230,37 @@ class SensitivityRow(SQLModel, table=True):
     seconds: float | None = None
     code_version: str | None = None
     created_at: str = Field(default_factory=utcnow)
+
+
+class StudyFileRow(SQLModel, table=True):
+    """A study file's text as it was when `mbq study run` first met it (before planning anything).
+
+    episodes_before: the study's episodes already stored at that moment (0: its declared comparisons
+    were fixed before any of its data existed).
+    """
+
+    __tablename__ = "study_files"
+    __table_args__ = (sa.UniqueConstraint("name", "content_hash"),)
+    id: int | None = Field(default=None, primary_key=True)
+    name: str
+    content_hash: str
+    text: str
+    source: str | None = None
+    episodes_before: int = 0
+    created_at: str = Field(default_factory=utcnow)
+
+
+class SequentialLookRow(SQLModel, table=True):
+    """One look of a sequential comparison, recorded when it was taken (the design's audit trail)."""
+
+    __tablename__ = "sequential_looks"
+    __table_args__ = (sa.UniqueConstraint("study_file_id", "comparison", "look"),)
+    id: int | None = Field(default=None, primary_key=True)
+    study_file_id: int = Field(foreign_key="study_files.id")
+    comparison: str
+    look: int
+    pairs: int
+    a_only: int
+    b_only: int
+    decision: str
+    created_at: str = Field(default_factory=utcnow)
