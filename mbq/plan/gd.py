@@ -74,17 +74,25 @@ def gd_step(
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """One step of DINO-WM's update for a batch of episodes.
 
-    z0, z_goal: Latents of batch E (normal, non-inference tensors); actions: (E, H, A); noise: (E, H, A)
+    z0, z_goal: Latents of batch E (may be inference tensors: they are then copied); actions: (E, H, A); noise: (E, H, A)
     standard normal draws. Returns (new actions (E, H, A), the objective before the step (E,)).
     """
-    with torch.enable_grad():
-        a = actions.detach().requires_grad_(True)
+    with torch.inference_mode(False), torch.enable_grad():
+        z0, z_goal = _ordinary(z0), _ordinary(z_goal)
+        a = actions.detach().clone().requires_grad_(True)
         cost = last_frame_cost(_rollout_padded(model, z0, a), z_goal, budget.alpha, 1)[:, 0]  # (E,)
         (grad,) = torch.autograd.grad(cost.sum(), a)
-    with torch.no_grad():
-        new = a.detach() - budget.lr * grad
-        new += noise * budget.action_noise
+        with torch.no_grad():
+            new = a.detach() - budget.lr * grad
+            new += noise.to(new) * budget.action_noise
     return new, cost.detach()
+
+
+def _ordinary(z: Latent) -> Latent:
+    """z itself, or a clone made outside inference mode (inference tensors cannot take part in autograd)."""
+    if z.visual.is_inference() or z.proprio.is_inference():
+        return Latent(z.visual.clone(), z.proprio.clone())
+    return z
 
 
 def gd_plan(
@@ -124,8 +132,7 @@ def gd_plan(
     with torch.inference_mode(False):
         actions = (initial_actions(generators, budget, action_dim, zero_action, dev, dt) if init_actions is None
                    else init_actions.clone())
-        z0 = Latent(z0.visual.clone(), z0.proprio.clone())
-        z_goal = Latent(z_goal.visual.clone(), z_goal.proprio.clone())
+        z0, z_goal = _ordinary(z0), _ordinary(z_goal)
         for step in range(budget.opt_steps):
             idx = np.flatnonzero(active)
             if idx.size == 0:

@@ -294,7 +294,7 @@ class _ActionMap:
         zero = torch.zeros((1, 1, w), device=device, dtype=dtype)
         lo = model.denormalize_actions(zero).double().reshape(w).cpu()
         scale = model.denormalize_actions(torch.ones_like(zero)).double().reshape(w).cpu() - lo
-        probe = torch.linspace(-2.0, 2.0, 3 * w, dtype=torch.float64).reshape(1, 3, w)
+        probe = torch.linspace(-2.0, 2.0, 3 * w, dtype=torch.float64, device="cpu").reshape(1, 3, w)
         got = model.denormalize_actions(probe.to(device=device, dtype=dtype)).double().cpu().reshape(1, 3, w)
         return lo, scale, got, probe
 

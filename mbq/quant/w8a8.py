@@ -11,6 +11,8 @@ only how its weights are stored:
   s_x[m] = max|x[m]| / 127, q_x = round(x * (127 / max|x[m]|)) (ties to even); |q_x| <= 127 by
   construction, so no clamp is needed. An all-zero row gets s_x = 1e-8 / 127 and codes 0.
 - product: acc = q_x @ q_w^T in exact int32 arithmetic, y = acc * s_x[m] * s_w[o] + bias.
+- gradients (only where autograd records, e.g. the gradient planner mbq.plan.gd): straight through the
+  activation rounding, i.e. the gradient of x @ (s_w * q_w)^T; the forward value is unchanged.
 
 The int32 product runs through `torch._int_mm` (oneDNN / AMX / VNNI kernels on CPU) where it is
 available and, on the CPU, where it passed its child-process probe at the layers' shapes on this
@@ -157,11 +159,19 @@ class W8A8Linear(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         shape = x.shape
         x2 = x.reshape(-1, self.in_features)
-        codes, sx = quantize_activations(x2.float())
-        acc = int8_matmul(codes, self.weight_t)
-        y = acc.to(torch.float32)
-        y.mul_(self.weight_scale)
-        y = torch.addcmul(self.bias.float(), y, sx) if self.bias is not None else y.mul_(sx)
+        ste = torch.is_grad_enabled() and x.requires_grad
+        with torch.no_grad():  # the integer path has no gradient (and rounds in place)
+            codes, sx = quantize_activations(x2.float())
+            acc = int8_matmul(codes, self.weight_t)
+            y = acc.to(torch.float32)
+            y.mul_(self.weight_scale)
+            y = torch.addcmul(self.bias.float(), y, sx) if self.bias is not None else y.mul_(sx)
+        if ste:
+            # Straight-through estimator for the gradient planner: the activation rounding has zero
+            # gradient almost everywhere, so the gradient is that of the dequantized float product
+            # (x @ W_deq^T); the value added is exactly zero, so y is unchanged bit for bit.
+            lin = x2.float() @ (self.weight_t.float() * self.weight_scale)
+            y = y + (lin - lin.detach())
         return y.to(x.dtype).reshape(*shape[:-1], self.out_features)
 
     def extra_repr(self) -> str:
