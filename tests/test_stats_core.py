@@ -92,15 +92,15 @@ def test_bootstrap_is_independent_of_chunking(monkeypatch):
 
 def test_degenerate_cases():
     zero = S.paired_delta(np.zeros(6, int), np.zeros(6, int))
-    assert (zero.delta, zero.boot_low, zero.boot_high, zero.p_sign) == (0.0, 0.0, 0.0, 1.0)
+    assert (zero.delta, zero.boot_low, zero.boot_high, zero.p_sign) == (0.0, None, None, 1.0)
     # no discordant pair: the bootstrap collapses, the score interval is z^2 / (n + z^2) either side
     z2 = sps.norm.ppf(0.975) ** 2
     assert (zero.ci_low, zero.ci_high) == pytest.approx((-z2 / (6 + z2), z2 / (6 + z2)), abs=1e-9)
     same = S.paired_delta(np.ones(4, int), np.ones(4, int))
-    assert (same.delta, same.boot_low, same.boot_high, same.p_sign, same.both) == (0.0, 0.0, 0.0, 1.0, 4)
+    assert (same.delta, same.boot_low, same.boot_high, same.p_sign, same.both) == (0.0, None, None, 1.0, 4)
     assert same.ci_low < 0 < same.ci_high
     single = S.paired_delta(np.array([1]), np.array([0]))
-    assert (single.n_units, single.delta, single.boot_low, single.boot_high) == (1, 1.0, 1.0, 1.0)
+    assert (single.n_units, single.delta, single.boot_low, single.boot_high) == (1, 1.0, None, None)
     assert single.ci_low < 1.0 == pytest.approx(single.ci_high)
     assert single.p_sign == 1.0  # one discordant pair: two-sided p = 1
     empty = S.paired_delta(np.array([], int), np.array([], int))
@@ -472,6 +472,12 @@ def test_mech_episode_level_with_a_cluster_bootstrap_over_seeds():
     # whole seeds are resampled: every resample of a single seed is that seed, so there is no CI
     one = S.mechanistic(S.runs_from_episodes(eps[:40]), eps[:40], n_resamples=100)
     assert {r.signal: r for r in one.rows}["div_visual_emb"].ep_ci_low is None
+    # fewer seeds than MIN_CLUSTERS: too few distinct resamples for an interval, so none is reported
+    two = S.mechanistic(S.runs_from_episodes(eps[:80]), eps[:80], n_resamples=100)
+    row = {r.signal: r for r in two.rows}["div_visual_emb"]
+    assert row.n_clusters == 2 and row.ep_rho is not None and row.ep_ci_low is None and row.ep_ci_high is None
+    three = S.mechanistic(S.runs_from_episodes(eps[:120]), eps[:120], n_resamples=100)
+    assert {r.signal: r for r in three.rows}["div_visual_emb"].ep_ci_low is None
     # the cluster CI is reproducible and depends on its seed
     a = S.spearman_cluster_ci(np.arange(8.0), np.arange(8.0) % 3, np.repeat([1, 2, 3, 4], 2), seed=5, n_resamples=200)
     assert a == S.spearman_cluster_ci(np.arange(8.0), np.arange(8.0) % 3, np.repeat([1, 2, 3, 4], 2), seed=5,

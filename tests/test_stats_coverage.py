@@ -121,5 +121,5 @@ def test_paired_score_interval_with_few_and_zero_discordant_pairs():
 def test_paired_delta_reports_the_score_interval_beside_the_bootstrap():
     r = paired_delta(np.ones(30, int), np.ones(30, int))
     assert (r.ci_low, r.ci_high) == pytest.approx((-3.8415 / 33.8415, 3.8415 / 33.8415), abs=1e-3)
-    assert (r.boot_low, r.boot_high) == (0.0, 0.0)
+    assert (r.boot_low, r.boot_high) == (None, None)  # a zero-width bootstrap is never reported
     assert r.ci_method == I.PAIRED_SCORE

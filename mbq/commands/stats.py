@@ -159,7 +159,8 @@ def _paired_table(title: str, results, level: float, a_label: str = "A", b_label
         s = r.stats
         t.add_row(
             escape(r.budget), str(s.n_units), _f(s.success_a), _f(s.success_b),
-            "-" if s.delta is None else f"{s.delta:+.3f}", _ci(s.ci_low, s.ci_high), _ci(s.boot_low, s.boot_high),
+            "-" if s.delta is None else f"{s.delta:+.3f}", _ci(s.ci_low, s.ci_high),
+            _ci(s.boot_low, s.boot_high) if s.boot_low is not None or not s.n_units else "none*",
             _p(s.p_sign), str(s.a_only), str(s.b_only), str(s.both), str(s.neither),
             style="bold" if r.budget == "pooled" else None,
         )
@@ -182,7 +183,8 @@ def _boot_note(seed: int, resamples: int, level: float) -> str:
 
     return (f"pairs: the (seed, episode) units both variants have (only those are compared); "
             f"CI: {_lv(level)} {PAIRED_SCORE} (keeps its coverage with few discordant pairs); "
-            f"bootstrap CI: {PAIRED_BOOT}, {resamples} resamples, seed {seed}; "
+            f"bootstrap CI: {PAIRED_BOOT}, {resamples} resamples, seed {seed} (none*: it would have zero width, "
+            "as with no discordant pair; the score CI stands); "
             "sign test: exact two-sided binomial on discordant pairs")
 
 
@@ -335,6 +337,8 @@ def mech_cmd(
     from mbq.stats import mechanistic
 
     d = _load(db, source, budget, runs=True, model=model, goals=goals)
+    from mbq.stats.mech import MIN_CLUSTERS
+
     res = mechanistic(d.runs or [], d.episodes, budgets=d.budgets, seed=seed, n_resamples=resamples, level=level)
     if as_json:
         _emit_json({**_meta(d, seed, resamples, level), **res.to_dict()})
@@ -347,13 +351,16 @@ def mech_cmd(
     for r in res.rows:
         name = f"{r.signal} (definitional)" if r.definitional else r.signal
         t.add_row(name, str(r.n_points), _f(r.rho), _ci(r.ci_low, r.ci_high), _p(r.p_value), str(r.n_episodes),
-                  str(r.n_clusters), _f(r.ep_rho), _ci(r.ep_ci_low, r.ep_ci_high),
+                  str(r.n_clusters), _f(r.ep_rho),
+                  _ci(r.ep_ci_low, r.ep_ci_high) if r.ep_rho is None or r.n_clusters >= MIN_CLUSTERS
+                  else f"none (< {MIN_CLUSTERS} seeds)",
                   style="dim" if r.definitional else None)
     console.print(t)
     console.print(
         f"runs: (variant, budget, seed) points, identical configurations once ({res.n_duplicates_dropped} duplicate "
         f"points dropped), CI a percentile bootstrap over points; episode rho: over every episode (success 0/1), CI a "
-        f"cluster bootstrap over seeds (whole seeds resampled); {resamples} resamples, seed {seed}. "
+        f"cluster bootstrap over seeds (whole seeds resampled; none with fewer than {MIN_CLUSTERS} seeds, too few "
+        f"distinct resamples); {resamples} resamples, seed {seed}. "
         "definitional: success is defined from this signal (final distance below the success radius), so its "
         "correlation is guaranteed and says nothing about a mechanism."
     )

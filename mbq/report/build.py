@@ -149,7 +149,8 @@ PIECES: tuple[Piece, ...] = (
     Piece("mechanistic", "figure", "Mechanism",
           "Run-level success against divergence signals, one point per (variant, budget, seed). Above each panel: "
           "Spearman's rho over the runs (bootstrap over runs, which are not independent) and over every episode "
-          "(cluster bootstrap over whole seeds). Final distance has no panel: success is defined from it.",
+          "(cluster bootstrap over whole seeds; no interval with fewer than 4 seeds, whose few distinct resamples "
+          "cannot support one). Final distance has no panel: success is defined from it.",
           _need(lambda d: F.mechanistic_figure(d.mech, _dedup_runs(d), d.families),
                 "plan runs with `mbq plan` (signals are recorded per episode)")),
 )

@@ -534,7 +534,7 @@ def mechanistic_figure(
         families: variant hash -> family.
         signals: which signals get a panel (default: every non-definitional signal with a defined rho).
     """
-    from mbq.stats.mech import run_signal
+    from mbq.stats.mech import MIN_CLUSTERS, run_signal
 
     families = families or {}
     rows = {r.signal: r for r in mech.rows}
@@ -566,6 +566,8 @@ def mechanistic_figure(
                 lines.append(f"runs: ρ = {row.rho:.2f}{ci}, n = {row.n_points}")
             if row.ep_rho is not None:
                 ci = f" [{row.ep_ci_low:.2f}, {row.ep_ci_high:.2f}]" if row.ep_ci_low is not None else ""
+                if row.ep_ci_low is None and row.n_clusters < MIN_CLUSTERS:
+                    ci = f", no CI (< {MIN_CLUSTERS} seeds)"
                 lines.append(f"episodes: ρ = {row.ep_rho:.2f}{ci}")
                 lines.append(f"n = {row.n_episodes} episodes, {row.n_clusters} seeds")
             ax.set_title("\n".join(lines), fontsize=6.5, loc="left", color="#222222")

@@ -108,6 +108,12 @@ def spearman_bootstrap_ci(
     return float(lo), float(hi), undefined
 
 
+MIN_CLUSTERS = 4
+"""Fewest clusters a cluster bootstrap is run over. k whole clusters drawn with replacement give at most
+C(2k - 1, k) distinct resamples (3 for two seeds, 10 for three, 35 for four): below four, the percentile
+interval is a handful of resample values, often with the estimate on its edge, and is not reported."""
+
+
 def spearman_cluster_ci(
     x: np.ndarray,
     y: np.ndarray,
@@ -121,14 +127,14 @@ def spearman_cluster_ci(
 
     Each resample draws as many clusters as there are, with replacement, from np.random.default_rng(seed),
     and takes every point of each drawn cluster. Resamples with a constant x or y are left out.
-    Returns (low, high, n_undefined, n_clusters); (nan, nan, ., k) with fewer than 2 clusters.
+    Returns (low, high, n_undefined, n_clusters); (nan, nan, ., k) with fewer than MIN_CLUSTERS clusters.
     """
     _check_boot_args(n_resamples, level)
     x = np.asarray(x, dtype=np.float64).ravel()
     y = np.asarray(y, dtype=np.float64).ravel()
     keys, inv = np.unique(np.asarray(clusters), return_inverse=True)
     k = keys.size
-    if k < 2:
+    if k < MIN_CLUSTERS:
         return float("nan"), float("nan"), int(n_resamples), int(k)
     members = [np.flatnonzero(inv == c) for c in range(k)]
     rng = np.random.default_rng(seed)

@@ -98,8 +98,8 @@ class PairedStats(Result):
     level: float
     n_resamples: int
     seed: int
-    boot_low: float | None = None  # percentile bootstrap over units, beside the score interval
-    boot_high: float | None = None
+    boot_low: float | None = None  # percentile bootstrap over units, beside the score interval; None where it
+    boot_high: float | None = None  # would have zero width (no discordant pair): the score interval stands
     ci_method: str = PAIRED_SCORE
 
 
@@ -133,10 +133,11 @@ def paired_delta(
     if n == 0:
         return PairedStats(0, None, None, None, None, None, p, 0, 0, 0, 0, level, int(n_resamples), int(seed))
     d = (a - b).astype(np.float64)
-    if not d.any():
-        lo = hi = 0.0  # every resample of an all-zero vector has mean exactly 0
-    else:
+    lo = hi = None  # every resample of an all-zero vector has mean exactly 0: no bootstrap interval then
+    if d.any():
         lo, hi = bootstrap_mean_ci(d, seed=seed, n_resamples=n_resamples, level=level)
+        if lo == hi:  # a zero-width interval (e.g. every unit discordant one way) claims a certainty it lacks
+            lo = hi = None
     s_lo, s_hi = paired_score_interval(a_only, b_only, n, level)
     return PairedStats(
         n_units=n,
