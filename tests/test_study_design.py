@@ -11,7 +11,7 @@ from mbq.stats.power import required_units, row_power, sign_test_power
 from mbq.study.design import plan_comparisons, study_hash
 from mbq.study.runner import StudyCell
 from mbq.study.spec import parse_study
-from tests.helpers.study_tiny import TINY_STUDY, make_tiny_study
+from helpers.study_tiny import TINY_STUDY, make_tiny_study
 
 DESIGNED = TINY_STUDY.replace('[[comparison]]\na = "mixed_int4"\nb = "uniform_int4"\n', """[[comparison]]
 a = "mixed_int4"

@@ -249,6 +249,11 @@ def study_run(
     ] = None,
     out: OutOpt = None,
     resamples: Annotated[Optional[int], typer.Option("--resamples", min=100, help="Bootstrap resamples of the report (default 4000).")] = None,
+    sequential: Annotated[
+        bool,
+        typer.Option("--sequential", help="Plan the declared comparisons in looks and stop each one when its "
+                                          "group-sequential design decides (see docs/sequential.md)."),
+    ] = False,
     db: DbOption = DEFAULT_DB,
 ) -> None:
     """Run the study: goals -> quantize -> plan -> stats -> frontier -> report, skipping what is stored.
@@ -281,15 +286,28 @@ def study_run(
     try:
         if isinstance(ex, DaskExecutor):
             ex.connect()
-        progress = _RichStudyProgress()
-        try:
-            res = run_study(reg, rs, out_dir, executor=ex, progress=progress, n_resamples=resamples)
-        finally:
-            progress.close()
+        if sequential:
+            from mbq.study.sequential import run_sequential
+
+            seq = run_sequential(reg, rs, out_dir, executor=ex, new_progress=_RichStudyProgress, n_resamples=resamples,
+                                 say=lambda text: console.print(f"[bold]{text}[/bold]"))
+            res = seq.outcome
+        else:
+            from mbq.study.sequential import register_study_file
+
+            register_study_file(reg, rs)  # the study file's hash, before its first episode
+            progress = _RichStudyProgress()
+            try:
+                res = run_study(reg, rs, out_dir, executor=ex, progress=progress, n_resamples=resamples)
+            finally:
+                progress.close()
     finally:
         reg.close()
         if isinstance(ex, DaskExecutor):
             ex.close()
+    if sequential:
+        console.print(_sequential_table(seq))
+        console.print(f"design: {', '.join(str(p) for p in seq.files)}")
     if res.nothing_to_do:
         where = ", ".join(str(p) for p in res.report_main) or str(out_dir)
         console.print(f"nothing to do: all {len(rs.cells)} cells ({rs.n_episodes} episodes) of study {spec.name} are "
@@ -314,6 +332,22 @@ def study_run(
     console.print(f"study {spec.name} done in {time.perf_counter() - t0:.0f} s")
     for p in res.report_main:
         console.print(f"[bold]report:[/bold] {p}")
+
+
+def _sequential_table(seq) -> Table:
+    """Per declared comparison: decision, stopping look, pairs used and saved, the repeated CI of delta."""
+    t = Table(title="sequential comparisons (group-sequential sign test, O'Brien-Fleming-type spending)",
+              caption="RCI: repeated confidence interval at the stopping look, valid under the design; saved: "
+                      "pairs of the cap not planned")
+    for c in ("comparison", "decision", "look", "pairs used", "saved", "A only", "B only", "RCI delta"):
+        t.add_column(c, justify="left" if c in ("comparison", "decision") else "right")
+    for st in seq.states:
+        r, last = st.result, st.result.last
+        look = f"{r.stop_look}/{len(st.plan.looks)}" if r.stopped else f"{len(r.rows)}/{len(st.plan.looks)} (going)"
+        t.add_row(st.label, r.decision, look, str(r.pairs_used), str(r.pairs_saved),
+                  "-" if last is None else str(last.a_only), "-" if last is None else str(last.b_only),
+                  "-" if last is None or not last.discordant else f"[{last.delta_low:+.2f}, {last.delta_high:+.2f}]")
+    return t
 
 
 def _frontier_table(points) -> Table:

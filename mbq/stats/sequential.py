@@ -193,7 +193,7 @@ class LookRow(Result):
     upper: int  # A better when a_only >= upper (discordant + 1: none)
     pi_low: float
     pi_high: float
-    delta_low: float
+    delta_low: float  # NaN with no discordant pair
     delta_high: float
     decision: str  # what this look decides (UNDECIDED: go on)
 
@@ -274,7 +274,9 @@ def sequential_test(design: SequentialDesign, a_only, b_only) -> SequentialResul
         lo, hi = repeated_ci(design, ks, s)
         q = k / n
         d = _decide(design, spend, ks, s)
-        rows.append(LookRow(j + 1, n, k, s, k - s, c, k - c, lo, hi, q * (2 * lo - 1), q * (2 * hi - 1), d))
+        # no discordant pair: the plug-in delta interval would be [0, 0], which claims what the data cannot
+        d_lo, d_hi = (q * (2 * lo - 1), q * (2 * hi - 1)) if k else (float("nan"), float("nan"))
+        rows.append(LookRow(j + 1, n, k, s, k - s, c, k - c, lo, hi, d_lo, d_hi, d))
         if d != UNDECIDED:
             decision, stop = d, j + 1
             break

@@ -41,6 +41,7 @@ class ComparisonPlan:
     cap: int | None  # max_pairs, else the last look, else pairs_needed
     looks: tuple[int, ...]  # pairs at each look (sequential), () when none can be made
     note: str = ""
+    hashes: tuple[str, str] = ("", "")  # content hashes of A and B
 
     @property
     def label(self) -> str:
@@ -104,7 +105,8 @@ def plan_comparisons(spec: StudySpec, cells: Sequence[Any], hashes: dict[str, st
                 cap = looks[-1]
             if not seeds:
                 note = note or f"A and B share no seed at {bud}: nothing to compare"
-            out.append(ComparisonPlan(comp, bud, seeds, planned, needed, power_needed, power_planned, cap, looks, note))
+            out.append(ComparisonPlan(comp, bud, seeds, planned, needed, power_needed, power_planned, cap, looks, note,
+                                      (ha, hb)))
     return out
 
 
