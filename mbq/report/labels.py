@@ -8,17 +8,21 @@ one is used and a thin leader line is drawn so the reader still finds the point.
 
 from __future__ import annotations
 
+import math
 from typing import Sequence
 
 from matplotlib.axes import Axes
 from matplotlib.text import Annotation, Text
 from matplotlib.transforms import Bbox
 
-# Offsets in points, nearest first; right-side candidates come first because labels read left to right.
-_RING = [(dx, dy) for r in (8, 14, 22, 32, 44) for dx, dy in
-         ((r, 0), (-r, 0), (0, r), (0, -r), (r * 0.8, r * 0.7), (r * 0.8, -r * 0.7), (-r * 0.8, r * 0.7),
-          (-r * 0.8, -r * 0.7))]
-_LEADER_PT = 12  # labels further than this from their point get a thin leader line
+# Offsets in points, nearest first; at each radius right-side candidates come first because labels read left
+# to right, then left, above, below and the diagonals between.
+_ANGLES = (0, 180, 90, 270, 35, -35, 145, 215, 60, -60, 120, 240, 15, -15, 165, 195)
+_RING = [(r * math.cos(math.radians(a)), r * math.sin(math.radians(a)))
+         for r in (5, 8, 11, 14, 18, 24, 32, 44) for a in _ANGLES]
+_LEADER_PT = 12  # labels whose text lies further than this from their point get a thin leader line
+_NEAR_PT = 16  # a label should lie within this distance of its point
+_SAME_PX = 2.0  # markers closer than this (display pixels) coincide and share one label
 
 
 def place_labels(
@@ -31,7 +35,12 @@ def place_labels(
     avoid_bars: Sequence[tuple[float, float, float]] = (),
     fontsize: float = 7.0,
 ) -> list[Annotation]:
-    """Annotate points (data coordinates) so that no two labels overlap.
+    """Annotate points (data coordinates) so that each label is nearest its own point and none overlap.
+
+    A label's text box must lie closer to its own point than to any other marker (so a reader never
+    pairs it with a neighbour) and, where room allows, within _NEAR_PT points of it; among the
+    candidates that do, the first that overlaps nothing wins. Points that coincide on the canvas share
+    one label ("a / b"), which is returned for each of them.
 
     Args:
         ax: the axes; its limits must be final (call after plotting and setting limits).
@@ -41,7 +50,7 @@ def place_labels(
         avoid_bars: vertical error bars (x, y_low, y_high) in data coordinates, also kept clear.
 
     Returns:
-        The N annotations, in input order.
+        The N annotations, in input order (coinciding points share one).
     """
     fig = ax.figure
     renderer = fig.canvas.get_renderer()
@@ -49,71 +58,83 @@ def place_labels(
     pt = fig.dpi / 72.0
     axes_box = ax.get_window_extent(renderer)
     marker_r = 4.0 * pt
-    obstacles = [
-        Bbox.from_bounds(px - marker_r, py - marker_r, 2 * marker_r, 2 * marker_r)
-        for px, py in (to_disp((x, y)) for x, y in list(zip(xs, ys)) + list(avoid_xy))
-    ]
+    all_markers = [tuple(to_disp((x, y))) for x, y in list(zip(xs, ys)) + list(avoid_xy)]
+    obstacles = [Bbox.from_bounds(px - marker_r, py - marker_r, 2 * marker_r, 2 * marker_r)
+                 for px, py in all_markers]
     for x, lo, hi in avoid_bars:
         (px, plo), (_, phi) = to_disp((x, lo)), to_disp((x, hi))
         obstacles.append(Bbox.from_extents(px - 2 * pt, min(plo, phi), px + 2 * pt, max(plo, phi)))
-    n_markers = len(texts) + len(avoid_xy)
-    anchors = [tuple(to_disp((x, y))) for x, y in zip(xs, ys)]
+    n_markers = len(all_markers)
+    anchors = all_markers[:len(texts)]
+    # points that coincide on the canvas: one label for the group, placed for its first member
+    group_of = list(range(len(texts)))
+    for i in range(len(texts)):
+        for j in range(i):
+            if group_of[j] == j and _dist(anchors[i], anchors[j]) < _SAME_PX:
+                group_of[i] = j
+                break
+    label_text = {g: " / ".join(texts[k] for k in range(len(texts)) if group_of[k] == g) for g in set(group_of)}
     placed: list[Bbox] = []
     leaders: list[tuple[tuple[float, float], tuple[float, float]]] = []
-    out: list[Annotation] = []
+    out: dict[int, Annotation] = {}
     # Place from left to right so neighbouring labels see each other in a stable order.
-    for i in sorted(range(len(texts)), key=lambda k: (xs[k], ys[k])):
+    for i in sorted(set(group_of), key=lambda k: (xs[k], ys[k])):
+        anchor = anchors[i]
+        others = [m for k, m in enumerate(all_markers) if _dist(m, anchor) >= _SAME_PX]
         best, best_cost = None, None
         for dx, dy in _RING:
-            ann = ax.annotate(
-                texts[i], (xs[i], ys[i]), xytext=(dx, dy), textcoords="offset points", fontsize=fontsize,
-                ha="left" if dx > 0 else ("right" if dx < 0 else "center"),
-                va="bottom" if dy > 0 else ("top" if dy < 0 else "center"),
-            )
-            # labels must not make constrained layout shrink the axes after they were placed
-            ann.set_in_layout(False)
+            ann = _annotate(ax, label_text[i], (xs[i], ys[i]), dx, dy, fontsize)
             box = _text_box(ann, renderer).expanded(1.06, 1.15)
+            own = _dist_to_box(box, anchor)
+            penalty = box.width * box.height
             cost = sum(_overlap(box, b) for b in placed) * 4 + sum(_overlap(box, b) for b in obstacles)
             cost += _outside(box, axes_box) * 8
-            anchor = to_disp((xs[i], ys[i]))
+            # the reader pairs a label with the marker nearest to it: that must be its own
+            # (with a margin: a label halfway between two markers reads as either's)
+            cost += penalty * 50 * sum(_dist_to_box(box, m) < 1.5 * own + 2 * pt for m in others)
+            cost += penalty * 5 * max(0.0, own / pt - _NEAR_PT) / _NEAR_PT
             # a leader (drawn when the label sits far away) must cross neither labels nor other leaders,
-            # and a label must not sit on an earlier leader
-            far = (dx * dx + dy * dy) ** 0.5 > _LEADER_PT
-            seg = (tuple(anchor), _nearest_on_box(box, anchor))
-            penalty = box.width * box.height
-            if far:
+            # nor another point's marker (it would read as pointing at that point)
+            if own > _LEADER_PT * pt:
+                seg = (tuple(anchor), _nearest_on_box(box, anchor))
                 cost += penalty * sum(_seg_hits_box(seg, b) for b in placed)
                 cost += penalty * sum(_segs_cross(seg, other) for other in leaders)
-                # a leader through another point's marker reads as pointing at that point
                 cost += penalty * sum(_seg_hits_box(seg, b) for b in obstacles[:n_markers] if not b.contains(*anchor))
-            else:
-                # without a leader, the label must sit nearer its own point than any other labelled point
-                own = _dist_to_box(box, anchor)
-                cost += penalty * sum(_dist_to_box(box, a) + 1.0 < own for k, a in enumerate(anchors) if k != i)
             cost += penalty * sum(_seg_hits_box(other, box) for other in leaders)
             if best_cost is None or cost < best_cost:
                 if best is not None:
                     best[0].remove()
-                best, best_cost = (ann, box, dx, dy), cost
+                best, best_cost = (ann, box, dx, dy, own), cost
             else:
                 ann.remove()
             if cost == 0:
                 break
-        ann, box, dx, dy = best
-        if (dx * dx + dy * dy) ** 0.5 > _LEADER_PT:
-            anchor = to_disp((xs[i], ys[i]))
+        ann, box, dx, dy, own = best
+        if own > _LEADER_PT * pt:
             leaders.append((tuple(anchor), _nearest_on_box(box, anchor)))
             ann.remove()
-            ann = ax.annotate(
-                texts[i], (xs[i], ys[i]), xytext=(dx, dy), textcoords="offset points", fontsize=fontsize,
-                ha=ann.get_ha(), va=ann.get_va(),
-                arrowprops=dict(arrowstyle="-", lw=0.5, color="#666666", shrinkA=0, shrinkB=3),
-            )
-            ann.set_in_layout(False)
+            ann = _annotate(ax, label_text[i], (xs[i], ys[i]), dx, dy, fontsize, leader=True)
             box = _text_box(ann, renderer).expanded(1.06, 1.15)
         placed.append(box)
-        out.append((i, ann))
-    return [a for _, a in sorted(out, key=lambda t: t[0])]
+        out[i] = ann
+    return [out[group_of[k]] for k in range(len(texts))]
+
+
+def _annotate(ax: Axes, text: str, xy, dx: float, dy: float, fontsize: float, *, leader: bool = False) -> Annotation:
+    r = math.hypot(dx, dy)
+    ha = "center" if abs(dx) < 0.3 * r else ("left" if dx > 0 else "right")
+    va = "center" if abs(dy) < 0.3 * r else ("bottom" if dy > 0 else "top")
+    kw = {}
+    if leader:
+        kw["arrowprops"] = dict(arrowstyle="-", lw=0.6, color="#555555", shrinkA=0, shrinkB=2)
+    ann = ax.annotate(text, xy, xytext=(dx, dy), textcoords="offset points", fontsize=fontsize, ha=ha, va=va, **kw)
+    # labels must not make constrained layout shrink the axes after they were placed
+    ann.set_in_layout(False)
+    return ann
+
+
+def _dist(p, q) -> float:
+    return math.hypot(p[0] - q[0], p[1] - q[1])
 
 
 def _dist_to_box(box: Bbox, p) -> float:
