@@ -19,7 +19,7 @@ from matplotlib.transforms import Bbox
 # to right, then left, above, below and the diagonals between.
 _ANGLES = (0, 180, 90, 270, 35, -35, 145, 215, 60, -60, 120, 240, 15, -15, 165, 195)
 _RING = [(r * math.cos(math.radians(a)), r * math.sin(math.radians(a)))
-         for r in (5, 8, 11, 14, 18, 24, 32, 44) for a in _ANGLES]
+         for r in (5, 8, 11, 14, 18, 24, 32, 44, 58) for a in _ANGLES]
 _LEADER_PT = 12  # labels whose text lies further than this from their point get a thin leader line
 _NEAR_PT = 16  # a label should lie within this distance of its point
 _SAME_PX = 2.0  # markers closer than this (display pixels) coincide and share one label
@@ -85,9 +85,10 @@ def place_labels(
         for dx, dy in _RING:
             ann = _annotate(ax, label_text[i], (xs[i], ys[i]), dx, dy, fontsize)
             box = _text_box(ann, renderer).expanded(1.06, 1.15)
-            own = _dist_to_box(box, anchor)
             penalty = box.width * box.height
-            cost = sum(_overlap(box, b) for b in placed) * 4 + sum(_overlap(box, b) for b in obstacles)
+            own = _dist_to_box(box, anchor)
+            hits = sum(_overlap(box, b) for b in placed)
+            cost = hits * 4 + penalty * 100 * (hits > 0) + sum(_overlap(box, b) for b in obstacles)
             cost += _outside(box, axes_box) * 8
             # the reader pairs a label with the marker nearest to it: that must be its own
             # (with a margin: a label halfway between two markers reads as either's)
