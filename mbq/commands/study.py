@@ -252,7 +252,8 @@ def study_run(
     sequential: Annotated[
         bool,
         typer.Option("--sequential", help="Plan the declared comparisons in looks and stop each one when its "
-                                          "group-sequential design decides (see docs/sequential.md)."),
+                                          "group-sequential design decides (see docs/sequential.md); the default "
+                                          "of a study file with sequential = true."),
     ] = False,
     db: DbOption = DEFAULT_DB,
 ) -> None:
@@ -275,6 +276,7 @@ def study_run(
     t0 = time.perf_counter()
     ex = make_executor(executor.value, workers=workers, scheduler=scheduler)
     spec, rs, reg = _resolve(study, db, write=True)
+    sequential = sequential or spec.sequential
     out_dir = _out(out, spec.name)
     from mbq.commands.common import check_writable_dir
 
@@ -346,7 +348,7 @@ def _sequential_table(seq) -> Table:
         look = f"{r.stop_look}/{len(st.plan.looks)}" if r.stopped else f"{len(r.rows)}/{len(st.plan.looks)} (going)"
         t.add_row(st.label, r.decision, look, str(r.pairs_used), str(r.pairs_saved),
                   "-" if last is None else str(last.a_only), "-" if last is None else str(last.b_only),
-                  "-" if last is None or not last.discordant else f"[{last.delta_low:+.2f}, {last.delta_high:+.2f}]")
+                  "-" if last is None else f"[{last.delta_low:+.2f}, {last.delta_high:+.2f}]")
     return t
 
 

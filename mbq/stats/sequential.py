@@ -31,18 +31,25 @@ Decisions at look j (the first look at which one applies stops the comparison):
 - efficacy ("A better" / "B better"): S_j at or beyond the pi0 = 1/2 boundary of its tail. The
   probability of any efficacy decision under no difference is at most alpha (each tail alpha/2).
 - futility ("smaller than delta", non-binding, only with a declared smallest difference delta_min
-  and a discordance prior q0): the repeated confidence interval for pi lies strictly inside
-  (1 - pi_min, pi_min), pi_min = 1/2 + delta_min / (2 q0), i.e. |delta| < delta_min where q = q0.
-  Being non-binding (the efficacy boundaries ignore it), it can only lower the type-I error.
+  and a discordance prior q0), either of:
+  (a) the repeated confidence interval for pi lies strictly inside (1 - pi_min, pi_min),
+      pi_min = 1/2 + delta_min / (2 q0), i.e. |delta| < delta_min where q = q0;
+  (b) the discordance rate's upper bound q_high (below) is under delta_min: since |delta| <= q, the
+      difference is then smaller than delta_min whatever pi is (this decides comparisons whose
+      variants agree on nearly every pair, where (a) has no discordant pairs to work with). It stops a
+      comparison with |delta| >= delta_min with probability at most q_alpha / 2 over all looks.
+  Being non-binding (the efficacy boundaries ignore it), futility can only lower the type-I error.
 - otherwise "undecided" at the last look.
 
 Intervals: repeated confidence intervals (Jennison & Turnbull) by test inversion. At look j the RCI for
 pi is every pi0 at which neither one-sided design at pi0 has been crossed by S_j:
 {pi0 : S_j > c_j(pi0) and S_j < k_j - c_j^mirror(pi0)}. The chance that the true pi lies outside the RCI
 at ANY look is at most alpha, so the RCI at the stopping look (data-dependent) keeps 1 - alpha
-coverage. The delta-scale interval multiplies by the observed discordance rate k_j / n_j (plug-in: the
-pi-scale interval is exact, the delta-scale one treats q as known; its coverage is measured in
-tests/test_stats_sequential.py). The ends are found by bisection (the boundaries rise with pi0).
+coverage. The ends are found by bisection (the boundaries rise with pi0). For the discordance rate q,
+Clopper-Pearson bounds [q_low, q_high] at level 1 - q_alpha / L per look (Bonferroni over the L looks:
+all hold together with probability >= 1 - q_alpha). The delta-scale interval is the range of
+q (2 pi - 1) over both boxes, so it covers delta at every look with probability >= 1 - alpha - q_alpha
+(conservative; with no discordant pair it is [-q_high, q_high]).
 
 The naive rule (`naive_rejects`): reject when the fixed-sample sign test gives p <= alpha at any look;
 it is here only to be simulated beside the design (its type-I error exceeds alpha).
@@ -99,6 +106,7 @@ class SequentialDesign(Result):
     spending: str = OBRIEN_FLEMING
     delta: float | None = None
     discordance: float | None = None
+    q_alpha: float = 0.01  # error of the discordance-rate bounds, over all looks together
 
     def __post_init__(self) -> None:
         looks = tuple(int(n) for n in self.looks)
@@ -107,6 +115,8 @@ class SequentialDesign(Result):
             raise InputError(f"looks must be increasing positive pair counts, got {list(looks)}")
         if not (0 < self.alpha < 1):
             raise InputError(f"alpha must lie in (0, 1), got {self.alpha}")
+        if not (0 < self.q_alpha < 1):
+            raise InputError(f"q_alpha must lie in (0, 1), got {self.q_alpha}")
         if self.spending not in SPENDING:
             raise InputError(f"unknown spending function {self.spending!r}; valid: {', '.join(SPENDING)}")
         if (self.delta is None) != (self.discordance is None):
@@ -193,8 +203,10 @@ class LookRow(Result):
     upper: int  # A better when a_only >= upper (discordant + 1: none)
     pi_low: float
     pi_high: float
-    delta_low: float  # NaN with no discordant pair
+    delta_low: float  # over the pi RCI and the discordance bounds (conservative)
     delta_high: float
+    q_low: float  # Clopper-Pearson bounds of the discordance rate (level 1 - q_alpha / looks)
+    q_high: float
     decision: str  # what this look decides (UNDECIDED: go on)
 
 
@@ -209,7 +221,8 @@ class SequentialResult(Result):
     stop_look: int | None  # 1-based look that decided, None while still going
     pairs_used: int
     pairs_saved: int  # cap - pairs used, when stopped
-    interval: str = "repeated confidence interval (exact on pi by test inversion; delta = observed discordance x (2 pi - 1))"
+    interval: str = ("repeated confidence interval: pi exact by test inversion (1 - alpha); delta over it and the "
+                     "discordance bounds (>= 1 - alpha - q_alpha)")
 
     @property
     def last(self) -> LookRow | None:
@@ -240,11 +253,32 @@ def repeated_ci(design: SequentialDesign, k_path, s: int) -> tuple[float, float]
     return lo, hi
 
 
-def _decide(design: SequentialDesign, spend, ks: tuple[int, ...], s: int) -> str:
+@lru_cache(maxsize=100_000)
+def q_bounds(k: int, n: int, level: float) -> tuple[float, float]:
+    """Two-sided Clopper-Pearson interval for a binomial rate: k of n, coverage >= level."""
+    a = 1 - level
+    lo = 0.0 if k == 0 else float(sps.beta.ppf(a / 2, k, n - k + 1))
+    hi = 1.0 if k == n else float(sps.beta.ppf(1 - a / 2, k + 1, n - k))
+    return lo, hi
+
+
+def _q_level(design: SequentialDesign) -> float:
+    return 1 - design.q_alpha / len(design.looks)
+
+
+def delta_interval(pi_low: float, pi_high: float, q_low: float, q_high: float) -> tuple[float, float]:
+    """The range of q (2 pi - 1) over pi in [pi_low, pi_high] and q in [q_low, q_high]."""
+    lo_f, hi_f = 2 * pi_low - 1, 2 * pi_high - 1
+    return (lo_f * (q_high if lo_f < 0 else q_low), hi_f * (q_high if hi_f > 0 else q_low))
+
+
+def _decide(design: SequentialDesign, spend, ks: tuple[int, ...], s: int, n: int) -> str:
     if ks[-1] and _crossed_high(0.5, spend, ks, s):
         return A_BETTER
     if ks[-1] and _crossed_low(0.5, spend, ks, s):
         return B_BETTER
+    if design.delta is not None and q_bounds(ks[-1], n, _q_level(design))[1] < design.delta:
+        return SMALLER
     pm = design.pi_min
     if pm is not None and ks[-1] and _crossed_low(pm, spend, ks, s) and _crossed_high(1.0 - pm, spend, ks, s):
         return SMALLER
@@ -272,11 +306,10 @@ def sequential_test(design: SequentialDesign, a_only, b_only) -> SequentialResul
             raise InputError(f"look {j + 1}: {k} discordant pairs among {n} pairs")
         c = _step(0.5, spend, ks)[0] if k else -1
         lo, hi = repeated_ci(design, ks, s)
-        q = k / n
-        d = _decide(design, spend, ks, s)
-        # no discordant pair: the plug-in delta interval would be [0, 0], which claims what the data cannot
-        d_lo, d_hi = (q * (2 * lo - 1), q * (2 * hi - 1)) if k else (float("nan"), float("nan"))
-        rows.append(LookRow(j + 1, n, k, s, k - s, c, k - c, lo, hi, d_lo, d_hi, d))
+        q_lo, q_hi = q_bounds(k, n, _q_level(design))
+        d = _decide(design, spend, ks, s, n)
+        d_lo, d_hi = delta_interval(lo, hi, q_lo, q_hi)
+        rows.append(LookRow(j + 1, n, k, s, k - s, c, k - c, lo, hi, d_lo, d_hi, q_lo, q_hi, d))
         if d != UNDECIDED:
             decision, stop = d, j + 1
             break
@@ -348,7 +381,7 @@ def simulate(design: SequentialDesign, discordance: float, delta: float, n_studi
         ks_all = tuple(int(x) for x in K[i])
         d, j = UNDECIDED, L - 1
         for j in range(L):
-            d = _decide(design, spend, ks_all[: j + 1], int(S[i, j]))
+            d = _decide(design, spend, ks_all[: j + 1], int(S[i, j]), design.looks[j])
             if d != UNDECIDED:
                 break
         stops[j] += 1
@@ -383,6 +416,7 @@ def _naive_crit(design: SequentialDesign, K: np.ndarray, S: np.ndarray, alpha: f
 def clear_cache() -> None:
     """Drop the cached boundaries (they are keyed by k-paths; long simulations fill the cache)."""
     _step.cache_clear()
+    q_bounds.cache_clear()
 
 
 __all__ = [
@@ -398,6 +432,8 @@ __all__ = [
     "SequentialResult",
     "SimulationResult",
     "clear_cache",
+    "delta_interval",
+    "q_bounds",
     "lower_boundaries",
     "naive_rejects",
     "repeated_ci",

@@ -248,9 +248,11 @@ def design_markdown(rs: ResolvedStudy, states: Sequence[ComparisonState], info: 
              "(each variant against fp32, the default pairs) is exploratory.", "",
              "Group-sequential design on the discordant pairs (mbq.stats.sequential): exact sign-test boundaries "
              "conditional on the discordant counts, Lan-DeMets O'Brien-Fleming-type alpha spending over the "
-             "declared looks, non-binding futility at the declared smallest difference; intervals are repeated "
-             "confidence intervals (pi = share of discordant pairs A wins, exact; delta = observed discordance "
-             "x (2 pi - 1)).", "",
+             "declared looks, non-binding futility at the declared smallest difference (the interval for pi "
+             "inside the difference at the discordance prior, or the discordance rate's upper bound below it); "
+             "intervals are repeated confidence intervals, valid at every look together: pi = share of "
+             "discordant pairs A wins (exact, 1 - alpha), delta = q (2 pi - 1) over pi's interval and the "
+             "discordance rate's Clopper-Pearson bounds (at least 1 - alpha - 0.01).", "",
              "| comparison | decision | stopping look | pairs used | pairs saved | A only | B only | "
              "RCI pi | RCI delta | power of pairs used |", "|" + "---|" * 10]
     for st in states:
@@ -262,8 +264,7 @@ def design_markdown(rs: ResolvedStudy, states: Sequence[ComparisonState], info: 
         if last is None:
             lines.append(f"| {st.label} | no look complete | - | 0 | - | - | - | - | - | - |")
             continue
-        d_ci = (f"[{last.delta_low:+.3f}, {last.delta_high:+.3f}]" if last.discordant
-                else "- (no discordant pair)")
+        d_ci = f"[{last.delta_low:+.3f}, {last.delta_high:+.3f}]"
         lines.append(f"| {st.label} | {r.decision} | {look} | {r.pairs_used} | {r.pairs_saved} | {last.a_only} | "
                      f"{last.b_only} | [{last.pi_low:.3f}, {last.pi_high:.3f}] | {d_ci} | {pw_txt} |")
     return "\n".join(lines) + "\n"

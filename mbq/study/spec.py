@@ -9,6 +9,7 @@ A study file is TOML::
     goal_set = "wall"             # goal set name; goals are made on demand
     env = "wall"                  # the world its goals are drawn in (a registered task: "wall", "pusht")
     episodes = 10                 # paired episodes per cell
+    sequential = false            # true: `mbq study run` plans the declared comparisons in looks
 
     [budgets.tiny]                # optional user budgets, same fields as mbq.plan.Budget
     goal_H = 3
@@ -122,6 +123,7 @@ class StudySpec:
     report_out: str = "report"
     source: str = ""
     env: str = "wall"  # the world of the goal set
+    sequential: bool = False  # `mbq study run` plans the declared comparisons in looks (as with --sequential)
 
     def cells(self) -> list[Cell]:
         """Every declared cell, in stage order; the same (variant, budget, seed) declared twice appears once."""
@@ -180,7 +182,10 @@ def parse_study(text: str, source: str = "<string>") -> StudySpec:
     where = f"{source}"
     _only_keys(data, {"study", "stage", "budgets", "comparison", "report"}, where)
     study = _table(data.get("study"), f"{where}: [study]")
-    _only_keys(study, {"name", "description", "model", "goal_set", "env", "episodes"}, f"{where}: [study]")
+    _only_keys(study, {"name", "description", "model", "goal_set", "env", "episodes", "sequential"}, f"{where}: [study]")
+    sequential = study.get("sequential", False)
+    if not isinstance(sequential, bool):
+        raise ConfigError(f"{where}: [study].sequential: expected true or false (got {sequential!r})")
     env = _name(study.get("env", "wall"), f"{where}: [study].env")
     name = _name(study.get("name"), f"{where}: [study].name")
     default_eps = _pos_int(study.get("episodes", 10), f"{where}: [study].episodes", hi=100_000)
@@ -240,6 +245,7 @@ def parse_study(text: str, source: str = "<string>") -> StudySpec:
         report_out=out,
         source=source,
         env=env,
+        sequential=sequential,
     )
 
 
