@@ -31,11 +31,17 @@ PUSHT = [
 ]
 
 
+BITS = {"e4p8": (4, 8), "e8p4": (8, 4), "fp32": (None, None), "mixed_int4": (None, 4), "mixed_int8": (None, 8),
+        "uniform_int4": (4, 4), "uniform_int8": (8, 8)}
+
+
 def _data(spec) -> ReportData:
     eps, infos = [], {}
     for budget, name, fam, mib, k in spec:
         h = "h-" + name
-        infos[name] = VariantInfo(name=name, content_hash=h, family=fam, size_mib=mib)
+        e, p = BITS.get(name, (None, 4))
+        infos[name] = VariantInfo(name=name, content_hash=h, family=fam, size_mib=mib, encoder_bits=e,
+                                  predictor_bits=p)
         for i in range(16):
             eps.append(EpisodeRecord(variant=name, variant_hash=h, budget=budget, seed=1 + i // 8, episode=i % 8,
                                      success=i < k, init_dist=20.0, final_dist=1.0 if i < k else 9.0))
@@ -81,3 +87,35 @@ def test_every_frontier_label_is_nearest_its_own_point(spec):
     for text, own, other, d_other in rep:
         assert own < d_other, f"{text!r} is {own:.0f} px from its point but {d_other:.0f} px from {other}'s"
         assert own <= 16 * pt, f"{text!r} sits {own / pt:.0f} pt from its point"
+
+
+def test_allocation_map_prints_the_success_in_each_cell():
+    d = _data(DEMO)
+    fig = F.allocation_map_figure(d.points)
+    values = sorted(t.get_text() for ax in fig.axes for t in ax.texts if t.get_gid() == "cell-value")
+    want = sorted(f"{p.success:.2f}" for p in d.points if p.family != "retention")
+    assert values == want and "0.06" in values and "0.12" in values
+    plt.close(fig)
+
+
+def test_mechanism_scatter_spreads_runs_that_coincide():
+    from mbq import stats
+
+    d = _data(DEMO)
+    # the retention ladder and uniform_int4 have one success rate at demoA; give them one signal value too
+    runs = [r for r in stats.dedupe_runs(d.runs)[0]]
+    from dataclasses import replace
+
+    runs = [replace(r, signals={**r.signals, "div_visual_emb": 3.0 if r.success_rate < 0.1 else 9.0 + i})
+            for i, r in enumerate(runs)]
+    mech = stats.mechanistic(runs, [], n_resamples=50, signals=("div_visual_emb",))
+    fig = F.mechanistic_figure(mech, runs, d.families)
+    ax = fig.axes[0]
+    fig.canvas.draw()
+    pos = [tuple(ax.transData.transform(o)) for c in ax.collections if (c.get_gid() or "").startswith("points:")
+           for o in c.get_offsets()]
+    assert len(pos) == len(runs)
+    close = [(a, b) for i, a in enumerate(pos) for b in pos[i + 1:]
+             if abs(a[0] - b[0]) < 3 and abs(a[1] - b[1]) < 3]
+    assert not close, f"{len(close)} pairs of markers drawn on top of each other"
+    plt.close(fig)

@@ -119,7 +119,8 @@ PIECES: tuple[Piece, ...] = (
           _need(lambda d: F.budget_sensitivity_figure(d.points, interval=d.interval),
                 "run the same variants under a second budget, e.g. `mbq plan --variant fp32 --variant mixed_int4 --budget bB`")),
     Piece("allocation-map", "figure", "Bit allocation",
-          "Asymmetric allocation map: encoder bits against predictor bits; colour: success, marker area: model size, "
+          "Asymmetric allocation map: encoder bits against predictor bits; colour and the value in each cell: success, "
+          "marker area: model size, "
           "rings: Pareto-optimal variants of the budget; n per cell under each title.",
           _need(lambda d: F.allocation_map_figure(d.points),
                 "run asymmetric variants, e.g. `mbq plan --variant e8p4 --variant e4p8 --budget bA`")),
@@ -150,7 +151,8 @@ PIECES: tuple[Piece, ...] = (
           "Run-level success against divergence signals, one point per (variant, budget, seed). Above each panel: "
           "Spearman's rho over the runs (bootstrap over runs, which are not independent) and over every episode "
           "(cluster bootstrap over whole seeds; no interval with fewer than 4 seeds, whose few distinct resamples "
-          "cannot support one). Final distance has no panel: success is defined from it.",
+          "cannot support one). Final distance has no panel: success is defined from it. Runs whose markers would coincide are spread "
+          "sideways by a marker's width, so every run stays visible.",
           _need(lambda d: F.mechanistic_figure(d.mech, _dedup_runs(d), d.families),
                 "plan runs with `mbq plan` (signals are recorded per episode)")),
 )

@@ -17,6 +17,7 @@ from mbq.report import palette
 from mbq.report.frontier import FrontierPoint, frontier_order, pareto_flags
 from mbq.report.labels import place_labels
 
+from matplotlib import patheffects
 from matplotlib.axes import Axes
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
@@ -387,6 +388,15 @@ def allocation_map_figure(points: Sequence[FrontierPoint], axes=None) -> Figure:
                             c=[p.success for p, _, _ in here], s=[area(p.size_mib) for p, _, _ in here],
                             cmap="viridis", vmin=0, vmax=1, edgecolors="#333333", linewidths=0.5, zorder=3,
                             gid="cells")
+            # the value in each cell: colour alone cannot tell 0.06 from 0.12
+            shown: dict[tuple[float, float], list[float]] = {}
+            for p, e, q in here:
+                shown.setdefault((e, q), []).append(p.success)
+            for (e, q), vals in shown.items():
+                ax.text(pos[e], pos[q], "/".join(f"{v:.2f}" for v in vals), ha="center", va="center", fontsize=6,
+                        color="white" if max(vals) < 0.55 else "#111111", zorder=4, gid="cell-value",
+                        path_effects=[patheffects.withStroke(linewidth=1.2,
+                                                             foreground="#111111" if max(vals) < 0.55 else "white")])
             star = [(p, e, q) for p, e, q in here if p.pareto]
             if star:  # a ring just outside the cell's own disc: the colour stays visible
                 ax.scatter([pos[e] for _, e, _ in star], [pos[q] for _, _, q in star],
@@ -551,7 +561,7 @@ def mechanistic_figure(
         for ax, s in zip(axs, wanted):
             pts = [(run_signal(r, s), r.success_rate, families.get(r.variant_hash, "custom"))
                    for r in runs if r.budget in budgets]
-            pts = [p for p in pts if p[0] is not None]
+            pts = _spread_coinciding([p for p in pts if p[0] is not None])
             for fam in sorted({f for _, _, f in pts}, key=lambda f: _FAMILY_ORDER.get(f, 99)):
                 st = palette.family_style(fam)
                 xs = [x for x, _, f in pts if f == fam]
@@ -577,6 +587,36 @@ def mechanistic_figure(
         fig.text(0.0, 0.0, f"Spearman ρ, {lv} CIs: runs bootstrapped over runs; episodes over whole seeds",
                  fontsize=6, color="#444444", ha="left", va="bottom")
     return fig
+
+
+_SAME_FRAC = 0.012  # markers closer than this share of each axis' range would hide one another
+
+
+def _spread_coinciding(pts: list[tuple[float, float, str]]) -> list[tuple[float, float, str]]:
+    """Points (x, y, family) with markers that would coincide spread sideways, symmetrically about their
+    place, by a marker's width each (a deterministic jitter: every run stays visible and countable)."""
+    if len(pts) < 2:
+        return pts
+    xs = [x for x, _, _ in pts]
+    ys = [y for _, y, _ in pts]
+    xr = (max(xs) - min(xs)) or max(1.0, abs(xs[0]))
+    yr = (max(ys) - min(ys)) or 1.0
+    groups: list[list[int]] = []
+    for i in sorted(range(len(pts)), key=lambda k: (pts[k][1], pts[k][0])):
+        for g in groups:
+            x0, y0, _ = pts[g[0]]
+            if abs(pts[i][0] - x0) < _SAME_FRAC * xr and abs(pts[i][1] - y0) < _SAME_FRAC * yr:
+                g.append(i)
+                break
+        else:
+            groups.append([i])
+    out = list(pts)
+    for g in groups:
+        k = len(g)
+        for j, i in enumerate(g):
+            x, y, f = pts[i]
+            out[i] = (x + (j - (k - 1) / 2) * 1.5 * _SAME_FRAC * xr, y, f)
+    return out
 
 
 # --- (8) forest plot ------------------------------------------------------------------------------------
