@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from enum import Enum
-from typing import Annotated, Any
+from typing import Annotated, Any, Optional
 
 import typer
 from rich.markup import escape
@@ -147,24 +147,40 @@ def _lv(level: float) -> str:
     return f"{100 * level:g}%"
 
 
-def _paired_table(title: str, results, level: float, a_label: str = "A", b_label: str = "B") -> Table:
+def _paired_table(title: str, results, level: float, a_label: str = "A", b_label: str = "B",
+                  powers=None) -> Table:
     t = Table(title=title)
     for c, j in (
         ("budget", "left"), ("pairs", "right"), (f"success {a_label}", "right"), (f"success {b_label}", "right"),
         ("delta", "right"), (f"{_lv(level)} CI (score)", "right"), ("bootstrap CI", "right"), ("sign p", "right"),
         ("A-only", "right"), ("B-only", "right"), ("both", "right"), ("neither", "right"),
+        *((("power", "right"),) if powers is not None else ()),
     ):
         t.add_column(c, justify=j)
-    for r in results:
+    for i, r in enumerate(results):
         s = r.stats
         t.add_row(
             escape(r.budget), str(s.n_units), _f(s.success_a), _f(s.success_b),
             "-" if s.delta is None else f"{s.delta:+.3f}", _ci(s.ci_low, s.ci_high),
             _ci(s.boot_low, s.boot_high) if s.boot_low is not None or not s.n_units else "none*",
             _p(s.p_sign), str(s.a_only), str(s.b_only), str(s.both), str(s.neither),
+            *((f"{powers[i].power:.0%}" + ("" if powers[i].adequate else " (low)"),) if powers is not None else ()),
             style="bold" if r.budget == "pooled" else None,
         )
     return t
+
+
+def _power_notes(results, powers) -> None:
+    """The power line under a paired table, and a sentence for every row under 80 %."""
+    p0 = powers[0] if powers else None
+    if p0 is None:
+        return
+    src = "declared with --delta/--discordance" if p0.declared else "the default (mbq.stats.power.DEFAULT_DELTA/DEFAULT_DISCORDANCE)"
+    console.print(escape(f"power: exact sign-test power of each row's pairs to detect a {p0.delta:g} difference at "
+                         f"discordance {p0.discordance:g}, alpha {p0.alpha:g} ({src}); not the power of what was seen"))
+    for r, pw in zip(results, powers):
+        if not pw.adequate:
+            console.print(escape(f"{r.budget}: {pw.words()}"))
 
 
 def _meta(d: _Data, seed: int | None = None, resamples: int | None = None, level: float | None = None) -> dict:
@@ -203,11 +219,28 @@ def paired(
     seed: SeedOpt = 0,
     resamples: ResamplesOpt = 4000,
     level: LevelOpt = 0.95,
+    delta: Annotated[
+        Optional[float],
+        typer.Option("--delta", min=0.001, max=1.0,
+                     help="Smallest difference of interest the power column is for [default: 0.2, with discordance 0.25]."),
+    ] = None,
+    discordance: Annotated[
+        Optional[float],
+        typer.Option("--discordance", min=0.001, max=1.0,
+                     help="Prior discordance rate for the power column (with --delta)."),
+    ] = None,
     as_json: JsonOpt = False,
     db: DbOption = DEFAULT_DB,
 ) -> None:
     """Paired delta A - B with a score CI, a bootstrap CI and the exact sign test, per budget and pooled."""
     from mbq.stats import compare_paired
+    from mbq.stats.power import row_power
+
+    if (delta is None) != (discordance is None):
+        raise InputError("give --delta and --discordance together (the power column is for that difference at that "
+                         "discordance rate)")
+    if delta is not None and delta > discordance:
+        raise InputError(f"--delta {delta} cannot exceed --discordance {discordance}")
 
     d = _load(db, source, budget, model=model, goals=goals)
     a, b = _variant(d, variant_a), _variant(d, variant_b)
@@ -215,11 +248,16 @@ def paired(
         raise InputError(f"{variant_a} and {variant_b} are one configuration (content hash {a.content_hash[:12]})")
     comp = compare_paired(d.episodes, a, b, budgets=d.budgets, pooled=len(d.budgets) > 1, seed=seed,
                           n_resamples=resamples, level=level)
+    powers = [row_power(r.stats.n_units, delta, discordance) for r in comp.results]
     if as_json:
-        _emit_json({**_meta(d, seed, resamples, level), **comp.to_dict()})
+        _emit_json({**_meta(d, seed, resamples, level), **comp.to_dict(),
+                    "power": [{"budget": r.budget, **pw.to_dict(), "adequate": pw.adequate, "words": pw.words()}
+                              for r, pw in zip(comp.results, powers)]})
         return
-    console.print(_paired_table(escape(f"{a.name} (A) vs {b.name} (B)  [{d.source}]"), comp.results, level))
+    console.print(_paired_table(escape(f"{a.name} (A) vs {b.name} (B)  [{d.source}]"), comp.results, level,
+                                powers=powers))
     console.print(_boot_note(seed, resamples, level))
+    _power_notes(comp.results, powers)
     _unpaired_notes(comp.results)
     _rules_note(d.episodes, [r.budget for r in comp.per_budget])
 
