@@ -42,6 +42,10 @@ class RegistryError(MbqError):
     """The SQLite registry cannot be opened, read or written safely."""
 
 
+class ResourceError(MbqError):
+    """The machine ran out of a resource (device memory); the message says which setting to lower."""
+
+
 class UnsafePickleError(IntegrityError):
     """A pickle asked for a class or callable outside the allow-list."""
 

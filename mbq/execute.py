@@ -48,7 +48,7 @@ import numpy as np
 
 from mbq import __version__, interrupt
 from mbq.db import DuplicateError, GoalInfo, Registry
-from mbq.errors import ConfigError, InputError, Interrupted, RegistryError, UnknownNameError
+from mbq.errors import ConfigError, InputError, Interrupted, RegistryError, ResourceError, UnknownNameError
 from mbq.records import EpisodeTask
 
 DEFAULT_GOAL_SET = "wall"
@@ -268,6 +268,8 @@ class PlanSetup:
     task: str = "wall"  # the goal set's world
     model_path: str | None = None  # the checkpoint folder the model was loaded from
     weight_hash: str = ""
+    device: str = "auto"  # the --device asked for (workers resolve "auto" and "cuda" to their own device)
+    max_memory: int | None = None  # --max-memory in bytes (None: the device's default share)
 
     @property
     def n_tasks(self) -> int:
@@ -352,8 +354,14 @@ def prepare_plan(
     grace_s: float = GRACE_S,
     noise_reps: int = 1,
     env: str | None = None,
+    device: str | None = None,
+    max_memory: int | None = None,
 ) -> PlanSetup:
     """Resolve and record model, variants and budget; make goals; create runs; list missing episodes.
+
+    device: where the model runs (`mbq.device.resolve_device`: None = $MBQ_DEVICE or auto); an
+    unreachable device is refused before anything is written. max_memory: bytes the planner's
+    batches may use there (None: the device's default).
 
     The world is the goal set's (`goal_sets.env`); env names it for a new goal set (None: the Wall)
     and must match an existing one's. noise_reps K plans
@@ -368,7 +376,11 @@ def prepare_plan(
     if not variants:
         raise InputError("give at least one --variant")
     seeds = sorted(set(int(s) for s in seeds))
+    from mbq.device import DEVICE_ENV, to_device
+
+    spec = device if device is not None else (os.environ.get(DEVICE_ENV) or "auto")
     model, model_name, model_path = resolve_model(reg, model_ref)
+    model = to_device(model, spec)
     known = reg.goal_set(goal_set)
     task = known.env if known is not None else (env or "wall")
     if env is not None and env != task:
@@ -425,7 +437,7 @@ def prepare_plan(
     return PlanSetup(
         model=model, model_id=model_id, model_name=model_name, budget=budget, budget_id=budget_id,
         goal_set=goal_set, seeds=seeds, n_episodes=n_episodes, work=work, run_ids=run_ids, notes=notes,
-        task=task, model_path=model_path, weight_hash=whash,
+        task=task, model_path=model_path, weight_hash=whash, device=spec, max_memory=max_memory,
     )
 
 
@@ -476,10 +488,21 @@ def build_variant_model(base_model: Any, resolved: Any) -> Any:
 
 def run_machine_record(model: Any) -> dict:
     """What is stored with a run about the machine planning it (mbq.kernels.machine_record), with
-    the kernel path `model` takes here."""
+    the kernel path `model` takes here, the device it is on and its compute precision."""
     from mbq.kernels import kernel_path, machine_record
+    from mbq.model.rowblocks import current_memory_limit
 
-    return machine_record(kernel_path(model))
+    rec = machine_record(kernel_path(model), str(_device_of(model)), getattr(model, "compute_precision", "fp32"))
+    if current_memory_limit() is not None:
+        rec["max_memory"] = current_memory_limit()
+    return rec
+
+
+def _device_of(model: Any) -> Any:
+    import torch
+
+    p = next(iter(model.parameters()), None) if hasattr(model, "parameters") else None
+    return p.device if p is not None else torch.device("cpu")
 
 
 def compute_episodes(
@@ -612,7 +635,7 @@ def work_units(setup: PlanSetup, vw: VariantWork, tasks: Sequence[EpisodeTask] |
         WorkUnit(
             run_id=rid, label=f"{vw.name}/{setup.budget.name}/{ts[0].seed}", model_path=str(setup.model_path),
             weight_hash=setup.weight_hash, variant_json=vw.resolved.to_json(), budget=budget,
-            episodes=tuple(sorted(ts, key=lambda t: t.episode)),
+            episodes=tuple(sorted(ts, key=lambda t: t.episode)), device=setup.device, max_memory=setup.max_memory,
         )
         for rid, ts in by_run.items()
     ]
@@ -652,7 +675,7 @@ def plan_setups(
     for st in setups:
         outcome.notes += [n for n in st.notes if n not in outcome.notes]
         if in_process and st.model_path:
-            remember_model(st.model_path, st.weight_hash, st.model)  # the loaded model, not a second copy
+            remember_model(st.model_path, st.weight_hash, st.model, st.device)  # the loaded model, not a second copy
     version = code_version()
     call = _caller(progress)
     asked = {(t.run_id, t.episode) for st in setups for w in st.work for t in w.tasks}
@@ -756,9 +779,27 @@ def plan_setups(
         release_runs(reg, outcome.run_ids, "failed", f"{type(e).__name__}: {e}")
         if isinstance(e, MbqError) or not isinstance(e, Exception):
             raise
+        if _out_of_memory(e):
+            raise ResourceError(
+                f"the device ran out of memory while planning; give a smaller --max-memory (the planner then "
+                f"sends fewer candidates through the model at once; now {_limit_words(setups)}) or fewer "
+                f"episodes per call; the {outcome.planned} episode(s) that finished are committed: {resume_hint}"
+            ) from e
         raise MbqError(f"planning failed ({type(e).__name__}: {e}); the runs it held are marked failed, what "
                        f"finished is committed; {resume_hint}") from e
     return outcome
+
+
+def _out_of_memory(e: BaseException) -> bool:
+    """A device's out-of-memory error (torch.OutOfMemoryError, or the RuntimeError older torch and MPS raise)."""
+    return type(e).__name__ == "OutOfMemoryError" or (isinstance(e, RuntimeError) and "out of memory" in str(e).lower())
+
+
+def _limit_words(setups: Sequence[PlanSetup]) -> str:
+    limits = {st.max_memory for st in setups}
+    if limits == {None}:
+        return "the default, 80 % of the device's memory"
+    return ", ".join(f"{n / 2**30:.1f} GiB" for n in sorted(x for x in limits if x is not None))
 
 
 def _merge_units(units: Sequence[Any]) -> list[Any]:
@@ -799,12 +840,14 @@ def plan_cells(
     max_batch: int = MAX_BATCH,
     noise_reps: int = 1,
     executor: Any = None,
+    device: str | None = None,
+    max_memory: int | None = None,
 ) -> PlanOutcome:
     """Plan every requested (variant, seed, noise rep) episode not yet stored (`prepare_plan`, then the
-    planning loop `plan_setups`), committing each as it finishes."""
+    planning loop `plan_setups`), committing each as it finishes. device, max_memory: see `prepare_plan`."""
     setup = prepare_plan(
         reg, model_ref=model_ref, variants=variants, budget=budget, seeds=seeds, n_episodes=n_episodes,
-        goal_set=goal_set, grace_s=grace_s, noise_reps=noise_reps,
+        goal_set=goal_set, grace_s=grace_s, noise_reps=noise_reps, device=device, max_memory=max_memory,
     )
     return plan_setups(reg, [setup], executor=executor, progress=progress, grace_s=grace_s,
                        heartbeat_s=heartbeat_s, max_batch=max_batch)

@@ -19,6 +19,8 @@ def _kernel_cache(tmp_path_factory):
 @pytest.fixture(autouse=True)
 def _isolated(tmp_path, monkeypatch, _kernel_cache):
     monkeypatch.setenv("MBQ_KERNEL_CACHE", str(_kernel_cache))
+    for var in ("MBQ_DEVICE", "MBQ_MAX_MEMORY"):  # a developer's own setting must not steer the tests
+        monkeypatch.delenv(var, raising=False)
     monkeypatch.setenv("MBQ_DB", str(tmp_path / "mbq.db"))
     monkeypatch.setenv("MBQ_HOME", str(tmp_path / "home"))
     monkeypatch.setenv("HOME", str(tmp_path / "home"))

@@ -40,20 +40,21 @@ class MachineInfo:
     onednn: str = ""
     load: tuple[float, float, float] | None = None
     extra: dict = field(default_factory=dict)
+    spec: str = "cpu"  # the torch device it describes ('cpu', 'cuda:0', ...)
 
     def to_dict(self) -> dict:
         return asdict(self)
 
     def record(self, kernel_path: str = "") -> dict:
         """The machine record (as stored with runs) for this description."""
-        return {**machine_record(kernel_path, self.device), "threads": self.threads}
+        return {**machine_record(kernel_path, self.spec), "threads": self.threads}
 
 
 def machine_info(device: str = "cpu") -> MachineInfo:
     """Describe this process's machine; device 'cuda' names the current CUDA device."""
-    dev = "cpu"
+    dev, spec = "cpu", "cpu"
     if str(device).startswith("cuda") and torch.cuda.is_available():
-        dev = torch.cuda.get_device_name(torch.device(device))
+        dev, spec = torch.cuda.get_device_name(torch.device(device)), str(torch.device(device))
     rec = machine_record()
     return MachineInfo(
         cpu=cpu_model(),
@@ -66,4 +67,5 @@ def machine_info(device: str = "cpu") -> MachineInfo:
         vector=tuple(rec["vector"]),
         onednn=rec["onednn"],
         load=load_average(),
+        spec=spec,
     )

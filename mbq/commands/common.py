@@ -6,7 +6,7 @@ import os
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any, Optional
 
 import typer
 from rich.console import Console, ConsoleDimensions
@@ -33,6 +33,53 @@ ModelOption = Annotated[
     str,
     typer.Option("--model", "-m", envvar="MBQ_MODEL", help="Model name in the registry, a checkpoint path, or 'default'."),
 ]
+
+DeviceOption = Annotated[
+    str,
+    typer.Option(
+        "--device", envvar="MBQ_DEVICE",
+        help="Where the model runs: auto (CUDA, then MPS, then the CPU), cpu, cuda, cuda:N or mps (env MBQ_DEVICE). "
+             "Outcomes are computed in fp32 (TF32 off) on every device; the device is recorded with every run.",
+    ),
+]
+
+MaxMemoryOption = Annotated[
+    Optional[str],
+    typer.Option(
+        "--max-memory", envvar="MBQ_MAX_MEMORY",
+        help="Device memory the planner's batches may use, e.g. 8GiB or 500MB (default: 80 % of a GPU's memory; "
+             "on the CPU only when given). Outcomes on one device do not depend on it.",
+    ),
+]
+
+PrecisionOption = Annotated[
+    str,
+    typer.Option(
+        "--precision",
+        help="Compute precision of the model's forward: fp32 (default), or bf16 / fp16 autocast, which plans each "
+             "variant as <variant>@bf16 (its own variant, never pooled with fp32 outcomes).",
+    ),
+]
+
+
+def pick_device(device: str) -> str:
+    """Check --device before any work (one clear line for a device torch cannot reach); returns it."""
+    from mbq.device import resolve_device
+
+    resolve_device(device)
+    return device
+
+
+def with_precision(variants: list[str], precision: str) -> list[str]:
+    """--precision bf16: each variant as <variant>@bf16 (a variant that already names one is kept)."""
+    from mbq.device import PRECISIONS
+
+    if precision not in PRECISIONS:
+        raise InputError(f"--precision {precision!r} is not one of {', '.join(PRECISIONS)}")
+    if precision == "fp32":
+        return list(variants)
+    return [v if "@" in v else f"{v}@{precision}" for v in variants]
+
 
 PIPE_WIDTH = 10_000  # piped or redirected output: wide enough that no table cuts a number or a header
 
@@ -150,8 +197,9 @@ def known_budget(name: str) -> bool:
 
 def check_variant_name(variant: str) -> None:
     """Reject an unknown variant name before any model is loaded (a bit-map path is checked when resolved)."""
-    from mbq.quant.variants import looks_like_path, parse_variant_name
+    from mbq.quant.variants import looks_like_path, parse_variant_name, split_compute
 
+    variant = split_compute(variant)[0]
     if not looks_like_path(variant):
         parse_variant_name(variant)
 

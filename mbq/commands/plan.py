@@ -11,8 +11,9 @@ import typer
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
-from mbq.commands.common import (DEFAULT_DB, DbOption, JsonFlag, ModelOption, check_variant_name, console, emit_json,
-                                 plural)
+from mbq.commands.common import (DEFAULT_DB, DbOption, DeviceOption, JsonFlag, MaxMemoryOption, ModelOption,
+                                 PrecisionOption, check_variant_name, console, emit_json, pick_device, plural,
+                                 with_precision)
 
 runs_app = typer.Typer(name="runs", help="List and show the runs stored in the registry.", no_args_is_help=True)
 
@@ -103,6 +104,9 @@ def plan(
                                "process stays the only registry writer. 1 = plan in this process. The stored "
                                "outcomes do not depend on it.")
     ] = 1,
+    device: DeviceOption = "auto",
+    max_memory: MaxMemoryOption = None,
+    precision: PrecisionOption = "fp32",
     db: DbOption = DEFAULT_DB,
 ) -> None:
     """Plan every paired episode of (variant x seed) under a budget that is not yet in the registry.
@@ -120,9 +124,14 @@ def plan(
     from mbq.db import open_registry
     from mbq.execute import DEFAULT_GOAL_SET, check_goal_count, plan_cells
 
+    from mbq.device import parse_memory
+
     b = _budget(budget, budgets_file)
+    variant = with_precision(variant, precision)
     for v in variant:  # unknown names fail before anything is loaded or written
         check_variant_name(v)
+    pick_device(device)
+    limit = parse_memory(max_memory)
     seed_ids = seed_list(seeds, seed)
     check_goal_count(len(seed_ids), episodes)
     if goals != DEFAULT_GOAL_SET:
@@ -131,7 +140,9 @@ def plan(
     if workers > 1:
         from mbq.study.executors import LocalExecutor
 
-        executor = LocalExecutor(workers, threads=threads or 1)
+        from mbq.study.executors import worker_devices
+
+        executor = LocalExecutor(workers, threads=threads or 1, devices=worker_devices(device, workers))
     elif threads is not None:
         import torch
 
@@ -152,7 +163,7 @@ def plan(
             outcome = plan_cells(
                 reg, model_ref=model, variants=variant, budget=b, seeds=seed_ids, n_episodes=episodes,
                 goal_set=goals, progress=_RichProgress(progress, estimate, workers), noise_reps=noise_reps,
-                executor=executor,
+                executor=executor, device=device, max_memory=limit,
             )
         for note in outcome.notes:
             console.print(f"[dim]{note}[/]")

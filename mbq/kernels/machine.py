@@ -102,14 +102,19 @@ def _static() -> tuple[tuple[str, object], ...]:
     )
 
 
-def machine_record(kernel_path: str = "", device: str = "cpu") -> dict:
+def machine_record(kernel_path: str = "", device: str = "cpu", precision: str = "fp32") -> dict:
     """The machine as a plain, JSON-ready dict, with the kernel path the caller used (see
     `mbq.kernels.kernel_path`): cpu, vector, torch_capability, torch, onednn, python, os, cores,
-    threads, device, kernel_path."""
+    threads, kernel_path; the device (`mbq.device.device_info`: device, device_kind, device_memory,
+    cuda) and the compute precision of the model's forward (fp32, or a variant's bf16/fp16 autocast)."""
     import torch
 
+    from mbq.device import device_info
+
     out = {k: (list(v) if isinstance(v, list) else v) for k, v in _static()}
-    out.update(cores=usable_cores(), threads=torch.get_num_threads(), device=str(device), kernel_path=kernel_path)
+    out.update(cores=usable_cores(), threads=torch.get_num_threads(), kernel_path=kernel_path)
+    out.update(device_info(device).to_dict())
+    out["precision"] = precision
     return out
 
 
@@ -125,5 +130,9 @@ def describe_machine(rec: dict) -> str:
     lead = f"{cores} cores; " if cores else ""
     dnn = f", oneDNN {rec['onednn']}" if rec.get("onednn") else ""
     dev = "" if rec.get("device", "cpu") == "cpu" else f", device {rec['device']}"
+    if rec.get("device_memory"):
+        dev += f" ({rec['device_memory'] / 2**30:.0f} GiB, CUDA {rec.get('cuda') or '?'})"
+    if rec.get("precision", "fp32") != "fp32":
+        dev += f", {rec['precision']} autocast"
     return (f"{rec.get('cpu', '?')} ({lead}{vec}; torch {rec.get('torch', '?')} "
             f"{rec.get('torch_capability', '')}{dnn}{dev})").replace(" )", ")")

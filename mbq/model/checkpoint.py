@@ -81,7 +81,8 @@ def build_model(
     if str(device) == "meta":
         with torch.device("meta"):
             return WorldModelNet(cfg, norm)
-    with torch.random.fork_rng(devices=[]):
+    # built on the CPU whatever torch's default device is (the CPU's initialisation is the reproducible one)
+    with torch.random.fork_rng(devices=[]), torch.device("cpu"):
         torch.manual_seed(seed)
         model = WorldModelNet(cfg, norm)
     return model.to(device)
@@ -184,7 +185,8 @@ def load_checkpoint(path: str | os.PathLike, *, device: str | torch.device = "cp
         norm = Normalization.from_dict(meta["normalization"])
     except (KeyError, ConfigError) as e:
         raise IntegrityError(f"{folder / META_NAME} has a malformed configuration ({e})") from None
-    model = WorldModelNet(cfg, norm)
+    with torch.device("cpu"):  # the weights are read onto the CPU, whatever torch's default device is
+        model = WorldModelNet(cfg, norm)
     expected = model.state_dict()
     missing, unexpected = sorted(set(expected) - set(sd)), sorted(set(sd) - set(expected))
     bad = [k for k in expected if k in sd and (sd[k].shape != expected[k].shape)]

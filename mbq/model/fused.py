@@ -32,9 +32,9 @@ def _probe() -> bool:
         return False
     try:
         g = torch.Generator().manual_seed(0)
-        x = torch.randn((8, 16), generator=g)
-        w = torch.randn((24, 16), generator=g)
-        b = torch.randn(24, generator=g)
+        x = torch.randn((8, 16), generator=g, device="cpu")
+        w = torch.randn((24, 16), generator=g, device="cpu")
+        b = torch.randn(24, generator=g, device="cpu")
         with torch.no_grad():
             got = op(x, w, b, "gelu", [], "none")
             want = F.gelu(F.linear(x, w, b))

@@ -38,9 +38,11 @@ T = TypeVar("T")
 
 BLOCK_TOKENS = 2048  # tokens per block: one block's activations fit a core's L2 cache
 MIN_BLOCK_ROWS = 32  # never cut a batch into blocks smaller than this (see the module docstring)
-# On a GPU blocks only bound memory: 3000 sequences of the full-size model (196 tokens, MLP 2048)
-# would need about 5 GB per MLP activation; blocks of 2^18 tokens need about 2 GB.
-GPU_BLOCK_TOKENS = 2**18
+# On a GPU a block is one fixed-shape call (every block is padded to the same row count, so the
+# kernels and their rounding do not change with the batch); 2^16 tokens per block fill a GPU's matrix
+# units (the full-size model's MLP product is then 65k x 2048 x 404) and take about 0.5 GB per MLP
+# activation; fewer where --max-memory or the device's memory asks for it (see device_rows).
+GPU_BLOCK_TOKENS = 2**16
 
 _pool: ThreadPoolExecutor | None = None
 _pool_key: tuple[int, int] | None = None
@@ -62,10 +64,52 @@ def block_bounds(n: int, rows_per_block: int) -> list[tuple[int, int]]:
     return out
 
 
+_memory_limit: int | None = None  # bytes the planner's batches may use on a device (None: see device_rows)
+
+
+@contextmanager
+def memory_limit(nbytes: int | None) -> Iterator[None]:
+    """Bound the memory of the rollouts inside (`--max-memory`; None keeps the default) and restore it."""
+    global _memory_limit
+    before = _memory_limit
+    _memory_limit = nbytes if nbytes is not None else before
+    try:
+        yield
+    finally:
+        _memory_limit = before
+
+
+def current_memory_limit() -> int | None:
+    """The memory limit now in force (bytes), None when none was given."""
+    return _memory_limit
+
+
+def device_rows(bytes_per_row: int, device: torch.device) -> int | None:
+    """Rows per model call that keep one call's memory within the limit on `device`.
+
+    The limit is `memory_limit`'s, else GPU_MEMORY_SHARE of the device's total memory on a GPU (the
+    total, not the free memory, so the row count, and with it every kernel's shape, is the same on
+    every run on one kind of device). None on the CPU without an explicit limit: the CPU path blocks
+    by cache size only. At least MIN_BLOCK_ROWS rows.
+    """
+    limit = _memory_limit
+    if limit is None:
+        if device.type != "cuda":
+            return None
+        from mbq.device import GPU_MEMORY_SHARE
+
+        limit = int(torch.cuda.get_device_properties(device).total_memory * GPU_MEMORY_SHARE)
+        limit -= torch.cuda.memory_allocated(device)  # the model and what the caller already holds
+    return max(MIN_BLOCK_ROWS, int(limit) // max(1, int(bytes_per_row)))
+
+
 def rows_per_block(tokens_per_row: int, cpu: bool = True) -> int:
     """Rows (sequences) per block for rows of `tokens_per_row` tokens: about BLOCK_TOKENS tokens on
-    the CPU (GPU_BLOCK_TOKENS on a GPU), at least MIN_BLOCK_ROWS rows."""
-    return max(MIN_BLOCK_ROWS, (BLOCK_TOKENS if cpu else GPU_BLOCK_TOKENS) // max(1, tokens_per_row))
+    the CPU, at least MIN_BLOCK_ROWS rows; on a GPU about GPU_BLOCK_TOKENS tokens, a multiple of
+    MIN_BLOCK_ROWS rows."""
+    if cpu:
+        return max(MIN_BLOCK_ROWS, BLOCK_TOKENS // max(1, tokens_per_row))
+    return max(MIN_BLOCK_ROWS, GPU_BLOCK_TOKENS // max(1, tokens_per_row) // MIN_BLOCK_ROWS * MIN_BLOCK_ROWS)
 
 
 def is_small(tokens: int) -> bool:

@@ -24,7 +24,7 @@ from mbq.model.config import ModelConfig
 from mbq.model.decoder import build_decoder
 from mbq.model.embed import ProprioceptiveEmbedding
 from mbq.model.predictor import ViTPredictor
-from mbq.model.rowblocks import block_bounds, is_small, map_blocks, rows_per_block, single_threaded
+from mbq.model.rowblocks import MIN_BLOCK_ROWS, block_bounds, device_rows, is_small, map_blocks, rows_per_block, single_threaded
 from mbq.model.vit import DinoViT
 from mbq.plan.protocol import Latent
 
@@ -69,7 +69,14 @@ class Normalization:
 
 
 class WorldModelNet(nn.Module):
-    """A DINO-WM-style world model; see the module docstring for names and shapes."""
+    """A DINO-WM-style world model; see the module docstring for names and shapes.
+
+    compute_precision: "fp32" (every shipped variant), or "bf16"/"fp16" for a variant planned under
+    torch autocast (`<variant>@bf16`, set by mbq.quant.apply_variant): `encode` and `rollout` then run
+    under autocast on the model's device and hand back float32 latents.
+    """
+
+    compute_precision = "fp32"
 
     def __init__(self, cfg: ModelConfig, norm: Normalization | None = None):
         super().__init__()
@@ -100,7 +107,7 @@ class WorldModelNet(nn.Module):
         """Replace the statistics (keeps device and dtype of the buffers)."""
         for name in ("action_mean", "action_std", "proprio_mean", "proprio_std"):
             buf = getattr(self, name)
-            buf.copy_(torch.tensor(getattr(norm, name), dtype=buf.dtype))
+            buf.copy_(torch.tensor(getattr(norm, name), dtype=buf.dtype, device=buf.device))
 
     def normalize_actions(self, raw: torch.Tensor) -> torch.Tensor:
         """(B, H * frameskip, action_dim) raw env actions -> (B, H, A) normalised model actions."""
@@ -119,6 +126,18 @@ class WorldModelNet(nn.Module):
     def normalize_proprio(self, proprio: torch.Tensor) -> torch.Tensor:
         """(..., proprio_dim) raw -> z-scored."""
         return (proprio - self.proprio_mean) / self.proprio_std
+
+    def _autocast(self) -> contextlib.AbstractContextManager:
+        if self.compute_precision == "fp32":
+            return contextlib.nullcontext()
+        from mbq.device import precision_dtype
+
+        return torch.autocast(self.encoder.pos_embed.device.type, dtype=precision_dtype(self.compute_precision))
+
+    def _float32(self, z: Latent) -> Latent:
+        if self.compute_precision == "fp32":
+            return z
+        return Latent(z.visual.float(), z.proprio.float())
 
     # ----- encoding -----------------------------------------------------------------------------------
     def preprocess(self, images: torch.Tensor) -> torch.Tensor:
@@ -147,10 +166,10 @@ class WorldModelNet(nn.Module):
         small = images.device.type == "cpu" and not torch.is_grad_enabled() and is_small(
             images.shape[0] * (self.config.num_patches + 1)
         )
-        with single_threaded() if small else contextlib.nullcontext():
+        with single_threaded() if small else contextlib.nullcontext(), self._autocast():
             vis = self.encode_visual(images)
             prop = self.encode_proprio(proprio[:, None])
-        return Latent(vis[:, None], prop)
+        return self._float32(Latent(vis[:, None], prop))
 
     # ----- prediction ---------------------------------------------------------------------------------
     def tokens(self, visual: torch.Tensor, proprio_emb: torch.Tensor, action_emb: torch.Tensor) -> torch.Tensor:
@@ -174,24 +193,69 @@ class WorldModelNet(nn.Module):
         Earlier frames of z0 (when T0 > 1) carry the embedding of the zero (mean) action.
 
         Without autograd, a large batch runs in blocks of sequences (mbq.model.rowblocks): on the CPU
-        cache-sized ones spread over torch's thread count, on a GPU ones that bound the memory of the
-        full-size model's activations; every row's result is the same as in one batch.
+        cache-sized ones spread over torch's thread count, every row's result the same as in one batch;
+        on a GPU blocks of exactly `rows_per_call(H)` rows (the last one padded), so every kernel sees
+        the same shape whatever the batch, and the memory of one block stays within the device's limit.
         """
-        B = actions.shape[0]
+        with self._autocast():
+            return self._float32(self._rollout_blocked(z0, actions))
+
+    def rollout_row_bytes(self, horizon: int) -> int:
+        """An upper estimate of the memory one sequence of a `horizon`-step rollout takes (bytes, fp32):
+        its output frames and one predictor step's activations (tokens x (width x 8 + MLP x 2 + qkv),
+        plus the attention scores where the frame mask keeps the fused kernels from avoiding them)."""
+        cfg = self.config
+        P, D, pc = cfg.num_patches, cfg.token_dim, cfg.predictor
+        tokens = P * self.num_hist
+        inner = pc.heads * pc.dim_head
+        out = (horizon + 1) * P * (cfg.visual_dim + cfg.proprio_emb_dim)
+        act = tokens * (8 * D + 2 * pc.mlp_dim + 4 * inner)
+        scores = 2 * pc.heads * tokens * tokens if self.num_hist > 1 else 0
+        return 4 * (out + act + scores)
+
+    def rows_per_call(self, horizon: int) -> int | None:
+        """Sequences per model call within the memory limit on this model's device
+        (`mbq.model.rowblocks.device_rows`); None on the CPU without an explicit --max-memory."""
+        return device_rows(self.rollout_row_bytes(horizon), self.encoder.pos_embed.device)
+
+    def _rollout_blocked(self, z0: Latent, actions: torch.Tensor) -> Latent:
+        B, H = actions.shape[0], actions.shape[1]
         if torch.is_grad_enabled():
             return self._rollout_batch(z0, actions)
         tokens = z0.visual.shape[2] * self.num_hist
         on_cpu = actions.device.type == "cpu"
+        if not on_cpu:
+            rows = rows_per_block(tokens, False)
+            limit = self.rows_per_call(H)
+            if limit is not None:
+                rows = max(MIN_BLOCK_ROWS, min(rows, limit) // MIN_BLOCK_ROWS * MIN_BLOCK_ROWS)
+            return self._rollout_fixed_rows(z0, actions, rows)
         blocks = block_bounds(B, rows_per_block(tokens, on_cpu))
         if len(blocks) == 1:
-            if on_cpu and is_small(B * tokens):
+            if is_small(B * tokens):
                 with single_threaded():
                     return self._rollout_batch(z0, actions)
             return self._rollout_batch(z0, actions)
-        run = map_blocks if on_cpu else (lambda fn, bounds: [fn(lo, hi) for lo, hi in bounds])
-        parts = run(
+        parts = map_blocks(
             lambda lo, hi: self._rollout_batch(Latent(z0.visual[lo:hi], z0.proprio[lo:hi]), actions[lo:hi]), blocks
         )
+        return Latent(torch.cat([p.visual for p in parts]), torch.cat([p.proprio for p in parts]))
+
+    def _rollout_fixed_rows(self, z0: Latent, actions: torch.Tensor, rows: int) -> Latent:
+        """Blocks of exactly `rows` sequences (the last padded with copies of its last row, cut back)."""
+        B = actions.shape[0]
+        parts = []
+        for lo in range(0, B, rows):
+            hi = min(B, lo + rows)
+            v, p, a = z0.visual[lo:hi], z0.proprio[lo:hi], actions[lo:hi]
+            pad = rows - (hi - lo)
+            if pad:
+                grow = lambda t: torch.cat([t, t[-1:].expand(pad, *t.shape[1:])])  # noqa: E731
+                v, p, a = grow(v), grow(p), grow(a)
+            out = self._rollout_batch(Latent(v, p), a)
+            parts.append(Latent(out.visual[: hi - lo], out.proprio[: hi - lo]))
+        if len(parts) == 1:
+            return parts[0]
         return Latent(torch.cat([p.visual for p in parts]), torch.cat([p.proprio for p in parts]))
 
     def _rollout_batch(self, z0: Latent, actions: torch.Tensor) -> Latent:

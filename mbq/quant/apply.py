@@ -135,4 +135,7 @@ def finalize(
     """Hand a fake-quantized model to its method's `finalize` hook, if it has one (w8a8 swaps in
     int8 layers there, from `qweights` where given); the model in eval mode."""
     hook = getattr(get_method(resolved.method), "finalize", None)
-    return (hook(model, resolved, qweights) if hook is not None else model).eval()
+    out = (hook(model, resolved, qweights) if hook is not None else model).eval()
+    if getattr(resolved, "compute", "fp32") != "fp32":
+        out.compute_precision = resolved.compute  # WorldModelNet's encode and rollout under autocast
+    return out

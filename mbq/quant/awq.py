@@ -52,7 +52,7 @@ def rtn_clipped(w: torch.Tensor, bits: int, group_size: int | None, symmetric: b
     w = w.to(torch.float32)
     o, i = w.shape
     wg = _grouped(w, group_size)
-    r = torch.ones(o) if ratio is None else ratio.to(torch.float32)
+    r = torch.ones(o, device=w.device) if ratio is None else ratio.to(torch.float32)
     r = r[:, None]
     if symmetric:
         qmax = qmax_of(bits)
@@ -79,9 +79,9 @@ def _row_errors(d: torch.Tensor, H: torch.Tensor) -> torch.Tensor:
 def clip_search(w: torch.Tensor, H: torch.Tensor, bits: int, group_size: int | None, symmetric: bool) -> QuantizedWeight:
     """Per-row clipping ratio from CLIP_RATIOS minimising the row's output error tr(d H d^T)."""
     best_err = None
-    best_r = torch.ones(w.shape[0])
+    best_r = torch.ones(w.shape[0], device=w.device)
     for r in CLIP_RATIOS:
-        ratio = torch.full((w.shape[0],), r)
+        ratio = torch.full((w.shape[0],), r, device=w.device)
         err = _row_errors(w - dequantize(rtn_clipped(w, bits, group_size, symmetric, ratio)), H)
         if best_err is None:
             best_err = err
@@ -95,7 +95,7 @@ def clip_search(w: torch.Tensor, H: torch.Tensor, bits: int, group_size: int | N
 def awq_quantize(weight: torch.Tensor, stats: LayerStats, bits: int, *, group_size: int | None = None,
                  symmetric: bool = True, grid: int = 20, search_scale: bool = True, clip: bool = True) -> AWQResult:
     """AWQ of one weight (O, I) from its input statistics; see the module docstring."""
-    w = weight.detach().to(torch.float32)
+    w = weight.detach().to(device=stats.H.device, dtype=torch.float32)  # with its statistics, on the CPU
     i = w.shape[1]
     if stats.H.shape != (i, i):
         raise ConfigError(f"awq: calibration statistics are {tuple(stats.H.shape)}, weight has {i} inputs")
@@ -111,7 +111,7 @@ def awq_quantize(weight: torch.Tensor, stats: LayerStats, bits: int, *, group_si
             errors.append(e)
             if best is None or e < best[0]:
                 best = (e, alpha, s)
-    s = best[2] if best is not None else torch.ones(i)
+    s = best[2] if best is not None else torch.ones(i, device=w.device)
     alpha = best[1] if best is not None else None
     ws = w * s
     if clip:

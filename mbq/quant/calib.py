@@ -3,12 +3,13 @@
 A recipe (`CalibRecipe`: number of episodes, seed) fixes the data completely, so it is stored in the
 variant's method options (`calib_episodes`, `calib_seed`) and is part of the variant's content hash:
 two recipes are two variants. For each of `episodes` planning problems drawn with the goal sampler
-of the Wall (`mbq.env.sample_start_goal`, default layout) from `numpy.random.default_rng(seed)`:
+of the model's own world (`model_task`: its Task's `sample_start_goal` under the default
+parameters, the Wall's default layout, say) from `numpy.random.default_rng(seed)`:
 
 - the planner's own action samples: `CALIB_SAMPLES` candidate sequences of `CALIB_HORIZON` model
   actions drawn as the first CEM step draws them (mean 0, std 1 in the normalised action space,
   candidate 0 the mean itself), from a torch.Generator seeded with (seed, episode);
-- encoder inputs: the frames of the start, the goal and the states the true Wall dynamics reaches
+- encoder inputs: the frames of the start, the goal and the states the world's true dynamics reaches
   under the first `CALIB_TRAJ` of those action samples after each model step (the task's frames
   along the planner's proposals), rendered at the model's image size;
 - predictor inputs: rollouts of the model from the encoded start under all the action samples.
@@ -112,34 +113,53 @@ def with_recipe(resolved: Any, episodes: int | None = None, seed: int | None = N
     return dataclasses.replace(resolved, name=name, options=opts, content_hash="")
 
 
+def model_task(model: nn.Module) -> Any:
+    """The world a model was trained on (`model.config.task`, a registered `mbq.env` Task): its
+    calibration and sensitivity problems are drawn there."""
+    from mbq.env import get_task  # noqa: PLC0415
+
+    name = getattr(getattr(model, "config", None), "task", None)
+    if not name:
+        raise ConfigError("the model does not name its world (config.task), so no calibration problems can be drawn")
+    return get_task(str(name))
+
+
 def collect(model: nn.Module, recipe: CalibRecipe) -> CalibData:
     """Draw the calibration data of `recipe` for `model` (a WorldModelNet: img_size, frameskip,
-    action_dim, denormalize_actions). Deterministic for (recipe, model's normalisation)."""
-    from mbq.env import DEFAULT_LAYOUT, render_batch, rollout_batch, sample_start_goal  # noqa: PLC0415
-
+    action_dim, denormalize_actions, config.task) in the model's own world (`model_task`), under
+    the world's default parameters. Deterministic for (recipe, model's normalisation and world).
+    Every tensor is made on the CPU whatever torch's default device is."""
+    task = model_task(model)
+    params = task.default_params()
     rng = np.random.default_rng(recipe.seed)
-    a_dim = int(model.frameskip) * int(model.action_dim)
+    fs = int(model.frameskip)
+    a_dim = fs * int(model.action_dim)
     states: list[np.ndarray] = []
     starts: list[int] = []
     acts: list[torch.Tensor] = []
+    cpu = torch.device("cpu")
     for e in range(recipe.episodes):
-        start, goal = sample_start_goal(rng, DEFAULT_LAYOUT)
-        g = torch.Generator().manual_seed(recipe.seed * 1_000_003 + e)
-        noise = torch.randn((CALIB_SAMPLES - 1, CALIB_HORIZON, a_dim), generator=g, dtype=torch.float32)
-        cand = torch.cat([torch.zeros((1, CALIB_HORIZON, a_dim)), noise])
+        start, goal = task.sample_start_goal(rng, params)
+        g = torch.Generator(device=cpu).manual_seed(recipe.seed * 1_000_003 + e)
+        noise = torch.randn((CALIB_SAMPLES - 1, CALIB_HORIZON, a_dim), generator=g, dtype=torch.float32, device=cpu)
+        cand = torch.cat([torch.zeros((1, CALIB_HORIZON, a_dim), device=cpu), noise])
         acts.append(cand)
         with torch.no_grad():
             raw = model.denormalize_actions(cand[:CALIB_TRAJ].to(model.action_mean.device)).cpu().double().numpy()
-        traj = rollout_batch(np.repeat(start[None], CALIB_TRAJ, 0), raw)  # (k, H * frameskip + 1, 2)
-        visited = traj[:, int(model.frameskip) :: int(model.frameskip)].reshape(-1, 2)
+        sim = task.simulate(np.repeat(start[None], CALIB_TRAJ, 0), params)
+        visited = []
+        for t in range(raw.shape[1]):  # the true world under each of the first CALIB_TRAJ samples
+            now = sim.step(raw[:, t])
+            if (t + 1) % fs == 0:
+                visited.append(np.array(now, dtype=np.float64))
         starts.append(sum(len(s) for s in states))
-        states.append(np.concatenate([start[None], goal[None], visited]))
+        states.append(np.concatenate([start[None], goal[None], np.stack(visited, axis=1).reshape(-1, start.shape[0])]))
     allstates = np.concatenate(states)
-    images = torch.from_numpy(render_batch(allstates, int(model.img_size)))
+    images = torch.from_numpy(task.render_batch(allstates, int(model.img_size), params))
     return CalibData(
         images=images,
-        proprio=torch.from_numpy(allstates.astype(np.float32)),
-        start_index=torch.tensor(starts, dtype=torch.long),
+        proprio=torch.from_numpy(np.asarray(task.proprio(allstates), dtype=np.float32)),
+        start_index=torch.tensor(starts, dtype=torch.long, device=cpu),
         actions=torch.cat(acts),
     )
 
@@ -148,13 +168,14 @@ class LayerStats:
     """Input statistics of one Linear layer (see the module docstring)."""
 
     def __init__(self, in_features: int):
-        self.H = torch.zeros((in_features, in_features), dtype=torch.float64)
-        self.abs_sum = torch.zeros(in_features, dtype=torch.float64)
+        # kept on the CPU in float64 whatever device the model runs on (the quantizers read them there)
+        self.H = torch.zeros((in_features, in_features), dtype=torch.float64, device="cpu")
+        self.abs_sum = torch.zeros(in_features, dtype=torch.float64, device="cpu")
         self.n = 0
 
     def add(self, x: torch.Tensor) -> None:
-        """x: (..., I) inputs of the layer."""
-        x = x.detach().reshape(-1, x.shape[-1]).to(torch.float64)
+        """x: (..., I) inputs of the layer (any device)."""
+        x = x.detach().reshape(-1, x.shape[-1]).to(device="cpu", dtype=torch.float64)
         self.H += x.T @ x
         self.abs_sum += x.abs().sum(dim=0)
         self.n += x.shape[0]

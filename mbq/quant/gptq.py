@@ -61,22 +61,22 @@ def gptq_quantize(
     symmetric: bool = True, damp: float = 0.01, act_order: bool = False,
 ) -> QuantizedWeight:
     """GPTQ of one weight (O, I) given its input statistics; see the module docstring."""
-    w0 = weight.detach().to(torch.float32)
+    w0 = weight.detach().to(device=stats.H.device, dtype=torch.float32)  # with its statistics, on the CPU
     o, i = w0.shape
     if stats.H.shape != (i, i):
         raise ConfigError(f"gptq: calibration statistics are {tuple(stats.H.shape)}, weight has {i} inputs")
     H = stats.H.clone()
     dead = torch.diagonal(H) == 0
     H[dead, dead] = 1.0
-    perm = torch.argsort(torch.diagonal(H), descending=True, stable=True) if act_order else torch.arange(i)
+    perm = torch.argsort(torch.diagonal(H), descending=True, stable=True) if act_order else torch.arange(i, device=H.device)
     W = w0.to(torch.float64)[:, perm].clone()
     H = H[perm][:, perm]
-    H += damp * torch.diagonal(H).mean() * torch.eye(i, dtype=torch.float64)
+    H += damp * torch.diagonal(H).mean() * torch.eye(i, dtype=torch.float64, device=H.device)
     L = torch.linalg.cholesky(H)
     U = torch.linalg.cholesky(torch.cholesky_inverse(L), upper=True)
     ng = n_groups(i, group_size)
-    scales = torch.empty((o, ng), dtype=torch.float32)
-    zeros = None if symmetric else torch.empty((o, ng), dtype=torch.float32)
+    scales = torch.empty((o, ng), dtype=torch.float32, device=H.device)
+    zeros = None if symmetric else torch.empty((o, ng), dtype=torch.float32, device=H.device)
     fixed = group_size is None or act_order
     if fixed:
         for g in range(ng):
@@ -86,7 +86,7 @@ def gptq_quantize(
             scales[:, g] = s
             if zeros is not None:
                 zeros[:, g] = z
-    codes = torch.empty((o, i), dtype=torch.float64)
+    codes = torch.empty((o, i), dtype=torch.float64, device=H.device)
     for c in range(i):
         col = int(perm[c])  # original column index
         g = 0 if group_size is None else col // group_size

@@ -11,8 +11,8 @@ model stays at full precision. Measured, against the full-precision model:
   full-precision model;
 - latent_err: relative squared error of the predicted latents (every predicted frame, visual
   patches) of the rollouts below, ||z~ - z||^2 / ||z||^2;
-- planning sensitivity, on `problems` sampled planning problems (start/goal pairs of the Wall
-  sampler from `seed`), each with one fixed set of `samples` action sequences of the budget's
+- planning sensitivity, on `problems` sampled planning problems (start/goal pairs of the model's own
+  world's sampler from `seed`, `mbq.quant.calib.model_task`), each with one fixed set of `samples` action sequences of the budget's
   horizon drawn as CEM's first step draws them (candidate 0 the mean 0, the others N(0, var_scale)):
   rank_rho / rank_tau, Spearman's rho and Kendall's tau (scipy.stats) between the quantized and the
   full-precision model's CEM costs of those samples (the last-frame objective of mbq.plan.cem);
@@ -37,7 +37,7 @@ import torch
 from torch import nn
 
 from mbq.errors import ConfigError
-from mbq.quant.calib import CalibRecipe, capture_stats, collect, encode_calib
+from mbq.quant.calib import CalibRecipe, capture_stats, collect, encode_calib, model_task
 from mbq.quant.groups import group_of, quantizable_linears
 from mbq.quant.methods import INT_BITS, RTN, dequantize
 
@@ -147,18 +147,21 @@ class SensitivityResult:
 
 
 def _problems(model: nn.Module, s: SensitivitySettings):
-    from mbq.env import DEFAULT_LAYOUT, render_batch, sample_start_goal  # noqa: PLC0415
-
+    """The fixed planning problems, drawn in the model's own world (CPU tensors, whatever torch's default device)."""
+    task = model_task(model)
+    params = task.default_params()
     rng = np.random.default_rng(s.seed)
-    pairs = [sample_start_goal(rng, DEFAULT_LAYOUT) for _ in range(s.problems)]
+    pairs = [task.sample_start_goal(rng, params) for _ in range(s.problems)]
     starts = np.stack([p[0] for p in pairs])
     goals = np.stack([p[1] for p in pairs])
-    img = lambda st: torch.from_numpy(render_batch(st, int(model.img_size)))  # noqa: E731
+    img = lambda st: torch.from_numpy(task.render_batch(st, int(model.img_size), params))  # noqa: E731
+    prop = lambda st: torch.from_numpy(np.asarray(task.proprio(st), dtype=np.float32))  # noqa: E731
     a_dim = int(model.frameskip) * int(model.action_dim)
-    g = torch.Generator().manual_seed(s.seed)
-    noise = torch.randn((s.problems, s.samples - 1, s.horizon, a_dim), generator=g) * s.var_scale
-    cand = torch.cat([torch.zeros((s.problems, 1, s.horizon, a_dim)), noise], dim=1)
-    return (img(starts), torch.from_numpy(starts).float(), img(goals), torch.from_numpy(goals).float(), cand)
+    cpu = torch.device("cpu")
+    g = torch.Generator(device=cpu).manual_seed(s.seed)
+    noise = torch.randn((s.problems, s.samples - 1, s.horizon, a_dim), generator=g, device=cpu) * s.var_scale
+    cand = torch.cat([torch.zeros((s.problems, 1, s.horizon, a_dim), device=cpu), noise], dim=1)
+    return (img(starts), prop(starts), img(goals), prop(goals), cand)
 
 
 class _Planner:
@@ -176,11 +179,12 @@ class _Planner:
         s = self.s
         z0 = model.encode(self.start_img, self.start_p)
         zg = model.encode(self.goal_img, self.goal_p)
-        pred = model.rollout(z0.expand_batch(s.samples), self.cand.reshape(-1, s.horizon, self.cand.shape[-1]))
-        cost = last_frame_cost(pred, Latent(zg.visual, zg.proprio), s.alpha, s.samples)  # (P, S)
+        cand = self.cand.reshape(-1, s.horizon, self.cand.shape[-1]).to(z0.visual.device)
+        pred = model.rollout(z0.expand_batch(s.samples), cand)
+        cost = last_frame_cost(pred, Latent(zg.visual, zg.proprio), s.alpha, s.samples).cpu()  # (P, S)
         elite = torch.topk(cost, s.topk, dim=1, largest=False, sorted=True).indices
         first = torch.stack([self.cand[p, elite[p], 0].mean(dim=0) for p in range(s.problems)])
-        return cost.double().numpy(), elite.numpy(), first.double().numpy(), pred.visual[:, 1:].double()
+        return cost.double().numpy(), elite.numpy(), first.double().numpy(), pred.visual[:, 1:].double().cpu()
 
 
 def _rank_stats(c_ref: np.ndarray, c: np.ndarray) -> tuple[float, float]:

@@ -129,8 +129,12 @@ class ResolvedVariant:
     retention_order: str | None = None
     source: str = "named"  # "named" or the bit-map file it came from
     content_hash: str = ""
+    # the model's forward under torch autocast: "fp32" (none), "bf16" or "fp16" (a `<name>@bf16` variant)
+    compute: str = "fp32"
 
     def __post_init__(self) -> None:
+        if self.compute not in COMPUTE_PRECISIONS:
+            raise ConfigError(f"compute precision {self.compute!r} is not one of {', '.join(COMPUTE_PRECISIONS)}")
         bitmap = {str(k): check_bits(v, f"layer {k!r}") for k, v in dict(self.bitmap).items()}
         m = get_method(self.method)
         options = m.canonical_options(dict(self.options))
@@ -169,6 +173,8 @@ class ResolvedVariant:
             "options": identity_options(get_method(self.method), self.options),
             "rest_bits": self.rest_bits,
         }
+        if self.compute != "fp32":
+            ident["compute"] = self.compute
         return json.dumps(ident, sort_keys=True, separators=(",", ":"))
 
     def to_dict(self) -> dict[str, Any]:
@@ -187,6 +193,7 @@ class ResolvedVariant:
             "retention_order": self.retention_order,
             "source": self.source,
             "bitmap": dict(self.bitmap),
+            "compute": self.compute,
         }
 
     def to_json(self) -> str:
@@ -206,7 +213,7 @@ class ResolvedVariant:
         keys = ("name", "bitmap", "method", "options", "rest_bits", "family", "encoder_bits",
                 "predictor_bits", "retention_pct", "retention_order", "source", "content_hash")
         try:
-            return cls(**{k: d[k] for k in keys})
+            return cls(**{k: d[k] for k in keys}, compute=d.get("compute", "fp32"))
         except KeyError as e:
             raise IntegrityError(f"variant JSON lacks the key {e.args[0]!r}") from None
 
@@ -565,6 +572,24 @@ def bitmap_file_text(rv: ResolvedVariant) -> str:
     return "\n".join(lines) + "\n"
 
 
+COMPUTE_PRECISIONS = ("fp32", "bf16", "fp16")
+
+
+def split_compute(spec: str) -> tuple[str, str]:
+    """'uniform_int4@bf16' -> ('uniform_int4', 'bf16'); a name without '@' computes in fp32.
+
+    The suffix plans the variant with its model's forward under torch autocast at that precision:
+    another variant (its own content hash), so its outcomes are never pooled with fp32 ones.
+    """
+    if "@" not in spec:
+        return spec, "fp32"
+    base, _, compute = spec.rpartition("@")
+    if compute not in COMPUTE_PRECISIONS or not base:
+        raise InputError(f"variant {spec!r}: the part after '@' is the compute precision, one of "
+                         f"{', '.join(COMPUTE_PRECISIONS)} (e.g. uniform_int4@bf16)")
+    return base, compute
+
+
 def looks_like_path(spec: str) -> bool:
     """Whether a variant reference is a bit-map file path rather than a name (.toml/.json, or a folder)."""
     return spec.lower().endswith((".toml", ".json")) or "/" in spec or "\\" in spec
@@ -577,6 +602,10 @@ def resolve_variant(spec: str | Path, model: nn.Module) -> ResolvedVariant:
     """
     if isinstance(spec, ResolvedVariant):
         return spec
+    base, compute = split_compute(str(spec))
+    if compute != "fp32":
+        rv = resolve_variant(Path(base) if isinstance(spec, Path) else base, model)
+        return dataclasses.replace(rv, name=f"{rv.name}@{compute}", compute=compute, content_hash="")
     if isinstance(spec, Path) or looks_like_path(str(spec)):
         path = Path(spec)
         if not path.is_file():

@@ -51,8 +51,8 @@ def _probe_int_mm() -> bool:
     if fn is None:
         return False
     try:
-        a = torch.arange(-64, 64, dtype=torch.int8).reshape(32, 4)
-        b = torch.arange(-16, 16, dtype=torch.int8).reshape(4, 8)
+        a = torch.arange(-64, 64, dtype=torch.int8, device="cpu").reshape(32, 4)
+        b = torch.arange(-16, 16, dtype=torch.int8, device="cpu").reshape(4, 8)
         return bool(torch.equal(fn(a, b), a.to(torch.int32) @ b.to(torch.int32)))
     except (RuntimeError, NotImplementedError):
         return False

@@ -55,6 +55,8 @@ class WorkUnit:
     model_path: checkpoint folder readable where the unit runs; weight_hash: what its weights must hash to.
     variant_json: `ResolvedVariant.to_json()`; budget: `Budget.to_dict()`.
     threads: torch threads to use in the worker (None = leave the worker's setting).
+    device: the --device asked for ("auto" or "cuda": the worker's own device, see `pin_device`;
+    "cpu", "cuda:N", "mps" as given); max_memory: bytes the planner's batches may use there.
     """
 
     run_id: int
@@ -65,6 +67,8 @@ class WorkUnit:
     budget: dict[str, Any]
     episodes: tuple[EpisodeTask, ...]
     threads: int | None = None
+    device: str = "auto"
+    max_memory: int | None = None
 
 
 @dataclass(frozen=True)
@@ -83,20 +87,43 @@ class UnitResult:
 # the worker side (pure: no registry)
 # ----------------------------------------------------------------------------------------------------
 
-_models: dict[tuple[str, str], nn.Module] = {}
-_variants: OrderedDict[tuple[str, str, str], nn.Module] = OrderedDict()
+_models: dict[tuple[str, str, str], nn.Module] = {}
+_variants: OrderedDict[tuple[str, str, str, str], nn.Module] = OrderedDict()
+_pinned: str | None = None  # this worker's own device (`pin_device`), for units that ask for "auto"/"cuda"
 
 
-def remember_model(path: str, weight_hash: str, model: Any) -> None:
+def pin_device(device: str | None) -> str | None:
+    """Give this (worker) process its own device: units asking for "auto" or "cuda" run there.
+
+    LocalExecutor calls it in each worker with the next device of its list; on a Dask cluster,
+    `DaskExecutor(devices=...)` calls it on each worker. Returns the device pinned before.
+    """
+    global _pinned
+    before, _pinned = _pinned, device
+    return before
+
+
+def unit_device(spec: str | None) -> str:
+    """The device a unit asking for `spec` runs on in this process (resolved, as a string)."""
+    from mbq.device import resolve_device  # noqa: PLC0415
+
+    if _pinned is not None and (spec is None or spec in ("auto", "cuda")):
+        spec = _pinned
+    return str(resolve_device(spec))
+
+
+def remember_model(path: str, weight_hash: str, model: Any, device: str = "auto") -> None:
     """Hand this process's already loaded full-precision model to the in-process executor (so
     `mbq plan` plans with the model it resolved instead of loading the checkpoint a second time)."""
-    _models[(str(path), weight_hash)] = model
+    _models[(str(path), weight_hash, unit_device(device))] = model
 
 
-def _base_model(path: str, expected_hash: str):
-    """The full-precision model of a checkpoint, loaded once per process and checked against its hash."""
-    key = (path, expected_hash)
+def _base_model(path: str, expected_hash: str, device: str = "cpu"):
+    """The full-precision model of a checkpoint on `device` (resolved), loaded once per process and
+    checked against its hash."""
+    key = (path, expected_hash, device)
     if key not in _models:
+        from mbq.device import to_device  # noqa: PLC0415
         from mbq.model import load_model, weight_hash  # noqa: PLC0415
 
         model = load_model(path)
@@ -106,14 +133,14 @@ def _base_model(path: str, expected_hash: str):
                 f"the checkpoint at {path} has weight hash {got[:12]}, but the study was prepared for "
                 f"{expected_hash[:12]}; the file changed (or a worker sees another file under that path)"
             )
-        _models[key] = model
+        _models[key] = to_device(model, device)
     return _models[key]
 
 
 def _variant_model(unit: WorkUnit, base: nn.Module, resolved: ResolvedVariant) -> nn.Module:
     # keyed by the checkpoint's path too: two folders with the same weights may differ in config
     # (frameskip, task), and each variant is built from its own folder's model
-    key = (unit.model_path, unit.weight_hash, resolved.content_hash)
+    key = (unit.model_path, unit.weight_hash, resolved.content_hash, str(next(base.parameters()).device))
     if key in _variants:
         _variants.move_to_end(key)
         return _variants[key]
@@ -131,7 +158,7 @@ def _unit_model(unit: WorkUnit):
     from mbq.plan import Budget  # noqa: PLC0415
     from mbq.quant import ResolvedVariant  # noqa: PLC0415
 
-    base = _base_model(unit.model_path, unit.weight_hash)
+    base = _base_model(unit.model_path, unit.weight_hash, unit_device(unit.device))
     model = _variant_model(unit, base, ResolvedVariant.from_json(unit.variant_json))
     b = dict(unit.budget)
     return model, base, Budget.from_dict(b.pop("name"), b)
@@ -145,20 +172,24 @@ def run_unit(unit: WorkUnit) -> UnitResult:
 
     from mbq.plan import plan_episodes  # noqa: PLC0415
 
+    from mbq.execute import run_machine_record  # noqa: PLC0415
+    from mbq.model.rowblocks import memory_limit  # noqa: PLC0415
+
     t0 = time.perf_counter()
     if unit.threads:
         torch.set_num_threads(unit.threads)
     model, base, budget = _unit_model(unit)
-    results = plan_episodes(model, [e.spec() for e in unit.episodes], budget, reference_model=base)
-    from mbq.execute import run_machine_record  # noqa: PLC0415
-
+    with memory_limit(unit.max_memory):
+        results = plan_episodes(model, [e.spec() for e in unit.episodes], budget, reference_model=base)
+        machine = run_machine_record(model)
+    worker = f"{socket.gethostname()}:{os.getpid()}"
     return UnitResult(
         run_id=unit.run_id,
         episodes=tuple(e.episode for e in unit.episodes),
         results=tuple(results),
         wall_s=time.perf_counter() - t0,
-        worker=f"{socket.gethostname()}:{os.getpid()}",
-        machine=run_machine_record(model),
+        worker=worker,
+        machine={**machine, "worker": worker},
     )
 
 
@@ -170,9 +201,11 @@ def _plan_in_process(units: Sequence[WorkUnit], on_episode: Any, max_batch: int)
     import socket  # noqa: PLC0415
 
     from mbq.execute import compute_episodes, run_machine_record  # noqa: PLC0415
+    from mbq.model.rowblocks import memory_limit  # noqa: PLC0415
 
     model, base, budget = _unit_model(units[0])
-    machine = run_machine_record(model)
+    with memory_limit(units[0].max_memory):
+        machine = run_machine_record(model)
     left = {u.run_id: len(u.episodes) for u in units}
     got: dict[tuple[int, int], Any] = {}
     emitted: list[UnitResult] = []
@@ -194,17 +227,25 @@ def _plan_in_process(units: Sequence[WorkUnit], on_episode: Any, max_batch: int)
     from mbq.execute import batch_chunks  # noqa: PLC0415
 
     for chunk in batch_chunks(tasks, budget, max_batch):
-        compute_episodes(model, chunk, budget, reference_model=base, on_done=done, max_batch=max_batch)
+        with memory_limit(units[0].max_memory):
+            compute_episodes(model, chunk, budget, reference_model=base, on_done=done, max_batch=max_batch)
         while emitted:
             yield emitted.pop(0)
 
 
-def _init_local_worker(threads: int, parent_pid: int) -> None:
+def _init_local_worker(threads: int, parent_pid: int, devices: Any = None) -> None:
     import threading  # noqa: PLC0415
 
     import torch  # noqa: PLC0415
 
     torch.set_num_threads(threads)
+    if devices is not None:  # a queue of the devices to hand out, one per worker
+        import queue  # noqa: PLC0415
+
+        try:
+            pin_device(devices.get(timeout=30))
+        except queue.Empty:
+            pass  # more workers than devices (a replaced worker): it takes what the unit asks for
 
     # A parent killed outright (SIGKILL, the OOM killer) cannot shut the pool down; without this watch
     # its idle workers would wait on the task queue forever.
@@ -258,23 +299,40 @@ class SerialExecutor:
 
 
 def _config_key(u: WorkUnit) -> tuple:
-    return (u.model_path, u.weight_hash, u.variant_json, sorted(u.budget.items()), u.threads)
+    return (u.model_path, u.weight_hash, u.variant_json, sorted(u.budget.items()), u.threads, u.device, u.max_memory)
+
+
+def worker_devices(spec: str | None, workers: int) -> list[str] | None:
+    """The device of each of `workers` local workers: on a machine with several CUDA devices, a
+    `--device` of auto or cuda gives worker i the device cuda:(i mod count); None otherwise (every
+    worker then takes the device `spec` names)."""
+    import torch  # noqa: PLC0415
+
+    if spec not in (None, "auto", "cuda") or not torch.cuda.is_available() or torch.cuda.device_count() < 2:
+        return None
+    n = torch.cuda.device_count()
+    return [f"cuda:{i % n}" for i in range(workers)]
 
 
 class LocalExecutor:
-    """`workers` spawned processes on this machine, each with `threads` torch threads."""
+    """`workers` spawned processes on this machine, each with `threads` torch threads; with
+    `devices`, worker i owns devices[i] (see `worker_devices`)."""
 
     name = "local"
 
-    def __init__(self, workers: int, threads: int | None = None):
+    def __init__(self, workers: int, threads: int | None = None, devices: Sequence[str] | None = None):
         if workers < 1:
             raise ConfigError(f"--workers must be at least 1 (got {workers})")
+        if devices is not None and len(devices) < workers:
+            raise ConfigError(f"{workers} workers but {len(devices)} devices; give one device per worker")
         self.n_workers = workers
         # Split the cores between the workers: oversubscribed torch threads slow every worker down.
         self.threads = threads or max(1, (os.cpu_count() or 1) // workers)
+        self.devices = None if devices is None else list(devices)
 
     def describe(self) -> str:
-        return f"{self.n_workers} local worker processes ({self.threads} torch thread(s) each)"
+        on = f", devices {', '.join(self.devices[: self.n_workers])}" if self.devices else ""
+        return f"{self.n_workers} local worker processes ({self.threads} torch thread(s) each{on})"
 
     def run(self, units: Sequence[WorkUnit]) -> Iterator[UnitResult]:
         import multiprocessing as mp  # noqa: PLC0415
@@ -282,9 +340,15 @@ class LocalExecutor:
 
         if not units:
             return
+        ctx = mp.get_context("spawn")
+        n = min(self.n_workers, len(units))
+        queue = None
+        if self.devices:
+            queue = ctx.Queue()
+            for d in self.devices[:n]:
+                queue.put(d)
         pool = ProcessPoolExecutor(
-            max_workers=min(self.n_workers, len(units)), mp_context=mp.get_context("spawn"),
-            initializer=_init_local_worker, initargs=(self.threads, os.getpid()),
+            max_workers=n, mp_context=ctx, initializer=_init_local_worker, initargs=(self.threads, os.getpid(), queue),
         )
         futures = [pool.submit(run_unit, u) for u in units]
         finished = False
@@ -320,19 +384,29 @@ class DaskExecutor:
 
     The workers need mbq installed and the checkpoint readable under the same path.
     threads: torch threads per task (default 1, to match one Dask thread per task).
+    resources: Dask worker resources each unit asks for (e.g. {"GPU": 1} on workers started with
+    `--resources GPU=1`: one unit per GPU at a time). devices: worker i (in the scheduler's order of
+    addresses) owns devices[i], pinned when the executor connects (`pin_device`); without it a unit
+    asking for auto or cuda takes the worker's default device (its CUDA_VISIBLE_DEVICES GPU).
     """
 
     name = "dask"
 
-    def __init__(self, address: str, threads: int | None = 1, timeout_s: float = 30.0):
+    def __init__(self, address: str, threads: int | None = 1, timeout_s: float = 30.0,
+                 resources: dict[str, float] | None = None, devices: Sequence[str] | None = None):
         if not address:
             raise ConfigError("--executor dask needs --scheduler ADDRESS (e.g. tcp://10.0.0.5:8786)")
         self.address, self.threads, self.timeout_s = address, threads, timeout_s
+        self.resources = dict(resources) if resources else None
+        self.devices = list(devices) if devices else None
         self.n_workers = 0
         self._client = None
 
     def describe(self) -> str:
-        return f"Dask cluster at {self.address}" + (f" ({self.n_workers} workers)" if self.n_workers else "")
+        out = f"Dask cluster at {self.address}" + (f" ({self.n_workers} workers)" if self.n_workers else "")
+        if self.resources:
+            out += ", each unit holding " + ", ".join(f"{k}={v:g}" for k, v in sorted(self.resources.items()))
+        return out
 
     def connect(self):
         """Connect (once); raises ConfigError when the scheduler cannot be reached."""
@@ -342,7 +416,14 @@ class DaskExecutor:
                 self._client = distributed.Client(self.address, timeout=self.timeout_s, set_as_default=False)
             except (OSError, TimeoutError) as e:
                 raise ConfigError(f"cannot reach the Dask scheduler at {self.address}: {e}") from None
-            self.n_workers = len(self._client.scheduler_info(n_workers=-1).get("workers", {}))
+            workers = sorted(self._client.scheduler_info(n_workers=-1).get("workers", {}))
+            self.n_workers = len(workers)
+            if self.devices:
+                if len(self.devices) < len(workers):
+                    raise ConfigError(f"the Dask cluster has {len(workers)} workers but {len(self.devices)} devices "
+                                      "were given; give one device per worker")
+                for addr, dev in zip(workers, self.devices):
+                    self._client.run(pin_device, dev, workers=[addr])
         return self._client
 
     def close(self) -> None:
@@ -358,7 +439,8 @@ class DaskExecutor:
         units = [u if u.threads is not None or self.threads is None else _with_threads(u, self.threads) for u in units]
         # pure=False: a unit is cheap to describe but must run even if an identical one ran before
         # (the parent decides what is missing; the cluster must not answer from a cache).
-        futures = [client.submit(run_unit, u, pure=False, key=f"mbq-run{u.run_id}-{uuid.uuid4().hex[:12]}") for u in units]
+        futures = [client.submit(run_unit, u, pure=False, key=f"mbq-run{u.run_id}-{uuid.uuid4().hex[:12]}",
+                                 resources=self.resources) for u in units]
         try:
             for f in distributed.as_completed(futures, loop=client.loop):
                 yield f.result()
@@ -385,14 +467,21 @@ def default_workers() -> int:
         return max(1, os.cpu_count() or 1)
 
 
-def make_executor(kind: str = "local", *, workers: int | None = None, scheduler: str | None = None) -> Executor:
-    """The executor for `mbq study run`: 'local' (serial when workers == 1; None = one per core) or 'dask'."""
+def make_executor(kind: str = "local", *, workers: int | None = None, scheduler: str | None = None,
+                  device: str | None = None, resources: dict[str, float] | None = None) -> Executor:
+    """The executor for `mbq study run`: 'local' (serial when workers == 1; None = one per core) or 'dask'.
+
+    device: the --device asked for; on a machine with several CUDA devices, local workers asking
+    for auto or cuda get one each (`worker_devices`). resources: Dask worker resources per unit.
+    """
     if kind == "local":
         workers = default_workers() if workers is None else workers
-        return SerialExecutor() if workers <= 1 else LocalExecutor(workers, threads=1)
+        if workers <= 1:
+            return SerialExecutor()
+        return LocalExecutor(workers, threads=1, devices=worker_devices(device, workers))
     if kind == "dask":
         _import_distributed()
-        return DaskExecutor(scheduler or "")
+        return DaskExecutor(scheduler or "", resources=resources)
     raise ConfigError(f"unknown executor {kind!r}; valid: local, dask")
 
 
@@ -407,6 +496,9 @@ __all__ = [
     "WorkUnit",
     "default_workers",
     "make_executor",
+    "pin_device",
     "remember_model",
     "run_unit",
+    "unit_device",
+    "worker_devices",
 ]

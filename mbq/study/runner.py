@@ -391,8 +391,13 @@ def run_study(
     report_seed: int = 0,
     n_resamples: int | None = None,
     analyse: bool = True,
+    device: str | None = None,
+    max_memory: int | None = None,
 ) -> StudyOutcome:
     """Run every step of the study that the registry (and out_dir) does not already hold.
+
+    device, max_memory: where every worker runs the model and the memory its batches may use
+    (`mbq.execute.prepare_plan`; "auto" lets each worker take its own device).
 
     reg: an open, writable Registry (this process is its only writer for the study).
     out_dir: where stats.json, frontier.json, the report folder and the state file go.
@@ -417,7 +422,7 @@ def run_study(
 
     # 1. goals, model/variant/budget records, runs and the missing episodes (execute.prepare_plan)
     say("goals", f"goal set {rs.spec.goal_set!r}: seeds {_ranges(rs.seeds)}, up to {rs.max_episodes} episodes")
-    setups = _prepare(reg, rs, outcome)
+    setups = _prepare(reg, rs, outcome, device=device, max_memory=max_memory)
     outcome.step_s["goals"] = time.perf_counter() - t
 
     # 2. quantize: one packed artifact per configuration and model
@@ -447,7 +452,8 @@ def _ranges(xs: Sequence[int]) -> str:
     return ", ".join(map(str, xs))
 
 
-def _prepare(reg: Registry, rs: ResolvedStudy, outcome: StudyOutcome) -> list[Any]:
+def _prepare(reg: Registry, rs: ResolvedStudy, outcome: StudyOutcome, *, device: str | None = None,
+             max_memory: int | None = None) -> list[Any]:
     """One `prepare_plan` per (stage, budget): records, goals, runs, and the tasks not yet stored."""
     from mbq.execute import prepare_plan  # noqa: PLC0415
 
@@ -458,6 +464,7 @@ def _prepare(reg: Registry, rs: ResolvedStudy, outcome: StudyOutcome) -> list[An
             setup = prepare_plan(
                 reg, model_ref=rs.model_ref, variants=[rs.variant_refs[v] for v in st.variants], budget=rs.budgets[b],
                 seeds=list(st.seeds), n_episodes=st.episodes, goal_set=rs.spec.goal_set, env=rs.spec.env,
+                device=device, max_memory=max_memory,
             )
             # keep what is news (recoveries); "already stored" and alias notes are what `study show` lists
             outcome.notes += [n for n in setup.notes if n.startswith("run ")]
