@@ -83,6 +83,21 @@ def test_pusht_goal_sets_are_planned_stored_and_read_back(pusht_model, tmp_path)
     r, out = _run("env", "render", "--run", str(runs[0].run.id), "--episode", "0", "--out", str(png), "--db", db)
     assert r.exit_code == 0, r.output
     assert png.stat().st_size > 1000 and "final state" in out and "reach it" in out
+    # without --out, the file is named after the run's world, not the --env default
+    r, out = _run("env", "render", "--run", str(runs[0].run.id), "--episode", "0", "--db", db)
+    assert r.exit_code == 0, r.output
+    assert (tmp_path / "pusht.png").exists() and not (tmp_path / "wall.png").exists()
+
+    # every hint of the report names this registry's goal set, model and budget (a bare `--budget bA`
+    # would make a Wall goal set here and plan the Wall model inside the PushT study)
+    r, out = _run("report", "--out", str(tmp_path / "rep"), "--resamples", "50", "--db", db)
+    assert r.exit_code == 0, r.output
+    hints = [ln for ln in r.output.splitlines() if "mbq plan" in ln]
+    assert hints, r.output
+    for ln in hints:
+        assert "--goals pusht" in ln and "--model tiny-pusht" in ln, ln
+        assert "--budget ptiny" in ln or "--budget OTHER_BUDGET" in ln, ln
+        assert "--budget bA" not in ln and "--budget bB" not in ln
 
 
 def test_a_wall_model_on_pusht_goals_is_one_clear_error_and_writes_no_run(tmp_path):

@@ -64,7 +64,7 @@ def render(
                           "of 2 x action canvas pixels before the wall rules; PushT: relative targets in units of 100 px), "
                           "executed from the start."),
     ] = None,
-    out: Annotated[Optional[Path], typer.Option("--out", "-o", dir_okay=False, help="PNG file to write (default ENV.png).")] = None,
+    out: Annotated[Optional[Path], typer.Option("--out", "-o", dir_okay=False, help="PNG file to write (default ENV.png; with --run, the run's world: wall.png or pusht.png).")] = None,
     run: Annotated[
         Optional[str], typer.Option("--run", help="Draw a stored episode of this run (id or variant/budget/seed).")
     ] = None,
@@ -84,6 +84,7 @@ def render(
 
     if env not in ("wall", "pusht"):
         raise UnknownNameError("env", env, ["pusht", "wall"])
+    out_given = out is not None
     out = out if out is not None else Path(f"{env}.png")
     if env == "pusht":
         if layout is not None:
@@ -105,6 +106,9 @@ def render(
         from mbq.commands.common import stored_episode
 
         ep = stored_episode(db, run, episode)
+        if not out_given and ep.task != env:  # the default file is named after the run's own world
+            out = Path(f"{ep.task}.png")
+            check_writable_file(out)
         if ep.task == "pusht":
             _draw_pusht(np.array(ep.start, dtype=np.float64), np.array(ep.goal, dtype=np.float64),
                         [] if ep.actions is None else [tuple(a) for a in ep.actions], img_size or 64, out, stored=ep)

@@ -84,13 +84,25 @@ def _paired_table(d: ReportData):
 
 
 def _need(fn, note):
+    """`fn` with a figure function's ValueError (nothing to draw) turned into Missing; `note` is the fix, a
+    string or a function of the data (so its command names this registry's goal set, model and budget)."""
     def make(d: ReportData):
         try:
             return fn(d)
         except ValueError as e:  # a figure function found nothing to draw
-            raise Missing(f"{e}; {note}") from e
+            raise Missing(f"{e}; {note(d) if callable(note) else note}") from e
 
     return make
+
+
+def _second_budget(d: ReportData) -> str:
+    """A hint for a variant under a second budget: another budget of this registry, or a placeholder."""
+    shown = sorted({r.budget for r in d.episodes} | {r.budget for r in d.runs})
+    stored = sorted({r.budget for r in d.inputs.episodes} | {r.budget for r in d.inputs.runs})
+    other = [b for b in stored if b not in shown[:1]]
+    return (f"run the same variants under a second budget of this world, e.g. "
+            f"{d.plan_hint(['fp32', 'mixed_int4'], budget=other[0] if other else 'OTHER_BUDGET')}"
+            + ("" if other else " (OTHER_BUDGET: a second budget for this world, shipped or from `--budgets FILE.toml`)"))
 
 
 PIECES: tuple[Piece, ...] = (
@@ -113,22 +125,22 @@ PIECES: tuple[Piece, ...] = (
           "Uniform and predictor-only (mixed) quantization over bit widths; dashed line and band: full precision "
           "and its interval; {bars}.",
           _need(lambda d: F.bit_ladder_figure(d.points, interval=d.interval),
-                "run `mbq plan --variant uniform_int8 --variant mixed_int8 --variant uniform_int4 --variant mixed_int4 --budget bA`")),
+                lambda d: "run " + d.plan_hint(["uniform_int8", "mixed_int8", "uniform_int4", "mixed_int4"]))),
     Piece("budget-sensitivity", "figure", "Bit widths",
           "Success of each variant under each planning budget (variants run under two or more budgets); {bars}.",
           _need(lambda d: F.budget_sensitivity_figure(d.points, interval=d.interval),
-                "run the same variants under a second budget, e.g. `mbq plan --variant fp32 --variant mixed_int4 --budget bB`")),
+                _second_budget)),
     Piece("allocation-map", "figure", "Bit allocation",
           "Asymmetric allocation map: encoder bits against predictor bits; colour and the value in each cell: success, "
           "marker area: model size, "
           "rings: Pareto-optimal variants of the budget; n per cell under each title.",
           _need(lambda d: F.allocation_map_figure(d.points),
-                "run asymmetric variants, e.g. `mbq plan --variant e8p4 --variant e4p8 --budget bA`")),
+                lambda d: "run asymmetric variants, e.g. " + d.plan_hint(["e8p4", "e4p8"]))),
     Piece("retention", "figure", "Bit allocation",
           "Encoder retention: share of encoder blocks kept at full precision (INT4 elsewhere, predictor INT4); "
           "0% is uniform INT4, 100% predictor-only INT4; {bars}.",
           _need(lambda d: F.retention_figure(d.points, interval=d.interval),
-                "run `mbq plan --variant ret25_tail --variant ret50_tail --variant ret75_tail --budget bA`")),
+                lambda d: "run " + d.plan_hint(["ret25_tail", "ret50_tail", "ret75_tail"]))),
     Piece("paired-effects", "table", "Paired effects", "Paired effects.", _paired_table),
     Piece("forest", "figure", "Paired effects",
           "Paired success differences (A − B) on the start-goal pairs both variants have, with Tango score "

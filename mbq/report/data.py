@@ -86,7 +86,7 @@ class ReportData:
 
     def require_results(self) -> None:
         if not self.episodes and not self._runs_in:
-            raise Missing(f"no results in the registry: run {PLAN_HINT} or {IMPORT_HINT}")
+            raise Missing(f"no results in the registry: run {self.plan_hint()} or {IMPORT_HINT}")
 
     # -- frontier points --------------------------------------------------------------------------
 
@@ -134,7 +134,7 @@ class ReportData:
     def _need_episodes(self) -> None:
         self.require_results()
         if not self.episodes:
-            raise Missing(f"no per-episode outcomes (only run-level ones): run {PLAN_HINT} "
+            raise Missing(f"no per-episode outcomes (only run-level ones): run {self.plan_hint()} "
                           f"or import per-episode outcomes with {IMPORT_HINT}")
 
     @cached_property
@@ -170,7 +170,7 @@ class ReportData:
                           f"{self.plan_hint([base])}")
         return rows
 
-    def plan_hint(self, variants: Sequence[str] | None = None, budget: str | None = None) -> str:
+    def plan_hint(self, variants: Sequence[str] | None = None, budget: str | None = None, extra: str = "") -> str:
         """A `mbq plan` line for this registry: its own world's goal set, model and budget.
 
         A hint names the goal set and model of the records at hand, so running it adds to this study
@@ -179,7 +179,7 @@ class ReportData:
         names = list(variants) if variants else ["fp32", "uniform_int4", "mixed_int4"]
         budgets = sorted({r.budget for r in self.episodes} | {r.budget for r in self._runs_in})
         bud = budget or (budgets[0] if budgets else "bA")
-        parts = ["mbq plan"] + [f"--variant {v}" for v in names] + [f"--budget {bud}"]
+        parts = ["mbq plan"] + [f"--variant {v}" for v in names] + [f"--budget {bud}"] + ([extra] if extra else [])
         goal_sets = [g.get("name") for g in prov.get("goal_sets") or [] if g.get("name")]
         if len(goal_sets) == 1:
             parts.append(f"--goals {goal_sets[0]}")
@@ -217,7 +217,7 @@ class ReportData:
         if not table.rows and not self.declared_results():
             raise Missing("no default comparison has data (mixed_intB with uniform_intB at one budget, or an "
                           "asymmetric eEpP with uniform_int4/mixed_int4): run e.g. "
-                          "`mbq plan --variant mixed_int4 --variant uniform_int4 --budget bA`")
+                          f"{self.plan_hint(['mixed_int4', 'uniform_int4'])}")
         return table
 
     def _declared_pairs(self) -> list[tuple[VariantInfo, VariantInfo]]:
@@ -230,7 +230,7 @@ class ReportData:
         if self.inputs.comparisons and not out:
             names = ", ".join(f"{a} vs {b}" for a, b in self.inputs.comparisons)
             raise Missing(f"no declared comparison ({names}) has results for both variants: plan them, e.g. "
-                          f"`mbq plan --variant {self.inputs.comparisons[0][0]} --variant {self.inputs.comparisons[0][1]} --budget bA`")
+                          f"{self.plan_hint(list(self.inputs.comparisons[0]))}")
         return out
 
     def declared_results(self) -> list[Any]:
@@ -269,7 +269,7 @@ class ReportData:
         if not out:
             raise Missing("no strict-replication pair has shared episodes (mixed_intB vs uniform_intB, "
                           "tail- vs head-first retention): run e.g. "
-                          "`mbq plan --variant ret50_tail --variant ret50_head --budget bA`")
+                          f"{self.plan_hint(['ret50_tail', 'ret50_head'])}")
         return out
 
     def _strict_pairs(self) -> list[tuple[VariantInfo, VariantInfo]]:
@@ -316,7 +316,7 @@ class ReportData:
                               "for imported results add `--mech FILE` to `mbq import outcomes`")
             raise Missing(f"Spearman rho is undefined: run-level success or every divergence signal is constant "
                           f"over the {res.n_points} runs; plan variants that differ, e.g. "
-                          "`mbq plan --variant uniform_int3 --variant fp32 --budget bA`")
+                          f"{self.plan_hint(['uniform_int3', 'fp32'])}")
         return res
 
     @cached_property
@@ -381,7 +381,7 @@ class ReportData:
         eps = [r for r in self.inputs.rep_episodes if want is None or r.budget in want]
         if not stats.has_noise_reps(eps):
             raise Missing("no goal was planned with more than one planner noise seed: run e.g. "
-                          "`mbq plan --variant fp32 --budget bA --noise-reps 3`")
+                          f"{self.plan_hint(['fp32'], extra='--noise-reps 3')}")
         from mbq.report.figures import budget_sort_key
 
         cells = sorted({(r.variant_hash, r.budget) for r in eps if r.noise_rep},
@@ -395,7 +395,7 @@ class ReportData:
                 continue  # reps of a single goal: nothing to split
         if not out:
             raise Missing("no variant has two goals planned with two or more noise reps: run e.g. "
-                          "`mbq plan --variant fp32 --budget bA --noise-reps 3`")
+                          f"{self.plan_hint(['fp32'], extra='--noise-reps 3')}")
         from mbq.report.figures import variant_sort_key
 
         pts = {(p.variant_hash, p.budget): p for p in self.points}
