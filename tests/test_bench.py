@@ -64,7 +64,7 @@ def test_cuda_without_cuda_is_one_clear_error():
         check_device("cuda")
     res = runner.invoke(app, ["bench", "--device", "cuda", "--model", "tiny", "--quick"])
     assert res.exit_code == 1
-    assert "CUDA is not available" in res.output and "Traceback" not in res.output
+    assert "no CUDA device" in res.output and "Traceback" not in res.output
     assert runner.invoke(app, ["bench", "--device", "tpu"]).exit_code != 0
 
 

@@ -304,7 +304,7 @@ def test_unlisted_optimiser_classes_can_be_dropped_without_running_them(run1, tm
 def test_device_cuda_without_cuda_is_a_clear_error(run1, tmp_path):
     if torch.cuda.is_available():
         pytest.skip("CUDA is available here")
-    with pytest.raises(InputError, match="CUDA is not available"):
+    with pytest.raises(InputError, match="no CUDA device"):
         ing.import_dinowm(run1.run_dir, run1.dinov2, tmp_path / "m", stats=run1.stats, device="cuda")
 
 

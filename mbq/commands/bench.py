@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-from enum import Enum
 from typing import Annotated
 
 import typer
@@ -15,11 +14,6 @@ from mbq.commands.common import console as _console
 
 # The tables are wider than 80 columns; a pipe or a file (where rich assumes 80) gets them whole.
 console = _console if _console.is_terminal else Console(width=160)
-
-
-class Device(str, Enum):
-    cpu = "cpu"
-    cuda = "cuda"
 
 
 def _mib(b: int | None) -> str:
@@ -166,7 +160,7 @@ def _render_gpu(rep) -> None:
 
 def bench(
     model: Annotated[str, typer.Option("--model", "-m", envvar="MBQ_MODEL", help="'default', a checkpoint path, or a preset name (tiny, wall-small: random weights); dinowm: only seconds per bA episode of the DINO-WM shape per kernel path.")] = "default",
-    device: Annotated[Device, typer.Option("--device", help="Where to plan: cpu, or cuda (fp32 and fp16 at bA).")] = Device.cpu,
+    device: Annotated[str, typer.Option("--device", envvar="MBQ_DEVICE", help="Where to plan: auto (CUDA if present, else the CPU), cpu, cuda or cuda:N (on CUDA: fp32 and fp16 at bA; env MBQ_DEVICE).")] = "auto",
     quick: Annotated[bool, typer.Option("--quick", help="Tiny budgets, 2 episodes, 3 variants: checks the code runs.")] = False,
     as_json: Annotated[bool, typer.Option("--json", help="Print the result record as JSON instead of tables.")] = False,
     episodes: Annotated[int | None, typer.Option("--episodes", "-n", min=1, max=1000, help="Episodes per run (default 10; 2 with --quick).")] = None,
@@ -181,7 +175,16 @@ def bench(
     from mbq.bench import check_device, run_bench, run_gpu_bench
     from mbq.bench.suite import run_episode_bench
 
-    check_device(device.value)
+    from mbq.device import resolve_device
+    from mbq.errors import InputError
+
+    dev = resolve_device(device)
+    if dev.type not in ("cpu", "cuda"):
+        raise InputError(f"mbq bench measures the CPU or a CUDA device, not {dev.type}; give --device cpu or cuda")
+    on_cuda = dev.type == "cuda"
+    if on_cuda:
+        torch.cuda.set_device(dev)
+    check_device(dev.type)
     if threads:
         torch.set_num_threads(threads)
     status = err_console.status("benchmarking")
@@ -190,7 +193,7 @@ def bench(
         status.update(msg)
 
     with status:
-        if device is Device.cuda:
+        if on_cuda:
             rep = run_gpu_bench(model, quick=quick, episodes=episodes, progress=say)
         elif model == "dinowm":
             rep = run_episode_bench(model, quick=quick, progress=say)
@@ -198,7 +201,7 @@ def bench(
             rep = run_bench(model, quick=quick, episodes=episodes, progress=say)
     if as_json:
         typer.echo(json.dumps(rep.to_dict(), indent=1, sort_keys=True))
-    elif device is Device.cuda:
+    elif on_cuda:
         _render_gpu(rep)
     elif model == "dinowm":
         for line in _machine_lines(rep.machine):

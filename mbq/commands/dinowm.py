@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import os
 import re
-from enum import Enum
 from pathlib import Path
 from typing import Annotated
 
@@ -15,11 +14,6 @@ from mbq.commands.common import DEFAULT_DB, DbOption, console
 from mbq.errors import InputError
 
 _NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")
-
-
-class Device(str, Enum):
-    cpu = "cpu"
-    cuda = "cuda"
 
 
 def mbq_home() -> Path:
@@ -70,8 +64,9 @@ def dinowm(
         typer.Option("--out", file_okay=False, help="Checkpoint folder (default: <MBQ_HOME or ~/.mbq>/models/<name>/)."),
     ] = None,
     device: Annotated[
-        Device, typer.Option("--device", help="Where the final check (encode + one predicted step) runs.")
-    ] = Device.cpu,
+        str, typer.Option("--device", envvar="MBQ_DEVICE",
+                          help="Where the final check (encode + one predicted step) runs: auto, cpu, cuda, cuda:N or mps.")
+    ] = "auto",
     force: Annotated[bool, typer.Option("--force", help="Overwrite an existing checkpoint in the output folder.")] = False,
     drop_class: Annotated[
         list[str] | None,
@@ -114,7 +109,7 @@ def dinowm(
     with console.status("importing") as status:
         result = ing.import_dinowm(
             run_dir, dinov2, folder, stats=stats_values, stats_source=stats_source, name=model_name,
-            device=device.value, extra_dropped=tuple(drop_class or ()), progress=lambda m: status.update(m),
+            device=device, extra_dropped=tuple(drop_class or ()), progress=lambda m: status.update(m),
         )
 
     from mbq.db import open_registry
@@ -141,7 +136,8 @@ def dinowm(
     console.print(table)
     console.print(
         f"encoder {cfg.encoder.img_size} px, {cfg.num_patches} patches x {cfg.visual_dim}; predictor width "
-        f"{cfg.token_dim}, depth {cfg.predictor.depth}, num_hist {cfg.num_hist}; frameskip {cfg.frameskip}"
+        f"{cfg.token_dim}, depth {cfg.predictor.depth}, num_hist {cfg.num_hist}; frameskip {cfg.frameskip}; "
+        f"world {cfg.task}"
     )
     console.print(f"epoch {prov.get('epoch')}; dropped: {', '.join(prov.get('dropped', [])) or 'nothing'}")
     for note in prov.get("notes", []):

@@ -10,8 +10,8 @@ import typer
 from rich import box
 from rich.table import Table
 
-from mbq.commands.common import (DEFAULT_DB, DbOption, JsonFlag, check_variant_name, check_writable_dir, console,
-                                 emit_json, load_model_ref)
+from mbq.commands.common import (DEFAULT_DB, DbOption, DeviceOption, JsonFlag, check_variant_name, check_writable_dir,
+                                 console, emit_json, load_model_ref, pick_device)
 from mbq.errors import ConfigError
 
 if TYPE_CHECKING:
@@ -103,9 +103,13 @@ def quantize(
             "--calib-seed", min=0, show_default=False,
             help="GPTQ/AWQ only: seed of the calibration problems and action samples (default 0); as --calib-episodes.")
     ] = None,
+    device: DeviceOption = "auto",
     db: DbOption = DEFAULT_DB,
 ) -> None:
     """Quantize the model under VARIANT and write the packed artifact (safetensors + JSON).
+
+    GPTQ and AWQ run their calibration forward on --device (their statistics and the rounding itself
+    stay on the CPU, in float64); the artifact is the same file on every device.
 
     The variant is recorded in the --db registry with its sizes and artifact folder, and the folder
     also gets `bitmap.toml`, a bit-map file of exactly this variant, so `mbq plan --variant
@@ -117,6 +121,7 @@ def quantize(
     from mbq.quant.variants import bitmap_file_text
 
     check_variant_name(variant)
+    pick_device(device)
     recipe = calib_episodes is not None or calib_seed is not None
     if list_layers and recipe:
         raise ConfigError("--calib-episodes and --calib-seed choose how a variant is quantized; --list-layers "
@@ -142,6 +147,10 @@ def quantize(
     folder = out or db.parent / f"{db.stem}-artifacts" / "variants" / f"{rv.short_hash}-{_safe(rv.name)}"
     meta = {"model": label, "model_weight_hash": getattr(net, "weight_hash", None) or
             (getattr(net, "info", None) or {}).get("weight_hash")}
+    if rv.method in ("gptq", "awq"):  # only the calibrated methods run the model
+        from mbq.device import to_device
+
+        net = to_device(net, device)
     with console.status(f"quantizing {rv.name} ..."):
         info = write_artifact(net, rv, folder, extra_meta=meta)
     (folder / "bitmap.toml").write_text(bitmap_file_text(rv), encoding="utf-8")

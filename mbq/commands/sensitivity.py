@@ -12,7 +12,8 @@ from typing import Annotated
 import typer
 from rich.table import Table
 
-from mbq.commands.common import DEFAULT_DB, DbOption, ModelOption, check_writable_dir, console, err_console
+from mbq.commands.common import (DEFAULT_DB, DbOption, DeviceOption, ModelOption, check_writable_dir, console, err_console,
+                                 pick_device)
 from mbq.errors import ConfigError, InputError
 
 
@@ -84,6 +85,7 @@ def sensitivity(
     out: Annotated[Path | None, typer.Option("--out", "-o", file_okay=False,
                                              help="Also write the heat map (sensitivity-<metric>.png/.pdf) here.")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print every unit x width as JSON (the progress bar goes to stderr).")] = False,
+    device: DeviceOption = "auto",
     db: DbOption = DEFAULT_DB,
 ) -> None:
     """Per Linear and per block, at each width with the rest at full precision: weight, output, latent and planning error.
@@ -92,17 +94,20 @@ def sensitivity(
     measured (a progress bar over the units, with an ETA) and stored. Ends with the elapsed time.
     """
     from mbq.allocation import sensitivity_for
+    from mbq.device import to_device
     from mbq.execute import resolve_model
     from mbq.quant.sensitivity import METRICS
 
     if metric not in METRICS:
         raise ConfigError(f"unknown metric {metric!r}; valid: {', '.join(METRICS)}")
     st = _settings(bits, budget, problems, samples, seed, calib_episodes)
+    pick_device(device)
     if out is not None:  # before anything is measured or stored
         check_writable_dir(out)
     t0 = time.perf_counter()
     with _open(db) as reg:
         net, name, path = resolve_model(reg, model)
+        net = to_device(net, device)
         with _unit_bar(as_json) as bar:
             res, cached = sensitivity_for(reg, net, name, path, st, progress=bar)
     wall = time.perf_counter() - t0
@@ -150,6 +155,7 @@ def allocate_cmd(
     calib_episodes: Annotated[int, typer.Option("--calib-episodes", min=1, max=256,
                                                 help="Sensitivity: calibration episodes for the output error.")] = 8,
     as_json: Annotated[bool, typer.Option("--json", help="Print the allocations as JSON.")] = False,
+    device: DeviceOption = "auto",
     db: DbOption = DEFAULT_DB,
 ) -> None:
     """Choose a width per block minimising summed sensitivity under a size budget (MILP); writes a named custom variant.
@@ -158,6 +164,7 @@ def allocate_cmd(
     same settings (widths = --widths without 32), else measured and stored first.
     """
     from mbq.allocation import register_variant, sensitivity_for, write_allocation
+    from mbq.device import to_device
     from mbq.execute import resolve_model
     from mbq.quant.allocate import allocate, check_request, frontier_sizes
     from mbq.quant.size import MIB
@@ -169,12 +176,14 @@ def allocate_cmd(
         raise InputError(f"--size must be a positive number of MiB, not {size}")
     if name is not None and not name.replace("-", "").replace("_", "").isalnum():
         raise InputError(f"--name must be letters, digits, '-' and '_', not {name!r}")
+    pick_device(device)
     measured = tuple(sorted({w for w in ws if w != 32}))
     st = _settings(",".join(map(str, measured)) or "8", budget, problems, samples, seed, calib_episodes)
     folder = out or db.parent / f"{db.stem}-artifacts" / "allocations"
     check_writable_dir(folder)  # before anything is measured or stored
     with _open(db) as reg:
         net, mname, mpath = resolve_model(reg, model)
+        net = to_device(net, device)
         if frontier is not None:
             budgets = [(b, None) for b in frontier_sizes(net, ws, frontier)]
         elif size is not None:

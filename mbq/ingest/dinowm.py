@@ -675,6 +675,22 @@ def _dinov2_shape(dinov2: dict[str, torch.Tensor]) -> dict[str, int]:
 # 4. Settings -> mbq ModelConfig
 
 
+# DINO-WM's env.name (conf/env/*.yaml) -> the mbq world (a registered mbq.env Task) of that name
+DINOWM_WORLDS = {"wall": "wall", "pusht": "pusht"}
+
+
+def world_of(settings: "HydraSettings", where: str = "hydra.yaml") -> str:
+    """The mbq world of a DINO-WM run, from its hydra.yaml `env.name`; InputError naming any other."""
+    name = settings.env_name
+    if name is None:
+        raise InputError(f"{where} has no env.name, so the run's world is unknown; mbq imports "
+                         f"{' and '.join(DINOWM_WORLDS)} runs")
+    if name not in DINOWM_WORLDS:
+        raise InputError(f"{where}: the run's world is {name!r}, which mbq does not have; it imports "
+                         f"{' and '.join(DINOWM_WORLDS)} runs (env.name {' or '.join(DINOWM_WORLDS)})")
+    return DINOWM_WORLDS[name]
+
+
 def config_from_hydra(
     settings: HydraSettings,
     *,
@@ -737,6 +753,7 @@ def config_from_hydra(
         action_emb_dim=settings.action_emb_dim,
         frameskip=settings.frameskip,
         num_hist=settings.num_hist,
+        task=DINOWM_WORLDS.get(settings.env_name or "wall", "wall"),
     )
 
 
@@ -1004,10 +1021,10 @@ def import_dinowm(
             f"{hydra_path} says normalize_action: false, so the run was trained on raw actions and states; "
             "drop --stats / --dataset"
         )
-    if device not in ("cpu", "cuda") and not device.startswith("cuda:"):
-        raise InputError(f"unknown device {device!r}; use cpu or cuda")
-    if device.startswith("cuda") and not torch.cuda.is_available():
-        raise InputError("--device cuda was asked for, but CUDA is not available here; use --device cpu")
+    from mbq.device import resolve_device
+
+    device = str(resolve_device(device))
+    world_of(settings, str(hydra_path))  # a world mbq does not have is refused before the checkpoint is read
     say(f"reading {ckpt_path} (restricted unpickler)")
     ckpt = read_checkpoint(ckpt_path, extra_dropped=extra_dropped)
     settings = _infer_dim_head(settings, ckpt)

@@ -58,7 +58,7 @@ def _dtype_name(dt: torch.dtype) -> str:
 
 
 def _to_numpy_u8(t: torch.Tensor) -> np.ndarray:
-    return t.contiguous().numpy().astype(np.uint8, copy=False)
+    return t.detach().cpu().contiguous().numpy().astype(np.uint8, copy=False)
 
 
 @torch.no_grad()
@@ -82,7 +82,7 @@ def write_artifact(
     for name, qw in qweights.items():
         key = f"{name}.weight"
         tensors[f"{key}:codes"] = torch.from_numpy(pack_codes(_to_numpy_u8(qw.codes), qw.bits))
-        tensors[f"{key}:scales"] = qw.scales.to(torch.float32).contiguous()
+        tensors[f"{key}:scales"] = qw.scales.to(device="cpu", dtype=torch.float32).contiguous()
         if qw.zeros is not None:
             tensors[f"{key}:zeros"] = torch.from_numpy(pack_codes(_to_numpy_u8(qw.zeros), qw.bits))
         layers[name] = {"shape": list(qw.shape), "bits": qw.bits, "group_size": qw.group_size,
@@ -104,7 +104,7 @@ def write_artifact(
         data = overrides[key] if key in overrides else t.detach()
         if data.is_floating_point() and float_width(key, resolved) == 16:
             data = data.to(torch.float16)
-        tensors[key] = data.contiguous().clone()
+        tensors[key] = data.to("cpu").contiguous().clone()  # the file is written from the CPU whatever the device
     blob = st_save(tensors, metadata={"format": ARTIFACT_FORMAT, "variant_hash": resolved.content_hash})
     sha = hashlib.sha256(blob).hexdigest()
     folder.mkdir(parents=True, exist_ok=True)

@@ -264,6 +264,7 @@ class Tiny:
     dec_res_blocks: int = 1
     dec_res_channel: int = 8
     n_embed: int = 12
+    env_name: str = "wall"  # hydra.yaml's env.name: the run's world (pusht: proprio_dim 4)
 
     @property
     def num_patches(self) -> int:
@@ -322,7 +323,7 @@ model:
 debug: false
 saved_folder: /checkpoint/outputs/wall_run  # where the original trainer ran
 env:
-  name: wall
+  name: {env_name}
   args: []
   kwargs: {{}}
   dataset:
@@ -473,8 +474,9 @@ def make_run(tmp_path: Path, sizes: Tiny | None = None, *, seed: int = 0, batch:
             ckpt["decoder_optimizer"] = AcceleratedOptimizer(torch.optim.AdamW(decoder.parameters(), lr=3e-4))
         torch.save(ckpt, run_dir / "checkpoints" / "model_latest.pth")
 
-        stats = {"action_mean": [0.1, -0.2], "action_std": [0.9, 1.1], "proprio_mean": [30.0, 31.0],
-                 "proprio_std": [12.0, 13.0]}
+        stats = {"action_mean": [0.1, -0.2], "action_std": [0.9, 1.1],
+                 "proprio_mean": ([30.0, 31.0] + [250.0, 0.0] * s.proprio_dim)[: s.proprio_dim],
+                 "proprio_std": ([12.0, 13.0] + [120.0, 1.0] * s.proprio_dim)[: s.proprio_dim]}
         run = Run(run_dir, tmp_path / "dinov2_vits14_pretrain.pth", s, stats, epoch=epoch)
         with torch.no_grad():
             tokens = torch.randn(batch, s.num_hist * s.num_patches, s.token_dim, generator=gen)
