@@ -154,7 +154,12 @@ def test_declared_comparisons_drive_matchups_and_extend_paired_effects():
     assert [(r.variant_a, r.variant_b, r.budget) for r in d.declared] == [("ret50_tail", "ret50_head", "bA")]
     t = T.paired_effects_table(d.study.rows, d.declared)
     # the declared comparisons are a Holm family of their own (one here: Holm = raw p)
-    assert t.rows[-1][1:3] == ["ret50_tail", "ret50_head"] and t.rows[-1][-1].value == d.declared[-1].stats.p_sign
+    assert t.rows[-1][1:3] == ["ret50_tail", "ret50_head"] and t.rows[-1][11].value == d.declared[-1].stats.p_sign
+    # power per row, and the declared comparison marked as such (the defaults are exploratory)
+    assert t.rows[-1][-1] == "declared" and {r[-1] for r in t.rows[:-1]} == {"exploratory"}
+    from mbq.stats.power import row_power
+
+    assert t.rows[0][12].endswith("(low)") == (not row_power(t.rows[0][3]).adequate) and "Power:" in " ".join(t.notes)
     from mbq.report.data import Missing
 
     none = ReportData(ReportInputs(episodes=S.episodes(n_episodes=2), variants=S.variant_infos(),

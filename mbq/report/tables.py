@@ -140,12 +140,36 @@ def paired_note(level: float, reps: Sequence[int] = (), seeds: Sequence[int] = (
             f"{boot}; p: exact two-sided sign test on the discordant pairs.")
 
 
-def paired_effects_table(study_rows: Sequence[Any], extra: Sequence[Any] = ()) -> Table:
-    """Paired effects: n pairs, success of A and B on them, delta, score CI, sign-test p (raw and Holm).
+def _power_cell(n_units: int) -> str:
+    """The power a row's pairs had (mbq.stats.power.row_power at its stated default), '(low)' under 80 %."""
+    from mbq.stats.power import row_power  # noqa: PLC0415
+
+    pw = row_power(n_units)
+    return f"{pw.power:.0%}" + ("" if pw.adequate else " (low)")
+
+
+def power_note(n_units: Sequence[int]) -> str:
+    """What the Power column is, and in words which rows could not have shown the default difference."""
+    from mbq.stats.power import ADEQUATE_POWER, DEFAULT_DELTA, DEFAULT_DISCORDANCE, row_power  # noqa: PLC0415
+
+    low = sorted({n for n in n_units if not row_power(n).adequate})
+    text = (f"Power: exact sign-test power of the row's pairs to detect a {DEFAULT_DELTA:g} difference in success "
+            f"at discordance {DEFAULT_DISCORDANCE:g} (a stated default, not the power of what was seen).")
+    if low:
+        text += (f" Rows marked (low) had under {ADEQUATE_POWER:.0%} power ({', '.join(map(str, low))} pairs): "
+                 "there 'not significant' does not mean no effect; the study could not have told.")
+    return text
+
+
+def paired_effects_table(study_rows: Sequence[Any], extra: Sequence[Any] = (),
+                         declared: Sequence[tuple[str, str]] = ()) -> Table:
+    """Paired effects: n pairs, success of A and B on them, delta, score CI, sign-test p (raw and Holm), power.
 
     Args:
         study_rows: mbq.stats.study.StudyRow objects (the study's default comparisons, Holm over all).
         extra: further mbq.stats.paired.PairedResult objects (declared comparisons), Holm over them.
+        declared: (A, B) pairs the study declared; a default row among them is marked declared too, every
+            other default row exploratory.
     """
     from mbq.stats.multiple import holm  # noqa: PLC0415
 
@@ -158,7 +182,9 @@ def paired_effects_table(study_rows: Sequence[Any], extra: Sequence[Any] = ()) -
         rows.append([
             res.budget, res.variant_a, res.variant_b, s.n_units, Num(s.success_a), Num(s.success_b),
             Num(s.delta, 3), Interval(s.ci_low, s.ci_high, 3), s.a_only, s.b_only, Num(s.p_sign, kind="p"),
-            None if p_holm is None else Num(p_holm, kind="p"),
+            None if p_holm is None else Num(p_holm, kind="p"), _power_cell(s.n_units),
+            "declared" if i >= len(study_rows) or (res.variant_a, res.variant_b) in set(map(tuple, declared))
+            else "exploratory",
         ])
         if i + 1 < len(entries) and entries[i + 1][0].budget != res.budget:
             rules.add(i)
@@ -166,6 +192,8 @@ def paired_effects_table(study_rows: Sequence[Any], extra: Sequence[Any] = ()) -
     notes = [
         paired_note(level, [r.stats.n_resamples for r, _ in entries], [r.stats.seed for r, _ in entries]),
         "Holm: adjusted over all default comparisons together.",
+        power_note([r.stats.n_units for r, _ in entries]),
+        "Question: declared by the study file before it ran, or exploratory (every other comparison shown).",
     ]
     if extra:
         notes.append("Comparisons declared by the study (after the default ones) are a family of their own: "
@@ -175,9 +203,9 @@ def paired_effects_table(study_rows: Sequence[Any], extra: Sequence[Any] = ()) -
         title="Paired effects",
         caption="Paired success differences between variants on shared start-goal pairs.",
         columns=["Budget", "A", "B", "Pairs", "Succ. A", "Succ. B", "Delta", f"{level_text(level)} CI", "A only",
-                 "B only", "p", "p (Holm)"],
+                 "B only", "p", "p (Holm)", "Power", "Question"],
         rows=rows,
-        align="lll" + "r" * 9,
+        align="lll" + "r" * 10 + "l",
         rules_after=frozenset(rules),
         notes=tuple(notes),
     )
@@ -196,7 +224,7 @@ def baseline_effects_table(study_rows: Sequence[Any], baseline: str = "fp32") ->
         res, s = row.result, row.result.stats
         rows.append([
             res.budget, res.variant_a, s.n_units, Num(s.success_a), Num(s.success_b), Num(s.delta, 3),
-            Interval(s.ci_low, s.ci_high, 3), s.a_only, s.b_only, Num(row.p_holm, kind="p"),
+            Interval(s.ci_low, s.ci_high, 3), s.a_only, s.b_only, Num(row.p_holm, kind="p"), _power_cell(s.n_units),
         ])
         if i + 1 < len(study_rows) and study_rows[i + 1].result.budget != res.budget:
             rules.add(i)
@@ -207,13 +235,13 @@ def baseline_effects_table(study_rows: Sequence[Any], baseline: str = "fp32") ->
         caption=f"What each variant costs against {baseline}: paired success differences on the start-goal pairs "
                 f"both have.",
         columns=["Budget", "Variant", "Pairs", "Success", f"{baseline}", f"Delta (variant - {baseline})",
-                 f"{level_text(level)} CI", "Variant only", f"{baseline} only", "p (Holm)"],
+                 f"{level_text(level)} CI", "Variant only", f"{baseline} only", "p (Holm)", "Power"],
         rows=rows,
-        align="ll" + "r" * 8,
+        align="ll" + "r" * 9,
         rules_after=frozenset(rules),
         notes=(paired_note(level), f"p (Holm): the sign-test p adjusted over every comparison of this table "
                f"together (each variant against {baseline} at each budget); a negative delta is what "
-               "quantizing costs."),
+               "quantizing costs.", power_note([r.result.stats.n_units for r in study_rows])),
     )
 
 
