@@ -202,3 +202,34 @@ def test_a_dask_cluster_with_worker_resources_plans_each_worker_on_its_own_devic
 
     local, machines = run(tmp_path / "local", LocalExecutor(2, threads=1, devices=["cpu", "cpu"]))
     assert local == serial and len({m["worker"] for m in machines}) == 2
+
+
+def test_training_makes_no_tensor_without_an_explicit_device_and_the_cpu_weights_are_unchanged():
+    """Both encoder objectives (masked patches, DINO self-distillation) and the predictor passes train
+    under torch's default device `meta` with the CPU given explicitly, to the very same weights."""
+    import dataclasses
+
+    from mbq.model.corpus import CorpusSpec
+    from mbq.model.pretrain import DinoSpec
+    from mbq.model.train import TRAIN_PRESETS, train_world_model, training_trajectories
+
+    data = training_trajectories(TRAIN_PRESETS["tiny"].data, img_size=16)
+    masked = dataclasses.replace(TRAIN_PRESETS["tiny"], enc_epochs=0.5, pred_epochs=0.5, tune_epochs=0.2)
+    dino = dataclasses.replace(masked, enc_objective="dino", corpus=CorpusSpec(size=96, seed=1),
+                               dino=DinoSpec(prototypes=16, head_hidden=8, head_bottleneck=8, n_local=1), enc_batch=32)
+    for tc in (masked, dino):
+        ref = train_world_model("tiny", data, config=tc, seed=3).model.state_dict()
+        torch.set_default_device("meta")
+        try:
+            got = train_world_model("tiny", data, config=tc, seed=3, device="cpu").model.state_dict()
+        finally:
+            torch.set_default_device(None)
+        assert all(torch.equal(ref[k], got[k]) for k in ref)
+
+
+def test_train_on_cuda_without_cuda_is_one_line(tmp_path):
+    if not NO_CUDA:
+        pytest.skip("CUDA is here")
+    r = _mbq("train", "--preset", "tiny", "--device", "cuda", "--out", str(tmp_path / "ck"), cwd=tmp_path)
+    assert r.returncode == 1 and r.stderr.startswith("error:") and "no CUDA device" in r.stderr
+    assert not (tmp_path / "ck").exists()

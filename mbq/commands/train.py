@@ -12,7 +12,7 @@ import typer
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
-from mbq.commands.common import console, load_model_ref
+from mbq.commands.common import DeviceOption, console, load_model_ref
 
 _PHASES = {
     "data": "generating data",
@@ -38,8 +38,12 @@ def train(
     threads: Annotated[
         Optional[int], typer.Option("--threads", min=1, help="torch CPU threads (default: torch's choice); generated PushT frames render in as many processes.")
     ] = None,
+    device: DeviceOption = "auto",
 ) -> None:
-    """Train a world model: self-supervised encoder, then predictor and decoder on frozen latents."""
+    """Train a world model: self-supervised encoder, then predictor and decoder on frozen latents.
+
+    The weights are bit-reproducible on one CPU type; on a GPU (--device) the batches and masks are the
+    same draws, but the weights are another run's (the device is recorded in the checkpoint)."""
     import dataclasses
 
     import torch
@@ -49,6 +53,9 @@ def train(
         TRAIN_PRESETS, TrainConfig, generate_data, train_world_model, training_trajectories,
     )
 
+    from mbq.device import resolve_device
+
+    dev = resolve_device(device)
     cfg = get_preset(preset)
     tc = TRAIN_PRESETS.get(cfg.name, TrainConfig())
     if epochs is not None:
@@ -85,10 +92,11 @@ def train(
             if data is not None:
                 save_dataset(ds, data)
         trajectories = training_trajectories(tc.data, cfg.img_size, base=ds)
-        result = train_world_model(cfg, trajectories, config=tc, seed=seed, progress=progress)
+        result = train_world_model(cfg, trajectories, config=tc, seed=seed, progress=progress, device=dev)
+    command = _command(preset, data, out, seed, epochs, threads) + ("" if dev.type == "cpu" else f" --device {dev}")
     folder = save_checkpoint(
-        result.model, out, seed=seed, dataset_hash=result.dataset_hash, metrics=result.metrics,
-        extra={"name": cfg.name, "train_command": _command(preset, data, out, seed, epochs, threads)},
+        result.model.to("cpu"), out, seed=seed, dataset_hash=result.dataset_hash, metrics=result.metrics,
+        extra={"name": cfg.name, "train_command": command, **({} if dev.type == "cpu" else {"train_device": str(dev)})},
     )
     _print_rollout(result.metrics.get("rollout", {}))
     m = result.metrics

@@ -97,12 +97,11 @@ class DinoHead(nn.Module):
 class _Pair(nn.Module):
     """Encoder + image head + patch head: one of student and teacher."""
 
-    def __init__(self, encoder: nn.Module, spec: DinoSpec):
+    def __init__(self, encoder: nn.Module, spec: DinoSpec, head: nn.Module, patch_head: nn.Module):
         super().__init__()
-        d = encoder.cfg.dim
         self.encoder = encoder
-        self.head = DinoHead(d, spec.head_hidden, spec.head_bottleneck, spec.prototypes)
-        self.patch_head = DinoHead(d, spec.head_hidden, spec.head_bottleneck, spec.prototypes)
+        self.head = head
+        self.patch_head = patch_head
 
 
 def random_resized_crops(
@@ -114,7 +113,7 @@ def random_resized_crops(
     log-uniform in [3/4, 4/3], position uniform where the crop fits; bilinear resampling.
     """
     B = x.shape[0]
-    u = torch.rand(B, 5, generator=gen)
+    u = torch.rand(B, 5, generator=gen, device="cpu").to(x.device)
     area = scale[0] + (scale[1] - scale[0]) * u[:, 0]
     ratio = torch.exp(math.log(3 / 4) + (math.log(4 / 3) - math.log(3 / 4)) * u[:, 1])
     w = torch.sqrt(area * ratio).clamp(max=1.0)  # in units of the image side
@@ -122,7 +121,7 @@ def random_resized_crops(
     cx = (u[:, 2] * (1 - w) + w / 2) * 2 - 1  # centres in [-1, 1] coordinates
     cy = (u[:, 3] * (1 - h) + h / 2) * 2 - 1
     flip = torch.where(u[:, 4] < 0.5, -1.0, 1.0)
-    theta = torch.zeros(B, 2, 3)
+    theta = torch.zeros(B, 2, 3, device=x.device)
     theta[:, 0, 0], theta[:, 0, 2] = w * flip, cx
     theta[:, 1, 1], theta[:, 1, 2] = h, cy
     grid = F.affine_grid(theta.to(x.dtype), [B, 3, out, out], align_corners=False)
@@ -133,7 +132,7 @@ def colour_jitter(x: torch.Tensor, gen: torch.Generator, p: float = 0.8, grey: f
     """Brightness, contrast and saturation in [0.6, 1.4] (with probability p), then grey (probability
     `grey`). x: (B, 3, H, W) in [-1, 1]; returns the same shape, clipped to [-1, 1]."""
     B = x.shape[0]
-    u = torch.rand(B, 5, generator=gen).to(x.dtype)
+    u = torch.rand(B, 5, generator=gen, device="cpu").to(device=x.device, dtype=x.dtype)
     on = (u[:, 0] < p).to(x.dtype)[:, None, None, None]
     f = 0.6 + 0.8 * u[:, 1:4]
     y = (x + 1) / 2
@@ -150,10 +149,10 @@ def colour_jitter(x: torch.Tensor, gen: torch.Generator, p: float = 0.8, grey: f
 
 def _masks(B: int, P: int, spec: DinoSpec, gen: torch.Generator) -> torch.Tensor:
     """(B, P) bool: a share mask_prob of the rows masks a U(mask_ratio) share of its patches (>= 1)."""
-    u = torch.rand(B, 2, generator=gen)
+    u = torch.rand(B, 2, generator=gen, device="cpu")
     ratio = spec.mask_ratio[0] + (spec.mask_ratio[1] - spec.mask_ratio[0]) * u[:, 1]
-    k = torch.where(u[:, 0] < spec.mask_prob, (ratio * P).round().clamp(min=1), torch.zeros(B))
-    order = torch.rand(B, P, generator=gen).argsort(dim=1)
+    k = torch.where(u[:, 0] < spec.mask_prob, (ratio * P).round().clamp(min=1), torch.zeros(B, device="cpu"))
+    order = torch.rand(B, P, generator=gen, device="cpu").argsort(dim=1)
     return order < k[:, None]
 
 
@@ -175,7 +174,7 @@ def koleo(x: torch.Tensor, eps: float = 1e-8) -> torch.Tensor:
     other row; pushes the batch's features apart. x: (N, D) with N >= 2."""
     z = F.normalize(x, dim=-1, eps=eps)
     d = torch.cdist(z, z)
-    d = d + torch.eye(len(z), dtype=z.dtype) * 1e4
+    d = d + torch.eye(len(z), dtype=z.dtype, device=z.device) * 1e4
     return -torch.log(d.min(dim=1).values + eps).mean()
 
 
@@ -201,9 +200,13 @@ class DinoTrainer:
                  lr: float, weight_decay: float, warmup_frac: float):
         self.spec, self.total, self.gen = spec, total_steps, gen
         self.lr, self.wd, self.warmup_frac = lr, weight_decay, warmup_frac
-        with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(int(torch.randint(0, 2**31 - 1, (1,), generator=gen)))
-            self.student = _Pair(encoder, spec)
+        dev = next(encoder.parameters()).device
+        # the heads are initialised on the CPU (the reproducible draw) and then join the encoder's device
+        with torch.random.fork_rng(devices=[]), torch.device("cpu"):
+            torch.manual_seed(int(torch.randint(0, 2**31 - 1, (1,), generator=gen, device="cpu")))
+            head, patch_head = (DinoHead(encoder.cfg.dim, spec.head_hidden, spec.head_bottleneck, spec.prototypes)
+                                for _ in range(2))
+        self.student = _Pair(encoder, spec, head.to(dev), patch_head.to(dev))
         self.teacher = copy.deepcopy(self.student)
         for p in self.teacher.parameters():
             p.requires_grad_(False)
@@ -246,7 +249,7 @@ class DinoTrainer:
             t_tok = self.teacher.encoder.tokens(torch.cat(glob))  # (2B, 1+P, D)
             t_cls = self.teacher.head(t_tok[:, 0])  # (2B, K)
             t_prob = sinkhorn_knopp(t_cls, t_temp).chunk(2)
-        masks = torch.cat([_masks(B, P, s, self.gen) for _ in range(2)])  # (2B, P)
+        masks = torch.cat([_masks(B, P, s, self.gen) for _ in range(2)]).to(images.device)  # (2B, P)
         s_tok = self.student.encoder.tokens(torch.cat(glob), masks)
         s_cls = [self.student.head(s_tok[:, 0])]
         if loc:
@@ -270,8 +273,8 @@ class DinoTrainer:
             ibot = (-(t_pp * F.log_softmax(s_patch / s.student_temp, dim=-1)).sum(-1)).mean()
             out["ibot"], out["t_patch"] = ibot, t_patch
         else:
-            out["ibot"] = torch.zeros(())
-        out["koleo"] = sum(koleo(c) for c in s_tok[:, 0].chunk(2)) / 2 if B > 1 else torch.zeros(())
+            out["ibot"] = torch.zeros((), device=images.device)
+        out["koleo"] = sum(koleo(c) for c in s_tok[:, 0].chunk(2)) / 2 if B > 1 else torch.zeros((), device=images.device)
         out["loss"] = out["dino"] + s.ibot_weight * out["ibot"] + s.koleo_weight * out["koleo"]
         with torch.no_grad():
             out["teacher_entropy"] = -(torch.cat(t_prob) * torch.cat(t_prob).clamp_min(1e-12).log()).sum(-1).mean()

@@ -396,9 +396,11 @@ def _pretrain_encoder(
     p = enc.patch_size
     P = model.config.num_patches
     n_mask = max(1, int(round(P * tc.mask_ratio)))
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(int(torch.randint(0, 2**31 - 1, (1,), generator=gen)))
+    dev = enc.pos_embed.device
+    with torch.random.fork_rng(devices=[]), torch.device("cpu"):  # drawn on the CPU, then moved
+        torch.manual_seed(int(torch.randint(0, 2**31 - 1, (1,), generator=gen, device="cpu")))
         head = nn.Linear(enc.cfg.dim, p * p * 3)
+    head = head.to(dev)
     params = list(enc.parameters()) + list(head.parameters())
     opt = torch.optim.AdamW(params, lr=tc.enc_lr, weight_decay=tc.weight_decay)
     M = frames.shape[0]
@@ -409,7 +411,7 @@ def _pretrain_encoder(
     # pixels are weighted by 1 + dot_weight * |frame - mean frame|, so the loss is not spent on the
     # static walls and background alone (the weights come from the frames, no labels).
     with torch.no_grad():
-        sub = frames[torch.randperm(M, generator=gen)[:4096]]
+        sub = frames[torch.randperm(M, generator=gen, device="cpu")[:4096]]
         background = model.preprocess(sub).mean(0, keepdim=True)
 
     def loss_on(imgs: torch.Tensor, masks: torch.Tensor) -> torch.Tensor:
@@ -420,15 +422,15 @@ def _pretrain_encoder(
         return err.mean()
 
     def random_masks(n: int) -> torch.Tensor:
-        order = torch.rand(n, P, generator=gen).argsort(dim=1)
-        return order < n_mask  # a permutation per row: exactly n_mask True, at random places
+        order = torch.rand(n, P, generator=gen, device="cpu").argsort(dim=1)
+        return (order < n_mask).to(dev)  # a permutation per row: exactly n_mask True, at random places
 
     enc.train()
     curve = _Curve(total)
-    step, perm, pos = 0, torch.randperm(M, generator=gen), 0
+    step, perm, pos = 0, torch.randperm(M, generator=gen, device="cpu"), 0
     while step < total:
         if pos + tc.enc_batch > M:
-            perm, pos = torch.randperm(M, generator=gen), 0
+            perm, pos = torch.randperm(M, generator=gen, device="cpu"), 0
         idx = perm[pos : pos + tc.enc_batch]
         pos += tc.enc_batch
         for g in opt.param_groups:
@@ -442,9 +444,9 @@ def _pretrain_encoder(
         if step % 10 == 0 or step == total:
             progress("encoder", step, total, {"loss": float(loss.detach())})
     enc.eval()
-    vgen = torch.Generator().manual_seed(1234)
+    vgen = torch.Generator(device="cpu").manual_seed(1234)
     with torch.no_grad():
-        vm = (torch.rand(len(val_frames), P, generator=vgen).argsort(dim=1) < n_mask)
+        vm = (torch.rand(len(val_frames), P, generator=vgen, device="cpu").argsort(dim=1) < n_mask).to(dev)
         vloss = float(loss_on(val_frames, vm)) if len(val_frames) else float("nan")
     return {
         "encoder_train_loss": float(loss.detach()), "encoder_val_loss": vloss, "encoder_steps": total,
@@ -472,11 +474,11 @@ def _pretrain_dino(
     trainer = DinoTrainer(enc, tc.dino, total, gen, lr=tc.enc_lr, weight_decay=tc.enc_weight_decay,
                           warmup_frac=max(tc.warmup_frac, 0.1))
     curve, ent = _Curve(total), _Curve(total)
-    step, perm, pos = 0, torch.randperm(M, generator=gen), 0
+    step, perm, pos = 0, torch.randperm(M, generator=gen, device="cpu"), 0
     out: dict[str, float] = {}
     while step < total:
         if pos + tc.enc_batch > M:
-            perm, pos = torch.randperm(M, generator=gen), 0
+            perm, pos = torch.randperm(M, generator=gen, device="cpu"), 0
         idx = perm[pos : pos + tc.enc_batch]
         pos += tc.enc_batch
         out = trainer.step(model.preprocess(train[idx]))
@@ -488,7 +490,7 @@ def _pretrain_dino(
     # the teacher is the encoder kept, as DINOv2 releases its teacher
     enc.load_state_dict(trainer.teacher_encoder.state_dict())
     enc.eval()
-    vgen = torch.Generator().manual_seed(1234)
+    vgen = torch.Generator(device="cpu").manual_seed(1234)
     saved, trainer.gen = trainer.gen, vgen
     with torch.no_grad():
         v = trainer.losses(model.preprocess(val), train=False) if n_val else {}
@@ -526,8 +528,9 @@ class _Cached:
     def __init__(self, model: WorldModelNet, data: Trajectories, visual: torch.Tensor):
         self.images = data.images  # (N, L+1, H, W, 3) uint8, for the decoder's targets
         self.visual = visual  # (N, L+1, P, Dv)
-        self.proprio = model.normalize_proprio(data.proprio.float())  # (N, L+1, 2) normalised
-        a = (data.actions.float() - model.action_mean) / model.action_std  # (N, L, 2)
+        dev = model.action_mean.device
+        self.proprio = model.normalize_proprio(data.proprio.to(dev).float())  # (N, L+1, 2) normalised
+        a = (data.actions.to(dev).float() - model.action_mean) / model.action_std  # (N, L, 2)
         fs = model.frameskip
         N, L, d = a.shape
         # model action starting at env step t: a[t : t + fs] flattened, for every t with t + fs <= L
@@ -538,7 +541,7 @@ class _Cached:
 def _window(model: WorldModelNet, c: _Cached, i: torch.Tensor, t: torch.Tensor, h: int):
     """Source tokens of h frames starting at env step t (spaced frameskip) and their target features."""
     fs = c.fs
-    ks = torch.arange(h + 1) * fs
+    ks = torch.arange(h + 1, device="cpu") * fs
     ti = t[:, None] + ks[None]  # (B, h+1)
     vis = c.visual[i[:, None], ti]  # (B, h+1, P, Dv)
     prop = c.proprio[i[:, None], ti]  # (B, h+1, 2)
@@ -553,7 +556,7 @@ def _window(model: WorldModelNet, c: _Cached, i: torch.Tensor, t: torch.Tensor, 
 def _rollout_loss(model: WorldModelNet, c: _Cached, i: torch.Tensor, t: torch.Tensor, k: int, D_keep: int):
     """DINO-WM's loss summed over a k-step open-loop rollout (num_hist 1): each predicted frame, its
     action features overwritten by the next action's embedding, is the next input, as in `rollout`."""
-    ti = t[:, None] + torch.arange(k + 1) * c.fs
+    ti = t[:, None] + torch.arange(k + 1, device="cpu") * c.fs
     vis = c.visual[i[:, None], ti]  # (B, k+1, P, Dv)
     pe = model.proprio_encoder(c.proprio[i[:, None], ti])
     ae = model.action_encoder(c.actions[i[:, None], ti[:, :k]])
@@ -581,7 +584,8 @@ def _train_predictor(
     if train.L < span:
         raise InputError(f"trajectories of {train.L} steps are too short for num_hist {h} x frameskip {train.fs}")
     starts = train.L - span + 1
-    pairs = torch.stack(torch.meshgrid(torch.arange(train.N), torch.arange(starts), indexing="ij"), -1).reshape(-1, 2)
+    pairs = torch.stack(torch.meshgrid(torch.arange(train.N, device="cpu"), torch.arange(starts, device="cpu"),
+                                       indexing="ij"), -1).reshape(-1, 2)
     pred_params = (
         list(model.predictor.parameters())
         + list(model.proprio_encoder.parameters())
@@ -596,11 +600,11 @@ def _train_predictor(
     total = max(1, int(round(tc.pred_epochs * steps_per_epoch)))
     model.predictor.train()
     curve = _Curve(total)
-    step, perm, pos = 0, torch.randperm(len(pairs), generator=gen), 0
-    loss = dec_loss = torch.tensor(float("nan"))
+    step, perm, pos = 0, torch.randperm(len(pairs), generator=gen, device="cpu"), 0
+    loss = dec_loss = torch.tensor(float("nan"), device="cpu")
     while step < total:
         if pos + tc.pred_batch > len(pairs):
-            perm, pos = torch.randperm(len(pairs), generator=gen), 0
+            perm, pos = torch.randperm(len(pairs), generator=gen, device="cpu"), 0
         b = pairs[perm[pos : pos + tc.pred_batch]]
         pos += tc.pred_batch
         lr = _lr_at(step, total, tc.pred_lr, tc.warmup_frac)
@@ -644,8 +648,8 @@ def _val_loss(model: WorldModelNet, val: _Cached, D_keep: int) -> float:
     starts = val.L - h * val.fs + 1
     if val.N == 0 or starts <= 0:
         return float("nan")
-    i = torch.arange(val.N).repeat_interleave(starts)
-    t = torch.arange(starts).repeat(val.N)
+    i = torch.arange(val.N, device="cpu").repeat_interleave(starts)
+    t = torch.arange(starts, device="cpu").repeat(val.N)
     total, n = 0.0, 0
     for s in range(0, len(i), 1024):
         src, tgt, _ = _window(model, val, i[s : s + 1024], t[s : s + 1024], h)
@@ -667,10 +671,11 @@ def rollout_error(model: WorldModelNet, data: Trajectories, steps: int) -> dict[
     K = min(steps, data.length // fs)
     if K < 1 or len(data.images) == 0:
         return {}
+    dev = model.action_mean.device
     z0 = model.encode(data.images[:, 0], data.proprio[:, 0].float())
-    acts = model.normalize_actions(data.actions[:, : K * fs].float())
+    acts = model.normalize_actions(data.actions[:, : K * fs].to(dev).float())
     pred = model.rollout(z0, acts)
-    idx = torch.arange(K + 1) * fs
+    idx = torch.arange(K + 1, device="cpu") * fs
     truth_vis = torch.stack([model.encode_visual(data.images[:, j]) for j in idx.tolist()], dim=1)
     truth_prop = model.encode_proprio(data.proprio[:, idx].float())
     W = model.proprio_encoder.patch_embed.weight[:, :, 0]  # (Dp, 2)
@@ -680,7 +685,7 @@ def rollout_error(model: WorldModelNet, data: Trajectories, steps: int) -> dict[
         zn = torch.linalg.lstsq(W, (emb - bias).reshape(-1, W.shape[0]).T).solution.T
         return zn.reshape(*emb.shape[:-1], -1) * model.proprio_std + model.proprio_mean
 
-    real_xy = data.proprio[:, idx, :2].float()
+    real_xy = data.proprio[:, idx, :2].to(dev).float()
     pos_err = (to_px(pred.proprio)[..., :2] - real_xy).norm(dim=-1).mean(0)
     still_err = (real_xy[:, :1] - real_xy).norm(dim=-1).mean(0)
     vis_mse = ((pred.visual - truth_vis) ** 2).mean(dim=(0, 2, 3))
@@ -703,9 +708,13 @@ def train_world_model(
     config: TrainConfig | None = None,
     seed: int = 0,
     progress: Progress | None = None,
+    device: str | torch.device = "cpu",
 ) -> TrainResult:
     """Train a world model of `preset` on `data` (see the module docstring for the recipe).
 
+    device: where the model trains (the data stays on the CPU and goes over in batches; every random
+    draw is made on the CPU from the seed's generator, so the batches and masks are the same on every
+    device; the weights are bit-reproducible on one CPU type, not across devices).
     Returns the trained model (eval mode) with metrics: losses, validation losses, and the held-out
     open-loop rollout error. The caller saves it (mbq.model.save_checkpoint).
     """
@@ -720,15 +729,15 @@ def train_world_model(
             f"the data's proprio and actions have {data.proprio.shape[-1]} and {data.actions.shape[-1]} numbers but "
             f"the model ({cfg.name}, task {cfg.task}) needs {cfg.proprio_dim} and {cfg.action_dim}"
         )
-    gen = torch.Generator().manual_seed(seed)
+    gen = torch.Generator(device="cpu").manual_seed(seed)
     N = data.images.shape[0]
     n_val = max(1, int(round(N * tc.val_frac)))
     if N - n_val < 1:
         raise InputError(f"{N} trajectories are too few to split into training and validation")
-    perm = torch.randperm(N, generator=gen)
+    perm = torch.randperm(N, generator=gen, device="cpu")
     train_d, val_d = data.subset(perm[n_val:]), data.subset(perm[:n_val])
     norm = normalization_from(train_d)
-    model = build_model(cfg, seed=seed, norm=norm)
+    model = build_model(cfg, seed=seed, norm=norm).to(device)
     metrics: dict[str, Any] = {"n_train": N - n_val, "n_val": n_val, "train_config": tc.to_dict()}
     if tc.enc_epochs > 0:
         frames = train_d.images.reshape(-1, *data.images.shape[2:])
