@@ -287,20 +287,10 @@ def resolve_model(reg: Registry, ref: str) -> tuple[Any, str, str | None]:
 
 
 def check_model_fits(model: Any, task_name: str) -> None:
-    """ConfigError when a model cannot plan world `task_name`: its proprio or action width is not the
-    task's (a Wall model asked to plan PushT goals, say)."""
-    from mbq.env import get_task
+    """ConfigError when a model cannot plan world `task_name` (`mbq.preflight.check_model_fits`)."""
+    from mbq.preflight import check_model_fits as check
 
-    task = get_task(task_name)
-    cfg = getattr(model, "config", None)
-    proprio = getattr(cfg, "proprio_dim", None)
-    action = getattr(cfg, "action_dim", getattr(model, "action_dim", None))
-    want_p, want_a = len(task.proprio_index), task.action_dim
-    if (proprio is not None and proprio != want_p) or (action is not None and action != want_a):
-        raise ConfigError(
-            f"the model takes proprio of {proprio} and actions of {action} numbers, but {task_name} has "
-            f"{want_p} and {want_a}: plan {task_name} goals with a model trained on {task_name}"
-        )
+    check(model, task_name)
 
 
 def record_model(reg: Registry, model: Any, name: str, path: str | None) -> tuple[int, str]:
@@ -382,13 +372,11 @@ def prepare_plan(
     model, model_name, model_path = resolve_model(reg, model_ref)
     model = to_device(model, spec)
     known = reg.goal_set(goal_set)
-    task = known.env if known is not None else (env or "wall")
-    if env is not None and env != task:
-        raise InputError(f"goal set {goal_set!r} holds {task} goals, not {env} ones; give another goal set name")
-    from mbq.env import get_task
+    from mbq.preflight import check_goal_set_world, check_request
 
-    get_task(task)  # an unknown world is named before anything is written
-    check_model_fits(model, task)
+    # the one validation pass (mbq.preflight): world, model vs budget, variants, all before any write
+    task = check_goal_set_world(goal_set, known.env if known is not None else None, env)
+    (budget,) = check_request(model, [budget], task, model_label=f"model {model_name!r}")
     resolved = [(name, resolve_variant(name, model)) for name in variants]
 
     notes: list[str] = []

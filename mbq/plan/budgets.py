@@ -16,7 +16,7 @@ study budget (`pusht_study`), under the original's rules only. Users add budgets
     alpha = 1.0           # optional, default 1.0 (weight of the proprio term in the objective)
     success_at = "iteration_end"  # optional: "iteration_end" (default, the original's) or "any_step"
     oracle_stop = "none"  # optional: "none" (default), "batch" (the original's) or "episode"
-    frameskip = 5         # optional, default 5 (must equal the model's frameskip)
+    frameskip = 5         # optional: must equal the model's; left out, it is the model's (5 for mbq's own)
     planner = "cem"       # optional: "cem" (default), "gd" (DINO-WM's gradient planner) or "mppi"
 
 The gradient planner (`planner = "gd"`, mbq.plan.gd) reads `lr` (default 1.0), `action_noise` (0.003),
@@ -53,7 +53,7 @@ import hashlib
 import json
 import re
 import tomllib
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -122,9 +122,9 @@ class Budget:
         lr, action_noise, sample_type, eval_every: the gradient planner's step size, the std of the
             Gaussian noise added to the actions after each step, its initial actions ("randn": N(0, 1);
             "zero": the normalised zero env action) and how often (in steps) it consults the oracle.
-        temperature, momentum, min_std, max_std: MPPI's weighting of the elites (weights
-            exp(-(cost - best cost) / temperature)), the share of the previous mean kept at each step,
-            and the bounds of its std.
+        temperature, momentum, min_std, max_std: MPPI's weighting of the elites (TD-MPC2's: weights
+            exp(-temperature * (cost - best cost)), so larger is greedier; 0 weighs them equally), the
+            share of the previous mean kept at each step, and the bounds of its std.
     """
 
     name: str
@@ -147,6 +147,9 @@ class Budget:
     momentum: float = 0.1
     min_std: float = 0.05
     max_std: float = 2.0
+    # a user budget that does not set frameskip takes its model's (`mbq.preflight.budget_for_model`); not a
+    # setting: never hashed, stored or compared
+    frameskip_from_model: bool = field(default=False, compare=False, repr=False)
 
     def __post_init__(self) -> None:
         where = f"budget {self.name!r}"
@@ -191,8 +194,8 @@ class Budget:
             raise ConfigError(f"{where}: lr must be > 0 (got {self.lr})")
         if self.action_noise < 0:
             raise ConfigError(f"{where}: action_noise must be >= 0 (got {self.action_noise})")
-        if self.temperature <= 0:
-            raise ConfigError(f"{where}: temperature must be > 0 (got {self.temperature})")
+        if self.temperature < 0:
+            raise ConfigError(f"{where}: temperature must be >= 0 (got {self.temperature})")
         if not 0 <= self.momentum < 1:
             raise ConfigError(f"{where}: momentum must be in [0, 1) (got {self.momentum})")
         if not 0 < self.min_std <= self.max_std:
@@ -214,6 +217,7 @@ class Budget:
         """
         d = asdict(self)
         d.pop("name")
+        d.pop("frameskip_from_model")
         return {k: v for k, v in d.items() if not (k in _PLANNER_DEFAULTS and v == _PLANNER_DEFAULTS[k])}
 
     @property
@@ -249,7 +253,7 @@ class Budget:
         where = where or f"budget {name!r}"
         if not isinstance(table, Mapping):
             raise ConfigError(f"{where}: expected a table of settings, got {type(table).__name__}")
-        allowed = [f.name for f in fields(cls) if f.name != "name"]
+        allowed = [f.name for f in fields(cls) if f.name not in ("name", "frameskip_from_model")]
         extra = sorted(set(table) - set(allowed) - {"name"})
         if extra:
             raise ConfigError(f"{where}: unknown key(s) {', '.join(extra)}; valid: {', '.join(allowed)}")
@@ -259,6 +263,7 @@ class Budget:
         if missing:
             raise ConfigError(f"{where}: missing required key(s) {', '.join(missing)}")
         kw = {k: v for k, v in table.items() if k != "name"}
+        kw["frameskip_from_model"] = "frameskip" not in table
         try:
             return cls(name=name, **kw)
         except ConfigError as e:

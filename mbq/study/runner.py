@@ -162,6 +162,13 @@ def resolve_study(spec: StudySpec, reg: Registry | None = None) -> ResolvedStudy
     recorded = (getattr(model, "info", None) or {}).get("weight_hash")
     if recorded and recorded != whash:
         raise IntegrityError(f"the checkpoint at {path} records weight hash {recorded[:12]} but its weights hash to {whash[:12]}")
+    # the one validation pass (mbq.preflight), shared with `mbq plan`: world, goal set, budgets vs model
+    from mbq.preflight import check_goal_set_world, check_request  # noqa: PLC0415
+
+    known = reg.goal_set(spec.goal_set) if reg is not None else None
+    check_goal_set_world(spec.goal_set, known.env if known is not None else None, spec.env)
+    budgets = dict(zip(budgets, check_request(model, list(budgets.values()), spec.env,
+                                              model_label=f"model {spec.model!r}")))
     if allocs:
         from mbq.allocation import resolve_allocation_name  # noqa: PLC0415
 
