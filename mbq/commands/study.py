@@ -149,6 +149,10 @@ def _estimate_lines(rs, status, summaries) -> list[str]:
         bases[est.basis] = bases.get(est.basis, 0) + n
     n_todo = sum(n for _, n in todo)
     if unknown == n_todo:
+        n_stored = sum(getattr(s, "n_done", 0) for s in summaries)
+        if n_stored:  # episodes exist, but none at a budget or world these cells can be scaled from
+            return [f"no time estimate: none of this registry's {n_stored:,} planned episodes is at a budget these "
+                    "cells' time can be scaled from (`mbq bench` measures this machine's planning speed)"]
         return [NO_ESTIMATE]
     w = default_workers()
     line = (f"estimate: {n_todo - unknown:,} of the {n_todo:,} episodes to plan take about {duration(total)} in one "
