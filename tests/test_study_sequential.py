@@ -130,3 +130,17 @@ def test_killed_sequential_study_resumes_to_the_same_decisions(tmp_path):
     assert outcomes(db) == outcomes(ref_db)
     assert query(db, "SELECT comparison, look, pairs, a_only, b_only, decision FROM sequential_looks ORDER BY 1, 2") == \
         query(ref_db, "SELECT comparison, look, pairs, a_only, b_only, decision FROM sequential_looks ORDER BY 1, 2")
+
+
+def test_sequential_key_and_fixed_runs_write_the_design(tmp_path):
+    assert parse_study(SEQ_STUDY.replace('episodes = 2\n', 'episodes = 2\nsequential = true\n', 1)).sequential
+    assert not parse_study(SEQ_STUDY).sequential
+    path = make_tiny_study(tmp_path / "s", SEQ_STUDY)
+    db = tmp_path / "r.db"
+    r = CliRunner().invoke(app, ["study", "run", str(path), "-w", "1", "--db", str(db), "--out", str(tmp_path / "out")])
+    assert r.exit_code == 0, r.output
+    design = (tmp_path / "out" / "report" / "design.md").read_text()
+    assert "Fixed design" in design and "| mixed_int4 vs uniform_int4 @ t1 | 4 |" in design
+    assert "underpowered: 4 pairs" in design and "before any of its episodes were stored" in design
+    assert query(db, "SELECT name, episodes_before FROM study_files") == [("tinystudy", 0)]
+    assert not (tmp_path / "out" / "sequential.json").exists()

@@ -239,11 +239,7 @@ def design_markdown(rs: ResolvedStudy, states: Sequence[ComparisonState], info: 
     """The design section: which comparisons were declared before any data, and each one's sequential result."""
     from mbq.stats.power import row_power  # noqa: PLC0415
 
-    pre = ("before any of its episodes were stored" if info.preregistered
-           else f"when {info.episodes_before} of its episodes were already stored: its declared comparisons were "
-                "fixed after data existed")
-    lines = [f"# Design of study {rs.spec.name}", "",
-             f"Study file hash {info.content_hash[:12]}, recorded {info.created_at} {pre}.", "",
+    lines = [f"# Design of study {rs.spec.name}", "", _prereg_line(info), "",
              "Declared comparisons (below) are the study's questions; every other comparison in the report "
              "(each variant against fp32, the default pairs) is exploratory.", "",
              "Group-sequential design on the discordant pairs (mbq.stats.sequential): exact sign-test boundaries "
@@ -281,4 +277,48 @@ __all__ = [
     "sequential_targets",
     "with_targets",
     "write_design_files",
+    "write_fixed_design",
 ]
+
+
+def write_fixed_design(reg: Registry, rs: ResolvedStudy, info: Any, out_dir: Path) -> Path | None:
+    """design.md of a fixed (not sequential) run: each declared comparison's pairs, sign test and power.
+
+    None when the study declares no comparison.
+    """
+    from mbq.stats.paired import sign_test_p  # noqa: PLC0415
+    from mbq.stats.power import row_power  # noqa: PLC0415
+    from mbq.study.design import plan_comparisons  # noqa: PLC0415
+
+    if not rs.spec.comparisons:
+        return None
+    plans = plan_comparisons(rs.spec, rs.cells, {n: v.content_hash for n, v in rs.variants.items()})
+    targets = rs.cell_targets()
+    got = {(r.variant_hash, r.budget, r.seed, r.episode): bool(r.success) for r in _own_episode_records(reg, rs)
+           if r.episode < targets.get((r.variant_hash, r.budget, r.seed), 0)}
+    lines = [f"# Design of study {rs.spec.name}", "", _prereg_line(info), "",
+             "Declared comparisons (below) are the study's questions; every other comparison in the report "
+             "is exploratory. Fixed design: one exact sign test on the pairs the study planned.", "",
+             "| comparison | pairs | A only | B only | sign p | pairs needed | power of these pairs |", "|" + "---|" * 7]
+    for p in plans:
+        ha, hb = p.hashes
+        keys = [(s, e) for s in p.seeds for e in range(targets.get((ha, p.budget, s), 0))
+                if (ha, p.budget, s, e) in got and (hb, p.budget, s, e) in got]
+        a = sum(got[(ha, p.budget, s, e)] and not got[(hb, p.budget, s, e)] for s, e in keys)
+        b = sum(got[(hb, p.budget, s, e)] and not got[(ha, p.budget, s, e)] for s, e in keys)
+        c = p.comparison
+        pw = row_power(len(keys), c.delta, c.discordance, c.alpha)
+        lines.append(f"| {p.label} | {len(keys)} | {a} | {b} | {sign_test_p(a, b):.3g} | "
+                     f"{p.pairs_needed if p.pairs_needed is not None else '-'} | {pw.power:.0%}"
+                     + (f" ({pw.words()})" if pw.words() else "") + " |")
+    path = rs.spec.report_dir(Path(out_dir)) / DESIGN_FILE
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def _prereg_line(info: Any) -> str:
+    pre = ("before any of its episodes were stored" if info.preregistered
+           else f"when {info.episodes_before} of its episodes were already stored: its declared comparisons were "
+                "fixed after data existed")
+    return f"Study file hash {info.content_hash[:12]}, recorded {info.created_at} {pre}."
