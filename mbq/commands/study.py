@@ -10,7 +10,7 @@ import typer
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
-from mbq.commands.common import DEFAULT_DB, DbOption, console
+from mbq.commands.common import DEFAULT_DB, DbOption, DeviceOption, MaxMemoryOption, console
 from mbq.study.spec import list_shipped_studies  # light (tomllib, no torch): --help stays fast
 
 study_app = typer.Typer(
@@ -149,6 +149,10 @@ def _estimate_lines(rs, status, summaries) -> list[str]:
         bases[est.basis] = bases.get(est.basis, 0) + n
     n_todo = sum(n for _, n in todo)
     if unknown == n_todo:
+        n_stored = sum(getattr(s, "n_done", 0) for s in summaries)
+        if n_stored:  # episodes exist, but none at a budget or world these cells can be scaled from
+            return [f"no time estimate: none of this registry's {n_stored:,} planned episodes is at a budget these "
+                    "cells' time can be scaled from (`mbq bench` measures this machine's planning speed)"]
         return [NO_ESTIMATE]
     w = default_workers()
     line = (f"estimate: {n_todo - unknown:,} of the {n_todo:,} episodes to plan take about {duration(total)} in one "
@@ -234,6 +238,23 @@ class _RichStudyProgress:
             self.p = None
 
 
+def _resources(items: list[str]) -> dict[str, float]:
+    """--dask-resource NAME=N ... -> {NAME: N}; one clear line for anything else."""
+    from mbq.errors import InputError
+
+    out: dict[str, float] = {}
+    for item in items:
+        name, eq, n = item.partition("=")
+        try:
+            value = float(n)
+        except ValueError:
+            value = -1.0
+        if not eq or not name.strip() or value <= 0:
+            raise InputError(f"--dask-resource {item!r} is not NAME=N with N > 0; e.g. --dask-resource GPU=1")
+        out[name.strip()] = value
+    return out
+
+
 @study_app.command("run")
 def study_run(
     study: StudyArg,
@@ -255,6 +276,13 @@ def study_run(
                                           "group-sequential design decides (see docs/sequential.md); the default "
                                           "of a study file with sequential = true."),
     ] = False,
+    device: DeviceOption = "auto",
+    max_memory: MaxMemoryOption = None,
+    dask_resource: Annotated[
+        Optional[list[str]],
+        typer.Option("--dask-resource", help="With --executor dask: a worker resource each cell holds while it plans, "
+                                            "NAME=N (repeatable), e.g. GPU=1 for workers started with --resources GPU=1."),
+    ] = None,
     db: DbOption = DEFAULT_DB,
 ) -> None:
     """Run the study: goals -> quantize -> plan -> stats -> frontier -> report, skipping what is stored.
@@ -274,7 +302,15 @@ def study_run(
     import time
 
     t0 = time.perf_counter()
-    ex = make_executor(executor.value, workers=workers, scheduler=scheduler)
+    from mbq.commands.common import pick_device
+    from mbq.device import parse_memory
+
+    pick_device(device)
+    limit = parse_memory(max_memory)
+    if dask_resource and executor is not ExecutorKind.dask:
+        raise ConfigError("--dask-resource is for --executor dask")
+    ex = make_executor(executor.value, workers=workers, scheduler=scheduler, device=device,
+                       resources=_resources(dask_resource or []))
     spec, rs, reg = _resolve(study, db, write=True)
     sequential = sequential or spec.sequential
     out_dir = _out(out, spec.name)
@@ -292,7 +328,8 @@ def study_run(
             from mbq.study.sequential import run_sequential
 
             seq = run_sequential(reg, rs, out_dir, executor=ex, new_progress=_RichStudyProgress, n_resamples=resamples,
-                                 say=lambda text: console.print(f"[bold]{text}[/bold]"))
+                                 say=lambda text: console.print(f"[bold]{text}[/bold]"),
+                                 device=device, max_memory=limit)
             res = seq.outcome
         else:
             from mbq.study.sequential import register_study_file, write_fixed_design
@@ -300,7 +337,8 @@ def study_run(
             info = register_study_file(reg, rs)  # the study file's hash, before its first episode
             progress = _RichStudyProgress()
             try:
-                res = run_study(reg, rs, out_dir, executor=ex, progress=progress, n_resamples=resamples)
+                res = run_study(reg, rs, out_dir, executor=ex, progress=progress, n_resamples=resamples,
+                                device=device, max_memory=limit)
             finally:
                 progress.close()
             write_fixed_design(reg, rs, info, out_dir)
