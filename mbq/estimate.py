@@ -13,7 +13,9 @@ where known model and variant), how many seconds one episode takes, from the clo
    goal_H predictor steps, all MPC iterations run: an upper bound where the oracle stops early).
    Only budgets whose settings are known (built-in names, or those passed in) can be scaled from.
 
-None when the registry has planned nothing usable: then `mbq bench` measures this machine.
+None when the registry has planned nothing usable. `mbq plan` then (and whenever the figure comes
+from other models' episodes) projects the model's own time before it plans (`flop_estimate`: its
+rollout FLOPs and one timed model step on its device).
 
 The figures are per-episode planning seconds of this registry's machine(s), in one process; they
 do not know about the load of the machine now.
@@ -35,7 +37,8 @@ class Estimate:
     rough: bool = False  # True: scaled from another budget
 
     def describe(self) -> str:
-        what = f"mean of {self.n_measured:,} episode{'' if self.n_measured == 1 else 's'} stored, {self.basis}"
+        what = (f"mean of {self.n_measured:,} episode{'' if self.n_measured == 1 else 's'} stored, {self.basis}"
+                if self.n_measured else self.basis)
         return f"rough estimate: {what}" if self.rough else what
 
 
@@ -89,7 +92,7 @@ def _scaled(rows: list[Any], budget: Any, model_hash: str | None, budgets: Mappi
     by_budget: dict[str, list[Any]] = {}
     for r in rows:
         by_budget.setdefault(r.budget, []).append(r)
-    best: tuple[int, str, float, int] | None = None  # (n, name, s/ep scaled, n)
+    best: tuple[int, str, float, int, bool] | None = None  # (n, name, s/ep scaled, n, this model's own)
     for name, rs in sorted(by_budget.items()):
         other = budgets.get(name)
         if other is None:
@@ -97,17 +100,18 @@ def _scaled(rows: list[Any], budget: Any, model_hash: str | None, budgets: Mappi
                 other = get_budget(name)
             except MbqError:
                 continue  # a user budget whose settings are not known here
-        mine = [r for r in rs if r.model_hash == model_hash] or rs
-        m = _mean(mine)
+        own = [r for r in rs if model_hash is not None and r.model_hash == model_hash]
+        m = _mean(own or rs)
         if m is None or not planner_work(other):
             continue
         scaled = m[0] * work / planner_work(other)
-        if best is None or m[1] > best[0]:
-            best = (m[1], name, scaled, m[1])
+        if best is None or (bool(own), m[1]) > (best[4], best[0]):
+            best = (m[1], name, scaled, m[1], bool(own))
     if best is None:
         return None
-    _, name, s_ep, n = best
-    return Estimate(s_ep, n, f"at budget {name}, scaled by the planner work per episode "
+    _, name, s_ep, n, own = best
+    whose = "" if model_hash is None else (", same model" if own else ", other models")
+    return Estimate(s_ep, n, f"at budget {name}{whose}, scaled by the planner work per episode "
                              "(max_iter x opt_steps x samples x goal_H; an upper bound)", rough=True)
 
 
@@ -116,8 +120,59 @@ def duration(s: float) -> str:
     return f"{s:.0f} s" if s < 120 else f"{s / 60:.1f} min" if s < 7200 else f"{s / 3600:.1f} h"
 
 
+def flop_estimate(model: Any, budget: Any, *, rows: int = 32, repeat: int = 2) -> Estimate:
+    """Seconds per episode of `model` under `budget` before any of its episodes is stored: one model
+    step of `rows` sequences is timed on the model's own device (after a warm-up, best of `repeat`)
+    and scaled by the analytic rollout FLOPs of an episode that runs every MPC iteration and CEM step
+    (mbq.bench.flops; an upper bound where episodes succeed early), plus the encoder's time for one
+    observation per MPC iteration and the goal. Takes a few seconds for the full DINO-WM shape on a CPU."""
+    import time  # noqa: PLC0415
+
+    import torch  # noqa: PLC0415
+
+    from mbq.bench.flops import rollout_flops  # noqa: PLC0415
+    from mbq.plan.protocol import Latent  # noqa: PLC0415
+
+    cfg = model.config
+    p = next(model.parameters())
+    dev, dt = p.device, p.dtype
+    sync = (lambda: torch.cuda.synchronize(dev)) if dev.type == "cuda" else (lambda: None)
+    tokens = cfg.num_patches
+    z0 = Latent(torch.zeros((rows, 1, tokens, cfg.visual_dim), device=dev, dtype=dt),
+                torch.zeros((rows, 1, cfg.proprio_emb_dim), device=dev, dtype=dt))
+    acts = torch.zeros((rows, 1, cfg.model_action_dim), device=dev, dtype=dt)
+    img = torch.zeros((1, int(model.img_size), int(model.img_size), 3), dtype=torch.uint8, device=dev)
+    prop = torch.zeros((1, cfg.proprio_dim), device=dev)
+
+    def timed(fn: Any) -> float:
+        best = float("inf")
+        for _ in range(max(1, repeat) + 1):  # the first call warms up
+            sync()
+            t0 = time.perf_counter()
+            fn()
+            sync()
+            best = min(best, time.perf_counter() - t0)
+        return best
+
+    with torch.inference_mode():
+        step_s = timed(lambda: model.rollout(z0, acts))
+        enc_s = timed(lambda: model.encode(img, prop))
+    cem = int(budget.opt_steps) * int(budget.max_iter)
+    ep_flops = cem * rollout_flops(cfg, int(budget.samples), int(budget.goal_H))
+    s_ep = step_s * ep_flops / rollout_flops(cfg, rows, 1) + enc_s * (int(budget.max_iter) + 1)
+    return Estimate(s_ep, 0, f"projected from this model's rollout FLOPs ({ep_flops / 1e12:.3g} TFLOP per episode "
+                             f"at every MPC iteration) and one measured model step on {dev}; none of its "
+                             "episodes is stored yet", rough=True)
+
+
+def needs_projection(est: Estimate | None) -> bool:
+    """Whether an estimate says nothing about the model itself (no estimate, or another model's
+    episodes), so `flop_estimate` is the better figure."""
+    return est is None or "other models" in est.basis
+
+
 NO_ESTIMATE = ("no time estimate: this registry has no planned episodes to measure from "
                "(`mbq bench` measures this machine's planning speed)")
 
 
-__all__ = ["Estimate", "NO_ESTIMATE", "duration", "estimate_cell", "planner_work"]
+__all__ = ["Estimate", "NO_ESTIMATE", "duration", "estimate_cell", "flop_estimate", "needs_projection", "planner_work"]

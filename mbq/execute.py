@@ -554,6 +554,7 @@ class Progress(Protocol):
     def variant(self, name: str, n_tasks: int) -> None: ...  # a variant's runs are about to be planned
     def advance(self, task: EpisodeTask, result: Any) -> None: ...  # one episode finished (committed)
     def unit_done(self, unit: Any, result: Any, n_ok: int) -> None: ...  # one run's work unit finished
+    def prepared(self, setup: PlanSetup) -> None: ...  # model, runs and tasks resolved, before any claim
 
 
 class Heartbeat:
@@ -837,6 +838,7 @@ def plan_cells(
         reg, model_ref=model_ref, variants=variants, budget=budget, seeds=seeds, n_episodes=n_episodes,
         goal_set=goal_set, grace_s=grace_s, noise_reps=noise_reps, device=device, max_memory=max_memory,
     )
+    _caller(progress)("prepared", setup)  # e.g. a time estimate that needs the loaded model
     return plan_setups(reg, [setup], executor=executor, progress=progress, grace_s=grace_s,
                        heartbeat_s=heartbeat_s, max_batch=max_batch)
 

@@ -233,3 +233,31 @@ def test_train_on_cuda_without_cuda_is_one_line(tmp_path):
     r = _mbq("train", "--preset", "tiny", "--device", "cuda", "--out", str(tmp_path / "ck"), cwd=tmp_path)
     assert r.returncode == 1 and r.stderr.startswith("error:") and "no CUDA device" in r.stderr
     assert not (tmp_path / "ck").exists()
+
+
+def test_a_model_without_stored_episodes_gets_a_projected_estimate_before_planning(tmp_path):
+    """The registry has episodes of another model only: the estimate is projected from this model's
+    own FLOPs and a timed step, not borrowed from the other model's episodes."""
+    from mbq.estimate import estimate_cell, flop_estimate, needs_projection
+    from mbq.model import build_model, load_model, save_checkpoint
+    from mbq.plan import get_budget
+
+    b = get_budget("bA")
+    est = flop_estimate(load_model("default"), b)
+    assert est.rough and est.n_measured == 0 and est.seconds_per_episode > 0 and "TFLOP" in est.describe()
+    big = build_model("wall-small", seed=0)
+    assert flop_estimate(big, b).seconds_per_episode > 0
+    assert needs_projection(None)
+    ok = _mbq("plan", "--variant", "fp32", "--budget", "bA_nooracle", "--seeds", "1", "--episodes", "1", cwd=tmp_path)
+    assert ok.returncode == 0, ok.stderr
+    save_checkpoint(build_model("tiny", seed=1), tmp_path / "tiny-model")
+    r = _mbq("plan", "--model", str(tmp_path / "tiny-model"), "--variant", "fp32", "--budget", "bA_nooracle",
+             "--seeds", "1", "--episodes", "1", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert "projected from this model's rollout FLOPs" in r.stdout and "other models" not in r.stdout
+    from mbq.db import open_registry
+
+    with open_registry(tmp_path / "mbq.db", readonly=True) as reg:
+        s = reg.run_summaries()
+    other = [x for x in s if x.model != "default"][0]
+    assert needs_projection(estimate_cell([x for x in s if x.model == "default"], b, model_hash=other.model_hash))

@@ -68,7 +68,8 @@ def test_plan_and_study_show_print_the_estimate(tmp_path):
             "--budgets", str(tmp_path / "b.toml"), "--db", str(db)]
     r = runner.invoke(app, args)
     assert r.exit_code == 0, r.output
-    assert NO_ESTIMATE in " ".join(r.output.split())  # nothing was stored before this plan
+    # nothing was stored before this plan: the model's own time is projected from its FLOPs
+    assert "projected from this model's rollout FLOPs" in " ".join(r.output.split())
     r = runner.invoke(app, [*args[:6], "2", *args[7:]])  # seed 2: the registry now knows t1's speed
     assert r.exit_code == 0, r.output
     text = " ".join(r.output.split())

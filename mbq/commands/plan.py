@@ -46,13 +46,27 @@ class _RichProgress:
     """Renders plan_cells' progress: one bar over all episodes, with an ETA and the running success;
     before the first episode, an estimate of the time from the registry's measured throughput."""
 
-    def __init__(self, progress: Progress, estimate: Any = None, workers: int = 1):
+    def __init__(self, progress: Progress, estimate: Any = None, workers: int = 1, summaries: Any = (),
+                 budgets: Any = None):
         self.p = progress
         self.task = None
         self.name = ""
         self.ok = self.n = 0
         self.estimate = estimate  # an mbq.estimate.Estimate, or None
         self.workers = workers
+        self.summaries, self.budgets = list(summaries), budgets
+
+    def prepared(self, setup: Any) -> None:
+        """With the model loaded: its own stored episodes, else a projection from its FLOPs."""
+        from mbq.estimate import estimate_cell, flop_estimate, needs_projection
+
+        vh = setup.work[0].resolved.content_hash if len(setup.work) == 1 else None
+        est = estimate_cell(self.summaries, setup.budget, model_hash=setup.weight_hash, variant_hash=vh,
+                            budgets=self.budgets)
+        if needs_projection(est) and setup.n_tasks and hasattr(setup.model, "config"):
+            with self.p.console.status(f"projecting the time per episode of {setup.model_name} ..."):
+                est = flop_estimate(setup.model, setup.budget)
+        self.estimate = est
 
     def start(self, total: int) -> None:
         if self.task is None:
@@ -150,7 +164,8 @@ def plan(
     with open_registry(db) as reg:
         from mbq.estimate import estimate_cell
 
-        estimate = estimate_cell(reg.run_summaries(), b, budgets=_user_budgets(budgets_file))
+        summaries = reg.run_summaries()
+        estimate = estimate_cell(summaries, b, budgets=_user_budgets(budgets_file))
         columns = (
             TextColumn("{task.description}"),
             BarColumn(),
@@ -162,7 +177,8 @@ def plan(
         with Progress(*columns, console=console, transient=False) as progress:
             outcome = plan_cells(
                 reg, model_ref=model, variants=variant, budget=b, seeds=seed_ids, n_episodes=episodes,
-                goal_set=goals, progress=_RichProgress(progress, estimate, workers), noise_reps=noise_reps,
+                goal_set=goals, progress=_RichProgress(progress, estimate, workers, summaries, _user_budgets(budgets_file)),
+                noise_reps=noise_reps,
                 executor=executor, device=device, max_memory=limit,
             )
         for note in outcome.notes:
