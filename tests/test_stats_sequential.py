@@ -139,3 +139,33 @@ def test_spending_reaches_alpha_and_obf_spends_little_early():
     assert sq.tail_spending(t, ALPHA, sq.POCOCK)[-1] == pytest.approx(ALPHA / 2)
     # the O'Brien-Fleming type matches its closed form
     assert obf[1] == pytest.approx(1 - sps.norm.cdf(sps.norm.ppf(1 - ALPHA / 4) / math.sqrt(0.5)))
+
+
+def test_delta_interval_is_the_range_over_both_boxes():
+    rng = np.random.default_rng(3)
+    for _ in range(200):
+        pl, ph = np.sort(rng.uniform(0, 1, 2))
+        ql, qh = np.sort(rng.uniform(0, 1, 2))
+        lo, hi = sq.delta_interval(pl, ph, ql, qh)
+        P, Q = np.meshgrid(np.linspace(pl, ph, 41), np.linspace(ql, qh, 41))
+        vals = Q * (2 * P - 1)
+        assert lo == pytest.approx(vals.min(), abs=1e-12) and hi == pytest.approx(vals.max(), abs=1e-12)
+
+
+def test_discordance_bounds_hold_at_every_look_together():
+    d = sq.SequentialDesign(LOOKS, ALPHA, q_alpha=0.05)
+    q = 0.2
+    K, _ = sq.simulate_paths(d, q, 0.0, N_SIM, np.random.default_rng(16))
+    level = 1 - d.q_alpha / len(LOOKS)
+    miss = 0
+    for ks in K:
+        miss += any(not (lo <= q <= hi) for lo, hi in (sq.q_bounds(int(k), n, level) for k, n in zip(ks, LOOKS)))
+    assert miss / N_SIM <= _bound(d.q_alpha, N_SIM)
+
+
+def test_no_discordant_pair_decides_smaller_once_the_bound_is_below_delta():
+    d = sq.SequentialDesign((15, 30, 45), ALPHA, delta=0.2, discordance=0.25)
+    res = sq.sequential_test(d, [0, 0, 0], [0, 0, 0])
+    assert res.decision == sq.SMALLER and res.stop_look == 2  # 0 of 15: q < 0.35; 0 of 30: q < 0.2
+    row = res.rows[-1]
+    assert row.q_high < 0.2 and (row.delta_low, row.delta_high) == pytest.approx((-row.q_high, row.q_high))

@@ -88,9 +88,7 @@ def sequential_state(records: Sequence[EpisodeRecord], plans: Sequence[Any]) -> 
             yb = [got[(hb, p.budget, s, ep)] for s, ep in keys]
             a_cum.append(sum(x and not y for x, y in zip(ya, yb)))
             b_cum.append(sum(y and not x for x, y in zip(ya, yb)))
-        res = sequential_test(_design_of(p), a_cum, b_cum)
-        if res.stopped:
-            res = sequential_test(_design_of(p), a_cum[: res.stop_look], b_cum[: res.stop_look])
+        res = sequential_test(_design_of(p), a_cum, b_cum)  # its rows end at the look that decided
         need = p.episodes_at(res.stop_look if res.stopped else len(a_cum) + 1)
         out.append(ComparisonState(p, res, need))
     return out
