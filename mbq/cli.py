@@ -6,6 +6,7 @@ and owns the single place where mbq errors become one line on stderr and exit co
 
 from __future__ import annotations
 
+import os
 import signal
 import sys
 import threading
@@ -20,7 +21,7 @@ except ImportError:  # pragma: no cover
 
 from mbq import __version__, interrupt
 from mbq.entry import INTERRUPTED
-from mbq.errors import Interrupted, MbqError
+from mbq.errors import Interrupted, MbqError, NoMatch
 
 
 class MbqGroup(TyperGroup):
@@ -35,8 +36,13 @@ class MbqGroup(TyperGroup):
             rv = super().main(
                 args=args, prog_name=prog_name, complete_var=complete_var, standalone_mode=False, **extra
             )
+        except NoMatch as e:
+            typer.echo(str(e), err=True)
+            sys.exit(0)
         except MbqError as e:
             _fail(str(e))
+        except BrokenPipeError:
+            _closed_pipe()
         except typer.Exit as e:
             sys.exit(e.exit_code)
         except (typer.Abort, KeyboardInterrupt):
@@ -70,7 +76,11 @@ class MbqGroup(TyperGroup):
 
     def invoke(self, ctx):
         try:
-            return super().invoke(ctx)
+            rv = super().invoke(ctx)
+            sys.stdout.flush()  # a reader that went away shows here, not in the interpreter's final flush
+            return rv
+        except BrokenPipeError:  # before click's own handling, which exits 1
+            _closed_pipe()
         except KeyboardInterrupt:
             # typer would turn a KeyboardInterrupt raised inside a command (say during its imports or
             # the model load, before the planner's own handling) into exit code 130 with no message;
@@ -116,6 +126,30 @@ def _help_conventions() -> None:
 
 
 _help_conventions()
+
+
+def _quiet_broken_pipe() -> None:
+    """typer's help and error panels print through their own rich consoles, whose closed-pipe handling
+    exits 1; mbq's consoles (mbq.commands.common) and these exit 0 quietly, as `git log | head` does."""
+    from rich.console import Console
+
+    from mbq.commands.common import _Console
+
+    Console.on_broken_pipe = _Console.on_broken_pipe
+
+
+_quiet_broken_pipe()
+
+
+def _closed_pipe() -> None:
+    """The reader of stdout went away (`mbq runs list | head -1`): not an error, as with `git log | head`.
+    Whatever is still buffered goes to /dev/null, so the interpreter's final flush cannot fail either."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+    except (OSError, ValueError):
+        pass
+    sys.exit(0)
 
 
 def _fail(message: str) -> None:

@@ -30,6 +30,11 @@ class UnknownNameError(MbqError):
         super().__init__(msg)
 
 
+class NoMatch(MbqError):
+    """Names that exist matched no stored result: not a mistake. The CLI prints the message (it starts
+    "no runs match") and exits 0, where an unknown name (UnknownNameError) is an error."""
+
+
 class InputError(MbqError):
     """User-supplied data (a file, a state, a number) is malformed or out of range."""
 

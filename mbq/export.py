@@ -104,7 +104,7 @@ def _records(reg: Registry, *, budget=None, variant=None, goal_set=None, model=N
             "mpc_iters": ep.mpc_iters, "env_steps": ep.env_steps, "forward_passes": ep.forward_passes,
             "wall_time_s_batch_share": ep.wall_time_s, "episode_attempt": ep.attempt, "stored_at": ep.created_at,
             "actions": NOT_RECORDED if acts is None else json.dumps(acts.tolist()),
-            "task": ep.task or gs.env,
+            "task": ep.task or d.env,
             "start_state": json.dumps(list(goal.start_state) if goal.start_state else [goal.start_x, goal.start_y]),
             "goal_state": json.dumps(list(goal.goal_state) if goal.goal_state else [goal.goal_x, goal.goal_y]),
             "final_state": ep.final_state_json or (None if ep.final_x is None else json.dumps([ep.final_x, ep.final_y])),

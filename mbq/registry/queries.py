@@ -159,7 +159,7 @@ class Queries(Store):
                 variant_hash=var.content_hash, budget=bud.name, budget_hash=bud.content_hash,
                 budget_settings=json.loads(bud.fields_json or "{}"), goal_set=gs.name,
                 goal=GoalInfo.of(goal, json.loads(gs.layout_json or "{}")), episode=EpisodeInfo.of(ep),
-                signals=signals.get(ep.id, {}),
+                signals=signals.get(ep.id, {}), env=gs.env,
             )
             for ep, run, var, bud, mod, gs, goal in rows
         ]

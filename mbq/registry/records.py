@@ -233,3 +233,4 @@ class EpisodeDetail:
     goal: GoalInfo
     episode: EpisodeInfo
     signals: dict[str, float]
+    env: str = "wall"  # the goal set's world (for episodes stored before they recorded their task)
