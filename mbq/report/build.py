@@ -16,6 +16,7 @@ from mbq import __version__
 from mbq.errors import ConfigError, MbqError, UnknownNameError
 from mbq.records import budget_rules
 from mbq.report import figures as F
+from mbq.report import planners as PL
 from mbq.report import tables as T
 from mbq.report.data import Missing, ReportData, ReportInputs
 from mbq.report.render import Table, latex_escape, latex_text, markdown_escape
@@ -169,8 +170,18 @@ PIECES: tuple[Piece, ...] = (
                 "plan runs with `mbq plan` (signals are recorded per episode)")),
 )
 
+# The planner axis (mbq.report.planners): only where the records hold two planners or more.
+PIECES += (
+    Piece("planners", "table", "Planners", "Planners.", PL.planner_table),
+    Piece("planner-interaction-table", "table", "Planners", "Planner interaction.", PL.interaction_table),
+    Piece("planner-interaction", "figure", "Planners",
+          "Left: each variant's success drop against the baseline under each planner, with the paired Tango "
+          "interval; right: the interaction, the difference of a variant's drops under two planners on the "
+          "start-goal pairs all four cells share, with its percentile bootstrap interval over those pairs.",
+          PL.interaction_figure),
+)
 PIECE_KEYS = tuple(p.key for p in PIECES)
-SECTION_ORDER = ("Against the baseline", "Outcomes", "Bit widths", "Bit allocation", "Paired effects", "Noise", "Size fairness",
+SECTION_ORDER = ("Against the baseline", "Outcomes", "Bit widths", "Bit allocation", "Paired effects", "Planners", "Noise", "Size fairness",
                  "Strict replication", "Difficulty", "Mechanism")
 
 
@@ -264,6 +275,8 @@ def build_report(
         try:
             obj = p.make(data)
         except Missing as e:
+            if not only and isinstance(e, PL.NotApplicable):
+                continue  # a piece of an axis the records do not have: left out, not listed as missing
             res.skipped.append((p.key, e.note))
             continue
         if p.kind == "figure":
@@ -371,8 +384,9 @@ def _dup_rule() -> str:
 def _sections(built: dict[str, Any], skipped: list[tuple[str, str]]):
     skipped_d = dict(skipped)
     for sec in SECTION_ORDER:
-        ps = [p for p in PIECES if p.section == sec]
-        yield sec, [(p, built.get(p.key), skipped_d.get(p.key)) for p in ps]
+        ps = [p for p in PIECES if p.section == sec and (p.key in built or p.key in skipped_d)]
+        if ps:
+            yield sec, [(p, built.get(p.key), skipped_d.get(p.key)) for p in ps]
 
 
 def _latex_document(title: str, built: dict[str, Any], skipped, prov, data: ReportData) -> str:

@@ -4,6 +4,6 @@
 """
 
 TABLES = ("baseline-effects", "core-outcomes", "frontier-table", "paired-effects", "episodes-needed", "noise-split", "size-fairness",
-          "matchups", "difficulty-bins")
+          "matchups", "difficulty-bins", "planners", "planner-interaction-table")
 FIGURES = ("baseline-forest", "frontier", "bit-ladder", "budget-sensitivity", "allocation-map", "retention", "forest", "difficulty",
-           "mechanistic")
+           "mechanistic", "planner-interaction")
