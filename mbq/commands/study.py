@@ -84,7 +84,14 @@ def study_show(study: StudyArg, out: OutOpt = None, db: DbOption = DEFAULT_DB) -
     from mbq.study.runner import study_status
 
     spec, rs, reg = _resolve(study, db, write=False)
+    declared = rs  # the design table is of the study file's own cells
     try:
+        if spec.sequential and reg is not None:  # the cells ask for what the comparisons' next looks need
+            from mbq.study.runner import _own_episode_records
+            from mbq.study.sequential import sequential_plans, sequential_state, sequential_targets, with_targets
+
+            rs = with_targets(rs, sequential_targets(rs, sequential_state(_own_episode_records(reg, rs),
+                                                                          sequential_plans(rs))))
         status = study_status(reg, rs, _out(out, spec.name))
         summaries = reg.run_summaries() if reg is not None else []
     finally:
@@ -96,7 +103,8 @@ def study_show(study: StudyArg, out: OutOpt = None, db: DbOption = DEFAULT_DB) -
         s = b.settings()
         console.print(f"budget {name}: goal_H {s['goal_H']}, opt_steps {s['opt_steps']}, max_iter {s['max_iter']}, "
                       f"samples {s['samples']}, topk {s['topk']}, success_at {s['success_at']}, oracle_stop {s['oracle_stop']}")
-    t = Table(title=f"{len(rs.cells)} cells", caption="episodes: stored / asked for")
+    t = Table(title=f"{len(rs.cells)} cells", caption="episodes: stored / asked for"
+              + (" (sequential: what the comparisons' current looks need)" if spec.sequential else ""))
     for c in ("stage", "variant", "budget", "seed", "episodes", "status"):
         t.add_column(c, justify="right" if c in ("seed", "episodes") else "left", overflow="fold")
     for c in rs.cells:
@@ -117,7 +125,7 @@ def study_show(study: StudyArg, out: OutOpt = None, db: DbOption = DEFAULT_DB) -
     for line in _estimate_lines(rs, status, summaries):
         console.print(line)
     if spec.comparisons:
-        console.print(_design_table(rs, summaries))
+        console.print(_design_table(declared, summaries))
     if status.complete(rs):
         console.print(f"complete: the report in {_out(out, spec.name)} is up to date")
     elif status.cells_done(rs) == len(rs.cells):
