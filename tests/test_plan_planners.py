@@ -24,7 +24,7 @@ def test_cem_budgets_keep_their_settings_and_the_planner_key_enters_the_hash():
     kw = dict(goal_H=9, opt_steps=2, max_iter=2, success_at="iteration_end", oracle_stop="batch")
     mppi = Budget("m", **kw, planner="mppi")
     assert mppi.content_hash != b.content_hash and mppi.settings()["planner"] == "mppi"
-    assert Budget("m", **kw, planner="mppi", temperature=0.25).content_hash != mppi.content_hash
+    assert Budget("m", **kw, planner="mppi", mppi_temperature=0.25).content_hash != mppi.content_hash
     gd = Budget("g", **kw, planner="gd")
     assert gd.content_hash not in {b.content_hash, mppi.content_hash}
     assert Budget("g", **kw, planner="gd", lr=0.5).content_hash != gd.content_hash
@@ -235,11 +235,11 @@ def test_gd_oracle_every_eval_every_steps_and_batch_stop():
 # ---- MPPI ---------------------------------------------------------------------------------------
 
 def test_mppi_update_weights_the_elites_exponentially_with_momentum():
-    b = Budget("m", goal_H=1, opt_steps=1, max_iter=1, planner="mppi", samples=4, topk=3, temperature=0.5,
+    b = Budget("m", goal_H=1, opt_steps=1, max_iter=1, planner="mppi", samples=4, topk=3, mppi_temperature=0.5,
                momentum=0.25, min_std=0.01, max_std=5.0)
     elites = torch.tensor([[[[1.0]], [[3.0]], [[-2.0]]]])  # (E=1, K=3, H=1, A=1)
     cost = torch.tensor([[0.1, 0.6, 1.1]])
-    w = np.exp(-(np.array([0.1, 0.6, 1.1]) - 0.1) / 0.5)
+    w = np.exp(-0.5 * (np.array([0.1, 0.6, 1.1]) - 0.1))
     w /= w.sum()
     wm = float(w @ np.array([1.0, 3.0, -2.0]))
     sd = float(np.sqrt(w @ (np.array([1.0, 3.0, -2.0]) - wm) ** 2))
@@ -254,7 +254,7 @@ def test_mppi_reaches_toy_goals_and_draws_only_from_episode_generators():
     model = PointMassModel()
     p0 = torch.tensor([[2.0, 3.0], [7.0, 1.0]])
     z0, zg = _pm_latents(model, p0, p0 + torch.tensor([[1.5, -1.0], [-2.0, 2.0]]))
-    b = Budget("m", goal_H=2, opt_steps=6, max_iter=1, planner="mppi", samples=64, topk=8, temperature=0.001)
+    b = Budget("m", goal_H=2, opt_steps=6, max_iter=1, planner="mppi", samples=64, topk=8, mppi_temperature=1000.0)
     torch.manual_seed(0)
     r1 = mppi_plan(model, z0, zg, [torch.Generator().manual_seed(i) for i in range(2)], b, action_dim=10)
     torch.manual_seed(1)  # the global generator plays no part

@@ -22,7 +22,7 @@ study budget (`pusht_study`), under the original's rules only. Users add budgets
 The gradient planner (`planner = "gd"`, mbq.plan.gd) reads `lr` (default 1.0), `action_noise` (0.003),
 `sample_type` ("randn" or "zero") and `eval_every` (10); it plans one action sequence per episode, so
 `samples`, `topk` and `var_scale` must stay at their defaults. MPPI (`planner = "mppi"`, mbq.plan.mppi)
-reads `samples`, `topk` (its elites), `var_scale`, `temperature` (0.5), `momentum` (0.1), `min_std`
+reads `samples`, `topk` (its elites), `var_scale`, `mppi_temperature` (0.5), `momentum` (0.1), `min_std`
 (0.05) and `max_std` (2.0). A setting of another planner than the budget's must stay at its default
 (`ConfigError` otherwise), so one budget never carries settings it does not use.
 
@@ -63,7 +63,7 @@ from mbq.records import legacy_budget_settings as legacy_settings  # noqa: F401
 
 _NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.\-]{0,63}$")
 _INT_FIELDS = ("goal_H", "opt_steps", "max_iter", "samples", "topk", "frameskip", "eval_every")
-_FLOAT_FIELDS = ("var_scale", "alpha", "lr", "action_noise", "temperature", "momentum", "min_std", "max_std")
+_FLOAT_FIELDS = ("var_scale", "alpha", "lr", "action_noise", "mppi_temperature", "momentum", "min_std", "max_std")
 # Upper bounds catch typos (a horizon of 9000) before they turn into hours of planning.
 _LIMITS = {"goal_H": 1000, "opt_steps": 10_000, "max_iter": 10_000, "samples": 1_000_000, "topk": 1_000_000, "frameskip": 100, "eval_every": 10_000}
 _HASH_VERSION = 2
@@ -74,15 +74,15 @@ SAMPLE_TYPES = ("randn", "zero")
 # Settings added after hash version 2, with the default under which they are left out of the hash
 # (and out of `settings()`): every budget made before planners existed keeps its hash and its
 # stored settings. The defaults are the originals': DINO-WM's GD (conf/planner/mpc_gd.yaml:
-# lr 1, action_noise 0.003, sample_type randn, eval_every 10) and TD-MPC2's MPPI (temperature 0.5,
-# min_std 0.05, max_std 2) with TD-MPC's momentum 0.1.
+# lr 1, action_noise 0.003, sample_type randn, eval_every 10) and TD-MPC2's MPPI (its temperature 0.5
+# as mppi_temperature, min_std 0.05, max_std 2) with TD-MPC's momentum 0.1.
 _PLANNER_DEFAULTS: dict[str, Any] = {
     "planner": "cem",
     "lr": 1.0,
     "action_noise": 0.003,
     "sample_type": "randn",
     "eval_every": 10,
-    "temperature": 0.5,
+    "mppi_temperature": 0.5,
     "momentum": 0.1,
     "min_std": 0.05,
     "max_std": 2.0,
@@ -93,10 +93,10 @@ _ADDED_LATER: dict[str, Any] = dict(_PLANNER_DEFAULTS)
 PLANNER_SETTINGS: dict[str, tuple[str, ...]] = {
     "cem": ("samples", "topk", "var_scale"),
     "gd": ("lr", "action_noise", "sample_type", "eval_every"),
-    "mppi": ("samples", "topk", "var_scale", "temperature", "momentum", "min_std", "max_std"),
+    "mppi": ("samples", "topk", "var_scale", "mppi_temperature", "momentum", "min_std", "max_std"),
 }
 _SPECIFIC = ("samples", "topk", "var_scale", "lr", "action_noise", "sample_type", "eval_every",
-             "temperature", "momentum", "min_std", "max_std")
+             "mppi_temperature", "momentum", "min_std", "max_std")
 
 
 @dataclass(frozen=True)
@@ -122,8 +122,9 @@ class Budget:
         lr, action_noise, sample_type, eval_every: the gradient planner's step size, the std of the
             Gaussian noise added to the actions after each step, its initial actions ("randn": N(0, 1);
             "zero": the normalised zero env action) and how often (in steps) it consults the oracle.
-        temperature, momentum, min_std, max_std: MPPI's weighting of the elites (TD-MPC2's: weights
-            exp(-temperature * (cost - best cost)), so larger is greedier; 0 weighs them equally), the
+        mppi_temperature, momentum, min_std, max_std: MPPI's weighting of the elites (TD-MPC2's
+            `temperature`: weights exp(-mppi_temperature * (cost - best cost)), so larger is greedier; 0
+            weighs them equally), the
             share of the previous mean kept at each step, and the bounds of its std.
     """
 
@@ -143,7 +144,7 @@ class Budget:
     action_noise: float = 0.003
     sample_type: str = "randn"
     eval_every: int = 10
-    temperature: float = 0.5
+    mppi_temperature: float = 0.5
     momentum: float = 0.1
     min_std: float = 0.05
     max_std: float = 2.0
@@ -194,8 +195,8 @@ class Budget:
             raise ConfigError(f"{where}: lr must be > 0 (got {self.lr})")
         if self.action_noise < 0:
             raise ConfigError(f"{where}: action_noise must be >= 0 (got {self.action_noise})")
-        if self.temperature < 0:
-            raise ConfigError(f"{where}: temperature must be >= 0 (got {self.temperature})")
+        if self.mppi_temperature < 0:
+            raise ConfigError(f"{where}: mppi_temperature must be >= 0 (got {self.mppi_temperature})")
         if not 0 <= self.momentum < 1:
             raise ConfigError(f"{where}: momentum must be in [0, 1) (got {self.momentum})")
         if not 0 < self.min_std <= self.max_std:
@@ -319,16 +320,21 @@ BUILTIN_BUDGETS.update(
 # - `gd_dinowm`: DINO-WM's conf/planner/mpc_gd.yaml on the Wall defaults' horizon (goal_H 5, lr 1,
 #   action_noise 0.003, randn initial actions, 1000 gradient steps, the oracle every 10), max_iter 10 as
 #   `dinowm`;
-# - `gd_bA`: the gradient planner at about bA's cost per episode (bA's horizon and MPC iterations);
-# - `mppi_bA`: MPPI at exactly bA's cost (bA's horizon, samples, elites, steps and iterations).
+# - `gd_bA`: the gradient planner at about bA's cost per episode: bA's horizon and MPC iterations, 60
+#   gradient steps (measured: 0.9x bA's seconds per episode on 10 episodes of the default model; 30 steps
+#   took 0.58x), DINO-WM's lr, noise and oracle interval;
+# - `mppi_bA`: MPPI at exactly bA's model cost (bA's horizon, samples, elites, steps and iterations), with
+#   mppi_temperature 20: TD-MPC2's 0.5 multiplies its values, whose scale is not mbq's objective's (at 0.5
+#   the elites' weights are nearly equal); 20 was chosen on seed-99 goals (8/12 against 5/12 at 0.5, bA
+#   7/12), never on a study's evaluation seeds.
 PLANNER_BUDGETS: dict[str, Budget] = {
     b.name: b
     for b in (
         Budget("gd_dinowm", goal_H=5, opt_steps=1000, max_iter=10, planner="gd", eval_every=10,
                success_at="iteration_end", oracle_stop="batch"),
-        Budget("gd_bA", goal_H=9, opt_steps=30, max_iter=2, planner="gd", eval_every=10,
+        Budget("gd_bA", goal_H=9, opt_steps=60, max_iter=2, planner="gd", eval_every=10,
                success_at="iteration_end", oracle_stop="batch"),
-        Budget("mppi_bA", goal_H=9, opt_steps=2, max_iter=2, planner="mppi",
+        Budget("mppi_bA", goal_H=9, opt_steps=2, max_iter=2, planner="mppi", mppi_temperature=20.0,
                success_at="iteration_end", oracle_stop="batch"),
     )
 }

@@ -5,8 +5,9 @@ The form TD-MPC2 uses (and stable-worldmodel's port of it), with TD-MPC's moment
 - each of `opt_steps` steps draws `samples` candidates per episode (candidate 0 the mean itself, the
   others mean + std * N(0, 1), from the episode's own generator, as CEM's), scores them with the same
   last-frame objective as CEM, and keeps the `topk` cheapest as elites;
-- the elites are weighted exponentially, w ∝ exp(-(cost - best elite cost) / temperature) (TD-MPC2's
-  exp(temperature' * (value - max value)) with value = -cost and temperature' = 1 / temperature);
+- the elites are weighted exponentially as TD-MPC2 weights them, exp(temperature * (value - max value))
+  with value = -cost: w ∝ exp(-mppi_temperature * (cost - best elite cost)). The budget key is TD-MPC2's
+  `temperature` (a multiplier, i.e. an inverse temperature: larger = greedier; 0 = CEM's equal weights);
 - the new mean is the weighted mean of the elites blended with the old one,
   mean <- momentum * mean + (1 - momentum) * weighted mean; the new std is the weighted std of the
   elites about the weighted mean, clamped to [min_std, max_std];
@@ -37,7 +38,7 @@ def mppi_update(
     Returns (new mean (E, H, A), new std (E, H, A)).
     """
     c = elite_cost.to(elites.dtype)
-    w = torch.exp(-(c - c.min(dim=1, keepdim=True).values) / budget.temperature)
+    w = torch.exp(-budget.mppi_temperature * (c - c.min(dim=1, keepdim=True).values))
     w = (w / w.sum(dim=1, keepdim=True))[:, :, None, None]  # (E, K, 1, 1)
     wmean = (w * elites).sum(dim=1)
     std = ((w * (elites - wmean.unsqueeze(1)).square()).sum(dim=1)).sqrt()
