@@ -261,3 +261,19 @@ def test_a_model_without_stored_episodes_gets_a_projected_estimate_before_planni
         s = reg.run_summaries()
     other = [x for x in s if x.model != "default"][0]
     assert needs_projection(estimate_cell([x for x in s if x.model == "default"], b, model_hash=other.model_hash))
+
+
+def test_stats_says_when_the_compared_episodes_come_from_several_kinds_of_device(tmp_path):
+    from mbq.db import open_registry
+
+    r = _mbq("plan", "--variant", "fp32", "--variant", "uniform_int4", "--budget", "bA_nooracle", "--seeds", "1",
+             "--episodes", "2", "--device", "cpu", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    one = _mbq("stats", "paired", "fp32", "uniform_int4", cwd=tmp_path)
+    assert one.returncode == 0 and "more than one kind of device" not in one.stdout
+    with open_registry(tmp_path / "mbq.db") as reg:  # as if uniform_int4's run had been planned on a GPU too
+        run = [s for s in reg.run_summaries() if s.variant == "uniform_int4"][0].run
+        reg.record_run_machine(run.id, {**run.machines[0], "device": "cuda:0 GPU", "device_kind": "cuda"})
+    two = _mbq("stats", "paired", "fp32", "uniform_int4", cwd=tmp_path)
+    text = " ".join(two.stdout.split())
+    assert two.returncode == 0 and "more than one kind of device" in text and "uniform_int4/bA_nooracle: cpu, cuda" in text

@@ -60,6 +60,7 @@ class _Data:
     runs: list | None
     index: Any  # mbq.stats.VariantIndex
     budgets: list[str]
+    devices: dict | None = None  # (variant hash, budget) -> the kinds of device its runs were planned on
 
 
 def _one_of(kind: str, option: str, found: set[str], wanted: str | None) -> None:
@@ -84,8 +85,14 @@ def _load(
         present = list(reg.sources())
         src = pick_source(present, source)
         filters: dict[str, Any] = {"source": src}
+        devices: dict = {}
         if src == "mbq":
+            from mbq.device import device_kind
+
             done = [r for r in reg.run_summaries() if r.n_done > 0]
+            for r in done:
+                devices.setdefault((r.variant_hash, r.budget), set()).update(
+                    device_kind(m) for m in r.run.machines)
             _one_of("model", "--model", {r.model for r in done}, model)
             _one_of("goal set", "--goals", {r.goal_set for r in done}, goals)
             filters.update(model=model, goal_set=goals)
@@ -107,7 +114,7 @@ def _load(
                 raise no_results("budget", budget, src, budgets, f"mbq plan --variant fp32 --budget {budget}")
             raise UnknownNameError("budget", budget, ["all", *budgets], hint=f"budgets with results in {src}")
         budgets = [budget]
-    return _Data(src, eps, rr, index, budgets)
+    return _Data(src, eps, rr, index, budgets, devices)
 
 
 def _variant(d: _Data, name: str):
@@ -260,6 +267,24 @@ def paired(
     _power_notes(comp.results, powers)
     _unpaired_notes(comp.results)
     _rules_note(d.episodes, [r.budget for r in comp.per_budget])
+    _device_note(d, [a, b])
+
+
+def _device_note(d: _Data, variants) -> None:
+    """Say so when the compared episodes were planned on more than one kind of device (CPU and GPU
+    answers differ by summation order, so such a pair is not the same computation twice)."""
+    kinds = {}
+    for v in variants:
+        for b in d.budgets:
+            got = (d.devices or {}).get((v.content_hash, b), set())
+            if got:
+                kinds[f"{v.name}/{b}"] = got
+    every = set().union(*kinds.values()) if kinds else set()
+    if len(every) > 1:
+        console.print(escape("note: these episodes were planned on more than one kind of device ("
+                             + "; ".join(f"{k}: {', '.join(sorted(x))}" for k, x in sorted(kinds.items()))
+                             + "); a CPU's and a GPU's outcomes differ by summation order, so pairs across "
+                               "devices mix two computations: plan both variants on one device to compare them"))
 
 
 def _rules_note(episodes, budgets) -> None:
