@@ -1,4 +1,4 @@
-"""The README's "Measured figures" table is generated from one stored `mbq bench --json` record
+"""The "Measured figures" table of docs/measurements.md is generated from one stored `mbq bench --json` record
 (mbq.bench.figures) and kept in step with it."""
 
 from __future__ import annotations
@@ -22,10 +22,10 @@ def _record() -> dict:
 
 
 def test_the_readme_figures_are_the_stored_bench_record():
-    readme = (ROOT / "README.md").read_text()
+    readme = (ROOT / "docs" / "measurements.md").read_text()
     block = readme.split(figures.START, 1)[1].split(figures.END, 1)[0].strip()
     assert block == figures.figures_markdown(_record()), (
-        "README figures are stale: run `python -m mbq.bench.figures README.md benchmarks/results/bench-cpu.json`")
+        "docs/measurements.md figures are stale: run `python -m mbq.bench.figures docs/measurements.md benchmarks/results/bench-cpu.json`")
 
 
 def test_every_target_and_the_machine_are_in_the_table():

@@ -1,9 +1,9 @@
-"""The README's "Measured figures" table, generated from one `mbq bench --json` record.
+"""The "Measured figures" table of docs/measurements.md, generated from one `mbq bench --json` record.
 
-    python -m mbq.bench.figures README.md benchmarks/results/bench-cpu.json
+    python -m mbq.bench.figures docs/measurements.md benchmarks/results/bench-cpu.json
 
-rewrites the lines between ``<!-- figures:start -->`` and ``<!-- figures:end -->`` in README.md with
-`figures_markdown(record)`; tests/test_bench_figures.py keeps the README in step with the stored
+rewrites the lines between ``<!-- figures:start -->`` and ``<!-- figures:end -->`` in that page with
+`figures_markdown(record)`; tests/test_bench_figures.py keeps the page in step with the stored
 record, so every number in that table is one `mbq bench` run's, on the machine the table names.
 Pure: a record (the dict of `BenchReport.to_dict()`) in, Markdown out.
 """
@@ -111,9 +111,9 @@ def figures_markdown(rec: dict[str, Any]) -> str:
 
 
 def rewrite(readme: str, rec: dict[str, Any]) -> str:
-    """README text with the figures block replaced; InputError when the markers are missing."""
+    """The page's text with the figures block replaced; InputError when the markers are missing."""
     if START not in readme or END not in readme:
-        raise InputError(f"the README has no {START} ... {END} block to fill")
+        raise InputError(f"the page has no {START} ... {END} block to fill")
     head, rest = readme.split(START, 1)
     _, tail = rest.split(END, 1)
     return f"{head}{START}\n{figures_markdown(rec)}\n{END}{tail}"
@@ -122,7 +122,7 @@ def rewrite(readme: str, rec: dict[str, Any]) -> str:
 def main(argv: list[str] | None = None) -> int:
     args = sys.argv[1:] if argv is None else argv
     if len(args) != 2:
-        print("usage: python -m mbq.bench.figures README.md RECORD.json", file=sys.stderr)
+        print("usage: python -m mbq.bench.figures docs/measurements.md RECORD.json", file=sys.stderr)
         return 1
     readme, record = Path(args[0]), Path(args[1])
     try:

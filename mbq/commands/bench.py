@@ -168,7 +168,7 @@ def bench(
 ) -> None:
     """Measure planner throughput, batching, the rollout FLOP rate (eager and, outside --quick, compiled) with where one thread's rollout time goes (GEMMs, attention, LayerNorm, other ops, between ops), and per variant load time, planning
     time, peak memory and disk size; then seconds per bA episode of the DINO-WM shape per kernel path,
-    and the three performance targets with the machine's description (the README's "Measured
+    and the three performance targets with the machine's description (docs/measurements.md's "Measured
     figures" table lists them). --model dinowm measures only the DINO-WM episode."""
     import torch
 
