@@ -10,7 +10,7 @@ where known model and variant), how many seconds one episode takes, from the clo
 3. at the same budget (any model);
 4. a rough estimate when nothing was planned at this budget: the seconds per episode of another
    budget, scaled by the planner work per episode of the two budgets (max_iter x opt_steps x samples x
-   goal_H predictor steps, all MPC iterations run: an upper bound where the oracle stops early).
+   goal_H predictor steps, 3 forward-pass units per gradient step in place of samples, all MPC iterations run: an upper bound where the oracle stops early).
    Only budgets whose settings are known (built-in names, or those passed in) can be scaled from.
 
 None when the registry has planned nothing usable. `mbq plan` then (and whenever the figure comes
@@ -42,9 +42,16 @@ class Estimate:
         return f"rough estimate: {what}" if self.rough else what
 
 
+def rollouts_per_step(budget: Any) -> int:
+    """Sequences one episode pushes through the predictor per optimisation step, in forward-pass units:
+    `samples` for CEM and MPPI; for the gradient planner one sequence, whose backward pass costs about
+    two forward passes more (3)."""
+    return 3 if getattr(budget, "planner", "cem") == "gd" else int(budget.samples)
+
+
 def planner_work(budget: Any) -> int:
     """Predictor steps one episode may take under `budget` (all MPC iterations run)."""
-    return int(budget.max_iter) * int(budget.opt_steps) * int(budget.samples) * int(budget.goal_H)
+    return int(budget.max_iter) * int(budget.opt_steps) * rollouts_per_step(budget) * int(budget.goal_H)
 
 
 def _mean(rows: list[Any]) -> tuple[float, int] | None:
@@ -158,7 +165,7 @@ def flop_estimate(model: Any, budget: Any, *, rows: int = 32, repeat: int = 2) -
         step_s = timed(lambda: model.rollout(z0, acts))
         enc_s = timed(lambda: model.encode(img, prop))
     cem = int(budget.opt_steps) * int(budget.max_iter)
-    ep_flops = cem * rollout_flops(cfg, int(budget.samples), int(budget.goal_H))
+    ep_flops = cem * rollout_flops(cfg, rollouts_per_step(budget), int(budget.goal_H))
     s_ep = step_s * ep_flops / rollout_flops(cfg, rows, 1) + enc_s * (int(budget.max_iter) + 1)
     return Estimate(s_ep, 0, f"projected from this model's rollout FLOPs ({ep_flops / 1e12:.3g} TFLOP per episode "
                              f"at every MPC iteration) and one measured model step on {dev}; none of its "
