@@ -120,3 +120,27 @@ def test_provenance(reg):
     assert p["goal_sets"][0]["seeds"] == [1, 2] and p["goal_sets"][0]["n_goals"] == 4
     assert (p["runs"], p["runs_done"], p["episodes"]) == (4, 4, 8)
     assert p["last_episode_at"] >= p["first_episode_at"]
+
+
+def test_executed_actions_of_any_width_read_back_in_their_own_shape(tmp_path):
+    import numpy as np
+
+    from mbq.db import pack_actions, unpack_actions
+
+    two = np.arange(10, dtype=float).reshape(5, 2) / 3
+    assert pack_actions(two) == np.ascontiguousarray(two, dtype="<f8").tobytes()  # width 2: as every release stored it
+    three = np.arange(12, dtype=float).reshape(4, 3) - 5.5
+    for a in (two, three, np.zeros((0, 3))):
+        back = unpack_actions(pack_actions(a))
+        assert back.shape == a.shape and np.array_equal(back, a)
+    reg = open_registry(tmp_path / "w.db")
+    mid = reg.upsert_model("m", "a" * 64)
+    bid = reg.upsert_budget("b", {"goal_H": 2})
+    reg.add_goals("g", "wall", {"W": 32, "D": 30}, "t", [_goal(1, 0)])
+    vid = reg.upsert_variant("f" * 64, "fp32", family="full")
+    run = reg.get_or_create_run(mid, vid, bid, reg.goal_set("g").id, 1, 1)
+    reg.claim_run(run, 60)
+    reg.record_episode(run, reg.goals("g")[0].id, 0, success=True, init_dist=1.0, final_dist=0.5, actions=three)
+    (ep, _sig), = reg.episode_rows(run)
+    assert ep.executed_actions().shape == (4, 3) and np.array_equal(ep.executed_actions(), three)
+    reg.close()

@@ -32,21 +32,39 @@ def run_machines(machine_json: str | None) -> list[dict[str, Any]]:
     return [m for m in got if isinstance(m, dict)] if isinstance(got, list) else []
 
 
+_ACTIONS_MAGIC = b"MBQA"  # a blob of another width than 2 starts with it and the width (<u4)
+
+
 def pack_actions(actions: Any) -> bytes:
-    """(T, 2) raw env actions -> the bytes stored in episodes.actions (float64, exact on replay)."""
+    """(T, A) raw env actions -> the bytes stored in episodes.actions (float64, exact on replay).
+
+    A = 2 (the Wall's and PushT's width) is stored as the bare little-endian floats, as every release
+    has stored it; another width is stored behind a header (b"MBQA" and the width as <u4), so the
+    blob says its own width and a (4, 3) array reads back as (4, 3). A 1-D array is one action per row
+    of width 2, as before.
+    """
     import numpy as np
 
-    a = np.ascontiguousarray(np.asarray(actions, dtype="<f8").reshape(-1, 2))
-    return a.tobytes()
+    a = np.asarray(actions, dtype="<f8")
+    if a.ndim != 2:
+        a = a.reshape(-1, 2)
+    a = np.ascontiguousarray(a)
+    if a.shape[1] == 2:
+        return a.tobytes()
+    return _ACTIONS_MAGIC + int(a.shape[1]).to_bytes(4, "little") + a.tobytes()
 
 
 def unpack_actions(blob: bytes | None):
-    """episodes.actions -> (T, 2) float64 array; None when the episode's actions were not recorded."""
+    """episodes.actions -> (T, A) float64 array; None when the episode's actions were not recorded."""
     if blob is None:
         return None
     import numpy as np
 
-    return np.frombuffer(blob, dtype="<f8").reshape(-1, 2).copy()
+    width = 2
+    if len(blob) % 8 == 0 and len(blob) >= 8 and blob[:4] == _ACTIONS_MAGIC:
+        width = int.from_bytes(blob[4:8], "little")
+        blob = blob[8:]
+    return np.frombuffer(blob, dtype="<f8").reshape(-1, width).copy()
 
 
 @dataclass(frozen=True)
@@ -202,7 +220,7 @@ class EpisodeInfo:
         return None if self.final_x is None else (self.final_x, self.final_y)
 
     def executed_actions(self):
-        """The executed raw env actions as a (T, 2) float64 array; None when they were not recorded."""
+        """The executed raw env actions as a (T, A) float64 array; None when they were not recorded."""
         return unpack_actions(self.actions)
 
     @classmethod

@@ -142,8 +142,9 @@ class EpisodeRow(SQLModel, table=True):
     final_y: float | None = None
     attempt: int = 0
     created_at: str = Field(default_factory=utcnow)
-    # The executed raw env actions, (env_steps, 2) little-endian float64 (`pack_actions`), and the
-    # episode's CEM noise seed; NULL for episodes stored before migration 5 ("not recorded").
+    # The executed raw env actions, (env_steps, A) little-endian float64 (`pack_actions`: bare for A = 2,
+    # behind a width header otherwise), and the episode's CEM noise seed; NULL for episodes stored before
+    # migration 5 ("not recorded").
     actions: bytes | None = None
     noise_seed: int | None = Field(default=None, sa_column=sa.Column(sa.BigInteger, nullable=True))
     # The world's registered name and the whole final state as a JSON list (migration 8,
