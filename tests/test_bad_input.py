@@ -170,12 +170,6 @@ CASES = [
     ("plan-too-many", ["plan", "--budget", "tiny", "--variant", "fp32", "--seeds", "10000", "-n", "100000"],
      ["1,000,000,000 goals"]),
     ("goals-empty-name", ["goals", "--name", ""], ["--name must not be empty"]),
-    # known names without results: not 'unknown', and the command that makes them
-    ("known-variant-no-results", ["stats", "paired", "mixed_int4", "fp32"],
-     ["variant 'mixed_int4' is known but has no results", "mbq plan --variant mixed_int4 --budget tiny"]),
-    ("known-budget-no-results", ["stats", "paired", "fp32", "uniform_int4", "--budget", "bB"],
-     ["budget 'bB' is known but has no results", "(budgets with results: tiny)", "mbq plan --variant fp32 --budget bB"]),
-    ("known-budget-no-results-frontier", ["frontier", "--budget", "slow"], ["budget 'slow' is known but has no results"]),
     # output paths that cannot be written: refused before any work, nothing printed
     ("report-out-proc", ["report", "--markdown", "--out", "/proc/nope"], ["--out /proc/nope cannot be written"]),
     ("report-out-under-a-file", ["report", "--out", "/dev/null/x"], ["/dev/null is not a folder"]),
@@ -191,6 +185,29 @@ CASES = [
     ("outcomes-missing-column", ["import", "outcomes", "no_success.csv"], ["missing column success"]),
     ("outcomes-unknown-format", ["import", "outcomes", "not_outcomes.csv"], ["episode_id", "success_rate"]),
 ]
+
+
+# known names without results: not 'unknown', so not an error (exit 0: "no runs match", tests/test_filters.py
+# has the rule), and the command that makes them
+NO_MATCH_CASES = [
+    ("known-variant-no-results", ["stats", "paired", "mixed_int4", "fp32"],
+     ["variant 'mixed_int4' is known but has no results", "mbq plan --variant mixed_int4 --budget tiny"]),
+    ("known-budget-no-results", ["stats", "paired", "fp32", "uniform_int4", "--budget", "bB"],
+     ["budget 'bB' is known but has no results", "(budgets with results: tiny)", "mbq plan --variant fp32 --budget bB"]),
+    ("known-budget-no-results-frontier", ["frontier", "--budget", "slow"], ["budget 'slow' is known but has no results"]),
+]
+
+
+@pytest.mark.parametrize("argv, needles", [pytest.param(a, n, id=i) for i, a, n in NO_MATCH_CASES])
+def test_a_known_name_without_results_is_no_match_exit_0(cwd, argv, needles):
+    before = _digests(cwd)
+    r = runner.invoke(app, argv)
+    assert r.exit_code == 0, r.output
+    lines = [ln for ln in r.output.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("no runs match: "), r.output
+    for n in needles:
+        assert n in lines[0], lines[0]
+    assert _digests(cwd) == before
 
 
 def _digests(d: Path) -> dict[str, str]:

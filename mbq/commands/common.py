@@ -246,13 +246,51 @@ def load_model_ref(ref: str, db: Path | None = None, *, allow_preset: bool = Fal
     return resolve_model_ref(ref, known, allow_preset=allow_preset, hint=hint)
 
 
-def no_results(kind: str, name: str, source: str, have: list[str], plan_hint: str) -> InputError:
-    """The error for a known variant or budget that has no results yet (not a typo: says how to get them)."""
-    msg = f"{kind} {name!r} is known but has no results in {source}"
+def no_results(kind: str, name: str, source: str, have: list[str], plan_hint: str) -> Exception:
+    """NoMatch for a known variant or budget that has no results yet: not a typo, so not an error (exit 0),
+    and it says how to get them. An unknown name is an UnknownNameError instead (`check_filters`)."""
+    from mbq.errors import NoMatch
+
+    msg = f"no runs match: {kind} {name!r} is known but has no results in {source}"
     msg += f" ({kind}s with results: {', '.join(have) or 'none'})"
     if source == "mbq":
         msg += f"; plan it with `{plan_hint}`"
-    return InputError(msg)
+    return NoMatch(msg)
+
+
+def check_filters(reg: Any, *, variant: str | None = None, budget: str | None = None, goals: str | None = None,
+                  model: str | None = None) -> None:
+    """The one rule of every command that filters (export, runs list, stats, report): a name that names
+    nothing stored and nothing mbq knows is an UnknownNameError listing the valid names; a name that
+    exists (stored, shipped, or a valid variant name) passes, and matching nothing is then NoMatch."""
+    from mbq.errors import UnknownNameError
+    from mbq.records import match_name
+
+    if variant is not None:
+        try:
+            reg.find_variant(variant)
+        except UnknownNameError:
+            if not known_variant(variant):
+                raise
+    if budget is None and goals is None and model is None:
+        return
+    prov = reg.provenance(source="mbq")
+    if budget is not None:
+        stored = sorted(prov.get("budgets") or {})
+        if budget not in stored and not known_budget(budget):
+            raise UnknownNameError("budget", budget, stored, hint="budgets stored in the registry")
+    if goals is not None:
+        names = reg.goal_set_names()
+        if goals not in names:
+            raise UnknownNameError("goal set", goals, names, hint="goal sets stored in the registry")
+    if model is not None:
+        from mbq.model.checkpoint import SHIPPED_MODELS
+
+        models = prov.get("models") or []
+        if model not in SHIPPED_MODELS and not match_name(model, models, lambda m: (m["name"],),
+                                                          lambda m: m["weight_hash"]):
+            raise UnknownNameError("model", model, sorted({m["name"] for m in models}),
+                                   hint="models stored in the registry (name or weight hash)")
 
 
 def plural(n: int, word: str, many: str | None = None) -> str:

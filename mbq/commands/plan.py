@@ -261,9 +261,10 @@ def runs_list(
     """List the runs (variant x budget x seed cells) with their state and outcomes."""
     from mbq.db import open_registry
 
+    from mbq.commands.common import check_filters
+
     with open_registry(db, readonly=True) as reg:
-        if variant is not None:
-            reg.find_variant(variant)  # unknown names list the stored ones
+        check_filters(reg, variant=variant, budget=budget)  # unknown names list the valid ones
         rows = reg.run_summaries(variant=variant, budget=budget, state=state.value if state else None)
     if as_json:
         emit_json({"registry": str(db), "runs": [_run_doc(r) for r in rows]})

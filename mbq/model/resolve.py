@@ -66,5 +66,6 @@ def resolve_model_ref(
             f"preset {ref!r} has a shape but no weights, so it cannot be used here; give a checkpoint "
             f"(or 'default'), or use --list-layers / 'mbq variants show VARIANT --model {ref}' for sizes"
         )
-    valid = [*sorted(SHIPPED_MODELS), *sorted(paths), *(sorted(PRESETS) if allow_preset else [])]
+    # each name once: a registry records the shipped models under their own names too
+    valid = list(dict.fromkeys([*sorted(SHIPPED_MODELS), *sorted(paths), *(sorted(PRESETS) if allow_preset else [])]))
     raise UnknownNameError("model", ref, valid, hint)

@@ -98,8 +98,15 @@ class Store:
         self.path = Path(path)
         self.readonly = readonly
         self._check_file()
+        # a read-only command must leave the folder as it found it: SQLite's read-only connections create
+        # the -wal and -shm files of a WAL registry but never remove them
+        self._own_side_files = readonly and not any(f.exists() for f in self._side_files())
         self.engine = self._make_engine()
-        self._prepare()
+        try:
+            self._prepare()
+        except BaseException:
+            self._drop_side_files()
+            raise
 
     # -- opening ---------------------------------------------------------------------------------
 
@@ -229,6 +236,34 @@ class Store:
             except (sa_exc.DBAPIError, sqlite3.Error):
                 pass  # a busy or failing file: the next command that closes last folds it in
         self.engine.dispose()
+        self._drop_side_files()
+
+    def _side_files(self) -> tuple[Path, Path]:
+        return Path(f"{self.path}-wal"), Path(f"{self.path}-shm")
+
+    def _drop_side_files(self) -> None:
+        """Remove the -wal/-shm files this read-only registry made. A writable connection that reads and
+        closes lets SQLite delete them itself, and only if no other connection uses the file (then they
+        stay, as they must); where SQLite cannot read the file (damaged, truncated) they are empty and
+        ours, and are unlinked."""
+        if not getattr(self, "_own_side_files", False):
+            return
+        self._own_side_files = False
+        wal, shm = self._side_files()
+        if not (wal.exists() or shm.exists()):
+            return
+        if not (os.access(self.path, os.W_OK) and os.access(self.path.parent, os.W_OK)):
+            return  # a read-only folder: SQLite could not have made them here either
+        try:
+            c = sqlite3.connect(str(self.path), timeout=0.2)
+            try:
+                c.execute("SELECT COUNT(*) FROM sqlite_master").fetchone()
+            finally:
+                c.close()
+        except sqlite3.Error:
+            if not wal.exists() or wal.stat().st_size == 0:
+                for f in (wal, shm):
+                    f.unlink(missing_ok=True)
 
     def __enter__(self) -> "Registry":
         return self
