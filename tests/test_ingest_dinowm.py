@@ -49,7 +49,7 @@ def _close(a: torch.Tensor, b: torch.Tensor) -> None:
 
 
 def test_yaml_reader_agrees_with_pyyaml_on_hydra_files():
-    yaml = pytest.importorskip("yaml")  # only to cross-check; mbq does not need it
+    import yaml  # mbq reads hydra.yaml with PyYAML's safe loader, stricter (duplicates, anchors, tags refused)
     for text in (hydra_text(Tiny()), hydra_text(Tiny(num_hist=1, img_size=224))):
         assert parse_yaml(text) == yaml.safe_load(text)
     extra = "a:\n  - x: 1\n    y: [1, 2.5e-3, 'q''s']\n  - - 3\n    - null\nb: |\n  two\n  lines\nc: {k: v, n: -4}\n"

@@ -9,8 +9,8 @@ plain state dict, or a ``.safetensors``).
 
 The steps, each a public function so that tests and other tools can use them alone:
 
-1. `read_hydra(path)` reads hydra.yaml with a small YAML reader for the subset OmegaConf writes
-   (`parse_yaml`; no PyYAML needed) into `HydraSettings`.
+1. `read_hydra(path)` reads hydra.yaml with PyYAML's safe loader, strict about duplicate keys,
+   anchors and tags (`parse_yaml`), into `HydraSettings`.
 2. `read_checkpoint(path)` reads model_latest.pth with `mbq.ingest.safe_pickle` (allow-list of DINO-WM's
    classes mapped to state-collecting shims; the optimisers are dropped).
 3. `read_dinov2(path)` reads the encoder weights (safe unpickler or safetensors).
@@ -78,292 +78,65 @@ DINOV2_PATCH = 14
 
 
 # ==================================================================================================
-# 1. A YAML reader for the subset OmegaConf / Hydra write
+# 1. hydra.yaml through PyYAML's safe loader, strict
 
 
-class _Line:
-    __slots__ = ("indent", "text", "no")
+def _strict_loader():
+    """A yaml.SafeLoader that also refuses what a resolved Hydra file never holds and a silent reading
+    would get wrong: duplicate keys (PyYAML keeps the last), anchors and aliases, explicit tags."""
+    import yaml  # noqa: PLC0415
 
-    def __init__(self, indent: int, text: str, no: int):
-        self.indent, self.text, self.no = indent, text, no
+    class Strict(yaml.SafeLoader):
+        def compose_node(self, parent, index):  # noqa: ANN001
+            event = self.peek_event()
+            if isinstance(event, yaml.AliasEvent) or getattr(event, "anchor", None) is not None:
+                raise yaml.MarkedYAMLError(problem="anchors and aliases are not read", problem_mark=event.start_mark)
+            if getattr(event, "tag", None) is not None and not isinstance(event, yaml.ScalarEvent) or (
+                    isinstance(event, yaml.ScalarEvent) and event.tag is not None and event.implicit == (False, False)):
+                raise yaml.MarkedYAMLError(problem=f"explicit tag {event.tag} is not read", problem_mark=event.start_mark)
+            return super().compose_node(parent, index)
 
+        def construct_mapping(self, node, deep=False):  # noqa: ANN001
+            seen = set()
+            for key_node, _ in node.value:
+                key = self.construct_object(key_node, deep=True)
+                try:
+                    fresh = key not in seen
+                except TypeError:
+                    raise yaml.MarkedYAMLError(problem="a mapping key must be a plain value",
+                                               problem_mark=key_node.start_mark) from None
+                if not fresh:
+                    raise yaml.MarkedYAMLError(problem=f"duplicate key {key!r}", problem_mark=key_node.start_mark)
+                seen.add(key)
+            return super().construct_mapping(node, deep=deep)
 
-def _strip_comment(line: str) -> str:
-    """Drop a trailing `# comment` that is outside quotes."""
-    quote = ""
-    for i, ch in enumerate(line):
-        if quote:
-            if ch == quote:
-                quote = ""
-        elif ch in ("'", '"') and (i == 0 or line[i - 1] in " \t:[{,-"):
-            quote = ch
-        elif ch == "#" and (i == 0 or line[i - 1] in " \t"):
-            return line[:i].rstrip()
-    return line.rstrip()
-
-
-def _split_key(text: str) -> tuple[str, str] | None:
-    """'key: value' -> (key, value); 'key:' -> (key, ''); None if the text is not a mapping entry."""
-    if text[:1] in ("'", '"'):
-        q = text[0]
-        end = text.find(q, 1)
-        while end != -1 and q == "'" and text[end + 1 : end + 2] == "'":
-            end = text.find(q, end + 2)
-        if end == -1:
-            return None
-        rest = text[end + 1 :]
-        if rest == ":" or rest.startswith(": "):
-            return _scalar(text[: end + 1], 0), rest[1:].strip()
-        return None
-    if text[:1] in ("[", "{"):
-        return None
-    m = re.search(r":(\s|$)", text)
-    if not m:
-        return None
-    return text[: m.start()].strip(), text[m.end() :].strip()
-
-
-_BLOCK_HEADER = re.compile(r"(^-?\s*|:\s+)[|>][-+1-9]{0,2}$")
-_INT = re.compile(r"[-+]?(0|[1-9][0-9_]*)$")
-_FLOAT = re.compile(r"[-+]?(\.[0-9]+|[0-9][0-9_]*(\.[0-9_]*)?)([eE][-+]?[0-9]+)?$")
-
-
-def _scalar(text: str, no: int) -> Any:
-    """A plain, single- or double-quoted YAML scalar."""
-    t = text.strip()
-    if not t:
-        return None
-    if t[0] == "'":
-        if len(t) < 2 or t[-1] != "'":
-            raise ConfigError(f"line {no}: unterminated quoted string {t!r}")
-        return t[1:-1].replace("''", "'")
-    if t[0] == '"':
-        if len(t) < 2 or t[-1] != '"':
-            raise ConfigError(f"line {no}: unterminated quoted string {t!r}")
-        try:
-            return json.loads(t)
-        except json.JSONDecodeError:
-            return t[1:-1]
-    low = t.lower()
-    if low in ("null", "~"):
-        return None
-    if low == "true":
-        return True
-    if low == "false":
-        return False
-    if low in (".inf", "+.inf"):
-        return math.inf
-    if low == "-.inf":
-        return -math.inf
-    if low == ".nan":
-        return math.nan
-    if _INT.match(t):
-        return int(t.replace("_", ""))
-    if _FLOAT.match(t) and any(c.isdigit() for c in t):
-        return float(t.replace("_", ""))
-    return t
-
-
-def _flow(text: str, no: int) -> Any:
-    """A flow sequence `[a, b]` or mapping `{a: 1}`, possibly nested, of scalars."""
-    pos = 0
-
-    def skip() -> None:
-        nonlocal pos
-        while pos < len(text) and text[pos] in " \t":
-            pos += 1
-
-    def value() -> Any:
-        nonlocal pos
-        skip()
-        if pos >= len(text):
-            raise ConfigError(f"line {no}: incomplete flow collection {text!r}")
-        ch = text[pos]
-        if ch in "[{":
-            close = "]" if ch == "[" else "}"
-            pos += 1
-            items: list[Any] = []
-            pairs: dict[Any, Any] = {}
-            while True:
-                skip()
-                if pos < len(text) and text[pos] == close:
-                    pos += 1
-                    return items if ch == "[" else pairs
-                if ch == "[":
-                    items.append(value())
-                else:
-                    k = value()
-                    skip()
-                    if pos >= len(text) or text[pos] != ":":
-                        raise ConfigError(f"line {no}: expected ':' in flow mapping {text!r}")
-                    pos += 1
-                    pairs[k] = value()
-                skip()
-                if pos < len(text) and text[pos] == ",":
-                    pos += 1
-                elif pos >= len(text) or text[pos] != close:
-                    raise ConfigError(f"line {no}: malformed flow collection {text!r}")
-        if ch in "'\"":
-            end = pos + 1
-            while end < len(text):
-                if text[end] == ch:
-                    if ch == "'" and text[end + 1 : end + 2] == "'":
-                        end += 2
-                        continue
-                    if ch == '"' and text[end - 1] == "\\":
-                        end += 1
-                        continue
-                    break
-                end += 1
-            tok, pos = text[pos : end + 1], end + 1
-            return _scalar(tok, no)
-        start = pos
-        while pos < len(text) and text[pos] not in ",]}" and not (text[pos] == ":" and text[pos + 1 : pos + 2] in (" ", "")):
-            pos += 1
-        return _scalar(text[start:pos], no)
-
-    out = value()
-    skip()
-    if pos != len(text):
-        raise ConfigError(f"line {no}: unexpected text after flow collection: {text[pos:]!r}")
-    return out
-
-
-def _value(text: str, no: int) -> Any:
-    if text[:1] in ("[", "{"):
-        return _flow(text, no)
-    if text[:1] in ("&", "*", "!"):
-        raise ConfigError(f"line {no}: YAML anchors, aliases and tags are not supported ({text!r})")
-    return _scalar(text, no)
+    return Strict
 
 
 def parse_yaml(text: str, source: str = "<yaml>") -> Any:
-    """Parse the YAML subset that OmegaConf/Hydra write: block mappings and sequences, plain and quoted
-    scalars, flow collections, `|`/`>` block scalars and comments.
+    """hydra.yaml text -> nested dicts/lists of str, int, float, bool and None (PyYAML's safe loader).
 
-    Returns nested dicts/lists of str, int, float, bool and None. Anything outside the subset (anchors,
-    tags, multi-document streams, tabs for indentation) raises ConfigError with the line number.
+    One document only; duplicate keys, anchors, aliases and explicit tags are refused. Every error is
+    a ConfigError naming the line.
     """
-    raw = text.splitlines()
-    lines: list[_Line] = []
-    block_lines: dict[int, list[str]] = {}  # index into `lines` -> raw lines of a block scalar
-    i = 0
-    while i < len(raw):
-        line = raw[i]
-        no = i + 1
-        i += 1
-        if line.strip() in ("---", "...") and not lines:
-            continue
-        if line.strip() == "---":
-            raise ConfigError(f"{source}: line {no}: more than one YAML document")
-        body = line.lstrip(" ")
-        if body.startswith("\t"):
-            raise ConfigError(f"{source}: line {no}: tabs are not allowed for indentation")
-        stripped = _strip_comment(body)
-        if not stripped:
-            continue
-        indent = len(line) - len(body)
-        lines.append(_Line(indent, stripped, no))
-        # a block scalar (`key: |`, `- |`, `- key: >-`) swallows the following more-indented lines verbatim
-        if _BLOCK_HEADER.search(stripped):
-            body_lines: list[str] = []
-            while i < len(raw) and (not raw[i].strip() or len(raw[i]) - len(raw[i].lstrip(" ")) > indent):
-                body_lines.append(raw[i])
-                i += 1
-            block_lines[len(lines) - 1] = body_lines
+    import yaml  # noqa: PLC0415
 
-    def block_scalar(idx: int, header: str) -> str:
-        body = block_lines.get(idx, [])
-        while body and not body[-1].strip():
-            body.pop()
-        if not body:
-            return ""
-        ind = min(len(b) - len(b.lstrip(" ")) for b in body if b.strip())
-        parts = [b[ind:] if b.strip() else "" for b in body]
-        folded = header.startswith(">")
-        out = " ".join(p for p in parts) if folded else "\n".join(parts)
-        return out if "-" in header else out + "\n"
-
-    def parse_node(idx: int, indent: int) -> tuple[Any, int]:
-        ln = lines[idx]
-        if ln.text == "-" or ln.text.startswith("- "):
-            return parse_seq(idx, ln.indent)
-        return parse_map(idx, ln.indent)
-
-    def after_key(idx: int, indent: int, value: str, no: int) -> tuple[Any, int]:
-        """The value of a mapping entry or sequence item whose inline text is `value`."""
-        if value and value[0] in "|>":
-            return block_scalar(idx, value), idx + 1
-        if value:
-            return _value(value, no), idx + 1
-        nxt = idx + 1
-        if nxt < len(lines) and (
-            lines[nxt].indent > indent
-            or (lines[nxt].indent == indent and (lines[nxt].text == "-" or lines[nxt].text.startswith("- ")))
-        ):
-            return parse_node(nxt, lines[nxt].indent)
-        return None, nxt
-
-    def parse_map(idx: int, indent: int) -> tuple[dict, int]:
-        out: dict[Any, Any] = {}
-        while idx < len(lines) and lines[idx].indent == indent:
-            ln = lines[idx]
-            if ln.text == "-" or ln.text.startswith("- "):
-                break
-            kv = _split_key(ln.text)
-            if kv is None:
-                raise ConfigError(f"{source}: line {ln.no}: expected 'key: value', got {ln.text!r}")
-            key, val = kv
-            if key in out:
-                raise ConfigError(f"{source}: line {ln.no}: duplicate key {key!r}")
-            out[key], idx = after_key(idx, indent, val, ln.no)
-            if idx < len(lines) and lines[idx].indent > indent:
-                raise ConfigError(f"{source}: line {lines[idx].no}: unexpected indentation")
-        return out, idx
-
-    def parse_seq(idx: int, indent: int) -> tuple[list, int]:
-        out: list[Any] = []
-        while idx < len(lines) and lines[idx].indent == indent and (
-            lines[idx].text == "-" or lines[idx].text.startswith("- ")
-        ):
-            ln = lines[idx]
-            rest = ln.text[1:].lstrip(" ")
-            if not rest:
-                val, idx = after_key(idx, indent, "", ln.no)
-                out.append(val)
-                continue
-            offset = ln.indent + (len(ln.text) - len(rest))
-            kv = _split_key(rest) if rest[:1] not in ("[", "{") else None
-            if rest == "-" or rest.startswith("- "):  # "- - x": a sequence inside a sequence
-                lines[idx] = _Line(offset, rest, ln.no)
-                val, idx = parse_seq(idx, offset)
-                out.append(val)
-            elif kv is not None:  # "- key: value" starts a mapping indented at `offset`
-                lines[idx] = _Line(offset, rest, ln.no)
-                val, idx = parse_map(idx, offset)
-                out.append(val)
-            elif rest[0] in "|>":
-                out.append(block_scalar(idx, rest))
-                idx += 1
-            else:
-                out.append(_value(rest, ln.no))
-                idx += 1
-            if idx < len(lines) and lines[idx].indent > indent:
-                raise ConfigError(f"{source}: line {lines[idx].no}: unexpected indentation")
-        return out, idx
-
-    if not lines:
-        return {}
+    loader = None
     try:
-        value, end = parse_node(0, lines[0].indent)
+        loader = _strict_loader()(text)  # the reader already checks the characters
+        return loader.get_single_data()
+    except yaml.MarkedYAMLError as e:
+        marks = [m for m in (e.context_mark, e.problem_mark) if m is not None]
+        where = f"line {min(m.line for m in marks) + 1}: " if marks else ""  # where the bad construct starts
+        what = "; ".join(x for x in (e.context, e.problem) if x) or "malformed YAML"
+        raise ConfigError(f"{source}: {where}{what}") from None
+    except yaml.YAMLError as e:
+        raise ConfigError(f"{source}: malformed YAML ({e})") from None
     except RecursionError:
         raise ConfigError(f"{source}: nested too deeply") from None
-    except ConfigError as e:
-        msg = str(e)
-        raise ConfigError(msg if msg.startswith(source) else f"{source}: {msg}") from None
-    if end != len(lines):
-        raise ConfigError(f"{source}: line {lines[end].no}: unexpected indentation or content")
-    return value
+    finally:
+        if loader is not None:
+            loader.dispose()
 
 
 # ==================================================================================================
