@@ -32,7 +32,7 @@ from pathlib import Path
 
 from mbq.records import SIGNALS
 from mbq.registry.catalog import Catalog
-from mbq.registry.connection import Store
+from mbq.registry.connection import Store, upgrade_registry
 from mbq.registry.external import External, ImportSummary
 from mbq.registry.migrations import MIGRATIONS, SCHEMA_VERSION
 from mbq.registry.queries import Queries, RunSummary
@@ -61,6 +61,7 @@ def open_registry(path: str | os.PathLike | None = None, readonly: bool = False)
 
 
 __all__ = [
+    "upgrade_registry",
     "run_machines",
     "SCHEMA_VERSION",
     "MIGRATIONS",

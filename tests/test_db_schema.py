@@ -263,3 +263,48 @@ def test_migration_budget_rules_names_old_budgets_and_maps_them_to_any_step(tmp_
     r = CliRunner().invoke(app, ["runs", "show", "1", "--db", str(path)])
     assert r.exit_code == 0, r.output
     assert "success judged at any env step, oracle stop episode" in r.output and "named 'bA' before migration" in r.output
+
+
+def test_db_upgrade_migrates_an_old_registry_keeps_a_copy_and_stats_read_it_as_it_was(tmp_path):
+    """The registry an older release wrote (schema 7, two runs on shared goals) is refused by a read
+    command with the upgrade command to run; after `mbq db upgrade` `mbq stats paired` reads the same
+    episodes: counts, the paired delta and the exact sign test equal those computed from the old file's
+    own rows."""
+    import json
+    import subprocess
+    import sys
+
+    from scipy.stats import binomtest
+
+    old = tmp_path / "old.db"
+    shutil.copy(Path(__file__).parent / "data" / "registry_r7.db", old)
+    with sqlite3.connect(old) as c:
+        rows = c.execute(
+            "SELECT v.name, r.seed, e.episode, e.success FROM episodes e JOIN runs r ON r.id = e.run_id "
+            "JOIN variants v ON v.id = r.variant_id").fetchall()
+    by = {}
+    for name, seed, ep, ok in rows:
+        by.setdefault(name, {})[(seed, ep)] = bool(ok)
+    units = sorted(set(by["fp32"]) & set(by["uniform_int4"]))
+    a, b = [by["fp32"][u] for u in units], [by["uniform_int4"][u] for u in units]
+    disc = sum(x != y for x, y in zip(a, b))
+    want_p = binomtest(sum(x and not y for x, y in zip(a, b)), disc).pvalue if disc else 1.0
+
+    def mbq(*args):
+        return subprocess.run([sys.executable, "-m", "mbq", *args, "--db", str(old)], capture_output=True, text=True,
+                              cwd=tmp_path, timeout=300)
+
+    refused = mbq("stats", "paired", "fp32", "uniform_int4")
+    assert refused.returncode == 1 and f"mbq db upgrade --db {old}" in refused.stderr
+    up = mbq("db", "upgrade")
+    assert up.returncode == 0 and "schema v7 -> v" in up.stdout, up.stderr
+    backup = tmp_path / "old.db.v7.bak"
+    with sqlite3.connect(backup) as c:  # the copy is the old file, untouched
+        assert c.execute("SELECT MAX(version) FROM schema_version").fetchone()[0] == 7
+    assert not (tmp_path / "old.db-wal").exists() and not (tmp_path / "old.db-shm").exists()
+    assert "nothing to upgrade" in mbq("db", "upgrade").stdout
+    doc = json.loads(mbq("stats", "paired", "fp32", "uniform_int4", "--json").stdout)
+    (row,) = [r["stats"] for r in doc["per_budget"] if r["budget"] == "t1"]
+    assert row["n_units"] == len(units) and row["delta"] == pytest.approx((sum(a) - sum(b)) / len(units))
+    assert row["p_sign"] == pytest.approx(want_p)
+    assert (row["a_only"], row["b_only"]) == (sum(x and not y for x, y in zip(a, b)), sum(y and not x for x, y in zip(a, b)))

@@ -19,4 +19,5 @@ COMMAND_MODULES: list[str] = [
     "export",
     "study",
     "bench",
+    "db",
 ]

@@ -210,8 +210,8 @@ class Store:
                     if self.readonly:
                         raise RegistryError(
                             f"registry {self.path} has schema v{version} and this mbq needs v{SCHEMA_VERSION}; "
-                            "it is opened read-only, so it cannot be upgraded: run a write command "
-                            "(e.g. `mbq goals`) on a writable copy once"
+                            "it is opened read-only, so it cannot be upgraded here: run "
+                            f"`mbq db upgrade --db {self.path}` once (it keeps a copy of the old file)"
                         )
                     _apply_migrations(raw)
         except RegistryError:
@@ -316,3 +316,52 @@ class Store:
         """A read-only snapshot session."""
         return self.session(write=False)
 
+
+
+def upgrade_registry(path: str | os.PathLike) -> tuple[int, int, list[str], Path | None]:
+    """Bring the registry at `path` to this mbq's schema (`mbq db upgrade`), keeping a copy first.
+
+    Returns (version before, version after, names of the migrations applied, the copy's path or None
+    when nothing was to do). The copy (`<name>.v<before>.bak` beside it, SQLite's online backup, so a
+    WAL registry is copied whole) is made before any migration runs; a copy of that name already
+    there is refused rather than overwritten. RegistryError for a missing, foreign or newer file.
+    """
+    from mbq.registry.migrations import MIGRATIONS  # noqa: PLC0415
+
+    p = Path(path)
+    if not p.is_file():
+        raise RegistryError(f"no registry at {p}; give the registry to upgrade with --db (or MBQ_DB)")
+    if not _sqlite_header_ok(p):
+        raise RegistryError(f"{p} is not an mbq registry (not a SQLite database)")
+    if not (os.access(p, os.W_OK) and os.access(p.parent, os.W_OK)):
+        raise RegistryError(f"registry {p} is read-only (the file or its folder cannot be written); upgrade a "
+                            "writable copy of it")
+    # a writable connection, so closing it removes the -wal and -shm files a WAL registry gets on open
+    src = sqlite3.connect(str(p), timeout=BUSY_TIMEOUT_MS / 1000)
+    try:
+        before = _schema_version(src)
+        if before == 0 and src.execute("SELECT COUNT(*) FROM sqlite_master").fetchone()[0]:
+            raise RegistryError(f"{p} is a SQLite database of something else, not an mbq registry")
+        if before > SCHEMA_VERSION:
+            raise RegistryError(f"registry {p} was written by a newer mbq (schema v{before}; this mbq knows up to "
+                                f"v{SCHEMA_VERSION}); upgrade mbq to use it")
+        if before == SCHEMA_VERSION:
+            return before, before, [], None
+        backup = p.with_name(f"{p.name}.v{before}.bak")
+        if backup.exists():
+            raise RegistryError(f"{backup} exists already; move it away to keep it, then run the upgrade again")
+        dst = sqlite3.connect(str(backup))
+        try:
+            src.backup(dst)
+        finally:
+            dst.close()
+    except sqlite3.Error as e:
+        raise _translate(e, p) from e
+    finally:
+        src.close()
+    store = Store(p)  # a writable open migrates, all pending migrations in one transaction
+    try:
+        after = store.schema_version()
+    finally:
+        store.close()
+    return before, after, [name for v, name, _ in MIGRATIONS if before < v <= after], backup
