@@ -277,3 +277,46 @@ def test_stats_says_when_the_compared_episodes_come_from_several_kinds_of_device
     two = _mbq("stats", "paired", "fp32", "uniform_int4", cwd=tmp_path)
     text = " ".join(two.stdout.split())
     assert two.returncode == 0 and "more than one kind of device" in text and "uniform_int4/bA_nooracle: cpu, cuda" in text
+
+
+def test_out_of_device_memory_is_one_line_naming_max_memory_and_keeps_finished_episodes(tmp_path, monkeypatch):
+    """A device that runs out of memory mid-run (injected: the model's rollout raises torch's own
+    OutOfMemoryError from the second planner call on) fails the run with one line that names
+    --max-memory; the episode planned before it is stored and a rerun plans only the rest."""
+    from mbq.db import open_registry
+    from mbq.errors import ResourceError
+    from mbq.execute import plan_cells
+    from mbq.model.world import WorldModelNet
+    from mbq.plan import get_budget
+
+    real = WorldModelNet.rollout
+    calls = {"episodes_started": 0}  # planner calls made (one episode each: max_batch=1)
+
+    def rollout(self, z0, actions):
+        if calls["episodes_started"] >= 2:
+            raise torch.OutOfMemoryError("CUDA out of memory. Tried to allocate 20.00 GiB")
+        return real(self, z0, actions)
+
+    import mbq.plan.mpc as mpc
+
+    real_plan = mpc.plan_episodes
+
+    def counting(*a, **k):
+        calls["episodes_started"] += 1
+        return real_plan(*a, **k)
+
+    monkeypatch.setattr(WorldModelNet, "rollout", rollout)
+    monkeypatch.setattr("mbq.plan.plan_episodes", counting)
+    b = get_budget("bA_nooracle")
+    with open_registry(tmp_path / "mbq.db") as reg:
+        with pytest.raises(ResourceError) as e:
+            plan_cells(reg, model_ref="default", variants=["fp32"], budget=b, seeds=[1], n_episodes=3,
+                       device="cpu", max_batch=1)
+        msg = str(e.value)
+        assert "--max-memory" in msg and "\n" not in msg and "1 episode(s) that finished are committed" in msg
+        (s,) = reg.run_summaries()
+        assert s.run.state == "failed" and s.n_done == 1
+    monkeypatch.setattr(WorldModelNet, "rollout", real)
+    with open_registry(tmp_path / "mbq.db") as reg:
+        out = plan_cells(reg, model_ref="default", variants=["fp32"], budget=b, seeds=[1], n_episodes=3, device="cpu")
+        assert out.planned == 2
