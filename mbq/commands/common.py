@@ -110,6 +110,88 @@ class _Console(Console):
         raise SystemExit(0)
 
 
+PROGRESS_EVERY_S = 30.0  # a line this often when the output is a file or a pipe ($MBQ_PROGRESS_S overrides)
+
+
+class PlainProgress:
+    """What a rich Progress shows, as a plain line every PROGRESS_EVERY_S seconds, for output that is not a
+    terminal (`mbq study run > run.log`): rich draws nothing there until the end, so a long command
+    looked dead. Implements the part of rich.progress.Progress that mbq's commands use."""
+
+    def __init__(self, *columns: Any, console: Any = None, transient: bool = False, every_s: float | None = None):
+        import time
+
+        self.console = console
+        self._clock = time.monotonic
+        env = os.environ.get("MBQ_PROGRESS_S")
+        self.every_s = every_s if every_s is not None else float(env) if env else PROGRESS_EVERY_S
+        self._tasks: dict[int, dict[str, Any]] = {}
+        self._t0 = self._last = self._clock()
+
+    def __enter__(self) -> "PlainProgress":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    def start(self) -> None:
+        self._t0 = self._last = self._clock()
+
+    def stop(self) -> None:
+        if self._tasks and any(t["completed"] for t in self._tasks.values()):
+            self._line()
+        self._tasks = {}
+
+    def add_task(self, description: str, total: float | None = None, completed: float = 0, **_: Any) -> int:
+        tid = len(self._tasks)
+        self._tasks[tid] = {"description": description, "total": total, "completed": completed, "start": completed}
+        return tid
+
+    def update(self, task_id: int, *, advance: float | None = None, completed: float | None = None,
+               total: float | None = None, description: str | None = None, **_: Any) -> None:
+        t = self._tasks.get(task_id)
+        if t is None:
+            return
+        if total is not None:
+            t["total"] = total
+        if completed is not None:
+            t["completed"] = completed
+        if advance:
+            t["completed"] += advance
+        if description is not None:
+            t["description"] = description
+        if self._clock() - self._last >= self.every_s:
+            self._line()
+
+    def _line(self) -> None:
+        now = self._clock()
+        self._last = now
+        elapsed = now - self._t0
+        parts = []
+        for t in self._tasks.values():
+            done, total = t["completed"], t["total"]
+            part = f"{t['description']}: {done:g}" + (f"/{total:g}" if total else "")
+            rate = (done - t["start"]) / elapsed if elapsed > 0 else 0.0
+            if total and rate > 0 and done < total:
+                part += f", ETA {_duration((total - done) / rate)}"
+            parts.append(part)
+        (self.console or console).print(f"[{_duration(elapsed)}] " + "; ".join(parts), markup=False,
+                                        highlight=False, soft_wrap=True)
+
+
+def _duration(s: float) -> str:
+    return f"{s:.0f} s" if s < 120 else f"{s / 60:.1f} min" if s < 7200 else f"{s / 3600:.1f} h"
+
+
+def make_progress(*columns: Any, console: Any, transient: bool = False) -> Any:
+    """A rich Progress on a terminal; elsewhere a PlainProgress printing a line every ~30 s."""
+    if getattr(console, "is_terminal", False):
+        from rich.progress import Progress
+
+        return Progress(*columns, console=console, transient=transient)
+    return PlainProgress(*columns, console=console, transient=transient)
+
+
 JsonFlag = Annotated[bool, typer.Option("--json", help="Print one JSON document instead of tables.")]
 
 

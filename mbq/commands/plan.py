@@ -12,8 +12,8 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 from mbq.commands.common import (DEFAULT_DB, DbOption, DeviceOption, JsonFlag, MaxMemoryOption, ModelOption,
-                                 PrecisionOption, check_variant_name, console, emit_json, pick_device, plural,
-                                 with_precision)
+                                 PrecisionOption, check_variant_name, console, emit_json, make_progress, pick_device,
+                                 plural, with_precision)
 
 runs_app = typer.Typer(name="runs", help="List and show the runs stored in the registry.", no_args_is_help=True)
 
@@ -174,7 +174,8 @@ def plan(
             TextColumn("ETA"),
             TimeRemainingColumn(),
         )
-        with Progress(*columns, console=console, transient=False) as progress:
+        # a terminal gets rich's bar; a file or a pipe a line every ~30 s (rich would print nothing until the end)
+        with make_progress(*columns, console=console, transient=False) as progress:
             outcome = plan_cells(
                 reg, model_ref=model, variants=variant, budget=b, seeds=seed_ids, n_episodes=episodes,
                 goal_set=goals, progress=_RichProgress(progress, estimate, workers, summaries, _user_budgets(budgets_file)),

@@ -226,7 +226,9 @@ class _RichStudyProgress:
         console.print(f"[bold][{self.i}/{self.n_steps}] {name}[/bold]  {detail}")
 
     def plan_start(self, cells_total: int, cells_done: int, episodes_total: int, episodes_done: int) -> None:
-        self.p = Progress(*self.COLUMNS, console=console, transient=False)
+        from mbq.commands.common import make_progress  # a plain line every ~30 s where output is not a terminal
+
+        self.p = make_progress(*self.COLUMNS, console=console, transient=False)
         self.p.start()
         self.cells = self.p.add_task("cells", total=cells_total, completed=cells_done)
         self.eps = self.p.add_task("episodes", total=episodes_total, completed=episodes_done)
