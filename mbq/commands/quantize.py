@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import re
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Optional
@@ -201,6 +202,7 @@ variants_app = typer.Typer(help="Named quantization variants and bit maps.", no_
 def variants_list(model: SizeModelRef = "default", as_json: JsonFlag = False, db: DbOption = DEFAULT_DB) -> None:
     """Every named variant with its content hash and sizes for the model."""
     from mbq.quant import list_variant_names, resolve_variant, size_report
+    from mbq.quant.variants import list_act_variant_names
 
     net, label = _load(model, allow_preset=True, db=db)
     t = Table(title=f"variants on {label} (MiB: the study's size convention)", box=box.SIMPLE_HEAD, pad_edge=False)
@@ -209,25 +211,30 @@ def variants_list(model: SizeModelRef = "default", as_json: JsonFlag = False, db
     t.add_column("family", no_wrap=True)
     t.add_column("enc", no_wrap=True)
     t.add_column("pred", no_wrap=True)
+    t.add_column("enc act", no_wrap=True)
+    t.add_column("pred act", no_wrap=True)
     t.add_column("MiB", justify="right", no_wrap=True)
     t.add_column("same as", overflow="fold")
     first: dict[str, str] = {}
     docs = []
-    for n in list_variant_names():
+    for n in list_variant_names() + list_act_variant_names():
         rv = resolve_variant(n, net)
         rep = size_report(net, rv)
         same = first.setdefault(rv.content_hash, n)
         docs.append({"name": n, "content_hash": rv.content_hash, "family": rv.family,
                      "encoder": _group_label(rv, "encoder"), "predictor": _group_label(rv, "predictor"),
+                     "encoder_act": rv.act_label("encoder"), "predictor_act": rv.act_label("predictor"),
+                     "encoder_act_bits": rv.encoder_act_bits, "predictor_act_bits": rv.predictor_act_bits,
                      "size_mib": rep.total_mib, "same_as": None if same == n else same})
         t.add_row(n, rv.content_hash[:8], rv.family, _group_label(rv, "encoder"), _group_label(rv, "predictor"),
-                  f"{rep.total_mib:.3f}", "" if same == n else same)
+                  rv.act_label("encoder"), rv.act_label("predictor"), f"{rep.total_mib:.3f}", "" if same == n else same)
     if as_json:
         emit_json({"model": label, "variants": docs})
         return
     console.print(t)
     console.print("Names also accepted: eEpP (E, P in 2..8, 16, 32), ret<pct>_tail|head, suffixes _asym and "
-                  "_g32|_g64|_g128 (e.g. uniform_int4_asym_g128), or a .toml/.json bit-map file.")
+                  "_g32|_g64|_g128 (e.g. uniform_int4_asym_g128), or a .toml/.json bit-map file. Activation "
+                  "widths (4..16): wWaA, eEaApPaB, suffixes _sq|_omse, _tensor|_static (docs/activations.md).")
 
 
 @variants_app.command("show")
@@ -255,6 +262,9 @@ def variants_show(
             "family": rv.family, "method": rv.method, "options": dict(rv.options), "rest_bits": rv.rest_bits,
             "same_as": list(aliases_of(rv, net)), "model": label,
             "layers": {g: dict(layers) for g, layers in rv.layers_by_group().items()},
+            "act_bits": {g: {n: rv.input_bits().get(n) for n in layers} for g, layers in rv.layers_by_group().items()},
+            "act_options": dict(rv.act_options) if rv.act_bits else None,
+            "encoder_act_bits": rv.encoder_act_bits, "predictor_act_bits": rv.predictor_act_bits,
             "groups": {g: {"paper_mib": s.paper_mib, "payload_bytes": s.payload_bytes, "values": s.numel,
                            "int_layers": s.n_quantized} for g, s in rep.groups.items()},
             "total_mib": rep.total_mib, "payload_bytes": rep.payload_bytes,
@@ -272,7 +282,14 @@ def variants_show(
         counts: dict[int, int] = {}
         for b in layers.values():
             counts[b] = counts.get(b, 0) + 1
-        console.print(f"  {g}: " + ", ".join(f"{c} layer(s) at {b} bits" for b, c in sorted(counts.items())))
+        console.print(f"  {g}: " + ", ".join(f"{c} layer(s) at {b} bits" for b, c in sorted(counts.items()))
+                      + f"; activations {rv.act_label(g)}")
+    if rv.act_bits:
+        o = rv.act_options
+        how = "static per tensor" if o["mode"] == "static" else f"dynamic per {o['granularity']}"
+        recipe = (f", calibrated on {o['calib_episodes']} episodes, seed {o['calib_seed']} (part of the hash)"
+                  if "calib_seed" in json.loads(rv.identity_json())["act_options"] else "")
+        console.print(f"activation scales: {how}{recipe}")
     console.print(_size_table(size_report(net, rv), f"sizes on {label}"))
 
 

@@ -111,6 +111,25 @@ def apply_variant(
     Returns the copy in eval mode; its forward is the original's.
     """
     qweights, overrides = quantize_with_overrides(model, resolved, calib)
+    out = fake_quant_copy(model, resolved, qweights, overrides)
+    return finalize(out, resolved, qweights, act_params_of(out, resolved))
+
+
+def act_params_of(model: nn.Module, resolved: ResolvedVariant) -> dict[str, dict[str, Any]] | None:
+    """The calibrated activation ranges of `resolved` on its weight-quantized `model`
+    (mbq.quant.activations.calibrate_activations), or None for a variant without activation widths."""
+    if not resolved.act_bits:
+        return None
+    from mbq.quant.activations import calibrate_activations  # noqa: PLC0415
+
+    return calibrate_activations(model, resolved)
+
+
+@torch.no_grad()
+def fake_quant_copy(model: nn.Module, resolved: ResolvedVariant, qweights: Mapping[str, QuantizedWeight],
+                    overrides: Mapping[str, torch.Tensor]) -> nn.Module:
+    """A deep copy of `model` with the dequantized weights, the method's overrides and the float
+    widths of `resolved` written in (activations and run-time layers not yet applied)."""
     out = copy.deepcopy(model)
     linears = dict(out.named_modules())
     for name, qw in qweights.items():
@@ -126,16 +145,23 @@ def apply_variant(
             t.data.copy_(overrides[key].to(t.dtype))
         if float_width(key, resolved) == 16:
             t.data.copy_(_through_half(t.data))
-    return finalize(out, resolved, qweights)
+    return out
 
 
 def finalize(
-    model: nn.Module, resolved: ResolvedVariant, qweights: Mapping[str, QuantizedWeight] | None = None
+    model: nn.Module, resolved: ResolvedVariant, qweights: Mapping[str, QuantizedWeight] | None = None,
+    act_params: Mapping[str, Mapping[str, Any]] | None = None,
 ) -> nn.Module:
     """Hand a fake-quantized model to its method's `finalize` hook, if it has one (w8a8 swaps in
-    int8 layers there, from `qweights` where given); the model in eval mode."""
+    int8 layers there, from `qweights` where given), then fake-quantize the inputs of the layers
+    with activation widths (act_params: their calibrated ranges, see `act_params_of`); the model in
+    eval mode."""
     hook = getattr(get_method(resolved.method), "finalize", None)
     out = (hook(model, resolved, qweights) if hook is not None else model).eval()
+    if resolved.act_bits:
+        from mbq.quant.activations import wrap_activations  # noqa: PLC0415
+
+        out = wrap_activations(out, resolved, act_params).eval()
     if getattr(resolved, "compute", "fp32") != "fp32":
         out.compute_precision = resolved.compute  # WorldModelNet's encode and rollout under autocast
     return out

@@ -28,7 +28,7 @@ from safetensors.torch import save as st_save
 from torch import nn
 
 from mbq.errors import ConfigError, IntegrityError, InputError
-from mbq.quant.apply import _check_layers, finalize, float_width, quantize_with_overrides
+from mbq.quant.apply import _check_layers, act_params_of, fake_quant_copy, finalize, float_width, quantize_with_overrides
 from mbq.quant.methods import QuantizedWeight, apply_affine, get_method, n_groups, qmax_of
 from mbq.quant.pack import pack_codes, unpack_codes, unpack_levels
 from mbq.quant.size import SizeReport, size_report
@@ -126,6 +126,10 @@ def write_artifact(
         "sizes": sizes.to_dict(),
         "meta": extra_meta or {},
     }
+    if resolved.act_bits:
+        # the activation ranges (calibrated from the variant's recipe where it has one), so that
+        # loading never recalibrates; floats in JSON round-trip exactly
+        doc["act_params"] = act_params_of(fake_quant_copy(model, resolved, qweights, overrides), resolved)
     text = json.dumps(doc, indent=1, sort_keys=True)
     jpath.write_text(text, encoding="utf-8")
     disk = len(blob) + len(text.encode())
@@ -244,7 +248,7 @@ def load_artifact(folder: Path, model_template: nn.Module) -> nn.Module:
     modules = dict(model_template.named_modules())
     model = _structural_copy(model_template, {id(modules[m]): layer for m, layer in runtime.items()})
     model.load_state_dict(sd, strict=True, assign=True)
-    return finalize(model, resolved)
+    return finalize(model, resolved, act_params=doc.get("act_params"))
 
 
 def _runtime_layers(resolved: ResolvedVariant, stored: dict[str, torch.Tensor], layers: dict[str, dict[str, Any]],

@@ -35,7 +35,20 @@ names such as `encoder.blocks.11.mlp.fc2`:
     group_size = 128
     symmetric = false
 
-JSON takes the same keys; `bits` may also be a list of [pattern, bits] pairs.
+    [act_bits]                      # optional: activation widths (4..16) of the layers' inputs
+    "predictor.*" = 8               # (first matching pattern wins; layers no pattern matches: float)
+    [activations]                   # optional; defaults shown
+    granularity = "token"           # or "tensor"
+    mode = "dynamic"                # or "static" (per tensor, calibrated: calib_episodes, calib_seed)
+
+JSON takes the same keys; `bits` and `act_bits` may also be lists of [pattern, bits] pairs.
+
+Activation widths (mbq.quant.activations) in names: `wWaA` (W in 2..8 weight bits everywhere, A in
+4..16 activation bits everywhere; `w8a8` stays the exact int8 method and takes no suffix, its
+fake-quantized counterpart is `e8a8p8a8`), `eEaApPaB` (either `aX` may be left out: that group's inputs stay float),
+suffixes `_sq` (SmoothQuant) and `_omse` beside the other methods, then `_tensor` (per-tensor scales;
+default per token) or `_static` (static per-tensor scales calibrated on the model's own world).
+A variant without activation widths has exactly the identity it had before they existed.
 """
 
 from __future__ import annotations
@@ -55,6 +68,7 @@ from typing import Any
 from torch import nn
 
 from mbq.errors import ConfigError, InputError, IntegrityError, UnknownNameError
+from mbq.quant.activations import ACT_BITS, canonical_act_options, check_act_bits, identity_act_options
 from mbq.quant.groups import encoder_block_of, group_of, n_encoder_blocks, quantizable_linears
 from mbq.quant.methods import GROUP_SIZES, INT_BITS, get_method, identity_options
 from mbq.records import FAMILIES
@@ -131,6 +145,10 @@ class ResolvedVariant:
     content_hash: str = ""
     # the model's forward under torch autocast: "fp32" (none), "bf16" or "fp16" (a `<name>@bf16` variant)
     compute: str = "fp32"
+    # activation widths (mbq.quant.activations): quantizable layer -> bits 4..16 of its input; a layer
+    # not listed takes its input in float. act_options: granularity, mode and the static recipe.
+    act_bits: Mapping[str, int] = field(default_factory=dict)
+    act_options: Mapping[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if self.compute not in COMPUTE_PRECISIONS:
@@ -138,7 +156,15 @@ class ResolvedVariant:
         bitmap = {str(k): check_bits(v, f"layer {k!r}") for k, v in dict(self.bitmap).items()}
         m = get_method(self.method)
         options = m.canonical_options(dict(self.options))
-        if not any(b in INT_BITS for b in bitmap.values()):
+        act_bits = {str(k): check_act_bits(v, f"layer {k!r}") for k, v in dict(self.act_bits).items()}
+        stray = sorted(set(act_bits) - set(bitmap))
+        if stray:
+            raise ConfigError(f"activation bits for {stray[0]!r}, which is not a quantizable layer of the bit map")
+        if act_bits and self.method == "w8a8":
+            raise ConfigError("method 'w8a8' quantizes its activations itself (int8 per token); give activation "
+                              "widths with another method (rtn, gptq, awq, hqq, smoothquant, omse)")
+        act_options = canonical_act_options(dict(self.act_options)) if act_bits else canonical_act_options({})
+        if not any(b in INT_BITS for b in bitmap.values()) and not act_bits:
             # nothing is quantized: method options cannot change the result, so they do not change identity
             options = m.canonical_options({})
         if self.rest_bits not in FLOAT_BITS:
@@ -149,6 +175,8 @@ class ResolvedVariant:
             raise ConfigError(f"retention_order must be 'tail' or 'head', not {self.retention_order!r}")
         object.__setattr__(self, "bitmap", FrozenDict(sorted(bitmap.items())))
         object.__setattr__(self, "options", FrozenDict(options))
+        object.__setattr__(self, "act_bits", FrozenDict(sorted(act_bits.items())))
+        object.__setattr__(self, "act_options", FrozenDict(act_options))
         h = hashlib.sha256(self.identity_json().encode()).hexdigest()
         if self.content_hash and self.content_hash != h:
             raise IntegrityError(f"variant {self.name!r}: recorded hash {self.content_hash[:12]} != content {h[:12]}")
@@ -175,6 +203,9 @@ class ResolvedVariant:
         }
         if self.compute != "fp32":
             ident["compute"] = self.compute
+        if self.act_bits:
+            ident["act_bits"] = dict(self.act_bits)
+            ident["act_options"] = identity_act_options(self.method, self.act_options)
         return json.dumps(ident, sort_keys=True, separators=(",", ":"))
 
     def to_dict(self) -> dict[str, Any]:
@@ -194,7 +225,7 @@ class ResolvedVariant:
             "source": self.source,
             "bitmap": dict(self.bitmap),
             "compute": self.compute,
-        }
+        } | ({"act_bits": dict(self.act_bits), "act_options": dict(self.act_options)} if self.act_bits else {})
 
     def to_json(self) -> str:
         """JSON text; `from_json` restores it and re-checks the content hash."""
@@ -213,9 +244,36 @@ class ResolvedVariant:
         keys = ("name", "bitmap", "method", "options", "rest_bits", "family", "encoder_bits",
                 "predictor_bits", "retention_pct", "retention_order", "source", "content_hash")
         try:
-            return cls(**{k: d[k] for k in keys}, compute=d.get("compute", "fp32"))
+            return cls(**{k: d[k] for k in keys}, compute=d.get("compute", "fp32"),
+                       act_bits=d.get("act_bits") or {}, act_options=d.get("act_options") or {})
         except KeyError as e:
             raise IntegrityError(f"variant JSON lacks the key {e.args[0]!r}") from None
+
+    def input_bits(self) -> dict[str, int]:
+        """Activation width of every layer whose input is quantized: `act_bits`, or under the method
+        w8a8 its 8-bit layers (int8 per token, its own kernel)."""
+        if self.method == "w8a8":
+            return {n: 8 for n, b in self.bitmap.items() if b == 8}
+        return dict(self.act_bits)
+
+    @property
+    def encoder_act_bits(self) -> int | None:
+        """The encoder's common activation width (None: float inputs or mixed within the encoder)."""
+        return _uniform_act(self.bitmap, self.input_bits(), "encoder")
+
+    @property
+    def predictor_act_bits(self) -> int | None:
+        return _uniform_act(self.bitmap, self.input_bits(), "predictor")
+
+    def act_label(self, group: str) -> str:
+        """'int8', 'float' (no activation quantization in the group) or 'mixed', for tables."""
+        ib = self.input_bits()
+        widths = {ib.get(n) for n in self.bitmap if group_of(n) == group}
+        if not widths:
+            return "-"
+        if widths == {None}:
+            return "float"
+        return f"int{widths.pop()}" if len(widths) == 1 else "mixed"
 
     def layers_by_group(self) -> dict[str, dict[str, int]]:
         out: dict[str, dict[str, int]] = {}
@@ -226,6 +284,11 @@ class ResolvedVariant:
 
 # --------------------------------------------------------------------------------------------
 # derived descriptors
+
+
+def _uniform_act(bitmap: Mapping[str, int], act_bits: Mapping[str, int], group: str) -> int | None:
+    s = {act_bits.get(n) for n in bitmap if group_of(n) == group}
+    return next(iter(s)) if len(s) == 1 else None
 
 
 def _group_bits(bitmap: Mapping[str, int], group: str) -> set[int]:
@@ -271,13 +334,22 @@ class NamedSpec:
     options: Mapping[str, Any] = field(default_factory=dict)
     alias_of: str | None = None  # canonical mbq name when this is a name of the original study
     method: str = "rtn"
+    act_encoder: int | None = None  # activation width of every encoder Linear (None: float inputs)
+    act_predictor: int | None = None
+    act_options: Mapping[str, Any] = field(default_factory=dict)
 
 
 _NAME_RE = re.compile(
-    r"^(?P<base>fp32|fp16|w8a8|uniform_int\d+|mixed_int\d+|e\d+p\d+|ret\d+_(?:tail|head)|encfp16_\d+)"
-    r"(?:_(?P<meth>gptq|awq|hqq))?(?P<asym>_asym)?(?:_g(?P<g>\d+))?$",
+    r"^(?P<base>fp32|fp16|w\d+a\d+|uniform_int\d+|mixed_int\d+|e\d+(?:a\d+)?p\d+(?:a\d+)?|ret\d+_(?:tail|head)"
+    r"|encfp16_\d+)"
+    r"(?:_(?P<meth>gptq|awq|hqq|sq|omse))?(?P<asym>_asym)?(?:_g(?P<g>\d+))?(?P<tensor>_tensor)?(?P<static>_static)?$",
     re.ASCII,
 )
+_WA_RE = re.compile(r"^w(\d+)a(\d+)$", re.ASCII)
+_EP_RE = re.compile(r"^e(\d+)(?:a(\d+))?p(\d+)(?:a(\d+))?$", re.ASCII)
+# name suffix -> registered method (the weight methods, plus the activation-aware smoothquant and omse)
+METHOD_SUFFIXES: dict[str, str] = {"gptq": "gptq", "awq": "awq", "hqq": "hqq", "sq": "smoothquant", "omse": "omse"}
+ACT_STUDY_NAMES: tuple[str, ...] = ("w8a6", "w8a4", "w4a8", "w4a16", "e8a8p4", "e4p4a8", "e8a8p4a8")
 
 
 def list_variant_names() -> list[str]:
@@ -292,8 +364,15 @@ def list_variant_names() -> list[str]:
     return names
 
 
-_HINT = ("also eEpP for E, P in 2..8/16/32, ret<pct>_tail|head, suffixes _gptq|_awq|_hqq, _asym and "
-         "_g32|_g64|_g128 (in that order), or a .toml/.json bit map")
+def list_act_variant_names() -> list[str]:
+    """The shipped names with fake-quantized activations (mbq.quant.activations); listed apart from
+    `list_variant_names`, the original study's set, whose hashes tests/test_identity.py pins."""
+    return list(ACT_STUDY_NAMES)
+
+
+_HINT = ("also eEpP for E, P in 2..8/16/32 (with activation widths: eEaApPaB, A, B in 4..16), wWaA, "
+         "ret<pct>_tail|head, suffixes _gptq|_awq|_hqq|_sq|_omse, _asym, _g32|_g64|_g128, then _tensor and/or "
+         "_static for activation scales (in that order), or a .toml/.json bit map")
 
 
 def parse_variant_name(name: str) -> NamedSpec:
@@ -303,7 +382,7 @@ def parse_variant_name(name: str) -> NamedSpec:
         raise UnknownNameError("variant", str(name), list_variant_names(), _HINT)
     name = name.strip()
     base, asym, g = m.group("base"), bool(m.group("asym")), m.group("g")
-    meth = m.group("meth") or "rtn"
+    meth = METHOD_SUFFIXES[m.group("meth")] if m.group("meth") else "rtn"
     options: dict[str, Any] = {}
     if asym:
         options["symmetric"] = False
@@ -315,6 +394,14 @@ def parse_variant_name(name: str) -> NamedSpec:
         if int(g) not in GROUP_SIZES:
             raise bad(f"group size {int(g)}: valid _g32, _g64, _g128")
         options["group_size"] = int(g)
+    act_options: dict[str, Any] = {}
+    if m.group("tensor"):
+        act_options["granularity"] = "tensor"
+    if m.group("static"):
+        if m.group("tensor"):
+            raise bad("_static scales are per tensor already, so _tensor_static is spelled _static")
+        act_options.update(granularity="tensor", mode="static")
+    suffixed = bool(m.group("meth") or options or act_options)
 
     def int_bits(s: str) -> int:
         b = int(s)
@@ -328,43 +415,60 @@ def parse_variant_name(name: str) -> NamedSpec:
             raise bad(f"{b} bits: widths are 2..8, 16 or 32")
         return b
 
-    if meth != "rtn":
-        if base in ("w8a8", "fp32", "fp16"):
-            raise bad(f"{base} takes no _{meth} suffix (it has its own method or quantizes nothing)")
-        spec = parse_variant_name(name.replace(f"_{meth}", "", 1))
-        if spec.encoder not in INT_BITS and spec.predictor not in INT_BITS:
-            raise bad(f"nothing is quantized, so _{meth} does not apply")
-        return dataclasses.replace(spec, name=name, method=meth, alias_of=None)
+    def act_bits(s: str | None) -> int | None:
+        if s is None:
+            return None
+        b = int(s)
+        if b not in ACT_BITS:
+            raise bad(f"{b} activation bits: activation widths are 4..16")
+        return b
+
     if base == "w8a8":
-        if options:
-            raise bad("w8a8 is symmetric per channel by definition, so _asym/_g suffixes do not apply")
+        if suffixed:
+            raise bad("w8a8 is the exact int8 method (symmetric per channel, int8 per-token activations), so suffixes "
+                      "do not apply; its fake-quantized counterpart with suffixes is e8a8p8a8 (e.g. e8a8p8a8_sq)")
         return NamedSpec(name, 8, 8, method="w8a8")
     if base in ("fp32", "fp16"):
-        if options:
-            raise bad(f"{base} quantizes nothing, so _asym/_g suffixes do not apply")
+        if suffixed:
+            raise bad(f"{base} quantizes nothing, so suffixes do not apply")
         b = 32 if base == "fp32" else 16
         return NamedSpec(name, b, b, rest_bits=b)
-    if base.startswith("uniform_int"):
+    if (wa := _WA_RE.match(base)) is not None:
+        wb, ab = int_bits(wa.group(1)), act_bits(wa.group(2))
+        spec = NamedSpec(name, wb, wb, options=options, act_encoder=ab, act_predictor=ab)
+    elif base.startswith("uniform_int"):
         b = int_bits(base[len("uniform_int"):])
-        return NamedSpec(name, b, b, options=options)
-    if base.startswith("mixed_int"):
-        return NamedSpec(name, 32, int_bits(base[len("mixed_int"):]), options=options)
-    if base.startswith("e") and not base.startswith("encfp16_"):
-        e, p = base[1:].split("p")
-        spec = NamedSpec(name, any_bits(e), any_bits(p), options=options)
+        spec = NamedSpec(name, b, b, options=options)
+    elif base.startswith("mixed_int"):
+        spec = NamedSpec(name, 32, int_bits(base[len("mixed_int"):]), options=options)
+    elif (ep := _EP_RE.match(base)) is not None:
+        spec = NamedSpec(name, any_bits(ep.group(1)), any_bits(ep.group(3)), options=options,
+                         act_encoder=act_bits(ep.group(2)), act_predictor=act_bits(ep.group(4)))
         if options and spec.encoder not in INT_BITS and spec.predictor not in INT_BITS:
-            raise bad("nothing is quantized, so _asym/_g suffixes do not apply")
-        return spec
-    if base.startswith("ret"):
-        pct_s, order = base[3:].split("_")
-        alias = None
-    else:  # encfp16_<pct>: the original study's name of the tail-first ladder
-        pct_s, order = base[len("encfp16_"):], "tail"
-        alias = f"ret{int(pct_s)}_tail"
-    pct = int(pct_s)
-    if not 0 <= pct <= 100:
-        raise bad(f"retention {pct} % is outside 0..100")
-    return NamedSpec(name, 4, 4, retention_pct=pct, retention_order=order, options=options, alias_of=alias)
+            raise bad("no weight is quantized, so _asym/_g suffixes do not apply")
+    else:
+        if base.startswith("ret"):
+            pct_s, order = base[3:].split("_")
+            alias = None
+        else:  # encfp16_<pct>: the original study's name of the tail-first ladder
+            pct_s, order = base[len("encfp16_"):], "tail"
+            alias = f"ret{int(pct_s)}_tail"
+        pct = int(pct_s)
+        if not 0 <= pct <= 100:
+            raise bad(f"retention {pct} % is outside 0..100")
+        spec = NamedSpec(name, 4, 4, retention_pct=pct, retention_order=order, options=options, alias_of=alias)
+    has_act = spec.act_encoder is not None or spec.act_predictor is not None
+    if act_options:
+        if not has_act:
+            raise bad("_tensor/_static choose the activation scales, but the name gives no activation widths "
+                      "(e.g. w4a8_static)")
+        spec = dataclasses.replace(spec, act_options=act_options)
+    if meth != "rtn":
+        weights = spec.encoder in INT_BITS or spec.predictor in INT_BITS
+        if not weights and not (has_act and meth in ("smoothquant", "omse")):
+            raise bad(f"nothing is quantized, so _{m.group('meth')} does not apply")
+        spec = dataclasses.replace(spec, method=meth, alias_of=None)
+    return spec
 
 
 # Names of the original study whose meaning differs in mbq (its 'fp16' stored fp32). Its encfp16_<pct>
@@ -397,11 +501,16 @@ def _resolve_named(spec: NamedSpec, model: nn.Module) -> ResolvedVariant:
             raise ConfigError(f"{spec.name}: the model has no encoder.blocks.<i> to retain")
         keep = set(kept_blocks(nb, spec.retention_pct, spec.retention_order or "tail"))
     bitmap: dict[str, int] = {}
+    act: dict[str, int] = {}
     for n in layers:
         if group_of(n) == "encoder":
             bitmap[n] = 32 if encoder_block_of(n) in keep else spec.encoder
+            a = spec.act_encoder
         else:
             bitmap[n] = spec.predictor
+            a = spec.act_predictor
+        if a is not None:
+            act[n] = a
     family = "retention" if spec.retention_pct is not None else derive_family(bitmap, spec.rest_bits)
     return ResolvedVariant(
         name=spec.name,
@@ -415,6 +524,8 @@ def _resolve_named(spec: NamedSpec, model: nn.Module) -> ResolvedVariant:
         retention_pct=spec.retention_pct,
         retention_order=spec.retention_order,
         source="named",
+        act_bits=act,
+        act_options=spec.act_options,
     )
 
 
@@ -432,9 +543,11 @@ class BitmapSpec:
     rest_bits: int = 32
     method: str = "rtn"
     options: Mapping[str, Any] = field(default_factory=dict)
+    act_rules: tuple[tuple[str, int], ...] = ()
+    act_options: Mapping[str, Any] = field(default_factory=dict)
 
 
-_TOP_KEYS = ("name", "default", "rest_bits", "bits", "method")
+_TOP_KEYS = ("name", "default", "rest_bits", "bits", "method", "act_bits", "activations")
 
 
 def _check_finite(obj: Any, where: str) -> None:
@@ -484,22 +597,36 @@ def parse_bitmap_text(text: str, fmt: str, name: str = "custom") -> BitmapSpec:
     rest = data.get("rest_bits", 32)
     if isinstance(rest, bool) or rest not in FLOAT_BITS:
         raise ConfigError(f"{where}: rest_bits must be 16 or 32, not {rest!r}")
-    raw = data.get("bits", {})
-    if isinstance(raw, dict):
-        pairs = list(raw.items())
-    elif isinstance(raw, list):
-        pairs = []
-        for i, item in enumerate(raw):
-            if not (isinstance(item, list) and len(item) == 2):
-                raise ConfigError(f"{where}: bits[{i}] must be a [pattern, bits] pair")
-            pairs.append((item[0], item[1]))
-    else:
-        raise ConfigError(f"{where}: bits must be a table of pattern = bits (or a list of [pattern, bits])")
+    def pairs_of(key: str) -> list[tuple[Any, Any]]:
+        raw = data.get(key, {})
+        if isinstance(raw, dict):
+            return list(raw.items())
+        if isinstance(raw, list):
+            pairs = []
+            for i, item in enumerate(raw):
+                if not (isinstance(item, list) and len(item) == 2):
+                    raise ConfigError(f"{where}: {key}[{i}] must be a [pattern, bits] pair")
+                pairs.append((item[0], item[1]))
+            return pairs
+        raise ConfigError(f"{where}: {key} must be a table of pattern = bits (or a list of [pattern, bits])")
+
     rules = []
-    for pat, b in pairs:
+    for pat, b in pairs_of("bits"):
         if not isinstance(pat, str) or not pat:
             raise ConfigError(f"{where}: pattern {pat!r} must be a non-empty string")
         rules.append((pat, check_bits(b, f"{where}: pattern {pat!r}")))
+    act_rules = []
+    for pat, b in pairs_of("act_bits"):
+        if not isinstance(pat, str) or not pat:
+            raise ConfigError(f"{where}: act_bits pattern {pat!r} must be a non-empty string")
+        act_rules.append((pat, check_act_bits(b, f"{where}: act_bits pattern {pat!r}")))
+    acts = data.get("activations", {})
+    if not isinstance(acts, dict):
+        raise ConfigError(f"{where}: activations must be a table (granularity, mode, calib_episodes, calib_seed)")
+    try:
+        act_opts = canonical_act_options(acts)
+    except ConfigError as e:
+        raise ConfigError(f"{where}: {e}") from None
     meth = data.get("method", {})
     if isinstance(meth, str):
         meth = {"name": meth}
@@ -514,7 +641,7 @@ def parse_bitmap_text(text: str, fmt: str, name: str = "custom") -> BitmapSpec:
     except ConfigError as e:
         raise ConfigError(f"{where}: {e}") from None
     return BitmapSpec(name=disp.strip(), rules=tuple(rules), default=default, rest_bits=int(rest),
-                      method=mname, options=opts)
+                      method=mname, options=opts, act_rules=tuple(act_rules), act_options=act_opts)
 
 
 def load_bitmap_file(path: Path) -> BitmapSpec:
@@ -535,7 +662,7 @@ def resolve_bitmap(spec: BitmapSpec, model: nn.Module, source: str = "custom") -
     layers = list(quantizable_linears(model))
     if not layers:
         raise ConfigError("the model has no Linear layer under 'encoder.' or 'predictor.' to quantize")
-    for pat, _ in spec.rules:
+    for pat, _ in spec.rules + spec.act_rules:
         if not any(fnmatch.fnmatchcase(n, pat) for n in layers):
             examples = ", ".join(layers[:3] + layers[-2:])
             raise ConfigError(
@@ -546,6 +673,11 @@ def resolve_bitmap(spec: BitmapSpec, model: nn.Module, source: str = "custom") -
     bitmap = {}
     for n in layers:
         bitmap[n] = next((b for pat, b in spec.rules if fnmatch.fnmatchcase(n, pat)), spec.default)
+    act = {}
+    for n in layers:
+        a = next((b for pat, b in spec.act_rules if fnmatch.fnmatchcase(n, pat)), None)
+        if a is not None:
+            act[n] = a
     return ResolvedVariant(
         name=spec.name,
         bitmap=bitmap,
@@ -556,6 +688,8 @@ def resolve_bitmap(spec: BitmapSpec, model: nn.Module, source: str = "custom") -
         encoder_bits=_uniform_bits(bitmap, "encoder"),
         predictor_bits=_uniform_bits(bitmap, "predictor"),
         source=source,
+        act_bits=act,
+        act_options=spec.act_options,
     )
 
 
@@ -569,6 +703,9 @@ def bitmap_file_text(rv: ResolvedVariant) -> str:
     lines += [f"{json.dumps(n)} = {b}" for n, b in rv.bitmap.items()]
     lines += ["", "[method]", f"name = {json.dumps(rv.method)}"]
     lines += [f"{k} = {val(v)}" for k, v in rv.options.items() if v is not None]
+    if rv.act_bits:
+        lines += ["", "[act_bits]"] + [f"{json.dumps(n)} = {b}" for n, b in rv.act_bits.items()]
+        lines += ["", "[activations]"] + [f"{k} = {json.dumps(v)}" for k, v in rv.act_options.items()]
     return "\n".join(lines) + "\n"
 
 
@@ -632,4 +769,10 @@ def describe_name(name: str) -> str:
         txt += f", method {s.method}"
     if s.options:
         txt += ", " + ", ".join(f"{k}={v}" for k, v in s.options.items())
+    for g, a in (("encoder", s.act_encoder), ("predictor", s.act_predictor)):
+        if a is not None:
+            txt += f"; {g} activations int{a}"
+    if s.act_encoder is not None or s.act_predictor is not None:
+        o = {**{"granularity": "token", "mode": "dynamic"}, **dict(s.act_options)}
+        txt += " (fake-quantized, " + ("static per tensor)" if o["mode"] == "static" else f"dynamic per {o['granularity']})")
     return txt
