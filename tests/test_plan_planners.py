@@ -318,3 +318,21 @@ def test_planners_name_every_tensor_device(b):
     finally:
         torch.set_default_device(None)
     assert got == want
+
+
+# ---- mbq bench --planners ----------------------------------------------------------------------
+
+def test_bench_planners_prints_each_planner_at_its_budget():
+    import json
+
+    from typer.testing import CliRunner
+
+    from mbq.cli import app
+
+    res = CliRunner().invoke(app, ["bench", "--planners", "--model", "tiny", "--quick", "--json"])
+    assert res.exit_code == 0, res.output
+    rows = json.loads(res.stdout)["planners"]
+    assert [r["planner"] for r in rows] == ["cem", "gd", "mppi"] and rows[0]["time_vs_first"] == 1.0
+    assert all(r["s_per_episode"] > 0 and 0 <= r["success_rate"] <= 1 and r["episodes"] == 2 for r in rows)
+    out = CliRunner().invoke(app, ["bench", "--planners", "--model", "tiny", "--quick", "--episodes", "1"]).stdout
+    assert "Planners at their shipped budgets" in out and "gd_quick" in out and "time vs first" in out

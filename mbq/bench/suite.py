@@ -24,6 +24,9 @@ child process so its peak memory is its own; see mbq.bench.child):
 9. where one thread's time goes in those rollouts (torch.profiler's self CPU time: GEMMs, attention,
    LayerNorm, other ops, between ops), the GEMMs' own rate at the model's shapes, and so the most that
    fusing every other op away could give (`RolloutBreakdown`);
+11. each planner at its shipped budget (bA for CEM, gd_bA, mppi_bA) on the same episodes: seconds
+   per episode and success, so "CEM against GD at equal success" is a measured ratio
+   (`mbq bench --planners` measures only this);
 10. the three targets of issue 22 side by side (`BenchReport.targets`): rollouts >= 55 % of the
    matmul peak, the `paper` study <= 8 minutes, the DINO-WM episode beside the original's 45 s.
 
@@ -60,6 +63,13 @@ QUICK_VARIANTS = ("fp32", "uniform_int4", "w8a8")
 QUICK_BUDGETS = {
     "bA": Budget("bA_quick", goal_H=2, opt_steps=1, max_iter=1, samples=32, topk=4),
     "bB": Budget("bB_quick", goal_H=3, opt_steps=1, max_iter=2, samples=32, topk=4),
+}
+# Each planner at its shipped budget (mbq.plan.budgets): CEM's bA, GD's and MPPI's at about bA's cost.
+PLANNER_BENCH_BUDGETS = ("bA", "gd_bA", "mppi_bA")
+QUICK_PLANNER_BUDGETS = {
+    "bA": QUICK_BUDGETS["bA"],
+    "gd_bA": Budget("gd_quick", goal_H=2, opt_steps=3, max_iter=1, planner="gd"),
+    "mppi_bA": Budget("mppi_quick", goal_H=2, opt_steps=1, max_iter=1, samples=32, topk=4, planner="mppi"),
 }
 CHILD_TIMEOUT_S = 3600
 TARGET_ROLLOUT_FRACTION = 0.55  # issue 22: rollouts vs the fp32 2048^3 matmul peak
@@ -186,6 +196,8 @@ class BenchReport:
     rollout_compiled: "CompiledRollout | None" = None
     # where one thread's rollout time goes (torch.profiler), and what fusing the non-GEMM work could give
     breakdown: RolloutBreakdown | None = None
+    # each planner at its shipped budget (PLANNER_BENCH_BUDGETS), on the same episodes; CEM's row is bA's
+    planners: list[Throughput] = field(default_factory=list)
 
     def targets(self) -> list[Target]:
         """The three targets of issue 22, measured in this run (module docstring, item 10)."""
@@ -277,6 +289,7 @@ class BenchReport:
             "quick": self.quick,
             "episodes": self.episodes,
             "throughput": [t.to_dict() for t in self.throughput],
+            "planners": planner_dicts(self.planners),
             "matmul_peak": self.matmul_peak,
             "rollout": self.rollout.to_dict(),
             "rollout_fraction": self.rollout_fraction,
@@ -478,6 +491,8 @@ def run_bench(
         t_a = throughput(model, budgets["bA"], specs, loop=True, repeat=reps)
         say(f"planner at {budgets['bB'].name}")
         t_b = throughput(model, budgets["bB"], specs, repeat=reps)
+        planners = [t_a] + planner_throughput(model, specs, quick=quick, repeat=reps, progress=say,
+                                              names=PLANNER_BENCH_BUDGETS[1:])
         say("matmul peak and rollout FLOP rate")
         peak_n = 256 if quick else 2048
         peak, peak_cpu = matmul_rates("cpu", peak_n)
@@ -516,8 +531,62 @@ def run_bench(
     return BenchReport(
         machine=machine_info("cpu"), model=desc, quick=quick, episodes=n, throughput=[t_a, t_b], matmul_peak=peak,
         matmul_peak_cpu=peak_cpu, rollout=roll, rollout_one=roll_one, variants=rows, w8a8_rollout_ratio=ratio, plan_peak_rss_bytes=rss, projection=proj, notes=notes,
-        episode=episode, rollout_compiled=comp, breakdown=breakdown,
+        episode=episode, rollout_compiled=comp, breakdown=breakdown, planners=planners,
     )
+
+
+def planner_throughput(model, specs, *, quick: bool = False, repeat: int = 1, names=PLANNER_BENCH_BUDGETS,
+                       progress: Callable[[str], None] | None = None) -> list[Throughput]:
+    """Each named shipped budget's batched planning of `specs` (the fastest of `repeat`), in order."""
+    say = progress or (lambda msg: None)
+    out = []
+    for name in names:
+        b = QUICK_PLANNER_BUDGETS[name] if quick else get_budget(name)
+        say(f"planner {b.planner} at {b.name}")
+        out.append(throughput(model, b, specs, repeat=repeat))
+    return out
+
+
+def planner_dicts(rows: list[Throughput]) -> list[dict]:
+    """JSON rows of the planner comparison: each Throughput with its planner and its time against CEM's."""
+    first = rows[0].s_per_episode if rows else math.nan
+    out = []
+    for r in rows:
+        name = next((n for n, q in QUICK_PLANNER_BUDGETS.items() if q.name == r.budget), r.budget)
+        planner = get_budget(name).planner if name in PLANNER_BENCH_BUDGETS else "?"
+        out.append({**r.to_dict(), "planner": planner, "s_per_episode": r.s_per_episode,
+                    "time_vs_first": r.s_per_episode / first})
+    return out
+
+
+@dataclass(frozen=True)
+class PlannerReport:
+    """`mbq bench --planners`: each planner's seconds per episode and success at its shipped budget."""
+
+    machine: MachineInfo
+    model: str
+    episodes: int
+    planners: list[Throughput]
+    notes: list[str] = field(default_factory=list)
+
+    def to_dict(self) -> dict:
+        return {"machine": self.machine.to_dict(), "model": self.model, "episodes": self.episodes,
+                "planners": planner_dicts(self.planners), "notes": list(self.notes)}
+
+
+def run_planner_bench(model_ref: str = "default", *, quick: bool = False, episodes: int | None = None,
+                      progress: Callable[[str], None] | None = None) -> PlannerReport:
+    """Only the planner comparison: bA, gd_bA and mppi_bA (tiny ones with quick) on the same episodes."""
+    n = episodes or (2 if quick else 10)
+    model, _ckpt, desc, note = resolve_bench_model(model_ref, None)
+    specs = bench_specs(n)
+    (progress or (lambda m: None))("warming up")
+    throughput(model, QUICK_PLANNER_BUDGETS["bA"] if quick else get_budget("bA"), specs[:1])
+    rows = planner_throughput(model, specs, quick=quick, repeat=1 if quick else 2, progress=progress)
+    notes = [note] if note else []
+    if quick:
+        notes.append("--quick: tiny budgets and 2 episodes; the figures show the code runs, not its speed")
+    return PlannerReport(machine_info("cpu"), desc, n, rows, notes)
 
 
 def dinowm_episode_cost(model_ref: str = "dinowm", *, quick: bool = False, progress: Callable[[str], None] | None = None) -> EpisodeCost:

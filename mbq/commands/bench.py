@@ -62,6 +62,18 @@ def _render_targets(rep) -> None:
     console.print(t)
 
 
+def _render_planners(rows) -> None:
+    from mbq.bench.suite import planner_dicts
+
+    t = Table(title="Planners at their shipped budgets (same episodes)", title_justify="left")
+    for col in ("planner", "budget", "s/episode", "CPU s/episode", "success", "time vs first"):
+        t.add_column(col, justify="left" if col in ("planner", "budget") else "right")
+    for d in planner_dicts(rows):
+        t.add_row(d["planner"], d["budget"], f"{d['s_per_episode']:.2f}", f"{d['batched_cpu_s'] / d['episodes']:.2f}",
+                  f"{d['success_rate']:.2f}", f"{d['time_vs_first']:.2f}x")
+    console.print(t)
+
+
 def _render_cpu(rep) -> None:
     for line in _machine_lines(rep.machine):
         console.print(line)
@@ -79,6 +91,9 @@ def _render_cpu(rep) -> None:
         t.add_row(r.budget, f"{r.episodes_per_min:.1f}", f"{r.s_per_episode:.2f}", f"{r.batched_cpu_s / r.episodes:.2f}",
                   f"{r.success_rate:.2f}", loop, _ratio(r.speedup))
     console.print(t)
+
+    if rep.planners:
+        _render_planners(rep.planners)
 
     ro = rep.rollout
     console.print(
@@ -165,6 +180,7 @@ def bench(
     as_json: Annotated[bool, typer.Option("--json", help="Print the result record as JSON instead of tables.")] = False,
     episodes: Annotated[int | None, typer.Option("--episodes", "-n", min=1, max=1000, help="Episodes per run (default 10; 2 with --quick).")] = None,
     threads: Annotated[int, typer.Option("--threads", min=0, max=1024, help="torch threads (0: leave torch's default).")] = 0,
+    planners: Annotated[bool, typer.Option("--planners", help="Only each planner's seconds per episode and success at its shipped budget (CEM bA, gd_bA, mppi_bA), on the same episodes.")] = False,
 ) -> None:
     """Measure planner throughput, batching, the rollout FLOP rate (eager and, outside --quick, compiled) with where one thread's rollout time goes (GEMMs, attention, LayerNorm, other ops, between ops), and per variant load time, planning
     time, peak memory and disk size; then seconds per bA episode of the DINO-WM shape per kernel path,
@@ -197,6 +213,10 @@ def bench(
             rep = run_gpu_bench(model, quick=quick, episodes=episodes, progress=say)
         elif model == "dinowm":
             rep = run_episode_bench(model, quick=quick, progress=say)
+        elif planners:
+            from mbq.bench.suite import run_planner_bench
+
+            rep = run_planner_bench(model, quick=quick, episodes=episodes, progress=say)
         else:
             rep = run_bench(model, quick=quick, episodes=episodes, progress=say)
     if as_json:
@@ -207,6 +227,13 @@ def bench(
         for line in _machine_lines(rep.machine):
             console.print(line)
         _render_episode(rep.episode)
+    elif planners:
+        for line in _machine_lines(rep.machine):
+            console.print(line)
+        console.print(f"model: {rep.model}; {rep.episodes} episodes per run")
+        for n in rep.notes:
+            console.print(f"[yellow]note:[/yellow] {n}")
+        _render_planners(rep.planners)
     else:
         _render_cpu(rep)
 

@@ -30,6 +30,7 @@ almost everywhere, so its layers pass the gradient straight through the rounding
 
 from __future__ import annotations
 
+import contextlib
 from typing import Sequence
 
 import numpy as np
@@ -77,7 +78,7 @@ def gd_step(
     z0, z_goal: Latents of batch E (may be inference tensors: they are then copied); actions: (E, H, A); noise: (E, H, A)
     standard normal draws. Returns (new actions (E, H, A), the objective before the step (E,)).
     """
-    with torch.inference_mode(False), torch.enable_grad():
+    with torch.inference_mode(False), torch.enable_grad(), _threads_for(z0, actions):
         z0, z_goal = _ordinary(z0), _ordinary(z_goal)
         a = actions.detach().clone().requires_grad_(True)
         cost = last_frame_cost(_rollout_padded(model, z0, a), z_goal, budget.alpha, 1)[:, 0]  # (E,)
@@ -86,6 +87,19 @@ def gd_step(
             new = a.detach() - budget.lr * grad
             new += noise.to(new) * budget.action_noise
     return new, cost.detach()
+
+
+def _threads_for(z0: Latent, actions: torch.Tensor):
+    """One intra-op thread for a small CPU step, as the world model runs its small calls without autograd
+    (mbq.model.rowblocks: on a busy machine 2 threads ran such steps 10x slower than 1; here a default-model
+    gradient step of 32 sequences took 1-3 s with 2 threads and 0.3 s with 1, at a load of 7 on 2 cores);
+    torch's count otherwise."""
+    from mbq.model.rowblocks import is_small, single_threaded  # noqa: PLC0415  (mbq.model imports mbq.plan)
+
+    rows = max(actions.shape[0], MIN_BATCH)
+    if actions.device.type == "cpu" and is_small(rows * z0.visual.shape[1] * z0.visual.shape[2]):
+        return single_threaded()
+    return contextlib.nullcontext()
 
 
 def _ordinary(z: Latent) -> Latent:
