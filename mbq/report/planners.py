@@ -205,56 +205,64 @@ def interaction_table(d: ReportData) -> Table:
                  rows, align="lllrrrlrr",
                  notes=[f"drop: {ax.base.name} success − variant success on the start-goal pairs all four cells share; "
                         f"interval: {100 * d.inputs.level:g}% percentile bootstrap over those pairs "
-                        f"({d.inputs.n_resamples} resamples, seed {d.inputs.seed}); units ≠ 0: pairs whose two drops differ",
-                        "gradients through w8a8 (quantized activations) pass straight through the activation rounding "
-                        "(mbq.quant.w8a8), so a w8a8 cell under gd follows a surrogate gradient"])
+                        f"({d.inputs.n_resamples} resamples, seed {d.inputs.seed}); units ≠ 0: pairs whose two drops differ"]
+                 + _ste_note(ax))
+
+
+def _ste_note(ax: PlannerAxis) -> list[str]:
+    """The straight-through note, where a variant quantizes activations (w8a8) and a gradient planner ran."""
+    ste = [v.name for v in ax.variants if "w8a8" in v.name]
+    if not ste or "gd" not in ax.planners.values():
+        return []
+    return [f"{', '.join(ste)} quantize activations: under gd their gradients pass straight through the "
+            "activation rounding (mbq.quant.w8a8), a surrogate of the true gradient, which is zero almost everywhere"]
 
 
 def interaction_figure(d: ReportData, axes=None):
-    """Left: each variant's drop (baseline − variant) per planner with its paired interval; right: the
-    interaction (drop under B − drop under A) with its bootstrap interval. Returns the figure."""
+    """One row per quantized variant. Left: its drop (baseline − variant) under each planner with the paired
+    Tango interval; right: the interaction (drop under B − drop under A, A the axis' first planner) with its
+    bootstrap interval. Colours: the planners. Returns the figure."""
     ax = axis_of(d)
     inter = ax.interactions
     within = {(r.hash_a, b): r for b, r, _ in ax.within}
     names = list(dict.fromkeys(n for n, _, _, _ in inter))
     hashes = {v.name: v.content_hash for v in ax.variants}
+    k = len(ax.budgets)
+    offset = {b: -(j - (k - 1) / 2) * 0.22 for j, b in enumerate(ax.budgets)}  # the first planner on top
+    color = {b: palette.series_color(j) for j, b in enumerate(ax.budgets)}
     with palette.report_style():
         if axes is None:
-            rows = max(len(names) * len(ax.budgets), len(inter), 2)
-            fig, (left, right) = palette.subplots(1, 2, figsize=(6.8, 1.2 + 0.28 * rows), layout="constrained")
+            fig, (left, right) = palette.subplots(1, 2, figsize=(6.8, 1.5 + 0.5 * max(len(names), 2)),
+                                                  layout="constrained", sharey=True)
         else:
             left, right = axes
             fig = left.figure
-        y = 0
-        ticks, labels = [], []
-        for name in names:
-            for j, b in enumerate(ax.budgets):
+        for i, name in enumerate(names):
+            y = -i
+            for b in ax.budgets:
                 r = within.get((hashes[name], b))
                 if r is None:
                     continue
                 # drop = baseline − variant = −delta, so its interval is [−ci_high, −ci_low]
                 drop, lo, hi = -r.stats.delta, -r.stats.ci_high, -r.stats.ci_low
-                left.errorbar([drop], [y], xerr=[[drop - lo], [hi - drop]], fmt="o", color=palette.series_color(j),
-                              capsize=2, ms=4)
-                ticks.append(y)
-                labels.append(f"{name} · {ax.planners[b]}")
-                y -= 1
-            y -= 0.5
-        left.set_yticks(ticks, labels)
-        left.axvline(0, color="#888888", lw=0.8, ls="--")
-        left.set_xlabel(f"drop against {ax.base.name} (success points)")
-        left.set_title("Drop per planner")
-        ticks, labels = [], []
-        for i, (name, a, b, r) in enumerate(inter):
-            yy = -i
-            if r.diff is not None:
-                right.errorbar([r.diff], [yy], xerr=[[r.diff - r.ci_low], [r.ci_high - r.diff]], fmt="s",
-                               color=palette.series_color(ax.budgets.index(b)), capsize=2, ms=4)
-            ticks.append(yy)
-            labels.append(f"{name}: {ax.planners[b]} − {ax.planners[a]} (n {r.n_units})")
-        right.set_yticks(ticks, labels)
-        right.yaxis.tick_right()
-        right.axvline(0, color="#888888", lw=0.8, ls="--")
-        right.set_xlabel("difference of drops (B − A)")
-        right.set_title("Interaction")
+                left.errorbar([drop], [y + offset[b]], xerr=[[drop - lo], [hi - drop]], fmt="o", color=color[b],
+                              capsize=2, ms=4, label=ax.label(b) if i == 0 else None)
+        for name, a, b, r in inter:
+            if r.diff is None:
+                continue
+            y = -names.index(name) + offset[b]
+            right.errorbar([r.diff], [y], xerr=[[r.diff - r.ci_low], [r.ci_high - r.diff]], fmt="s", color=color[b],
+                           capsize=2, ms=4, label=f"{ax.planners[b]} − {ax.planners[a]}")
+        left.set_yticks([-i for i in range(len(names))], names)
+        left.set_ylim(-(len(names) - 1) - 0.5, 0.5)
+        n_units = sorted({r.n_units for _, _, _, r in inter})
+        for a_, title in ((left, f"Drop against {ax.base.name}"),
+                          (right, f"Interaction: drop B − drop A ({'/'.join(map(str, n_units))} pairs)")):
+            a_.axvline(0, color="#888888", lw=0.8, ls="--")
+            a_.set_xlabel("success (share of episodes)")
+            a_.set_title(title)
+            handles, labels = a_.get_legend_handles_labels()
+            seen = dict(zip(labels, handles))
+            if seen:
+                a_.legend(list(seen.values()), list(seen), fontsize="small", loc="best")
     return fig
