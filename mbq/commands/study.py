@@ -54,12 +54,24 @@ def study_list() -> None:
                   "(equal configurations collapse into one cell)")
 
 
-def _resolve(study: str, db: Path, *, write: bool):
+StudyModelOpt = Annotated[
+    Optional[str],
+    typer.Option("--model", "-m", help="Plan with this model instead of the study file's: a name in the registry, "
+                                       "a checkpoint folder, 'default' or 'pusht'. Budgets, variants and goals stay "
+                                       "the study's; its budgets must fit the model (checked before any write)."),
+]
+
+
+def _resolve(study: str, db: Path, *, write: bool, model: str | None = None):
+    from dataclasses import replace
+
     from mbq.db import open_registry
     from mbq.study import load_study
     from mbq.study.runner import resolve_study
 
     spec = load_study(study)
+    if model is not None:  # a path on the command line is relative to the current folder, not the study file
+        spec = replace(spec, model=str(Path(model).resolve()) if Path(model).exists() else model)
     if write:
         reg = open_registry(db)
     else:
@@ -74,7 +86,7 @@ def _resolve(study: str, db: Path, *, write: bool):
 
 
 @study_app.command("show")
-def study_show(study: StudyArg, out: OutOpt = None, db: DbOption = DEFAULT_DB) -> None:
+def study_show(study: StudyArg, out: OutOpt = None, model: StudyModelOpt = None, db: DbOption = DEFAULT_DB) -> None:
     """Print the study's plan: budgets, cells (equal configurations collapsed), episodes, which are stored, and a time estimate.
 
     The estimate covers the episodes not yet stored, from this registry's measured seconds per episode
@@ -83,7 +95,7 @@ def study_show(study: StudyArg, out: OutOpt = None, db: DbOption = DEFAULT_DB) -
     """
     from mbq.study.runner import study_status
 
-    spec, rs, reg = _resolve(study, db, write=False)
+    spec, rs, reg = _resolve(study, db, write=False, model=model)
     declared = rs  # the design table is of the study file's own cells
     try:
         if spec.sequential and reg is not None:  # the cells ask for what the comparisons' next looks need
@@ -293,6 +305,7 @@ def study_run(
         typer.Option("--dask-resource", help="With --executor dask: a worker resource each cell holds while it plans, "
                                             "NAME=N (repeatable), e.g. GPU=1 for workers started with --resources GPU=1."),
     ] = None,
+    model: StudyModelOpt = None,
     db: DbOption = DEFAULT_DB,
 ) -> None:
     """Run the study: goals -> quantize -> plan -> stats -> frontier -> report, skipping what is stored.
@@ -321,7 +334,7 @@ def study_run(
         raise ConfigError("--dask-resource is for --executor dask")
     ex = make_executor(executor.value, workers=workers, scheduler=scheduler, device=device,
                        resources=_resources(dask_resource or []))
-    spec, rs, reg = _resolve(study, db, write=True)
+    spec, rs, reg = _resolve(study, db, write=True, model=model)
     sequential = sequential or spec.sequential
     out_dir = _out(out, spec.name)
     from mbq.commands.common import check_writable_dir
