@@ -59,6 +59,20 @@ def legacy_budget_settings(settings: dict) -> dict:
     return d
 
 
+# The planner settings a stored budget may carry besides CEM's (mbq.plan.budgets.PLANNER_SETTINGS);
+# stored budgets hold them only where they differ from their defaults.
+PLANNER_SETTING_KEYS = ("lr", "action_noise", "sample_type", "eval_every", "mppi_temperature", "momentum", "min_std",
+                        "max_std")
+
+
+def budget_planner(settings: dict) -> str:
+    """The planner of stored budget settings, with its settings that differ from their defaults, e.g. "cem",
+    "gd" or "mppi (mppi_temperature=20.0)"; a budget stored without a planner key plans with CEM."""
+    extra = [f"{k}={settings[k]}" for k in PLANNER_SETTING_KEYS if k in settings]
+    name = str(settings.get("planner", "cem"))
+    return f"{name} ({', '.join(extra)})" if extra else name
+
+
 def budget_rules(settings: dict) -> str:
     """The judging rules of stored budget settings as "success_at/oracle_stop" (legacy ones translated)."""
     d = legacy_budget_settings(settings)

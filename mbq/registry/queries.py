@@ -10,7 +10,7 @@ import sqlalchemy as sa
 from sqlmodel import select
 
 from mbq.errors import RegistryError, UnknownNameError
-from mbq.records import budget_rules, match_name
+from mbq.records import budget_planner, budget_rules, match_name
 from mbq.registry.connection import Store
 from mbq.registry.filters import variant_matcher
 from mbq.registry.records import EpisodeDetail, EpisodeInfo, GoalInfo, RunInfo
@@ -79,6 +79,7 @@ class Queries(Store):
                     mean_wall_time_s=wt,
                     budget_rules=budget_rules(json.loads(bud.fields_json or "{}")),
                     budget_renamed_from=bud.renamed_from,
+                    budget_planner=budget_planner(json.loads(bud.fields_json or "{}")),
                 )
             )
         return out
@@ -189,6 +190,7 @@ class RunSummary:
     aliases: tuple[str, ...] = ()
     budget_rules: str = ""  # "success_at/oracle_stop" of its budget
     budget_renamed_from: str | None = None  # the budget's name before migration budget_rules
+    budget_planner: str = "cem"  # its planner and non-default planner settings (mbq.records.budget_planner)
 
     @property
     def ref(self) -> str:
