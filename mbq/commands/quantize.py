@@ -117,7 +117,7 @@ def quantize(
     <folder>/bitmap.toml` plans it (needed for a calibration recipe other than the default one).
     """
     from mbq.quant import resolve_variant, size_report, write_artifact
-    from mbq.quant.calib import with_recipe
+    from mbq.quant.calib import CALIBRATED_METHODS, with_recipe
     from mbq.quant.groups import all_linears, group_of
     from mbq.quant.variants import bitmap_file_text
 
@@ -148,7 +148,7 @@ def quantize(
     folder = out or db.parent / f"{db.stem}-artifacts" / "variants" / f"{rv.short_hash}-{_safe(rv.name)}"
     meta = {"model": label, "model_weight_hash": getattr(net, "weight_hash", None) or
             (getattr(net, "info", None) or {}).get("weight_hash")}
-    if rv.method in ("gptq", "awq"):  # only the calibrated methods run the model
+    if rv.method in CALIBRATED_METHODS or rv.act_bits:  # only calibration runs the model
         from mbq.device import to_device
 
         net = to_device(net, device)
@@ -158,7 +158,7 @@ def quantize(
     rep = size_report(net, rv, disk_bytes=info.disk_bytes)
     _record(db, choice, rv, rep, info.disk_bytes, folder)
     console.print(_size_table(rep, f"{rv.name}  [{rv.short_hash}]  family {rv.family}, method {rv.method}"))
-    if rv.method in ("gptq", "awq"):
+    if rv.method in CALIBRATED_METHODS:
         o = rv.options
         console.print(f"calibration recipe: {o['calib_episodes']} episodes, seed {o['calib_seed']} (part of the hash)")
     console.print(f"wrote {folder}  ({info.disk_bytes:,} bytes on disk: weights {info.weights_bytes:,}, "

@@ -161,6 +161,9 @@ class _InputRange:
         self.amax = max(self.amax, float(x.detach().abs().amax().to("cpu")))
 
 
+_CLIP_ROWS = 4096
+
+
 class _ClipErrors:
     """Sum over a layer's inputs of ||x - fake_quant(x; clip r)||^2 for each clipping ratio r."""
 
@@ -170,6 +173,12 @@ class _ClipErrors:
 
     def add(self, x: torch.Tensor) -> None:
         x = x.detach().to(device="cpu", dtype=torch.float32)
+        # a fixed strided subset of a large call's rows (per token) or examples (per tensor): the
+        # search sees every part of the call, at a bounded cost per ratio
+        if self.granularity == "token" or self.scale is not None:
+            x = x.reshape(-1, x.shape[-1])
+        if x.shape[0] > _CLIP_ROWS:
+            x = x[:: -(-x.shape[0] // _CLIP_ROWS)]
         for k, r in enumerate(self.ratios):
             d = (x - fake_quant(x, self.bits, self.granularity, self.scale, r)).to(torch.float64)
             self.err[k] += float((d * d).sum())

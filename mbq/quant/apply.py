@@ -74,7 +74,7 @@ def quantize_with_overrides(
     the LayerNorm parameters it folded its input scales into. Other methods go layer by layer.
     """
     hook = getattr(get_method(resolved.method), "quantize_model", None)
-    if hook is None or not any(b in INT_BITS for b in resolved.bitmap.values()):
+    if hook is None or not (any(b in INT_BITS for b in resolved.bitmap.values()) or resolved.act_bits):
         return quantize_layers(model, resolved, calib), {}
     _check_layers(model, resolved)
     if any(p.is_meta for p in model.parameters()):

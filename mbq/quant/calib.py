@@ -1,4 +1,5 @@
-"""Calibration data for the calibrated quantizers (GPTQ, AWQ), drawn from planning-like inputs.
+"""Calibration data for the calibrated quantizers (GPTQ, AWQ, SmoothQuant, and static or OMSE-clipped
+activations), drawn from planning-like inputs.
 
 A recipe (`CalibRecipe`: number of episodes, seed) fixes the data completely, so it is stored in the
 variant's method options (`calib_episodes`, `calib_seed`) and is part of the variant's content hash:
@@ -82,7 +83,8 @@ class CalibData:
     actions: torch.Tensor
 
 
-CALIBRATED_METHODS = ("gptq", "awq")  # the methods that draw calibration data (RTN and HQQ need none)
+# the methods that draw calibration data for their weights (RTN, HQQ and OMSE's weights need none)
+CALIBRATED_METHODS = ("gptq", "awq", "smoothquant")
 
 
 def with_recipe(resolved: Any, episodes: int | None = None, seed: int | None = None) -> Any:
@@ -94,13 +96,20 @@ def with_recipe(resolved: Any, episodes: int | None = None, seed: int | None = N
     """
     import dataclasses  # noqa: PLC0415
 
-    if resolved.method not in CALIBRATED_METHODS:
+    from mbq.quant.activations import needs_calibration  # noqa: PLC0415
+
+    # a variant whose weights take no calibration data but whose activations do (static scales, OMSE's
+    # clipping) has its recipe in its activation options
+    act_side = resolved.method not in CALIBRATED_METHODS and bool(getattr(resolved, "act_bits", None)) and \
+        needs_calibration(resolved.method, resolved.act_options)
+    if resolved.method not in CALIBRATED_METHODS and not act_side:
         raise ConfigError(
             f"{resolved.name} uses method {resolved.method}, which needs no calibration data, so --calib-episodes "
             f"and --calib-seed do not apply; they choose the recipe of the calibrated methods "
-            f"({', '.join(CALIBRATED_METHODS)}: a _gptq or _awq name, or [method] name = \"gptq\" in a bit map)"
+            f"({', '.join(CALIBRATED_METHODS)}: a _gptq or _awq name, or [method] name = \"gptq\" in a bit map) "
+            "and of calibrated activations (a _static or _omse name with activation widths)"
         )
-    opts = dict(resolved.options)
+    opts = dict(resolved.act_options if act_side else resolved.options)
     old = CalibRecipe.from_options(opts)
     new = CalibRecipe(old.episodes if episodes is None else int(episodes), old.seed if seed is None else int(seed))
     if new == old:
@@ -110,6 +119,8 @@ def with_recipe(resolved: Any, episodes: int | None = None, seed: int | None = N
     for d in (DEFAULT_CALIB_EPISODES, old.episodes):  # a name made here before: rename from its root
         base = base.split(f"-calib{d}-seed")[0]
     name = base if new == CalibRecipe() else f"{base}-calib{new.episodes}-seed{new.seed}"
+    if act_side:
+        return dataclasses.replace(resolved, name=name, act_options=opts, content_hash="")
     return dataclasses.replace(resolved, name=name, options=opts, content_hash="")
 
 
