@@ -134,11 +134,11 @@ def plan(
     (see mbq/estimate.py). With --workers N the runs are claimed together and planned in N
     processes; each run's episodes are committed when its worker returns them.
     """
+    import mbq.api as api
     from mbq.commands.goals import seed_list
     from mbq.db import open_registry
-    from mbq.execute import DEFAULT_GOAL_SET, check_goal_count, plan_cells
-
     from mbq.device import parse_memory
+    from mbq.execute import DEFAULT_GOAL_SET, check_goal_count
 
     b = _budget(budget, budgets_file)
     variant = with_precision(variant, precision)
@@ -150,43 +150,31 @@ def plan(
     check_goal_count(len(seed_ids), episodes)
     if goals != DEFAULT_GOAL_SET:
         _check_goal_set(db, goals, seed_ids, episodes)
-    executor = None
-    if workers > 1:
-        from mbq.study.executors import LocalExecutor
+    from mbq.estimate import estimate_cell
 
-        from mbq.study.executors import worker_devices
-
-        executor = LocalExecutor(workers, threads=threads or 1, devices=worker_devices(device, workers))
-    elif threads is not None:
-        import torch
-
-        torch.set_num_threads(threads)
-    with open_registry(db) as reg:
-        from mbq.estimate import estimate_cell
-
-        summaries = reg.run_summaries()
-        estimate = estimate_cell(summaries, b, budgets=_user_budgets(budgets_file))
-        columns = (
-            TextColumn("{task.description}"),
-            BarColumn(),
-            MofNCompleteColumn(),
-            TimeElapsedColumn(),
-            TextColumn("ETA"),
-            TimeRemainingColumn(),
-        )
-        # a terminal gets rich's bar; a file or a pipe a line every ~30 s (rich would print nothing until the end)
-        with make_progress(*columns, console=console, transient=False) as progress:
-            outcome = plan_cells(
-                reg, model_ref=model, variants=variant, budget=b, seeds=seed_ids, n_episodes=episodes,
-                goal_set=goals, progress=_RichProgress(progress, estimate, workers, summaries, _user_budgets(budgets_file)),
-                noise_reps=noise_reps,
-                executor=executor, device=device, max_memory=limit,
-            )
-        for note in outcome.notes:
-            console.print(f"[dim]{note}[/]")
-        for note in outcome.skipped_busy:
-            console.print(f"[yellow]skipped {note}; that process also plans the episodes asked for here[/]")
-        summaries = reg.run_summaries(run_ids=outcome.run_ids)
+    summaries = []
+    if Path(db).exists():
+        with open_registry(db) as reg:  # writable: an old registry is migrated, as planning would
+            summaries = reg.run_summaries()
+    estimate = estimate_cell(summaries, b, budgets=_user_budgets(budgets_file))
+    columns = (
+        TextColumn("{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        TextColumn("ETA"),
+        TimeRemainingColumn(),
+    )
+    # a terminal gets rich's bar; a file or a pipe a line every ~30 s (rich would print nothing until the end)
+    with make_progress(*columns, console=console, transient=False) as progress:
+        sink = _RichProgress(progress, estimate, workers, summaries, _user_budgets(budgets_file))
+        res = api.plan(variant, b, seeds=seed_ids, episodes=episodes, model=model, goals=goals, noise_reps=noise_reps,
+                       workers=workers, threads=threads, device=device, max_memory=limit, db=db, progress=sink)
+    for note in res.notes:
+        console.print(f"[dim]{note}[/]")
+    for note in res.busy:
+        console.print(f"[yellow]skipped {note}; that process also plans the episodes asked for here[/]")
+    outcome, summaries = res, list(res.summaries)
     title = f"budget {b.name}: {plural(outcome.planned, 'episode')} planned now"
     if outcome.planned_for_others:
         title += (f" ({outcome.planned_for_others} of them because another process raised a run's episode "
