@@ -393,7 +393,9 @@ def study_run(
     for key, note in res.skipped_pieces:
         console.print(f"[yellow]report skipped {key}:[/yellow] {note}")
     console.print(f"stats: {res.stats_file}   frontier: {res.frontier_file}")
-    console.print(f"study {spec.name} done in {time.perf_counter() - t0:.0f} s")
+    total, planning = time.perf_counter() - t0, res.step_s.get("plan", 0.0)
+    console.print(f"study {spec.name} done in {total:.0f} s: planning {planning:.0f} s, outside planning "
+                  f"{max(0.0, total - planning):.0f} s (start-up, goals, quantize, stats, frontier, report)")
     for p in res.report_main:
         console.print(f"[bold]report:[/bold] {p}")
 
