@@ -322,7 +322,9 @@ BUILTIN_BUDGETS.update(
 #   `dinowm`;
 # - `gd_bA`: the gradient planner at about bA's cost per episode: bA's horizon and MPC iterations, 60
 #   gradient steps (measured: 0.9x bA's seconds per episode on 10 episodes of the default model; 30 steps
-#   took 0.58x), DINO-WM's lr, noise and oracle interval;
+#   took 0.58x), DINO-WM's noise, start and oracle interval, lr 10: on the default model DINO-WM's lr 1
+#   barely moves the actions from their random start (seed-99 goals at horizon 5: lr 1 planned 1/16,
+#   lr 10 8/16, lr 30 4/16, CEM 9/16; chosen there, never on a study's evaluation seeds);
 # - `mppi_bA`: MPPI at exactly bA's model cost (bA's horizon, samples, elites, steps and iterations), with
 #   mppi_temperature 20: TD-MPC2's 0.5 multiplies its values, whose scale is not mbq's objective's (at 0.5
 #   the elites' weights are nearly equal); 20 was chosen on seed-99 goals (8/12 against 5/12 at 0.5, bA
@@ -332,7 +334,7 @@ PLANNER_BUDGETS: dict[str, Budget] = {
     for b in (
         Budget("gd_dinowm", goal_H=5, opt_steps=1000, max_iter=10, planner="gd", eval_every=10,
                success_at="iteration_end", oracle_stop="batch"),
-        Budget("gd_bA", goal_H=9, opt_steps=60, max_iter=2, planner="gd", eval_every=10,
+        Budget("gd_bA", goal_H=9, opt_steps=60, max_iter=2, planner="gd", lr=10.0, eval_every=10,
                success_at="iteration_end", oracle_stop="batch"),
         Budget("mppi_bA", goal_H=9, opt_steps=2, max_iter=2, planner="mppi", mppi_temperature=20.0,
                success_at="iteration_end", oracle_stop="batch"),
