@@ -115,3 +115,40 @@ def test_method_options_are_checked(tiny):
     a = resolve_bitmap(parse_bitmap_text('default = 8\n[method]\nname = "smoothquant"\nalpha = 0.7\n'
                                          '[act_bits]\n"*" = 8\n', "toml", "f"), tiny)
     assert a.content_hash != resolve_variant("e8a8p8a8_sq", tiny).content_hash
+
+
+def test_omniquant_clipping_lowers_the_calibration_loss_it_trains_on():
+    from mbq.quant.awq import rtn_clipped
+    from mbq.quant.calib import LayerStats
+    from mbq.quant.omniquant import THETA_INIT, lwc_loss, lwc_quantize, lwc_train
+
+    g = torch.Generator().manual_seed(0)
+    w = torch.randn((16, 48), generator=g)
+    w[:, 0] *= 8  # outlier columns the range has to cover
+    x = torch.randn((400, 48), generator=g) * torch.linspace(0.2, 2.0, 48)
+    st = LayerStats.of(x)
+    for sym in (True, False):
+        ratio, losses = lwc_train(w, st, 3, symmetric=sym, steps=60)
+        start = float(lwc_loss(w, torch.sigmoid(torch.full((16,), THETA_INIT)), st, 3, None, sym))
+        assert losses[0] == pytest.approx(start) and losses[-1] < 0.9 * start, (sym, losses[0], losses[-1])
+        rtn = float(lwc_loss(w, torch.ones(16), st, 3, None, sym))
+        assert losses[-1] < rtn
+        # the stored codes are RTN's form at the learned ratios, with the loss the training reports
+        qw = lwc_quantize(w, st, 3, symmetric=sym, steps=60)
+        d = (w - dequantize(qw)).double()
+        assert float(((d @ st.H) * d).sum() / st.n) == pytest.approx(losses[-1], rel=1e-6)
+        assert torch.equal(qw.codes, rtn_clipped(w, 3, None, sym, ratio).codes)
+
+
+def test_omniquant_variant_is_deterministic_and_loads_bit_exactly(tiny, tmp_path):
+    rv = resolve_variant("w4a8_omni", tiny)
+    assert rv.method == "omniquant"
+    q = apply_variant(tiny, rv)
+    again = apply_variant(tiny, rv).state_dict()
+    sq = q.state_dict()
+    assert all(torch.equal(again[k], sq[k]) for k in sq)
+    write_artifact(tiny, rv, tmp_path / "a")
+    sb = load_artifact(tmp_path / "a", tiny).state_dict()
+    assert all(torch.equal(sq[k], sb[k]) for k in sq)
+    assert not torch.equal(sq["encoder.blocks.0.mlp.fc1.weight"],
+                           apply_variant(tiny, resolve_variant("w4a8", tiny)).state_dict()["encoder.blocks.0.mlp.fc1.weight"])

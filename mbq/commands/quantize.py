@@ -95,14 +95,16 @@ def quantize(
     calib_episodes: Annotated[
         Optional[int], typer.Option(
             "--calib-episodes", min=1, max=256, show_default=False,
-            help="GPTQ/AWQ only: planning problems the calibration data is drawn from (default 8). Another "
+            help="GPTQ/AWQ/SmoothQuant: planning problems the calibration data is drawn from (default 8). Another "
                  "recipe is another variant: new hash, its own artifact and registry entry, named "
-                 "<variant>-calib<N>-seed<S>. Refused for rtn, hqq and w8a8 (no calibration data).")
+                 "<variant>-calib<N>-seed<S>. For a variant with _static or _omse activations it sets their "
+                 "recipe. Refused where nothing is calibrated (rtn/hqq weights with dynamic activations, w8a8).")
     ] = None,
     calib_seed: Annotated[
         Optional[int], typer.Option(
             "--calib-seed", min=0, show_default=False,
-            help="GPTQ/AWQ only: seed of the calibration problems and action samples (default 0); as --calib-episodes.")
+            help="GPTQ/AWQ/SmoothQuant (and static or OMSE activations): seed of the calibration problems and action "
+                 "samples (default 0); as --calib-episodes.")
     ] = None,
     device: DeviceOption = "auto",
     db: DbOption = DEFAULT_DB,

@@ -21,10 +21,11 @@ from mbq.quant.w8a8 import W8A8Linear  # registers the `w8a8` method
 from mbq.quant.awq import AWQ
 from mbq.quant.gptq import GPTQ
 from mbq.quant.hqq import HQQ
+from mbq.quant.omniquant import OmniQuant
 from mbq.quant.omse import OMSE
 from mbq.quant.smoothquant import SmoothQuant
 
-for _m in (GPTQ(), AWQ(), HQQ(), SmoothQuant(), OMSE()):
+for _m in (GPTQ(), AWQ(), HQQ(), SmoothQuant(), OMSE(), OmniQuant()):
     register_method(_m)
 
 __all__ = [

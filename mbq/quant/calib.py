@@ -84,7 +84,7 @@ class CalibData:
 
 
 # the methods that draw calibration data for their weights (RTN, HQQ and OMSE's weights need none)
-CALIBRATED_METHODS = ("gptq", "awq", "smoothquant")
+CALIBRATED_METHODS = ("gptq", "awq", "smoothquant", "omniquant")
 
 
 def with_recipe(resolved: Any, episodes: int | None = None, seed: int | None = None) -> Any:

@@ -1,4 +1,4 @@
-"""The model-level driver of the calibrated methods (GPTQ, AWQ): sequential, layer by layer.
+"""The model-level driver of the calibrated methods (GPTQ, AWQ, OmniQuant's LWC): sequential, layer by layer.
 
 `quantize_sequential(model, resolved, method)` draws the calibration data of the variant's recipe
 (`calib_episodes`, `calib_seed`; see mbq.quant.calib), then works on a copy of the model, in module
@@ -116,6 +116,11 @@ def quantize_sequential(model: nn.Module, resolved: Any, method: Any) -> ModelQu
         if method.name == "gptq":
             qw = gptq_quantize(lin.weight, stats, bits, group_size=opts["group_size"], symmetric=opts["symmetric"],
                                damp=opts["damp"], act_order=opts["act_order"])
+        elif method.name == "omniquant":
+            from mbq.quant.omniquant import lwc_quantize  # noqa: PLC0415
+
+            qw = lwc_quantize(lin.weight, stats, bits, group_size=opts["group_size"], symmetric=opts["symmetric"],
+                              steps=opts["steps"], lr=opts["lr"])
         else:
             norm = foldable_norm(name, modules)
             res = awq_quantize(lin.weight, stats, bits, group_size=opts["group_size"], symmetric=opts["symmetric"],

@@ -46,7 +46,7 @@ JSON takes the same keys; `bits` and `act_bits` may also be lists of [pattern, b
 Activation widths (mbq.quant.activations) in names: `wWaA` (W in 2..8 weight bits everywhere, A in
 4..16 activation bits everywhere; `w8a8` stays the exact int8 method and takes no suffix, its
 fake-quantized counterpart is `e8a8p8a8`), `eEaApPaB` (either `aX` may be left out: that group's inputs stay float),
-suffixes `_sq` (SmoothQuant) and `_omse` beside the other methods, then `_tensor` (per-tensor scales;
+suffixes `_sq` (SmoothQuant), `_omse` and `_omni` (OmniQuant's learnable weight clipping) beside the other methods, then `_tensor` (per-tensor scales;
 default per token) or `_static` (static per-tensor scales calibrated on the model's own world).
 A variant without activation widths has exactly the identity it had before they existed.
 """
@@ -342,13 +342,14 @@ class NamedSpec:
 _NAME_RE = re.compile(
     r"^(?P<base>fp32|fp16|w\d+a\d+|uniform_int\d+|mixed_int\d+|e\d+(?:a\d+)?p\d+(?:a\d+)?|ret\d+_(?:tail|head)"
     r"|encfp16_\d+)"
-    r"(?:_(?P<meth>gptq|awq|hqq|sq|omse))?(?P<asym>_asym)?(?:_g(?P<g>\d+))?(?P<tensor>_tensor)?(?P<static>_static)?$",
+    r"(?:_(?P<meth>gptq|awq|hqq|sq|omse|omni))?(?P<asym>_asym)?(?:_g(?P<g>\d+))?(?P<tensor>_tensor)?(?P<static>_static)?$",
     re.ASCII,
 )
 _WA_RE = re.compile(r"^w(\d+)a(\d+)$", re.ASCII)
 _EP_RE = re.compile(r"^e(\d+)(?:a(\d+))?p(\d+)(?:a(\d+))?$", re.ASCII)
 # name suffix -> registered method (the weight methods, plus the activation-aware smoothquant and omse)
-METHOD_SUFFIXES: dict[str, str] = {"gptq": "gptq", "awq": "awq", "hqq": "hqq", "sq": "smoothquant", "omse": "omse"}
+METHOD_SUFFIXES: dict[str, str] = {"gptq": "gptq", "awq": "awq", "hqq": "hqq", "sq": "smoothquant", "omse": "omse",
+                                  "omni": "omniquant"}
 ACT_STUDY_NAMES: tuple[str, ...] = ("w8a6", "w8a4", "w4a8", "w4a16", "e8a8p4", "e4p4a8", "e8a8p4a8")
 
 
@@ -371,7 +372,7 @@ def list_act_variant_names() -> list[str]:
 
 
 _HINT = ("also eEpP for E, P in 2..8/16/32 (with activation widths: eEaApPaB, A, B in 4..16), wWaA, "
-         "ret<pct>_tail|head, suffixes _gptq|_awq|_hqq|_sq|_omse, _asym, _g32|_g64|_g128, then _tensor and/or "
+         "ret<pct>_tail|head, suffixes _gptq|_awq|_hqq|_sq|_omse|_omni, _asym, _g32|_g64|_g128, then _tensor and/or "
          "_static for activation scales (in that order), or a .toml/.json bit map")
 
 
