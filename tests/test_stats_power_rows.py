@@ -47,3 +47,19 @@ def test_paired_power_for_a_declared_difference_in_json(db):
 def test_paired_delta_needs_discordance(db):
     r = runner.invoke(app, ["stats", "paired", "mixed_int4", "uniform_int4", "--delta", "0.3", "--db", str(db)])
     assert r.exit_code == 1 and "together" in r.output
+
+
+def test_report_marks_declared_rows_and_the_rest_exploratory():
+    import helpers.report_synth as S
+    from mbq.report.build import _paired_table
+    from mbq.report.data import ReportData, ReportInputs
+
+    d = ReportData(ReportInputs(episodes=S.episodes(n_episodes=4), variants=S.variant_infos(), n_resamples=50,
+                                comparisons=[("ret50_tail", "ret50_head"), ("mixed_int4", "uniform_int4")]))
+    t = _paired_table(d)
+    marks = {(r[1], r[2]): r[-1] for r in t.rows}
+    # a declared pair that is also a default comparison is marked declared, the other defaults exploratory
+    assert marks[("mixed_int4", "uniform_int4")] == "declared" and marks[("ret50_tail", "ret50_head")] == "declared"
+    assert {m for k, m in marks.items() if k not in {("mixed_int4", "uniform_int4"), ("ret50_tail", "ret50_head")}} \
+        == {"exploratory"}
+    assert t.columns[-2:] == ["Power", "Question"] and all(isinstance(r[-2], str) and "%" in r[-2] for r in t.rows)

@@ -81,7 +81,8 @@ def _paired_table(d: ReportData):
     entries = _other_entries(d)
     st = d.study_or_none()
     defaults = list(st.rows) if st is not None else []
-    return T.paired_effects_table(defaults, [r for r, _ in entries[len(defaults):]])
+    return T.paired_effects_table(defaults, [r for r, _ in entries[len(defaults):]],
+                                  declared=d.inputs.comparisons)
 
 
 def _need(fn, note):
