@@ -9,7 +9,9 @@ Task parameters are per episode and task-specific (the Wall's door layout, `Layo
 None). Batch functions take `params` as one value for all episodes or a sequence with one per episode.
 
 Tasks are registered by name with a "module:attribute" entry point and imported on first use, so the
-Wall never pays for PushT's pymunk import.
+Wall never pays for PushT's pymunk import: the built-in worlds, `register_task` from Python, and the
+`mbq.tasks` entry-point group of any installed package (a world can live in another package).
+`mbq.env.check.check_task` is the one conformance suite every registered world passes.
 """
 
 from __future__ import annotations
@@ -116,6 +118,29 @@ _REGISTRY: dict[str, str] = {
     "pusht": "mbq.env.pusht:PushTTask",
 }
 _INSTANCES: dict[str, Task] = {}
+ENTRY_POINT_GROUP = "mbq.tasks"  # a package's world: [project.entry-points."mbq.tasks"] name = "module:Class"
+_entry_points_read = False
+
+
+def _read_entry_points() -> None:
+    """Register the worlds other installed packages declare in the `mbq.tasks` entry-point group
+    (once per process; a name registered already, a built-in world say, is kept)."""
+    global _entry_points_read
+    if _entry_points_read:
+        return
+    _entry_points_read = True
+    from importlib.metadata import entry_points  # noqa: PLC0415
+
+    for ep in entry_points(group=ENTRY_POINT_GROUP):
+        if ep.name not in _REGISTRY and ":" in ep.value:
+            _REGISTRY[ep.name] = ep.value
+
+
+def reload_entry_points() -> None:
+    """Read the `mbq.tasks` entry points again (after installing a package in a running process)."""
+    global _entry_points_read
+    _entry_points_read = False
+    _read_entry_points()
 
 
 def register_task(name: str, entry_point: str) -> None:
@@ -127,12 +152,15 @@ def register_task(name: str, entry_point: str) -> None:
 
 
 def task_names() -> list[str]:
-    """The registered task names, sorted."""
+    """The registered task names (built-in, `register_task`, the `mbq.tasks` entry points), sorted."""
+    _read_entry_points()
     return sorted(_REGISTRY)
 
 
 def get_task(name: str) -> Task:
     """The registered Task called `name`; raises UnknownNameError listing the valid names."""
+    if name not in _REGISTRY:
+        _read_entry_points()
     if name not in _REGISTRY:
         raise UnknownNameError("environment", str(name), task_names())
     if name not in _INSTANCES:
@@ -151,4 +179,5 @@ def per_episode(params: Any, n: int) -> list[Any]:
     return [params] * n
 
 
-__all__ = ["BatchSim", "Task", "draw_goal", "get_task", "goal_sampler", "per_episode", "register_task", "task_names"]
+__all__ = ["BatchSim", "ENTRY_POINT_GROUP", "Task", "draw_goal", "get_task", "goal_sampler", "per_episode",
+           "register_task", "reload_entry_points", "task_names"]
