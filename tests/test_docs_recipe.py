@@ -39,6 +39,10 @@ def test_the_own_checkpoint_recipe_runs_as_written(tmp_path):
     assert md.index("## Against the baseline") < md.index("## Outcomes")
     assert "uniform\\_int4" in md.split("## Outcomes")[0]  # the first table pairs it with fp32
     assert (fresh / "mbq.db").exists()
+    # the hints of the sections it skips name this study's model, goal set and budget
+    hints = [ln for ln in md.splitlines() if "Not available" in ln and "mbq plan" in ln]
+    assert hints and all("--model mywm" in h and "--goals wall" in h for h in hints), hints
+    assert all("--budget first" in h or "--budget OTHER_BUDGET" in h for h in hints), hints
 
 
 def test_study_run_and_show_take_another_model(tmp_path):

@@ -68,7 +68,7 @@ def load_inputs(db: Path | None, source: str | None, model: str | None, budgets:
     hashes = {r.variant_hash for r in episodes} | {r.variant_hash for r in runs}
     return ReportInputs(
         episodes=episodes, runs=runs, variants=[v for v in variants if v.content_hash in hashes], provenance=prov,
-        budgets=budgets or None, source=src, rep_episodes=rep_episodes, **settings,
+        budgets=budgets or None, source=src, rep_episodes=rep_episodes, model_name=model, **settings,
     )
 
 

@@ -53,6 +53,8 @@ class ReportInputs:
     source: str | None = None  # which registry source the records came from, for the provenance
     rep_episodes: Sequence[EpisodeRecord] = ()  # every planner-noise rep (only when some rep > 0), for the noise split
     baseline: str = stats.BASELINE  # every variant is compared paired against this one first
+    goal_set: str | None = None  # the goal set and model a hint's `mbq plan` names (None: the only one stored)
+    model_name: str | None = None
 
 
 class ReportData:
@@ -181,9 +183,13 @@ class ReportData:
         bud = budget or (budgets[0] if budgets else "bA")
         parts = ["mbq plan"] + [f"--variant {v}" for v in names] + [f"--budget {bud}"] + ([extra] if extra else [])
         goal_sets = [g.get("name") for g in prov.get("goal_sets") or [] if g.get("name")]
+        if self.inputs.goal_set is not None:
+            goal_sets = [self.inputs.goal_set]
         if len(goal_sets) == 1:
             parts.append(f"--goals {goal_sets[0]}")
         models = [m.get("name") for m in prov.get("models") or [] if m.get("name")]
+        if self.inputs.model_name is not None:
+            models = [self.inputs.model_name]
         if len(models) == 1:
             parts.append(f"--model {models[0]}")
         return "`" + " ".join(parts) + "`"
