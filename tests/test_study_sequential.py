@@ -144,3 +144,13 @@ def test_sequential_key_and_fixed_runs_write_the_design(tmp_path):
     assert "underpowered: 4 pairs" in design and "before any of its episodes were stored" in design
     assert query(db, "SELECT name, episodes_before FROM study_files") == [("tinystudy", 0)]
     assert not (tmp_path / "out" / "sequential.json").exists()
+
+
+def test_a_batch_oracle_budget_is_refused_before_planning(tmp_path):
+    text = SEQ_STUDY.replace("[budgets.t1]\n", '[budgets.t1]\noracle_stop = "batch"\n', 1)
+    path = make_tiny_study(tmp_path / "s", text)
+    db = tmp_path / "r.db"
+    r = CliRunner().invoke(app, ["study", "run", str(path), "--sequential", "-w", "1", "--db", str(db),
+                                 "--out", str(tmp_path / "out")])
+    assert r.exit_code == 1 and "one oracle batch" in r.output and "bA_nooracle" in r.output
+    assert n_episodes(db) == 0

@@ -60,6 +60,12 @@ def sequential_plans(rs: ResolvedStudy) -> list[Any]:
     if not plans:
         raise ConfigError(f"study {rs.spec.name} declares no comparison with looks (or with delta and discordance "
                           "to derive them): --sequential has nothing to plan in stages")
+    batch = sorted({p.budget for p in plans if getattr(rs.budgets[p.budget], "oracle_stop", "none") == "batch"})
+    if batch:
+        raise ConfigError(f"budget(s) {', '.join(batch)} stop a run's episodes as one oracle batch, so an episode's "
+                          "outcome depends on the others planned with it and looks cannot add episodes to a run; "
+                          "use a budget without the batch oracle for a sequential comparison (a shipped budget's "
+                          "_nooracle version, e.g. bA_nooracle, or oracle_stop = \"none\" in your own)")
     return plans
 
 
