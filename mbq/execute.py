@@ -282,7 +282,7 @@ def resolve_model(reg: Registry, ref: str) -> tuple[Any, str, str | None]:
     Returns (model, name to record, path)."""
     from mbq.model.resolve import resolve_model_ref
 
-    choice = resolve_model_ref(ref, reg.model_paths)
+    choice = resolve_model_ref(ref, reg.model_paths, hashes=reg.model_hashes)
     return choice.model, choice.name, choice.path
 
 

@@ -30,3 +30,25 @@ def test_plan_read_and_compare_from_python_as_the_cli_does(tmp_path):
         api.plan([], "bA", db=db)
     with pytest.raises(UnknownNameError):
         api.plan(["uniform_int9x"], "bA", db=db)
+
+
+def test_a_model_hash_prefix_works_wherever_a_model_name_does(tmp_path):
+    import subprocess
+    import sys
+
+    db = tmp_path / "r.db"
+    res = api.plan(["fp32"], "bA_nooracle", seeds=[1], episodes=1, db=db, device="cpu")
+    prefix = res.summaries[0].model_hash[:8]
+
+    def mbq(*args):
+        return subprocess.run([sys.executable, "-m", "mbq", *args, "--db", str(db)], capture_output=True, text=True,
+                              cwd=tmp_path, timeout=300)
+
+    p = mbq("plan", "--model", prefix, "-v", "uniform_int4", "-b", "bA_nooracle", "--seeds", "1", "-n", "1")
+    assert p.returncode == 0, p.stderr
+    q = mbq("quantize", "uniform_int4", "--model", prefix, "-o", str(tmp_path / "art"))
+    assert q.returncode == 0, q.stderr
+    s = mbq("stats", "paired", "fp32", "uniform_int4", "--model", prefix)
+    assert s.returncode == 0, s.stderr
+    bad = mbq("plan", "--model", "00000z", "-v", "fp32", "-b", "bA_nooracle", "--seeds", "1", "-n", "1")
+    assert bad.returncode == 1 and "unknown model" in bad.stderr

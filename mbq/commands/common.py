@@ -316,16 +316,19 @@ def load_model_ref(ref: str, db: Path | None = None, *, allow_preset: bool = Fal
     included; the registry is opened read-only, and only when the reference is no file, preset or 'default'."""
     from mbq.model.resolve import resolve_model_ref
 
-    def known() -> dict[str, str]:
-        if db is None or not Path(db).exists():
-            return {}
-        from mbq.db import open_registry
+    def recorded(what: str):
+        def read():
+            if db is None or not Path(db).exists():
+                return {}
+            from mbq.db import open_registry
 
-        with open_registry(db, readonly=True) as reg:
-            return reg.model_paths()
+            with open_registry(db, readonly=True) as reg:
+                return getattr(reg, what)()
+        return read
 
     hint = "or a checkpoint folder / model.json written by `mbq train`" + (f"; registry {db}" if db else "")
-    return resolve_model_ref(ref, known, allow_preset=allow_preset, hint=hint)
+    return resolve_model_ref(ref, recorded("model_paths"), allow_preset=allow_preset, hint=hint,
+                             hashes=recorded("model_hashes"))
 
 
 def no_results(kind: str, name: str, source: str, have: list[str], plan_hint: str) -> Exception:

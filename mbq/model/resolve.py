@@ -42,6 +42,7 @@ def resolve_model_ref(
     *,
     allow_preset: bool = False,
     hint: str = "or a checkpoint folder / model.json written by `mbq train`",
+    hashes: Mapping[str, tuple[str, str]] | Callable[[], Mapping[str, tuple[str, str]]] = (lambda: {}),
 ) -> ModelChoice:
     """Load the model `ref` names (module docstring for the order).
 
@@ -61,6 +62,16 @@ def resolve_model_ref(
     paths = dict(known() if callable(known) else known)
     if ref in paths:
         return ModelChoice(load_model(paths[ref]), ref, paths[ref], ref)
+    from mbq.records import is_hash_prefix
+
+    by_hash = dict(hashes() if callable(hashes) else hashes)
+    hits = [(h, np) for h, np in by_hash.items() if is_hash_prefix(ref, h)]
+    if len(hits) == 1:
+        name, path = hits[0][1]
+        return ModelChoice(load_model(path), name, path, f"{name} ({hits[0][0][:12]})")
+    if len(hits) > 1:
+        raise UnknownNameError("model", ref, [f"{n} ({h[:12]})" for h, (n, _) in hits],
+                               "the hash prefix names several models; give more of it")
     if ref in PRESETS:
         raise ConfigError(
             f"preset {ref!r} has a shape but no weights, so it cannot be used here; give a checkpoint "

@@ -130,6 +130,12 @@ class Catalog(Store):
         with self.read() as s:
             return {m.name: m.path for m in s.exec(select(ModelRow).order_by(ModelRow.id)) if m.path}
 
+    def model_hashes(self) -> dict[str, tuple[str, str]]:
+        """Recorded weight hash -> (model name, checkpoint path), for models with a path (a hash prefix
+        names a model wherever a name does)."""
+        with self.read() as s:
+            return {m.weight_hash: (m.name, m.path) for m in s.exec(select(ModelRow).order_by(ModelRow.id)) if m.path}
+
     def variant_name(self, variant_id: int) -> str:
         with self.read() as s:
             row = s.get(VariantRow, variant_id)
