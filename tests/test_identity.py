@@ -36,6 +36,7 @@ BUDGET_HASHES = {
     "planners:demoA_gd": "2218f80ee1e0f8535eeec08c9214f63dc66822fee8744864cd00b4a171ad10fc",
     "planners:demoA_mppi": "24e9c7d5b8647b92f9ff4b688c86b50845e88b9c1eaa778a67ef48c52395f354",
     "demo:demoA": "7882861a8629713b4f17ce899610281b2c7385669e76d81ef1922d9579c888bc",
+    "activations:demoA": "7882861a8629713b4f17ce899610281b2c7385669e76d81ef1922d9579c888bc",
     "pusht-demo:pushtdemo": "d1b4aedaf9681b3b07c374ff89f075ef126ef1d69f1096f9db03473c2ef286ed",
     "demo:demoB": "3f6736ea8483d2fbe7e8c485d3a5e319f10a3b78d399979a7588ae7dbbd86058",
 }

@@ -256,3 +256,17 @@ def test_quantize_and_plan_activation_variants_from_the_cli(tmp_path, monkeypatc
                             "--seeds", "1", "--episodes", "1"])
     assert r.exit_code == 0, r.output
     assert "3 episodes planned now" in r.output
+
+
+def test_a_calibration_recipe_applies_to_calibrated_activations_only():
+    from mbq.model import build_model
+    from mbq.quant.calib import with_recipe
+
+    m = build_model("tiny", seed=0).eval()
+    rv = resolve_variant("w4a8_static", m)
+    other = with_recipe(rv, episodes=2, seed=3)
+    assert other.name == "w4a8_static-calib2-seed3" and dict(other.act_options)["calib_episodes"] == 2
+    assert other.content_hash != rv.content_hash and other.options == rv.options
+    assert with_recipe(other, episodes=8, seed=0).content_hash == rv.content_hash
+    with pytest.raises(ConfigError):
+        with_recipe(resolve_variant("w4a8", m), episodes=2)  # dynamic activations: nothing calibrated
