@@ -94,3 +94,22 @@ def test_no_baseline_says_how_to_plan_it():
                                 n_resamples=50))
     with pytest.raises(B.Missing, match="fp32"):
         B.piece("baseline-effects").make(d)
+
+
+def test_a_study_can_declare_another_baseline():
+    from mbq.errors import ConfigError
+    from mbq.study.spec import parse_study
+
+    from helpers.study_tiny import TINY_STUDY
+
+    spec = parse_study(TINY_STUDY.replace('episodes = 2\n', 'episodes = 2\nbaseline = "mixed_int4"\n'))
+    assert spec.baseline == "mixed_int4" and parse_study(TINY_STUDY).baseline == "fp32"
+    with pytest.raises(ConfigError, match="baseline: 'e8p4' is not a variant of the study"):
+        parse_study(TINY_STUDY.replace('episodes = 2\n', 'episodes = 2\nbaseline = "e8p4"\n'))
+    d = ReportData(ReportInputs(episodes=S.episodes(n_episodes=8, names=set(THREE)),
+                                variants=S.variant_infos(set(THREE)), n_resamples=100, baseline="mixed_int4"))
+    rows = d.baseline()
+    assert {r.result.variant_b for r in rows} == {"mixed_int4"}
+    assert {r.result.variant_a for r in rows} == {"fp32", "uniform_int4"}
+    t = B.piece("baseline-effects").make(d)
+    assert t.title == "Against mixed_int4"

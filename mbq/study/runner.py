@@ -245,7 +245,8 @@ def study_inputs(reg: Registry, rs: ResolvedStudy, *, seed: int = 0, n_resamples
         episodes=episodes, runs=runs, variants=variants, provenance=reg.provenance(),
         comparisons=list(dict.fromkeys((c.a, c.b) for c in rs.spec.comparisons)), budgets=None,
         title=f"mbq study {rs.spec.name}" + (f": {rs.spec.description}" if rs.spec.description else ""),
-        source="mbq", seed=seed, goal_set=rs.spec.goal_set, model_name=rs.model_ref, **kw,
+        source="mbq", seed=seed, goal_set=rs.spec.goal_set, model_name=rs.model_ref,
+        baseline=rs.spec.baseline, **kw,
     )
 
 

@@ -10,6 +10,7 @@ A study file is TOML::
     env = "wall"                  # the world its goals are drawn in (a registered task: "wall", "pusht")
     episodes = 10                 # paired episodes per cell
     sequential = false            # true: `mbq study run` plans the declared comparisons in looks
+    baseline = "fp32"             # the report pairs every variant against it first (a stage's variant)
 
     [budgets.tiny]                # optional user budgets, same fields as mbq.plan.Budget
     goal_H = 3
@@ -124,6 +125,7 @@ class StudySpec:
     source: str = ""
     env: str = "wall"  # the world of the goal set
     sequential: bool = False  # `mbq study run` plans the declared comparisons in looks (as with --sequential)
+    baseline: str = "fp32"  # the report pairs every variant against it first
 
     def cells(self) -> list[Cell]:
         """Every declared cell, in stage order; the same (variant, budget, seed) declared twice appears once."""
@@ -182,7 +184,8 @@ def parse_study(text: str, source: str = "<string>") -> StudySpec:
     where = f"{source}"
     _only_keys(data, {"study", "stage", "budgets", "comparison", "report"}, where)
     study = _table(data.get("study"), f"{where}: [study]")
-    _only_keys(study, {"name", "description", "model", "goal_set", "env", "episodes", "sequential"}, f"{where}: [study]")
+    _only_keys(study, {"name", "description", "model", "goal_set", "env", "episodes", "sequential", "baseline"},
+               f"{where}: [study]")
     sequential = study.get("sequential", False)
     if not isinstance(sequential, bool):
         raise ConfigError(f"{where}: [study].sequential: expected true or false (got {sequential!r})")
@@ -226,6 +229,11 @@ def parse_study(text: str, source: str = "<string>") -> StudySpec:
         if c.budget is not None and c.budget not in names:
             raise ConfigError(f"{where}: comparison {i + 1}.budget: {c.budget!r} is not a budget of the study's "
                               f"stages; valid: {', '.join(sorted(names))}")
+    baseline = str(study.get("baseline", "fp32"))
+    planned = list(dict.fromkeys(v for st in stages for v in st.variants))
+    if "baseline" in study and baseline not in planned:
+        raise ConfigError(f"{where}: [study].baseline: {baseline!r} is not a variant of the study's stages; "
+                          f"valid: {', '.join(planned)}")
     report = _table(data.get("report", {}), f"{where}: [report]")
     _only_keys(report, {"formats", "out"}, f"{where}: [report]")
     formats = tuple(_str_or_list(report.get("formats", ["markdown"]), f"{where}: [report].formats", str))
@@ -246,6 +254,7 @@ def parse_study(text: str, source: str = "<string>") -> StudySpec:
         source=source,
         env=env,
         sequential=sequential,
+        baseline=baseline,
     )
 
 
