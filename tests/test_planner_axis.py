@@ -52,7 +52,7 @@ def test_planner_table_and_interaction_from_records():
     assert gd[5].value == pytest.approx(gd[4].value - gd[3].value) and gd[5].value > 0
     assert gd[6].low <= gd[5].value <= gd[6].high and gd[8].value == 40
     fig = interaction_figure(d)
-    assert len(fig.axes) == 2 and fig.axes[1].get_title().startswith("Interaction") and "40 pairs" in fig.axes[1].get_title()
+    assert len(fig.axes) == 2 and fig.axes[1].get_title() == "Interaction (40 pairs)"
     assert [t.get_text() for t in fig.axes[0].get_yticklabels()] == ["uniform_int4"]
 
 

@@ -232,7 +232,7 @@ def interaction_figure(d: ReportData, axes=None):
     color = {b: palette.series_color(j) for j, b in enumerate(ax.budgets)}
     with palette.report_style():
         if axes is None:
-            fig, (left, right) = palette.subplots(1, 2, figsize=(6.8, 1.5 + 0.5 * max(len(names), 2)),
+            fig, (left, right) = palette.subplots(1, 2, figsize=(6.8, 1.9 + 0.5 * max(len(names), 2)),
                                                   layout="constrained", sharey=True)
         else:
             left, right = axes
@@ -256,13 +256,17 @@ def interaction_figure(d: ReportData, axes=None):
         left.set_yticks([-i for i in range(len(names))], names)
         left.set_ylim(-(len(names) - 1) - 0.5, 0.5)
         n_units = sorted({r.n_units for _, _, _, r in inter})
-        for a_, title in ((left, f"Drop against {ax.base.name}"),
-                          (right, f"Interaction: drop B − drop A ({'/'.join(map(str, n_units))} pairs)")):
+        pairs = f"{'/'.join(map(str, n_units))} pairs"
+        for a_, title, xlabel in ((left, f"Drop against {ax.base.name}", f"{ax.base.name} − variant (success)"),
+                                  (right, f"Interaction ({pairs})", "drop under B − drop under A")):
             a_.axvline(0, color="#888888", lw=0.8, ls="--")
-            a_.set_xlabel("success (share of episodes)")
+            a_.set_xlabel(xlabel)
             a_.set_title(title)
+        seen: dict[str, Any] = {}
+        for a_ in (left, right):
             handles, labels = a_.get_legend_handles_labels()
-            seen = dict(zip(labels, handles))
-            if seen:
-                a_.legend(list(seen.values()), list(seen), fontsize="small", loc="best")
+            seen.update(zip(labels, handles))
+        if seen and axes is None:  # one legend under both panels, where it hides no marker
+            fig.legend(list(seen.values()), list(seen), loc="outside lower center", ncols=min(len(seen), 5),
+                       fontsize="small", frameon=False)
     return fig
