@@ -205,7 +205,7 @@ class LayerStats:
 
     def output_sq_error(self, w: torch.Tensor, w_hat: torch.Tensor) -> float:
         """sum over calibration rows and outputs of (x W^T - x W~^T)^2 = tr(D H D^T), D = W - W~."""
-        d = (w.to(torch.float64) - w_hat.to(torch.float64))
+        d = w.to(device=self.H.device, dtype=torch.float64) - w_hat.to(device=self.H.device, dtype=torch.float64)
         return float(((d @ self.H) * d).sum())
 
 
