@@ -124,6 +124,24 @@ def _help_conventions() -> None:
         TyperArgument._usage_display_name = usage_name
     TyperOption.display_type_rich = option_type
 
+    # typer keeps a docstring's own line breaks in every paragraph after the first, so a help text wrapped
+    # at 100 columns in the source broke mid-sentence at 80; paragraphs are reflowed to the terminal's
+    # width instead (lists, indented blocks and \b paragraphs keep their lines)
+    from typer import rich_utils
+
+    def reflow(paragraphs, markup_mode):
+        out = []
+        for p in paragraphs:
+            lines = p.split("\n")
+            if p.startswith("\b") or any(ln.startswith((" ", "-", "*", "|", "+")) for ln in lines[1:]):
+                out.append(p)
+            else:
+                out.append(" ".join(ln.strip() for ln in lines))
+        return "\n\n".join(out)
+
+    if hasattr(rich_utils, "_fix_linebreaks"):
+        rich_utils._fix_linebreaks = reflow
+
 
 _help_conventions()
 
