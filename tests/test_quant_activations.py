@@ -169,6 +169,10 @@ def test_the_model_fake_quantizes_its_linear_inputs():
     qa = apply_variant(m, resolve_variant("w4a4", m))
     layers = [mod for mod in qa.modules() if isinstance(mod, ActQuantLinear)]
     assert len(layers) == len(resolve_variant("w4a4", m).bitmap)
+    from mbq.kernels import kernel_path
+
+    assert f"{len(layers)} Linear inputs fake-quantized at 4 bits" in kernel_path(qa)
+    assert "fake-quantized" not in kernel_path(w4)
     data = collect(m, CalibRecipe(1, 0))
     z_w, z_a = encode_calib(w4, data).visual, encode_calib(qa, data).visual
     assert not torch.equal(z_w, z_a)

@@ -47,4 +47,10 @@ def kernel_path(model: nn.Module) -> str:
                 v = probe("int_mm", [(PROBE_M, k, n) for k, n in shapes], warn=False)
                 why = "missing in this torch" if v.status == "ok" else f"refused by its probe: {v.status}"
                 parts.append(f"w8a8: {len(int8)} int8 layers, products as exact float32 products (torch._int_mm {why})")
+    from mbq.quant.activations import ActQuantLinear
+
+    fq = [m for m in model.modules() if isinstance(m, ActQuantLinear)]
+    if fq:
+        widths = sorted({m.act_bits for m in fq})
+        parts.append(f"{len(fq)} Linear inputs fake-quantized at {'/'.join(map(str, widths))} bits (float products)")
     return "; ".join(parts)
