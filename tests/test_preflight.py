@@ -132,3 +132,11 @@ def test_budget_hashes_do_not_change():
                                                    oracle_stop="batch").content_hash
     with pytest.raises(Exception, match="unknown key"):
         parse_budgets(TINY_NO_FS + "frameskip_from_model = true\n")
+
+
+def test_a_variant_the_model_cannot_take_is_refused_before_any_write(reg, fs2, tmp_path):
+    bits = tmp_path / "late.toml"
+    bits.write_text('default = 4\n[bits]\n"encoder.blocks.1[01].*" = 32\n')  # blocks 10, 11: the tiny model has 2
+    _refused(reg, ["plan", "--model", str(fs2 / "tiny-model"), "--budget", "tiny2", "--budgets", str(fs2 / "b.toml"),
+                   "--variant", str(bits), "--seed", "1", "-n", "1"], "matches no quantizable layer")
+
