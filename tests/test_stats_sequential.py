@@ -169,3 +169,12 @@ def test_no_discordant_pair_decides_smaller_once_the_bound_is_below_delta():
     assert res.decision == sq.SMALLER and res.stop_look == 2  # 0 of 15: q < 0.35; 0 of 30: q < 0.2
     row = res.rows[-1]
     assert row.q_high < 0.2 and (row.delta_low, row.delta_high) == pytest.approx((-row.q_high, row.q_high))
+
+
+def test_boundaries_rise_with_pi0_so_bisection_finds_the_interval_ends():
+    d = sq.SequentialDesign(LOOKS, ALPHA)
+    K, _ = sq.simulate_paths(d, 0.3, 0.0, 25, np.random.default_rng(17))
+    grid = np.linspace(0.01, 0.99, 99)
+    for ks in K:
+        c = np.array([sq.lower_boundaries(ks, p, d.tail_spend) for p in grid])  # (grid, looks)
+        assert np.all(np.diff(c, axis=0) >= 0)
