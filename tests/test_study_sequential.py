@@ -90,6 +90,12 @@ def test_run_sequential_plans_looks_and_writes_the_design(tmp_path):
     need = max(by["mixed_int4 vs uniform_int4 @ t1"]["pairs_used"], by["fp32 vs uniform_int4 @ t1"]["pairs_used"])
     assert n_episodes(db) <= 3 * need
     assert query(db, "SELECT COUNT(*) FROM study_files") == [(1,)]
+    # `study show` of a sequential study file: every comparison's state, nothing left to plan
+    path.write_text(SEQ_STUDY.replace("episodes = 2\n", "episodes = 2\nsequential = true\n", 1))
+    r = CliRunner().invoke(app, ["study", "show", str(path), "--db", str(db)], env={"COLUMNS": "250"})
+    assert r.exit_code == 0, r.output
+    assert "sequential comparisons" in r.output and "to plan" not in r.output
+    assert f"{by['mixed_int4 vs uniform_int4 @ t1']['stop_look']}/3" in r.output
 
 
 @pytest.mark.slow

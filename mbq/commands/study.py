@@ -97,13 +97,14 @@ def study_show(study: StudyArg, out: OutOpt = None, model: StudyModelOpt = None,
 
     spec, rs, reg = _resolve(study, db, write=False, model=model)
     declared = rs  # the design table is of the study file's own cells
+    states = None
     try:
         if spec.sequential and reg is not None:  # the cells ask for what the comparisons' next looks need
             from mbq.study.runner import _own_episode_records
             from mbq.study.sequential import sequential_plans, sequential_state, sequential_targets, with_targets
 
-            rs = with_targets(rs, sequential_targets(rs, sequential_state(_own_episode_records(reg, rs),
-                                                                          sequential_plans(rs))))
+            states = sequential_state(_own_episode_records(reg, rs), sequential_plans(rs))
+            rs = with_targets(rs, sequential_targets(rs, states))
         status = study_status(reg, rs, _out(out, spec.name))
         summaries = reg.run_summaries() if reg is not None else []
     finally:
@@ -138,6 +139,10 @@ def study_show(study: StudyArg, out: OutOpt = None, model: StudyModelOpt = None,
         console.print(line)
     if spec.comparisons:
         console.print(_design_table(declared, summaries))
+    if states is not None:
+        from types import SimpleNamespace
+
+        console.print(_sequential_table(SimpleNamespace(states=states)))
     if status.complete(rs):
         console.print(f"complete: the report in {_out(out, spec.name)} is up to date")
     elif status.cells_done(rs) == len(rs.cells):
