@@ -304,7 +304,8 @@ def test_tiny_model_outcomes_do_not_depend_on_the_batch(b):
     assert len({f[0] for f in full}) == 4
 
 
-@pytest.mark.parametrize("b", PLANNER_CASES, ids=lambda b: b.name)
+@pytest.mark.parametrize("b", [*PLANNER_CASES, Budget("c", goal_H=2, opt_steps=2, max_iter=2, samples=24, topk=4,
+                                                     oracle_stop="batch")], ids=lambda b: b.name)
 def test_planners_name_every_tensor_device(b):
     """Under a default device of 'meta' a tensor made without an explicit device would have no data."""
     from mbq.model import build_model
@@ -336,3 +337,32 @@ def test_bench_planners_prints_each_planner_at_its_budget():
     assert all(r["s_per_episode"] > 0 and 0 <= r["success_rate"] <= 1 and r["episodes"] == 2 for r in rows)
     out = CliRunner().invoke(app, ["bench", "--planners", "--model", "tiny", "--quick", "--episodes", "1"]).stdout
     assert "Planners at their shipped budgets" in out and "gd_quick" in out and "time vs first" in out
+
+
+# ---- gradients through quantized variants --------------------------------------------------------
+
+@pytest.mark.parametrize("name", ["uniform_int4", "mixed_int4", "w8a8"])
+def test_packed_and_w8a8_variants_give_finite_nonzero_action_gradients(tmp_path, name):
+    from mbq.model import build_model
+    from mbq.quant import load_artifact, resolve_variant, write_artifact
+    from mbq.quant.w8a8 import count_w8a8_layers
+
+    model = build_model("tiny", seed=3).eval()
+    q = load_artifact(write_artifact(model, resolve_variant(name, model), tmp_path / "a").folder, model)
+    assert (count_w8a8_layers(q) > 0) == (name == "w8a8")
+    g = torch.Generator().manual_seed(7)
+    img = torch.randint(0, 256, (3, q.img_size, q.img_size, 3), dtype=torch.uint8, generator=g)
+    pro = torch.rand((3, 2), generator=g) * 40 + 10
+    with torch.inference_mode():  # as the planner encodes: inference tensors, copied by gd_step
+        z0, zg = q.encode(img, pro), q.encode(img.flip(0), pro.flip(0))
+    a = torch.randn((3, 2, q.frameskip * q.action_dim), generator=g)
+    b = Budget("g", goal_H=2, opt_steps=1, max_iter=1, planner="gd", lr=1.0)
+    new, cost = gd_step(q, z0, zg, a, torch.zeros_like(a), b)
+    grad = a - new
+    assert torch.isfinite(grad).all() and (grad.abs().sum(dim=(1, 2)) > 0).all()
+    # the straight-through estimator changes no forward value
+    with torch.inference_mode():
+        want = q.rollout(z0, a).visual
+    with torch.enable_grad():
+        got = q.rollout(Latent(z0.visual.clone(), z0.proprio.clone()), a.clone().requires_grad_(True)).visual
+    assert torch.equal(got.detach(), want)
