@@ -119,7 +119,7 @@ CASES = [
     ("unknown-model", [*PLAN, "--variant", "fp32", "--model", "nosuchmodel"], ["unknown model 'nosuchmodel'", "valid: default"]),
     ("unknown-run-id", ["runs", "show", "99"], ["unknown run '99'", "valid: 1=fp32/tiny/1"]),
     ("unknown-run-ref", ["runs", "show", "fp32/tiny/7"], ["unknown run 'fp32/tiny/7'", "valid: 1=fp32/tiny/1"]),
-    ("unknown-study", ["study", "run", "nosuchstudy"], ["unknown study 'nosuchstudy'", "valid: allocate, demo, paper, pusht-demo, pusht-paper, rules, strict"]),
+    ("unknown-study", ["study", "run", "nosuchstudy"], ["unknown study 'nosuchstudy'", "valid: activations, allocate, demo, paper, paper-sequential, planners, pusht-demo, pusht-paper, rules, strict"]),
     ("unknown-study-show", ["study", "show", "nosuchstudy"], ["unknown study 'nosuchstudy'", "valid:"]),
     ("unknown-variant-in-study", ["study", "run", "unknown_variant_study.toml"], ["unknown variant 'e9p4'", "valid:"]),
     ("unknown-budget-in-study", ["study", "run", "unknown_budget_study.toml"], ["unknown budget 'bQ'", "valid:"]),
