@@ -268,7 +268,8 @@ def _run_doc(r) -> dict:
     rr = r.run
     return {
         "id": rr.id, "variant": r.variant, "variant_hash": r.variant_hash, "aliases": list(r.aliases),
-        "budget": r.budget, "goal_set": r.goal_set, "model": r.model, "model_hash": r.model_hash, "seed": rr.seed,
+        "budget": r.budget, "budget_planner": r.budget_planner, "goal_set": r.goal_set, "model": r.model,
+        "model_hash": r.model_hash, "seed": rr.seed,
         "noise_rep": rr.noise_rep,
         "state": rr.state, "episodes_done": r.n_done, "episodes_asked": rr.n_episodes, "successes": r.n_success,
         "success_rate": r.success_rate, "mean_final_dist": r.mean_final_dist,
@@ -339,7 +340,7 @@ def runs_show(
         f"variant hash {r.variant_hash}",
         f"model {r.model} ({r.model_hash[:16]}), goal set {r.goal_set}, seed {rr.seed}",
         f"budget {r.budget}: success judged {_RULE_WORDS.get(r.budget_rules.split('/')[0], '?')}, "
-        f"oracle stop {r.budget_rules.split('/')[-1]} (rules {r.budget_rules})"
+        f"oracle stop {r.budget_rules.split('/')[-1]} (rules {r.budget_rules}); planner {r.budget_planner}"
         + (f"; named {r.budget_renamed_from!r} before migration budget_rules" if r.budget_renamed_from else ""),
         f"state {rr.state}, attempt {rr.attempt}, episodes {r.n_done}/{rr.n_episodes}, success {_fmt(r.success_rate)}",
         f"started {rr.started_at or '-'}, finished {rr.finished_at or '-'}, code {rr.code_version or '-'}",
