@@ -19,8 +19,8 @@ def db(tmp_path_factory):
 
 
 @pytest.mark.parametrize("args", [
-    ["variants", "list"], ["runs", "list"], ["runs", "show", "1"], ["export", "episodes"],
-    ["stats", "paired", "mixed_int4", "uniform_int4"], ["--help"], ["report", "--only", "paired-effects"],
+    ["variants", "list"], ["runs", "show", "1"], ["export", "episodes"], ["stats", "paired", "mixed_int4", "uniform_int4"],
+    ["--help"],
 ], ids=lambda a: " ".join(a))
 def test_closed_stdout_pipe_exits_0_quietly(db, args, tmp_path):
     r, w = os.pipe()

@@ -60,3 +60,16 @@ def test_plain_progress_prints_at_most_every_interval():
     p.stop()
     assert len(out) == 100 // 30 + 1  # three timed lines and the final one
     assert out[0].startswith("[30 s] episodes: 30/100, ETA 70 s") and out[-1].startswith("[100 s] episodes: 100/100")
+
+
+def test_plain_progress_prints_a_tasks_fields():
+    out = []
+
+    class Con:
+        def print(self, text, **_):
+            out.append(text)
+
+    p = PlainProgress(console=Con(), every_s=0)
+    task = p.add_task("training", total=4, info="")
+    p.update(task, completed=2, info="loss 0.1234")
+    assert out and out[-1].endswith("training: 2/4, ETA 0 s (loss 0.1234)") or "(loss 0.1234)" in out[-1]

@@ -142,16 +142,18 @@ class PlainProgress:
             self._line()
         self._tasks = {}
 
-    def add_task(self, description: str, total: float | None = None, completed: float = 0, **_: Any) -> int:
+    def add_task(self, description: str, total: float | None = None, completed: float = 0, **fields: Any) -> int:
         tid = len(self._tasks)
-        self._tasks[tid] = {"description": description, "total": total, "completed": completed, "start": completed}
+        self._tasks[tid] = {"description": description, "total": total, "completed": completed, "start": completed,
+                            "fields": {k: v for k, v in fields.items() if k not in ("start", "visible")}}
         return tid
 
     def update(self, task_id: int, *, advance: float | None = None, completed: float | None = None,
-               total: float | None = None, description: str | None = None, **_: Any) -> None:
+               total: float | None = None, description: str | None = None, **fields: Any) -> None:
         t = self._tasks.get(task_id)
         if t is None:
             return
+        t["fields"].update({k: v for k, v in fields.items() if k not in ("refresh", "visible")})
         if total is not None:
             t["total"] = total
         if completed is not None:
@@ -174,7 +176,8 @@ class PlainProgress:
             rate = (done - t["start"]) / elapsed if elapsed > 0 else 0.0
             if total and rate > 0 and done < total:
                 part += f", ETA {_duration((total - done) / rate)}"
-            parts.append(part)
+            extra = " ".join(str(v) for v in t["fields"].values() if str(v).strip())
+            parts.append(part + (f" ({extra})" if extra else ""))
         (self.console or console).print(f"[{_duration(elapsed)}] " + "; ".join(parts), markup=False,
                                         highlight=False, soft_wrap=True)
 

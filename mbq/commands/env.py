@@ -13,9 +13,9 @@ from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-from mbq.commands.common import DEFAULT_DB, DbOption, check_writable_file, console
+from mbq.commands.common import DEFAULT_DB, DbOption, check_writable_file, console, make_progress
 from mbq.errors import InputError
 
 env_app = typer.Typer(name="env", help="Look at the environments (Wall, PushT).", no_args_is_help=True)
@@ -311,7 +311,7 @@ def data_wall(
     columns = (
         TextColumn("{task.description:<9}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), TimeRemainingColumn()
     )
-    with Progress(*columns, console=console, transient=False) as progress:
+    with make_progress(*columns, console=console, transient=False) as progress:
         tasks: dict[str, int] = {}
 
         def report(stage: str, done: int, total: int) -> None:
@@ -374,7 +374,7 @@ def data_pusht(
     columns = (
         TextColumn("{task.description:<9}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), TimeRemainingColumn()
     )
-    with Progress(*columns, console=console, transient=False) as progress:
+    with make_progress(*columns, console=console, transient=False) as progress:
         tasks: dict[str, int] = {}
 
         def report(stage: str, done: int, total: int) -> None:

@@ -37,7 +37,8 @@ def _widths(text: str, what: str) -> tuple[int, ...]:
     return vals
 
 
-def _settings(bits: str, budget: str, problems: int, samples: int, seed: int, calib_episodes: int):
+def _settings(bits: str, budget: str, problems: int, samples: int, seed: int, calib_episodes: int,
+              act_bits: str = ""):
     from mbq.plan import get_budget
     from mbq.quant.sensitivity import SensitivitySettings
 
@@ -45,18 +46,21 @@ def _settings(bits: str, budget: str, problems: int, samples: int, seed: int, ca
     topk = max(2, round(samples * b.topk / b.samples))
     return SensitivitySettings(bits=_widths(bits, "--bits"), problems=problems, samples=samples,
                                horizon=min(b.goal_H, 5), topk=topk, var_scale=b.var_scale, alpha=b.alpha,
-                               seed=seed, calib_episodes=calib_episodes)
+                               seed=seed, calib_episodes=calib_episodes,
+                               act_bits=_widths(act_bits, "--act-bits") if act_bits.strip() else ())
 
 
 @contextlib.contextmanager
 def _unit_bar(to_stderr: bool):
     """A progress bar over the measured units (elapsed, ETA); yields the callback for measure_sensitivity.
     On stderr when stdout carries JSON."""
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+    from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+    from mbq.commands.common import make_progress
 
     columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                TextColumn("ETA"), TimeRemainingColumn())
-    with Progress(*columns, console=err_console if to_stderr else console, transient=False) as p:
+    with make_progress(*columns, console=err_console if to_stderr else console, transient=False) as p:
         task = p.add_task("sensitivity", total=None)
 
         def update(done: int, total: int, what: str) -> None:
@@ -76,6 +80,10 @@ def sensitivity(
     budget: Annotated[str, typer.Option("--budget", "-b", help="Budget whose CEM settings (topk share, std, alpha; "
                                         "horizon capped at 5) the planning sensitivity uses.")] = "bA",
     bits: Annotated[str, typer.Option("--bits", help="Widths to measure, comma-separated (2..8, 16).")] = "2,3,4,6,8",
+    act_bits: Annotated[str, typer.Option(
+        "--act-bits", help="Also measure each block with its Linear inputs fake-quantized at these activation "
+                           "widths (4..16, comma-separated; dynamic per token, weights at full precision). "
+                           "Default: none.")] = "",
     problems: Annotated[int, typer.Option("--problems", min=1, max=64, help="Sampled planning problems.")] = 4,
     samples: Annotated[int, typer.Option("--samples", min=4, max=1000, help="Fixed action samples per problem.")] = 32,
     seed: Annotated[int, typer.Option("--seed", min=0, help="Seed of the problems and samples.")] = 0,
@@ -100,7 +108,7 @@ def sensitivity(
 
     if metric not in METRICS:
         raise ConfigError(f"unknown metric {metric!r}; valid: {', '.join(METRICS)}")
-    st = _settings(bits, budget, problems, samples, seed, calib_episodes)
+    st = _settings(bits, budget, problems, samples, seed, calib_episodes, act_bits)
     pick_device(device)
     if out is not None:  # before anything is measured or stored
         check_writable_dir(out)
@@ -122,6 +130,15 @@ def sensitivity(
         for u, row in zip(units, vals):
             t.add_row(u, *(f"{v:.3g}" for v in row))
         console.print(t)
+        if st.act_bits:
+            units, widths, vals = res.act_table(metric)
+            t = Table(title=f"{metric} per block with its activations quantized (weights fp32)")
+            t.add_column("block")
+            for w in widths:
+                t.add_column(f"a{w}", justify="right")
+            for u, row in zip(units, vals):
+                t.add_row(u, *(f"{v:.3g}" for v in row))
+            console.print(t)
         console.print(f"measured in {res.seconds:.1f} s" + (" (then; now read from the registry)" if cached else ""))
     if out is not None:
         from mbq.report.build import save_figure

@@ -9,10 +9,10 @@ from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
-from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+from rich.progress import BarColumn, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
-from mbq.commands.common import DeviceOption, console, load_model_ref
+from mbq.commands.common import DeviceOption, console, load_model_ref, make_progress
 
 _PHASES = {
     "data": "generating data",
@@ -67,7 +67,7 @@ def train(
 
     check_writable_dir(out)
     t0 = time.perf_counter()
-    with Progress(
+    with make_progress(
         TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
         TextColumn("{task.fields[info]}"), TimeElapsedColumn(), TimeRemainingColumn(), console=console,
     ) as bar:
