@@ -274,3 +274,24 @@ def test_a_calibration_recipe_applies_to_calibrated_activations_only():
     assert with_recipe(other, episodes=8, seed=0).content_hash == rv.content_hash
     with pytest.raises(ConfigError):
         with_recipe(resolve_variant("w4a8", m), episodes=2)  # dynamic activations: nothing calibrated
+
+
+def test_sensitivity_measures_activation_widths_per_block_beside_the_weight_widths():
+    from mbq.model import build_model
+    from mbq.quant.sensitivity import SensitivitySettings, measure_sensitivity, result_from_dict
+
+    m = build_model("tiny", seed=0).eval()
+    plain = SensitivitySettings(bits=(4,), problems=1, samples=8, topk=2, units="block", calib_episodes=1)
+    assert "act_bits" not in plain.to_dict()  # the registry key of a weight-only measurement is unchanged
+    with_act = SensitivitySettings(bits=(4,), problems=1, samples=8, topk=2, units="block", calib_episodes=1,
+                                   act_bits=(16, 4))
+    assert with_act.act_bits == (4, 16) and with_act.to_dict()["act_bits"] == [4, 16]
+    a, b = measure_sensitivity(m, plain), measure_sensitivity(m, with_act)
+    assert [r.to_dict() for r in b.rows if r.act_bits is None] == [r.to_dict() for r in a.rows]
+    units, widths, vals = b.act_table("latent_err")
+    assert widths == [4, 16] and units == b.table("latent_err")[0]
+    assert np.all(vals[:, 0] > vals[:, 1]) and np.all(vals[:, 0] > 0)  # 4-bit inputs cost more than 16-bit
+    assert all(r.weight_err == 0.0 and r.output_err > 0 for r in b.rows if r.act_bits is not None)
+    assert result_from_dict(json.loads(json.dumps(b.to_dict()))).act_table("planning")[1] == [4, 16]
+    with pytest.raises(ConfigError):
+        SensitivitySettings(act_bits=(3,))

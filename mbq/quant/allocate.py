@@ -132,7 +132,8 @@ def allocate(model: nn.Module, sens: SensitivityResult, *, size_bytes: int | Non
                            kind=kind, options=options)
     opts = dict(options or {"group_size": None, "symmetric": True})
     metric = OBJECTIVES[objective]
-    measured = {(r.unit, r.bits): getattr(r, metric) for r in sens.rows if r.kind == kind}
+    measured = {(r.unit, r.bits): getattr(r, metric) for r in sens.rows
+                if r.kind == kind and getattr(r, "act_bits", None) is None}
     units = _units(model, kind)
     missing = [w for w in widths if w != 32 and not any((u, w) in measured for u in units)]
     if missing:

@@ -22,6 +22,12 @@ model stays at full precision. Measured, against the full-precision model:
   action, normalised action space); all averaged over the problems.
   `planning` = 1 - rank_rho, the scalar `mbq allocate --objective planning` minimises (0 when the
   ranking is untouched). No episode is run.
+
+With `act_bits` (activation widths, 4..16) every block is also measured with its Linear inputs
+fake-quantized at each of those widths (mbq.quant.activations, dynamic per token) and every weight at
+full precision: rows with `act_bits` set (`bits` 32, weight_err 0; output_err is the relative output
+error of the block's layers on the inputs they get in those same planning problems, since the
+activation rounding depends on each input). `table` reads the weight rows, `act_table` these.
 """
 
 from __future__ import annotations
@@ -73,6 +79,9 @@ class SensitivitySettings:
     calib_seed: int = 0
     method: str = "rtn"
     units: str = "both"  # "layer", "block" or "both"
+    # activation widths measured per block (mbq.quant.activations, dynamic per token); () = none, and
+    # then the settings' dict (the registry key) is what it was before activation widths existed
+    act_bits: tuple[int, ...] = ()
 
     def __post_init__(self) -> None:
         if self.units not in ("layer", "block", "both"):
@@ -81,6 +90,12 @@ class SensitivitySettings:
         if not bits or any(b not in SENS_WIDTHS for b in bits):
             raise ConfigError(f"sensitivity widths must be among {', '.join(map(str, SENS_WIDTHS))}, got {self.bits!r}")
         object.__setattr__(self, "bits", bits)
+        from mbq.quant.activations import ACT_BITS  # noqa: PLC0415
+
+        act = tuple(sorted(set(int(b) for b in self.act_bits)))
+        if any(b not in ACT_BITS for b in act):
+            raise ConfigError(f"activation widths must be among 4..16, got {self.act_bits!r}")
+        object.__setattr__(self, "act_bits", act)
         for k, lo in (("problems", 1), ("samples", 4), ("horizon", 1), ("topk", 2)):
             if int(getattr(self, k)) < lo:
                 raise ConfigError(f"sensitivity {k} must be >= {lo}, got {getattr(self, k)!r}")
@@ -93,6 +108,10 @@ class SensitivitySettings:
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
         d["bits"] = list(self.bits)
+        if self.act_bits:
+            d["act_bits"] = list(self.act_bits)
+        else:
+            del d["act_bits"]
         return d
 
 
@@ -114,9 +133,15 @@ class SensitivityRow:
     elite_overlap: float
     action_shift: float
     planning: float
+    # None: a weight row (`bits` is the weight width); else the activation width of the unit's inputs
+    # (weights at full precision, `bits` 32, weight_err 0, output_err over the planning problems' inputs)
+    act_bits: int | None = None
 
     def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
+        d = asdict(self)
+        if self.act_bits is None:
+            del d["act_bits"]
+        return d
 
 
 @dataclass(frozen=True)
@@ -132,18 +157,41 @@ class SensitivityResult:
         """(units, widths, values (units x widths)) of one metric."""
         if metric not in METRICS:
             raise ConfigError(f"unknown sensitivity metric {metric!r}; valid: {', '.join(METRICS)}")
-        rows = [r for r in self.rows if r.kind == kind]
-        units = list(dict.fromkeys(r.unit for r in rows))
-        widths = sorted({r.bits for r in rows})
-        vals = np.full((len(units), len(widths)), np.nan)
-        ui = {u: i for i, u in enumerate(units)}
-        wi = {w: j for j, w in enumerate(widths)}
-        for r in rows:
-            vals[ui[r.unit], wi[r.bits]] = getattr(r, metric)
-        return units, widths, vals
+        rows = [r for r in self.rows if r.kind == kind and r.act_bits is None]
+        return _grid(rows, metric, lambda r: r.bits)
+
+    def act_table(self, metric: str) -> tuple[list[str], list[int], np.ndarray]:
+        """(blocks, activation widths, values) of one metric over the activation rows."""
+        if metric not in METRICS:
+            raise ConfigError(f"unknown sensitivity metric {metric!r}; valid: {', '.join(METRICS)}")
+        return _grid([r for r in self.rows if r.act_bits is not None], metric, lambda r: r.act_bits)
 
     def to_dict(self) -> dict[str, Any]:
         return {"settings": self.settings.to_dict(), "seconds": self.seconds, "rows": [r.to_dict() for r in self.rows]}
+
+
+def _grid(rows: Sequence[SensitivityRow], metric: str, width: Callable[[SensitivityRow], int]):
+    units = list(dict.fromkeys(r.unit for r in rows))
+    widths = sorted({width(r) for r in rows})
+    vals = np.full((len(units), len(widths)), np.nan)
+    ui = {u: i for i, u in enumerate(units)}
+    wi = {w: j for j, w in enumerate(widths)}
+    for r in rows:
+        vals[ui[r.unit], wi[width(r)]] = getattr(r, metric)
+    return units, widths, vals
+
+
+class _ActOutputError:
+    """Sum over a layer's calls of ||y(x~) - y(x)||^2 and ||y(x)||^2 (a forward hook on ActQuantLinear)."""
+
+    def __init__(self) -> None:
+        self.err = 0.0
+        self.ref = 0.0
+
+    def __call__(self, mod: nn.Module, inp: tuple, out: torch.Tensor) -> None:
+        y = torch.nn.functional.linear(inp[0], mod.weight, mod.bias)
+        self.err += float((out.double() - y.double()).pow(2).sum())
+        self.ref += float(y.double().pow(2).sum())
 
 
 def _problems(model: nn.Module, s: SensitivitySettings):
@@ -265,6 +313,9 @@ def measure_sensitivity(model: nn.Module, settings: SensitivitySettings | None =
                     action_shift=float(np.linalg.norm(a - a_ref, axis=1).mean()),
                     planning=1.0 - rho,
                 ))
+            if kind == "block":
+                for a in s.act_bits:
+                    rows.append(_act_row(model, planner, unit, names, a, linears, (c_ref, e_ref, a_ref, z_ref), z_norm))
             if progress is not None:
                 progress(ui + 1, len(units), unit)
     finally:
@@ -274,10 +325,48 @@ def measure_sensitivity(model: nn.Module, settings: SensitivitySettings | None =
                              layers={n: block_of(n) for n in linears})
 
 
+def _act_row(model: nn.Module, planner: _Planner, unit: str, names: Sequence[str], a: int,
+             linears: dict[str, nn.Module], ref: tuple, z_norm: float) -> SensitivityRow:
+    """One block with its Linear inputs fake-quantized at `a` bits (dynamic per token), the rest of
+    the model (and every weight) at full precision."""
+    from mbq.quant.activations import ActQuantLinear  # noqa: PLC0415
+
+    c_ref, e_ref, a_ref, z_ref = ref
+    s = planner.s
+    mods = dict(model.named_modules())
+    swapped, hooks, errs = [], [], []
+    try:
+        for n in names:
+            parent_name, _, leaf = n.rpartition(".")
+            parent = mods[parent_name] if parent_name else model
+            aq = ActQuantLinear(linears[n], a, "token")
+            setattr(parent, leaf, aq)
+            swapped.append((parent, leaf, linears[n]))
+            e = _ActOutputError()
+            errs.append(e)
+            hooks.append(aq.register_forward_hook(e))
+        c, e, act, z = planner.run(model)
+    finally:
+        for h in hooks:
+            h.remove()
+        for parent, leaf, lin in swapped:
+            setattr(parent, leaf, lin)
+    rho, tau = _rank_stats(c_ref, c)
+    overlap = float(np.mean([len(set(x) & set(y)) / s.topk for x, y in zip(e_ref, e)]))
+    return SensitivityRow(
+        unit=unit, kind="block", group=group_of(unit), bits=32,
+        n_weights=sum(linears[n].weight.numel() for n in names), weight_err=0.0,
+        output_err=sum(x.err for x in errs) / max(sum(x.ref for x in errs), 1e-30),
+        latent_err=float((z - z_ref).pow(2).sum()) / max(z_norm, 1e-30),
+        rank_rho=rho, rank_tau=tau, elite_overlap=overlap,
+        action_shift=float(np.linalg.norm(act - a_ref, axis=1).mean()), planning=1.0 - rho, act_bits=a)
+
+
 def result_from_dict(d: dict[str, Any]) -> SensitivityResult:
     """Inverse of SensitivityResult.to_dict (the registry's JSON)."""
     st = dict(d["settings"])
     st["bits"] = tuple(st["bits"])
+    st["act_bits"] = tuple(st.get("act_bits", ()))
     rows = tuple(SensitivityRow(**r) for r in d["rows"])
     s = SensitivitySettings(**st)
     layers = {r.unit: block_of(r.unit) for r in rows if r.kind == "layer"}
