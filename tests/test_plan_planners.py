@@ -366,3 +366,20 @@ def test_packed_and_w8a8_variants_give_finite_nonzero_action_gradients(tmp_path,
     with torch.enable_grad():
         got = q.rollout(Latent(z0.visual.clone(), z0.proprio.clone()), a.clone().requires_grad_(True)).visual
     assert torch.equal(got.detach(), want)
+
+
+def test_gd_outcomes_do_not_depend_on_the_thread_count():
+    from mbq.model import build_model
+
+    model = build_model("tiny", seed=3)
+    specs = _wall_specs(3)
+    b = PLANNER_CASES[0]
+    before = torch.get_num_threads()
+    try:
+        out = []
+        for n in (1, 2):
+            torch.set_num_threads(n)
+            out.append([(r.final_state, r.signals["div_visual_emb"]) for r in plan_episodes(model, specs, b)])
+    finally:
+        torch.set_num_threads(before)
+    assert out[0] == out[1]

@@ -21,7 +21,8 @@ Differences from the original, deliberate:
   (the original draws one batch-shaped tensor from the global generator);
 - the oracle is not consulted after the last step: whatever it says, the plan is the same;
 - calls with fewer than `MIN_BATCH` sequences are padded with detached copies of the last row (as CEM's
-  rollouts are), so a row's forward and backward results never depend on how many episodes share it.
+  rollouts are), so a row's forward and backward results never depend on how many episodes share it;
+  on the CPU a step runs on one intra-op thread, so they never depend on the process's thread count.
 
 Gradients through a quantized model: weight-only variants hold dequantized float weights, so the
 gradient is the one of the quantized function; `w8a8` rounds activations, whose true gradient is zero
@@ -90,16 +91,14 @@ def gd_step(
 
 
 def _threads_for(z0: Latent, actions: torch.Tensor):
-    """One intra-op thread for a small CPU step, as the world model runs its small calls without autograd
-    (mbq.model.rowblocks: on a busy machine 2 threads ran such steps 10x slower than 1; here a default-model
-    gradient step of 32 sequences took 1-3 s with 2 threads and 0.3 s with 1, at a load of 7 on 2 cores);
-    torch's count otherwise."""
-    from mbq.model.rowblocks import is_small, single_threaded  # noqa: PLC0415  (mbq.model imports mbq.plan)
+    """One intra-op thread for a gradient step on the CPU, as the world model computes each of its row
+    blocks without autograd (mbq.model.rowblocks): a row's result then never depends on the thread count
+    of the process (a study's workers run 1, `mbq plan` torch's default), and on a busy machine the step
+    is faster (a default-model step of 32 sequences took 1-3 s with 2 threads, 0.3 s with 1, at a load of
+    7 on 2 cores). Other devices keep their own scheduling."""
+    from mbq.model.rowblocks import single_threaded  # noqa: PLC0415  (mbq.model imports mbq.plan)
 
-    rows = max(actions.shape[0], MIN_BATCH)
-    if actions.device.type == "cpu" and is_small(rows * z0.visual.shape[1] * z0.visual.shape[2]):
-        return single_threaded()
-    return contextlib.nullcontext()
+    return single_threaded() if actions.device.type == "cpu" else contextlib.nullcontext()
 
 
 def _ordinary(z: Latent) -> Latent:
