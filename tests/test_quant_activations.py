@@ -80,6 +80,8 @@ def test_names_mean_what_they_say_and_old_names_keep_their_meaning():
     m = build_model("tiny", seed=0).eval()
     rv = resolve_variant("w4a8", m)
     assert set(rv.bitmap.values()) == {4} and set(rv.act_bits.values()) == {8} and rv.act_bits.keys() == rv.bitmap.keys()
+    # not on the report's weight-only ladders (an activation-only variant is not 'full' precision)
+    assert rv.family == "custom" and resolve_variant("e32a8p32a8", m).family == "custom"
     split = resolve_variant("e8a8p4", m)
     assert split.act_label("encoder") == "int8" and split.act_label("predictor") == "float"
     assert {b for n, b in split.bitmap.items() if n.startswith("predictor.")} == {4}

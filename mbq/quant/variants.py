@@ -513,6 +513,8 @@ def _resolve_named(spec: NamedSpec, model: nn.Module) -> ResolvedVariant:
         if a is not None:
             act[n] = a
     family = "retention" if spec.retention_pct is not None else derive_family(bitmap, spec.rest_bits)
+    if act:
+        family = "custom"  # not a point of the weight-only ladders the report draws per family
     return ResolvedVariant(
         name=spec.name,
         bitmap=bitmap,
@@ -685,7 +687,7 @@ def resolve_bitmap(spec: BitmapSpec, model: nn.Module, source: str = "custom") -
         method=spec.method,
         options=spec.options,
         rest_bits=spec.rest_bits,
-        family=derive_family(bitmap, spec.rest_bits),
+        family="custom" if act else derive_family(bitmap, spec.rest_bits),
         encoder_bits=_uniform_bits(bitmap, "encoder"),
         predictor_bits=_uniform_bits(bitmap, "predictor"),
         source=source,
