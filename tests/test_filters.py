@@ -121,3 +121,13 @@ def test_an_unknown_model_lists_each_valid_name_once(db, tmp_path):
     assert r.exit_code == 1
     valid = r.output.split("valid: ", 1)[1].split(" (")[0].split(", ")
     assert "default" in valid and len(valid) == len(set(valid)), r.output
+
+
+def test_runs_list_hint_plans_in_this_registrys_world(tmp_path):
+    db = tmp_path / "p.db"
+    r = runner.invoke(app, ["goals", "--env", "pusht", "--name", "pusht", "--seed", "1", "-n", "1", "--db", str(db)])
+    assert r.exit_code == 0, r.output
+    r = runner.invoke(app, ["runs", "list", "--db", str(db)])
+    assert r.exit_code == 0 and "no runs match" in r.output
+    hint = " ".join(r.output.split())
+    assert "--goals pusht" in hint and "--budget pusht_study" in hint and "--model pusht" in hint, r.output

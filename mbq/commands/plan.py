@@ -255,11 +255,17 @@ def runs_list(
     with open_registry(db, readonly=True) as reg:
         check_filters(reg, variant=variant, budget=budget)  # unknown names list the valid ones
         rows = reg.run_summaries(variant=variant, budget=budget, state=state.value if state else None)
+        goal_sets = [reg.goal_set(n) for n in reg.goal_set_names()] if not rows else []
     if as_json:
         emit_json({"registry": str(db), "runs": [_run_doc(r) for r in rows]})
         return
     if not rows:
-        console.print("no runs match; plan some with `mbq plan --variant fp32 --budget bA`")
+        # the hint plans in this registry's world: its only goal set, and the budget asked for
+        world = goal_sets[0].env if len(goal_sets) == 1 else "wall"
+        hint = f"mbq plan --variant {variant or 'fp32'} --budget {budget or ('pusht_study' if world == 'pusht' else 'bA')}"
+        if len(goal_sets) == 1 and goal_sets[0].name != "wall":
+            hint += f" --goals {goal_sets[0].name}" + (" --model pusht" if world == "pusht" else "")
+        console.print(f"no runs match; plan some with `{hint}`")
         return
     console.print(_summary_table(rows, title=f"{plural(len(rows), 'run')} in {db}"))
 
