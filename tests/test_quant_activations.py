@@ -297,3 +297,26 @@ def test_sensitivity_measures_activation_widths_per_block_beside_the_weight_widt
     assert result_from_dict(json.loads(json.dumps(b.to_dict()))).act_table("planning")[1] == [4, 16]
     with pytest.raises(ConfigError):
         SensitivitySettings(act_bits=(3,))
+
+
+def test_bitops_count_weight_bits_times_activation_bits_times_macs(tmp_path):
+    from mbq.model import build_model, save_checkpoint
+    from mbq.quant.bitops import bitops, linear_macs
+    from mbq.quant.groups import quantizable_linears
+
+    m = build_model("tiny", seed=0).eval()
+    macs = linear_macs(m)
+    lins = quantizable_linears(m)
+    # every call's MACs are rows x I x O: the same number of rows (tokens) through every encoder layer
+    rows = {macs[n] // (l.in_features * l.out_features) for n, l in lins.items() if n.startswith("encoder.")}
+    assert len(rows) == 1 and rows.pop() > 0 and all(v > 0 for v in macs.values())
+    ops = {n: bitops(resolve_variant(n, m), macs)["total"] for n in ["fp32", "uniform_int4", "w4a8", "w8a8", "fp16"]}
+    assert ops["fp32"] == 32 * 32 * sum(macs.values())
+    assert ops["fp32"] == 8 * ops["uniform_int4"] == 32 * ops["w4a8"] == 16 * ops["w8a8"] == 4 * ops["fp16"]
+    split = bitops(resolve_variant("e8a8p4", m), macs)
+    enc = sum(v for n, v in macs.items() if n.startswith("encoder."))
+    assert split["encoder"] == 8 * 8 * enc and split["predictor"] == 4 * 32 * (sum(macs.values()) - enc)
+    ckpt = save_checkpoint(m, tmp_path / "tiny-model")
+    r = runner.invoke(app, ["variants", "show", "w4a8", "--model", str(ckpt), "--json"])
+    assert r.exit_code == 0, r.output
+    assert json.loads(r.output)["bitops"]["total"] == ops["w4a8"]

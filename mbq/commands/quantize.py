@@ -257,6 +257,11 @@ def variants_show(
         desc = describe_name(rv.name) if rv.source == "named" else f"bit map from {rv.source}"
     except ConfigError:
         desc = ""
+    ops = None
+    if not any(p.is_meta for p in net.parameters()):  # MACs are counted on a forward: real weights only
+        from mbq.quant.bitops import bitops, linear_macs
+
+        ops = bitops(rv, linear_macs(net))
     if as_json:
         rep = size_report(net, rv)
         emit_json({
@@ -267,6 +272,7 @@ def variants_show(
             "act_bits": {g: {n: rv.input_bits().get(n) for n in layers} for g, layers in rv.layers_by_group().items()},
             "act_options": dict(rv.act_options) if rv.act_bits else None,
             "encoder_act_bits": rv.encoder_act_bits, "predictor_act_bits": rv.predictor_act_bits,
+            "bitops": ops,
             "groups": {g: {"paper_mib": s.paper_mib, "payload_bytes": s.payload_bytes, "values": s.numel,
                            "int_layers": s.n_quantized} for g, s in rep.groups.items()},
             "total_mib": rep.total_mib, "payload_bytes": rep.payload_bytes,
@@ -292,6 +298,9 @@ def variants_show(
         recipe = (f", calibrated on {o['calib_episodes']} episodes, seed {o['calib_seed']} (part of the hash)"
                   if "calib_seed" in json.loads(rv.identity_json())["act_options"] else "")
         console.print(f"activation scales: {how}{recipe}")
+    if ops is not None:
+        console.print(f"BitOps (weight bits x activation bits x MACs of one encoded frame and one predictor step): "
+                      f"{ops['total']:.4g} (encoder {ops['encoder']:.4g}, predictor {ops['predictor']:.4g})")
     console.print(_size_table(size_report(net, rv), f"sizes on {label}"))
 
 
