@@ -201,11 +201,16 @@ def test_every_figure_keeps_its_text_on_the_canvas_and_apart(data):
     from mbq.report.build import PIECES
     from mbq.report.labels import text_problems
 
+    from mbq.report.planners import NotApplicable
+
     built = 0
     for p in PIECES:
         if p.kind != "figure":
             continue
-        fig = p.make(data)
+        try:
+            fig = p.make(data)
+        except NotApplicable:  # a piece for data this registry does not hold (one planner only): left out
+            continue
         assert text_problems(fig) == [], p.key
         import matplotlib.pyplot as plt
 
