@@ -320,3 +320,32 @@ def test_bitops_count_weight_bits_times_activation_bits_times_macs(tmp_path):
     r = runner.invoke(app, ["variants", "show", "w4a8", "--model", str(ckpt), "--json"])
     assert r.exit_code == 0, r.output
     assert json.loads(r.output)["bitops"]["total"] == ops["w4a8"]
+
+
+def test_pair_allocation_meets_its_size_and_bitops_budgets():
+    from mbq.model import build_model
+    from mbq.quant.allocate_pairs import allocate_pairs
+    from mbq.quant.bitops import bitops, linear_macs
+    from mbq.quant.sensitivity import SensitivitySettings, measure_sensitivity
+
+    m = build_model("tiny", seed=0).eval()
+    sens = measure_sensitivity(m, SensitivitySettings(bits=(4, 8, 16), act_bits=(4, 8), problems=1, samples=8,
+                                                      topk=2, units="block", calib_episodes=1))
+    macs = linear_macs(m)
+    fp32 = resolve_variant("fp32", m)
+    loose = allocate_pairs(m, sens, macs, size_bytes=size_report(m, fp32).paper_bytes, bitops=bitops(fp32, macs)["total"])
+    assert loose.objective == 0.0 and set(loose.unit_pairs.values()) == {(32, None)}
+    w8a8 = resolve_variant("e8a8p8a8", m)
+    budget_ops, budget_size = bitops(w8a8, macs)["total"], size_report(m, w8a8).paper_bytes
+    tight = allocate_pairs(m, sens, macs, size_bytes=budget_size, bitops=budget_ops)
+    assert tight.bitops <= budget_ops and tight.paper_bytes <= budget_size
+    rv = resolve_bitmap(parse_bitmap_text(tight.bitmap_text(m, "pairs"), "toml", "pairs"), m)
+    assert bitops(rv, macs)["total"] == tight.bitops and size_report(m, rv).paper_bytes == tight.paper_bytes
+    # no worse than the uniform W8A8 point, which meets both budgets
+    w8 = {u: 0.0 for u in tight.unit_pairs}
+    for r in sens.rows:
+        if r.kind == "block" and (r.act_bits == 8 or (r.act_bits is None and r.bits == 8)):
+            w8[r.unit] += r.planning
+    assert tight.objective <= sum(w8.values()) + 1e-12
+    with pytest.raises(ConfigError):
+        allocate_pairs(m, sens, macs, size_bytes=budget_size, bitops=1)
