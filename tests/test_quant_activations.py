@@ -349,3 +349,24 @@ def test_pair_allocation_meets_its_size_and_bitops_budgets():
     assert tight.objective <= sum(w8.values()) + 1e-12
     with pytest.raises(ConfigError):
         allocate_pairs(m, sens, macs, size_bytes=budget_size, bitops=1)
+
+
+def test_allocate_cli_chooses_weight_and_activation_pairs(tmp_path):
+    from mbq.model import build_model, save_checkpoint
+    from mbq.quant.bitops import bitops, linear_macs
+
+    m = build_model("tiny", seed=0).eval()
+    ckpt = save_checkpoint(m, tmp_path / "tiny-model")
+    w8a8 = resolve_variant("e8a8p8a8", m)
+    ops = bitops(w8a8, linear_macs(m))["total"]
+    mib = size_report(m, w8a8).paper_bytes / 2**20
+    args = ["allocate", "--model", str(ckpt), "--size", f"{mib:.6f}", "--bitops", str(ops), "--act-bits", "4,8",
+            "--widths", "4,8", "--problems", "1", "--samples", "8", "--calib-episodes", "1", "--json"]
+    r = runner.invoke(app, args)
+    assert r.exit_code == 0, r.output
+    doc = json.loads(r.output[r.output.index("{"):])["allocations"][0]
+    assert doc["bitops"] <= ops and doc["paper_bytes"] <= size_report(m, w8a8).paper_bytes
+    rv = resolve_variant(doc["file"], m)
+    assert rv.act_bits and bitops(rv, linear_macs(m))["total"] == doc["bitops"]
+    r = runner.invoke(app, ["allocate", "--model", str(ckpt), "--size", "1", "--bitops", "5"])
+    assert r.exit_code == 1 and "--act-bits" in r.output

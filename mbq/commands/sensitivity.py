@@ -162,6 +162,13 @@ def allocate_cmd(
     frontier: Annotated[int | None, typer.Option("--frontier", min=2, max=50,
                                                  help="N allocations along the size axis instead of one budget.")] = None,
     name: Annotated[str | None, typer.Option("--name", help="Variant name (default alloc-<objective>-<bytes>).")] = None,
+    act_bits: Annotated[str, typer.Option(
+        "--act-bits", help="Also choose an activation width per block among these (4..16, comma-separated) or "
+                           "float inputs: a (weight, activation) pair per block under --size and --bitops. "
+                           "Default: weights only.")] = "",
+    bitops: Annotated[float | None, typer.Option(
+        "--bitops", min=1, help="With --act-bits: bound on the BitOps (weight bits x activation bits x MACs of "
+                                "one encoded frame and one predictor step; see 'mbq variants show').")] = None,
     out: Annotated[Path | None, typer.Option("--out", "-o", file_okay=False,
                                              help="Folder of the bit-map files (default <registry stem>-artifacts/allocations).")] = None,
     model: ModelOption = "default",
@@ -193,11 +200,21 @@ def allocate_cmd(
         raise InputError(f"--size must be a positive number of MiB, not {size}")
     if name is not None and not name.replace("-", "").replace("_", "").isalnum():
         raise InputError(f"--name must be letters, digits, '-' and '_', not {name!r}")
+    pairs = bool(act_bits.strip())
+    if pairs and (size is None or bitops is None or frontier is not None or avg_bits is not None
+                  or units != Units.block):
+        raise InputError("--act-bits allocates a (weight, activation) pair per block under --size MIB and --bitops N "
+                         "together (no --avg-bits, --frontier or --units layer)")
+    if bitops is not None and not pairs:
+        raise InputError("--bitops bounds a (weight, activation) allocation: give --act-bits too")
     pick_device(device)
     measured = tuple(sorted({w for w in ws if w != 32}))
-    st = _settings(",".join(map(str, measured)) or "8", budget, problems, samples, seed, calib_episodes)
+    st = _settings(",".join(map(str, measured)) or "8", budget, problems, samples, seed, calib_episodes, act_bits)
     folder = out or db.parent / f"{db.stem}-artifacts" / "allocations"
     check_writable_dir(folder)  # before anything is measured or stored
+    if pairs:
+        _allocate_pairs_cmd(st, ws, size, bitops, objective.value, name, folder, model, as_json, device, db)
+        return
     with _open(db) as reg:
         net, mname, mpath = resolve_model(reg, model)
         net = to_device(net, device)
@@ -237,6 +254,46 @@ def allocate_cmd(
     if len(results) == 1:
         ub = results[0]["unit_bits"]
         console.print(", ".join(f"{u}: {b}" for u, b in ub.items()))
+
+
+def _allocate_pairs_cmd(st, ws, size: float, bitops: float, objective: str, name: str | None, folder: Path,
+                        model: str, as_json: bool, device: str, db: Path) -> None:
+    """`mbq allocate --act-bits ... --bitops N`: one (weight, activation) pair per block (mbq.quant.allocate_pairs)."""
+    from mbq.allocation import register_variant, sensitivity_for
+    from mbq.device import to_device
+    from mbq.execute import resolve_model
+    from mbq.quant.allocate_pairs import allocate_pairs
+    from mbq.quant.bitops import linear_macs
+    from mbq.quant.size import MIB
+    from mbq.quant.variants import parse_bitmap_text, resolve_bitmap
+
+    with _open(db) as reg:
+        net, mname, mpath = resolve_model(reg, model)
+        net = to_device(net, device)
+        with _unit_bar(as_json) as bar:
+            sens, _ = sensitivity_for(reg, net, mname, mpath, st, progress=bar)
+        t0 = time.perf_counter()
+        alloc = allocate_pairs(net, sens, linear_macs(net), size_bytes=int(size * MIB), bitops=int(bitops),
+                               widths=ws, act_widths=tuple(st.act_bits) + (None,), objective=objective)
+        solve_s = time.perf_counter() - t0
+        vname = name or f"alloc-{objective}-{alloc.paper_bytes}-ops{alloc.bitops:.3g}".replace("+", "")
+        text = alloc.bitmap_text(net, vname)
+        folder.mkdir(parents=True, exist_ok=True)
+        path = folder / f"{vname}.toml"
+        path.write_text(text, encoding="utf-8")
+        rv = resolve_bitmap(parse_bitmap_text(text, "toml", vname), net, source=str(path))
+        register_variant(reg, net, mname, mpath, rv)
+    doc = {"name": vname, "file": str(path), "content_hash": rv.content_hash, "solve_s": solve_s,
+           "objective": alloc.objective, "paper_bytes": alloc.paper_bytes, "bitops": alloc.bitops,
+           "budget_bytes": int(size * MIB), "budget_bitops": int(bitops),
+           "unit_pairs": {u: {"weight_bits": w, "act_bits": a} for u, (w, a) in alloc.unit_pairs.items()}}
+    if as_json:
+        typer.echo(json.dumps({"objective": objective, "widths": list(ws), "act_widths": list(st.act_bits),
+                               "allocations": [doc]}, indent=1))
+        return
+    console.print(f"{vname}: {alloc.paper_bytes} bytes ({alloc.paper_bytes / MIB:.4f} MiB), {alloc.bitops:.4g} BitOps, "
+                  f"objective {alloc.objective:.4g}, solved in {solve_s:.2f} s; wrote {path}")
+    console.print(", ".join(f"{u}: w{w}" + (f"a{a}" if a is not None else "") for u, (w, a) in alloc.unit_pairs.items()))
 
 
 def register(app: typer.Typer) -> None:
