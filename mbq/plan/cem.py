@@ -172,9 +172,54 @@ def cem_plan(
         (its mean starts at 0 in the normalised space, as the original's does).
     Returns a CEMResult; actions has shape (E, goal_H, A).
     """
+    return sampling_plan(model, z0, z_goal, generators, budget, action_dim=action_dim, update=_cem_update,
+                         oracle=oracle, groups=groups, init_mean=init_mean, name="cem_plan")
+
+
+def _cem_update(mean: torch.Tensor, elites: torch.Tensor, values: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """CEM's refit: the elites' mean and (unbiased) std."""
+    return elites.mean(dim=1), elites.std(dim=1)
+
+
+def oracle_stops(ok: np.ndarray, idx: np.ndarray, groups: np.ndarray | None) -> np.ndarray:
+    """Which of the episodes `idx` stop, given the oracle's verdicts `ok` on them.
+
+    With group labels an episode stops only once every still-optimising episode of its group succeeded
+    (the original's all-of-the-batch rule); without, each episode stops on its own success.
+    """
+    ok = np.asarray(ok, dtype=bool)
+    if groups is None:
+        return ok
+    g = groups[idx]
+    failed = set(g[~ok].tolist())
+    return np.array([x not in failed for x in g.tolist()], dtype=bool)
+
+
+# update(mean (Ea, H, A), elites (Ea, K, H, A), elite costs (Ea, K) ascending) -> (new mean, new std)
+Update = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], "tuple[torch.Tensor, torch.Tensor]"]
+
+
+def sampling_plan(
+    model: WorldModel,
+    z0: Latent,
+    z_goal: Latent,
+    generators: Sequence[torch.Generator],
+    budget: Budget,
+    *,
+    action_dim: int,
+    update: Update,
+    oracle: Oracle | None = None,
+    groups: Sequence[int] | np.ndarray | None = None,
+    init_mean: torch.Tensor | None = None,
+    name: str = "sampling_plan",
+) -> CEMResult:
+    """The sampling planners' one loop (CEM, MPPI): draw `samples` candidates around the mean, cost
+    them through the model in memory-bounded calls (`candidate_costs`), keep the `topk` cheapest and
+    refit the mean and std with `update`; the oracle early stop as `cem_plan` describes. Arguments and
+    result as `cem_plan`; name: the caller's, for messages."""
     e = z_goal.visual.shape[0]
     if len(generators) != e or z0.visual.shape[0] != e:
-        raise ValueError(f"cem_plan: {e} goals, {z0.visual.shape[0]} observations, {len(generators)} generators")
+        raise ValueError(f"{name}: {e} goals, {z0.visual.shape[0]} observations, {len(generators)} generators")
     s, k, h = budget.samples, budget.topk, budget.goal_H
     dev, dt = z_goal.visual.device, z_goal.visual.dtype
     mean = torch.zeros((e, h, action_dim), device=dev, dtype=dt) if init_mean is None else init_mean.clone()
@@ -186,7 +231,7 @@ def cem_plan(
     final_cost = np.full(e, np.nan)
     grp = None if groups is None else np.asarray(groups)
     if grp is not None and grp.shape != (e,):
-        raise ValueError(f"cem_plan: {e} episodes but {grp.shape} group labels")
+        raise ValueError(f"{name}: {e} episodes but {grp.shape} group labels")
     for step in range(budget.opt_steps):
         idx = np.flatnonzero(active)
         if idx.size == 0:
@@ -196,16 +241,11 @@ def cem_plan(
         cost = candidate_costs(model, z0, z_goal, it, cand, budget.alpha, episodes_per_call)  # (Ea, S)
         best = torch.topk(cost, k, dim=1, largest=False, sorted=True)
         elites = torch.gather(cand, 1, best.indices[:, :, None, None].expand(-1, -1, h, action_dim))
-        mean[it] = elites.mean(dim=1)
-        std[it] = elites.std(dim=1)
+        mean[it], std[it] = update(mean[it], elites, best.values)
         steps_run[idx] += 1
         final_cost[idx] = best.values[:, 0].double().cpu().numpy()
         if oracle is not None and step < budget.opt_steps - 1:
-            ok = np.asarray(oracle(mean[it], idx), dtype=bool)
-            if grp is not None:
-                g = grp[idx]
-                failed = set(g[~ok].tolist())
-                ok = np.array([x not in failed for x in g.tolist()], dtype=bool)
+            ok = oracle_stops(np.asarray(oracle(mean[it], idx), dtype=bool), idx, grp)
             stopped[idx[ok]] = True
             active[idx[ok]] = False
     return CEMResult(actions=mean, steps_run=steps_run, oracle_stopped=stopped, final_cost=final_cost)

@@ -38,8 +38,7 @@ import numpy as np
 import torch
 
 from mbq.plan.budgets import Budget
-from mbq.plan.cem import MIN_BATCH, CEMResult, Oracle, last_frame_cost
-from mbq.plan.planners import oracle_stops
+from mbq.plan.cem import MIN_BATCH, CEMResult, Oracle, last_frame_cost, oracle_stops
 from mbq.plan.protocol import Latent, WorldModel
 
 

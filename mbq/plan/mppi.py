@@ -24,8 +24,7 @@ import numpy as np
 import torch
 
 from mbq.plan.budgets import Budget
-from mbq.plan.cem import CEMResult, Oracle, _rollout_min_batch, draw_candidates, last_frame_cost
-from mbq.plan.planners import oracle_stops
+from mbq.plan.cem import CEMResult, Oracle, sampling_plan
 from mbq.plan.protocol import Latent, WorldModel
 
 
@@ -63,36 +62,6 @@ def mppi_plan(
     zero_action is part of the Planner protocol and unused (the mean starts at 0, as CEM's).
     Returns a PlanResult (CEMResult) with actions (E, goal_H, A), the final means.
     """
-    e = z_goal.visual.shape[0]
-    if len(generators) != e or z0.visual.shape[0] != e:
-        raise ValueError(f"mppi_plan: {e} goals, {z0.visual.shape[0]} observations, {len(generators)} generators")
-    s, k, h = budget.samples, budget.topk, budget.goal_H
-    dev, dt = z_goal.visual.device, z_goal.visual.dtype
-    mean = torch.zeros((e, h, action_dim), device=dev, dtype=dt)
-    std = torch.full((e, h, action_dim), float(budget.var_scale), device=dev, dtype=dt)
-    active = np.ones(e, dtype=bool)
-    steps_run = np.zeros(e, dtype=np.int64)
-    stopped = np.zeros(e, dtype=bool)
-    final_cost = np.full(e, np.nan)
-    grp = None if groups is None else np.asarray(groups)
-    if grp is not None and grp.shape != (e,):
-        raise ValueError(f"mppi_plan: {e} episodes but {grp.shape} group labels")
-    for step in range(budget.opt_steps):
-        idx = np.flatnonzero(active)
-        if idx.size == 0:
-            break
-        it = torch.from_numpy(idx).to(dev)
-        cand = draw_candidates(mean[it], std[it], [generators[i] for i in idx], s)  # (Ea, S, H, A)
-        z_start = Latent(z0.visual[it], z0.proprio[it]).expand_batch(s)
-        pred = _rollout_min_batch(model, z_start, cand.reshape(idx.size * s, h, action_dim))
-        cost = last_frame_cost(pred, Latent(z_goal.visual[it], z_goal.proprio[it]), budget.alpha, s)  # (Ea, S)
-        best = torch.topk(cost, k, dim=1, largest=False, sorted=True)
-        elites = torch.gather(cand, 1, best.indices[:, :, None, None].expand(-1, -1, h, action_dim))
-        mean[it], std[it] = mppi_update(mean[it], elites, best.values, budget)
-        steps_run[idx] += 1
-        final_cost[idx] = best.values[:, 0].double().cpu().numpy()
-        if oracle is not None and step < budget.opt_steps - 1:
-            ok = oracle_stops(np.asarray(oracle(mean[it], idx), dtype=bool), idx, grp)
-            stopped[idx[ok]] = True
-            active[idx[ok]] = False
-    return CEMResult(actions=mean, steps_run=steps_run, oracle_stopped=stopped, final_cost=final_cost)
+    return sampling_plan(model, z0, z_goal, generators, budget, action_dim=action_dim,
+                         update=lambda mean, elites, values: mppi_update(mean, elites, values, budget),
+                         oracle=oracle, groups=groups, name="mppi_plan")

@@ -66,15 +66,3 @@ def get_planner(name: str) -> Planner:
     return table[name]
 
 
-def oracle_stops(ok: np.ndarray, idx: np.ndarray, groups: np.ndarray | None) -> np.ndarray:
-    """Which of the episodes `idx` stop, given the oracle's verdicts `ok` on them.
-
-    With group labels an episode stops only once every still-optimising episode of its group succeeded
-    (the original's all-of-the-batch rule); without, each episode stops on its own success.
-    """
-    ok = np.asarray(ok, dtype=bool)
-    if groups is None:
-        return ok
-    g = groups[idx]
-    failed = set(g[~ok].tolist())
-    return np.array([x not in failed for x in g.tolist()], dtype=bool)
