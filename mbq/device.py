@@ -27,10 +27,6 @@ from mbq.errors import InputError
 
 DEVICE_ENV = "MBQ_DEVICE"
 DEVICE_CHOICES = ("auto", "cpu", "cuda", "cuda:N", "mps")
-DEVICE_HELP = ("Where the model runs: auto (CUDA, then MPS, then the CPU), cpu, cuda, cuda:N or mps "
-               f"(env {DEVICE_ENV}; default auto). Outcomes are computed in fp32 on every device.")
-MEMORY_HELP = ("Device memory the planner's batches may use, e.g. 8GiB or 500MB (default: 80 % of the "
-               "device's free memory on a GPU; the CPU path blocks by cache size and ignores it).")
 PRECISIONS = ("fp32", "bf16", "fp16")
 _DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}
 GPU_MEMORY_SHARE = 0.8  # of the free memory, when no --max-memory is given
@@ -167,9 +163,7 @@ def device_kind(record: dict) -> str:
 __all__ = [
     "DEVICE_CHOICES",
     "DEVICE_ENV",
-    "DEVICE_HELP",
     "DeviceInfo",
-    "MEMORY_HELP",
     "PRECISIONS",
     "compute_settings",
     "device_info",

@@ -48,7 +48,8 @@ MaxMemoryOption = Annotated[
     typer.Option(
         "--max-memory", envvar="MBQ_MAX_MEMORY",
         help="Device memory the planner's batches may use, e.g. 8GiB or 500MB (default: 80 % of a GPU's memory; "
-             "on the CPU only when given). Outcomes on one device do not depend on it.",
+             "on the CPU only when given). CPU outcomes do not depend on it; on a GPU keep one value per study "
+             "(the kernels' row count follows it).",
     ),
 ]
 
