@@ -9,8 +9,8 @@ and a GPU's answers differ only by summation order. Reduced precision (bf16/fp16
 model's forward) is a property of a variant (`<variant>@bf16`, see mbq.quant.variants), so it is part
 of an outcome's identity and never a silent setting of the machine.
 
-`device_record(device)` is what is stored about the device with every planned unit (kind, name,
-memory, torch and CUDA versions); `free_bytes(device)` is what a planner may use for its batches.
+`device_info(device)` is what is stored about the device with every planned unit (kind, name,
+memory, torch and CUDA versions); `parse_memory` reads a `--max-memory` size.
 
 Imports torch and mbq.errors only (a floor module: the core and the orchestration both use it).
 """
@@ -29,7 +29,7 @@ DEVICE_ENV = "MBQ_DEVICE"
 DEVICE_CHOICES = ("auto", "cpu", "cuda", "cuda:N", "mps")
 PRECISIONS = ("fp32", "bf16", "fp16")
 _DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}
-GPU_MEMORY_SHARE = 0.8  # of the free memory, when no --max-memory is given
+GPU_MEMORY_SHARE = 0.8  # of a GPU's total memory, when no --max-memory is given (mbq.model.rowblocks.device_rows)
 
 
 def _mps_available() -> bool:
@@ -97,16 +97,6 @@ def precision_dtype(name: str) -> torch.dtype:
     return _DTYPES[name]
 
 
-def free_bytes(device: torch.device) -> int | None:
-    """Free memory on `device` in bytes (CUDA: what the driver reports free plus what torch's caching
-    allocator holds unused); None where it cannot be told (the CPU, MPS)."""
-    if device.type == "cuda":
-        free, _total = torch.cuda.mem_get_info(device)
-        reserved = torch.cuda.memory_reserved(device) - torch.cuda.memory_allocated(device)
-        return int(free + max(0, reserved))
-    return None
-
-
 _UNITS = {"": 1, "b": 1, "k": 1000, "kb": 1000, "m": 1000**2, "mb": 1000**2, "g": 1000**3, "gb": 1000**3,
           "t": 1000**4, "tb": 1000**4, "kib": 1024, "mib": 1024**2, "gib": 1024**3, "tib": 1024**4}
 
@@ -168,7 +158,6 @@ __all__ = [
     "compute_settings",
     "device_info",
     "device_kind",
-    "free_bytes",
     "parse_memory",
     "precision_dtype",
     "resolve_device",
