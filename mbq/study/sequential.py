@@ -179,7 +179,7 @@ def run_sequential(
     plans = sequential_plans(rs)
     info = register_study_file(reg, rs)
     fixed = {p.label: p.pairs_planned for p in plans}
-    planned, rounds, cells = 0, 0, 0
+    planned, rounds, cells, plan_s, timings = 0, 0, 0, 0.0, []
     while True:
         states = sequential_state(_own_episode_records(reg, rs), plans)
         for st in states:
@@ -202,6 +202,8 @@ def run_sequential(
         rounds += 1
         planned += o.episodes_planned
         cells += o.cells_planned
+        plan_s += o.step_s.get("plan", 0.0)
+        timings += o.timings
         if o.episodes_planned == 0:  # another process holds the missing cells: leave them to it
             break
     prog = new_progress(6) if new_progress else None
@@ -212,6 +214,8 @@ def run_sequential(
         _close(prog)
     final.episodes_planned += planned
     final.cells_planned += cells
+    final.step_s["plan"] = final.step_s.get("plan", 0.0) + plan_s  # the rounds' planning, for the summary
+    final.timings = timings + final.timings
     res = SequentialOutcome(final, states, info, rounds, planned, fixed)
     res.files = write_design_files(rt, states, info, out_dir)
     return res
