@@ -38,7 +38,10 @@ def test_vector_extensions_come_from_the_cpu_flags():
     assert rec["cpu"] in describe_machine(rec) and torch.__version__ in describe_machine(rec)
 
 
-def test_a_crashing_probe_leaves_w8a8_on_the_fp32_path_with_one_warning_line(monkeypatch, capfd, fresh_probes):
+def test_a_crashing_probe_leaves_w8a8_on_the_fp32_path_with_one_warning_line(monkeypatch, capfd, fresh_probes, tmp_path):
+    # a cache file of its own: the session's holds the real int_mm's verdict at these shapes when another
+    # test (tests/test_w8a8.py) probed them first in this worker, and the crashing stand-in would not run
+    monkeypatch.setenv("MBQ_KERNEL_CACHE", str(tmp_path / "kernel-cache"))
     # the probe's child really dies (SIGSEGV through ctypes), as _weight_int8pack_mm does on AVX2 at K = 404
     monkeypatch.setitem(kp.KERNELS, "int_mm", kp.Kernel("int_mm", "torch._int_mm (int8 x int8 -> int32)",
                                                         "the exact float32 product of the int8 codes",
