@@ -762,14 +762,14 @@ def plan_setups(
                                                 and not isinstance(e, MbqError)):
             # every run of the request, not only the heartbeat's list: a Ctrl-C can land between a
             # claim and its `beat.add`; release_runs closes only the runs this process really holds.
-            # Shielded: a press that landed in an import is retried on a timer, and a retry firing
-            # inside SQLite would abort the release half-way (an `interrupted` database error).
-            with interrupt.shielded():
-                release_runs(reg, outcome.run_ids, "pending")
+            # A press that landed in an import is retried on a timer; the stop is being handled now,
+            # and a retry firing inside SQLite would abort the release half-way (an `interrupted`
+            # database error), so the timer is cancelled first.
+            interrupt.disarm()
+            release_runs(reg, outcome.run_ids, "pending")
             raise Interrupted(f"interrupted after committing {outcome.planned} episode(s); the runs are resumable: "
                               f"{resume_hint}") from None
-        with interrupt.shielded():
-            release_runs(reg, outcome.run_ids, "failed", f"{type(e).__name__}: {e}")
+        release_runs(reg, outcome.run_ids, "failed", f"{type(e).__name__}: {e}")
         if isinstance(e, MbqError) or not isinstance(e, Exception):
             raise
         if _out_of_memory(e):

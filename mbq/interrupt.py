@@ -116,19 +116,6 @@ def deferred() -> Iterator[None]:
         check()
 
 
-@contextlib.contextmanager
-def shielded() -> Iterator[None]:
-    """A clean-up section after a stop was acted on (runs being released): a Ctrl-C, or the retry
-    of one that landed in an import, is latched and not raised inside it, and leaving it raises
-    nothing (the stop is being handled already). Without it, a retry firing inside SQLite turns into
-    an `interrupted` database error and the clean-up stops half-way."""
-    _state["depth"] += 1
-    try:
-        yield
-    finally:
-        _state["depth"] -= 1
-
-
 def check() -> None:
     """Raise KeyboardInterrupt if a stop was requested and not yet acted on."""
     if _state["requested"]:
